@@ -1,0 +1,339 @@
+"""Arrays <-> bytes: the wire and file formats of SILICA.
+
+Formats (see README "Wire formats"):
+
+- ``png16``: depth as a 16-bit greyscale PNG of integer units (millimetres by default), 0 = invalid.
+- ``png1``: a boolean mask as a 1-bit PNG (browsers display it).
+- ``png8``: a probability map in [0, 1] as an 8-bit greyscale PNG (value = round(p * 255)).
+- ``rle``: COCO run-length encoding of a mask, column-major, in pycocotools' layout
+  (``{"size": [h, w], "counts": str}``; ``counts`` may also be a list of ints).
+- ``npy``/``npy.zst``: little-endian ``.npy`` bytes, optionally zstd-compressed; never pickled.
+
+Decoding never trusts its input: every malformed payload raises :class:`CodecError` (or a more
+specific :class:`InputError` subclass) with a message that says what was wrong.
+"""
+
+from __future__ import annotations
+
+import io
+from typing import Iterable
+
+import numpy as np
+from PIL import Image, ImageOps
+
+from .errors import CodecError, InputError, TooLargeError, UnsupportedFormatError
+
+try:  # zstandard is a hard dependency of the package; keep import errors readable
+    import zstandard
+except ImportError as exc:  # pragma: no cover - installation problem
+    raise ImportError("silica_core.codecs needs the 'zstandard' package") from exc
+
+ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
+NPY_MAGIC = b"\x93NUMPY"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+DEFAULT_MAX_PIXELS = 40_000_000
+IMAGE_FORMATS = ("JPEG", "PNG", "WEBP")
+
+# ----------------------------------------------------------------------------------------------
+# images
+
+
+def _open_image(data: bytes, *, max_pixels: int, formats: Iterable[str] | None) -> Image.Image:
+    if not data:
+        raise CodecError("empty image payload", code="empty_payload")
+    try:
+        img = Image.open(io.BytesIO(data), formats=list(formats) if formats else None)
+    except Image.UnidentifiedImageError as exc:
+        allowed = ", ".join(formats) if formats else "any"
+        raise UnsupportedFormatError(f"bytes are not an image of an accepted format ({allowed})") from exc
+    except Image.DecompressionBombError as exc:
+        raise TooLargeError(f"image rejected as a decompression bomb: {exc}") from exc
+    except Exception as exc:  # PIL raises a wide range of errors on garbage
+        raise CodecError(f"cannot read image: {exc}") from exc
+    w, h = img.size
+    if w <= 0 or h <= 0:
+        raise CodecError("image has zero size")
+    if w * h > max_pixels:
+        raise TooLargeError(f"image is {w}x{h} = {w * h} pixels, above the limit of {max_pixels}")
+    return img
+
+
+def decode_image(
+    data: bytes,
+    *,
+    max_pixels: int = DEFAULT_MAX_PIXELS,
+    formats: Iterable[str] | None = IMAGE_FORMATS,
+) -> np.ndarray:
+    """Decode JPEG/PNG/WebP bytes to an ``[H, W, 3]`` uint8 RGB array.
+
+    EXIF orientation is applied; grayscale, palette, CMYK, 16-bit and alpha images are converted
+    to 8-bit RGB (alpha is dropped). The pixel limit is checked from the header, before decoding.
+    """
+    img = _open_image(data, max_pixels=max_pixels, formats=formats)
+    try:
+        img = ImageOps.exif_transpose(img)
+        return pil_to_rgb_array(img)
+    except InputError:
+        raise
+    except Exception as exc:  # truncated files fail here, at decode time
+        raise CodecError(f"cannot decode image: {exc}") from exc
+
+
+def pil_to_rgb_array(img: Image.Image) -> np.ndarray:
+    """Any PIL image -> ``[H, W, 3]`` uint8 RGB (16-bit and float modes are rescaled)."""
+    if img.mode in ("I;16", "I;16B", "I;16L", "I"):
+        arr = np.asarray(img, dtype=np.float64)
+        top = 65535.0 if img.mode.startswith("I;16") or arr.max(initial=0) > 255 else 255.0
+        arr8 = np.clip(arr / top * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        return np.repeat(arr8[..., None], 3, axis=2)
+    if img.mode == "F":
+        arr = np.nan_to_num(np.asarray(img, dtype=np.float64))
+        lo, hi = float(arr.min(initial=0)), float(arr.max(initial=1))
+        arr8 = np.clip((arr - lo) / max(hi - lo, 1e-12) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        return np.repeat(arr8[..., None], 3, axis=2)
+    if img.mode in ("RGBA", "LA", "PA") or (img.mode == "P" and "transparency" in img.info):
+        img = img.convert("RGBA").convert("RGB")
+    elif img.mode != "RGB":
+        img = img.convert("RGB")
+    return np.ascontiguousarray(np.asarray(img, dtype=np.uint8))
+
+
+def encode_png_rgb(arr: np.ndarray) -> bytes:
+    """``[H, W, 3]`` uint8 -> PNG bytes."""
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(arr, dtype=np.uint8), mode="RGB").save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
+
+
+def encode_jpeg(arr: np.ndarray, quality: int = 90) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(arr, dtype=np.uint8)).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------------------------
+# depth as 16-bit PNG
+
+
+def encode_depth_png16(depth_m: np.ndarray, scale: float = 1000.0) -> bytes:
+    """Float metres ``[H, W]`` (NaN/<=0 = invalid) -> 16-bit PNG of ``round(depth * scale)``.
+
+    Invalid pixels and values that do not fit in 16 bits are written as 0 (invalid).
+    """
+    d = np.asarray(depth_m, dtype=np.float64)
+    if d.ndim != 2:
+        raise InputError(f"depth must be 2-D [H, W], got shape {d.shape}")
+    units = np.rint(np.where(np.isfinite(d) & (d > 0), d, 0.0) * scale)
+    units[(units < 0) | (units > 65535)] = 0
+    buf = io.BytesIO()
+    Image.fromarray(units.astype(np.uint16)).save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
+
+
+def decode_depth_png16(data: bytes, scale: float = 1000.0, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """16-bit (or 8-bit) greyscale PNG of depth units -> float32 metres, NaN where the value is 0."""
+    if not data.startswith(PNG_MAGIC):
+        raise UnsupportedFormatError("depth PNG payload does not start with the PNG signature")
+    if not (scale > 0 and np.isfinite(scale)):
+        raise InputError(f"depth_scale must be a positive number, got {scale}")
+    img = _open_image(data, max_pixels=max_pixels, formats=("PNG",))
+    if img.mode not in ("I;16", "I;16B", "I;16L", "I", "L"):
+        raise CodecError(f"depth PNG must be single-channel 16-bit (or 8-bit), got mode {img.mode}",
+                         code="bad_depth")
+    try:
+        units = np.asarray(img, dtype=np.float64)
+    except Exception as exc:
+        raise CodecError(f"cannot decode depth PNG: {exc}") from exc
+    if units.min(initial=0) < 0 or units.max(initial=0) > 65535:
+        raise CodecError("depth PNG values outside the 16-bit range", code="bad_depth")
+    out = (units / scale).astype(np.float32)
+    out[units == 0] = np.nan
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# masks and probabilities as PNG
+
+
+def encode_mask_png1(mask: np.ndarray) -> bytes:
+    """Boolean ``[H, W]`` -> 1-bit PNG."""
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise InputError(f"mask must be 2-D [H, W], got shape {m.shape}")
+    buf = io.BytesIO()
+    Image.fromarray(m.astype(bool)).save(buf, format="PNG", optimize=False)
+    return buf.getvalue()
+
+
+def decode_mask_png(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """A 1-bit or 8-bit PNG -> boolean ``[H, W]`` (any non-zero pixel is True)."""
+    img = _open_image(data, max_pixels=max_pixels, formats=("PNG",))
+    try:
+        if img.mode not in ("1", "L", "P"):
+            img = img.convert("L")
+        return np.asarray(img).astype(bool)
+    except Exception as exc:
+        raise CodecError(f"cannot decode mask PNG: {exc}") from exc
+
+
+def encode_prob_png8(prob: np.ndarray) -> bytes:
+    """Float ``[H, W]`` in [0, 1] -> 8-bit PNG of ``round(p * 255)``."""
+    p = np.asarray(prob, dtype=np.float32)
+    if p.ndim != 2:
+        raise InputError(f"probability map must be 2-D [H, W], got shape {p.shape}")
+    q = np.rint(np.clip(np.nan_to_num(p), 0.0, 1.0) * 255.0).astype(np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(q, mode="L").save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
+
+
+def decode_prob_png8(data: bytes) -> np.ndarray:
+    img = _open_image(data, max_pixels=DEFAULT_MAX_PIXELS, formats=("PNG",))
+    if img.mode != "L":
+        raise CodecError(f"probability PNG must be 8-bit greyscale, got mode {img.mode}")
+    return np.asarray(img, dtype=np.float32) / 255.0
+
+
+# ----------------------------------------------------------------------------------------------
+# COCO RLE
+
+
+def _rle_counts(mask: np.ndarray) -> list[int]:
+    flat = np.asarray(mask, dtype=bool).ravel(order="F")
+    if flat.size == 0:
+        return [0]
+    change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+    bounds = np.concatenate([[0], change, [flat.size]])
+    runs = np.diff(bounds).tolist()
+    if flat[0]:  # counts always start with a run of zeros
+        runs = [0] + runs
+    return runs
+
+
+def _counts_to_string(counts: list[int]) -> str:
+    """pycocotools' compressed counts: LEB128-like 5-bit groups, delta against counts[i-2]."""
+    out = bytearray()
+    for i, c in enumerate(counts):
+        x = int(c)
+        if i > 2:
+            x -= int(counts[i - 2])
+        more = True
+        while more:
+            ch = x & 0x1F
+            x >>= 5
+            more = (x != -1) if (ch & 0x10) else (x != 0)
+            if more:
+                ch |= 0x20
+            out.append(ch + 48)
+    return out.decode("ascii")
+
+
+def _string_to_counts(s: str) -> list[int]:
+    counts: list[int] = []
+    data = s.encode("ascii")
+    p = 0
+    while p < len(data):
+        x, k, more = 0, 0, True
+        while more:
+            if p >= len(data):
+                raise CodecError("truncated RLE counts string")
+            c = data[p] - 48
+            if c < 0 or c > 63:
+                raise CodecError("RLE counts string has a character outside pycocotools' alphabet")
+            x |= (c & 0x1F) << (5 * k)
+            more = bool(c & 0x20)
+            p += 1
+            k += 1
+            if not more and (c & 0x10):
+                x |= -1 << (5 * k)
+        if len(counts) > 2:
+            x += counts[-2]
+        counts.append(x)
+    return counts
+
+
+def encode_mask_rle(mask: np.ndarray, *, compressed: bool = True) -> dict:
+    """Boolean ``[H, W]`` -> ``{"size": [H, W], "counts": str | list[int]}`` (COCO layout)."""
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise InputError(f"mask must be 2-D [H, W], got shape {m.shape}")
+    counts = _rle_counts(m)
+    return {"size": [int(m.shape[0]), int(m.shape[1])],
+            "counts": _counts_to_string(counts) if compressed else counts}
+
+
+def decode_mask_rle(rle: dict) -> np.ndarray:
+    """COCO RLE (compressed string or list counts) -> boolean ``[H, W]``."""
+    try:
+        h, w = (int(v) for v in rle["size"])
+        counts = rle["counts"]
+    except Exception as exc:
+        raise CodecError("RLE must be a mapping with 'size': [h, w] and 'counts'") from exc
+    if h < 0 or w < 0:
+        raise CodecError("RLE size must be non-negative")
+    if isinstance(counts, bytes):
+        counts = counts.decode("ascii", errors="replace")
+    if isinstance(counts, str):
+        counts = _string_to_counts(counts)
+    counts = np.asarray(counts, dtype=np.int64)
+    if (counts < 0).any() or int(counts.sum()) != h * w:
+        raise CodecError(f"RLE counts sum to {int(counts.sum())}, expected {h * w}")
+    values = np.zeros(len(counts), dtype=bool)
+    values[1::2] = True
+    flat = np.repeat(values, counts)
+    return flat.reshape((w, h)).T.copy()
+
+
+# ----------------------------------------------------------------------------------------------
+# npy (+ zstd)
+
+_ZSTD_LEVEL = 3
+
+
+def encode_npy(arr: np.ndarray, *, dtype: str | np.dtype | None = None, compress: bool = True) -> bytes:
+    """Array -> little-endian ``.npy`` bytes, zstd-compressed unless ``compress=False``."""
+    a = np.asarray(arr)
+    if dtype is not None:
+        a = a.astype(np.dtype(dtype).newbyteorder("<"), copy=False)
+    elif a.dtype.byteorder == ">":
+        a = a.astype(a.dtype.newbyteorder("<"))
+    if a.dtype.kind == "O":
+        raise InputError("object arrays cannot be encoded")
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
+    raw = buf.getvalue()
+    return zstandard.ZstdCompressor(level=_ZSTD_LEVEL).compress(raw) if compress else raw
+
+
+def decode_npy(data: bytes, *, max_bytes: int = 1 << 30) -> np.ndarray:
+    """``.npy`` bytes (optionally zstd-compressed) -> array. Pickled payloads are refused."""
+    if data.startswith(ZSTD_MAGIC):
+        try:
+            data = zstandard.ZstdDecompressor().decompress(data, max_output_size=max_bytes)
+        except zstandard.ZstdError as exc:
+            raise CodecError(f"cannot decompress zstd payload: {exc}") from exc
+    if not data.startswith(NPY_MAGIC):
+        raise UnsupportedFormatError("payload is not .npy bytes (bad magic)")
+    try:
+        return np.load(io.BytesIO(data), allow_pickle=False)
+    except ValueError as exc:
+        if "pickle" in str(exc).lower() or "object" in str(exc).lower():
+            raise CodecError("pickled / object .npy payloads are refused", code="pickle_refused") from exc
+        raise CodecError(f"cannot read .npy payload: {exc}") from exc
+    except Exception as exc:
+        raise CodecError(f"cannot read .npy payload: {exc}") from exc
+
+
+def decode_depth_npy(data: bytes) -> np.ndarray:
+    """``.npy`` float depth in metres (NaN, 0 or negative = invalid) -> float32 metres, NaN invalid."""
+    arr = decode_npy(data)
+    if arr.ndim == 3 and arr.shape[-1] == 1:
+        arr = arr[..., 0]
+    if arr.ndim != 2:
+        raise CodecError(f"depth array must be 2-D [H, W], got shape {arr.shape}", code="bad_depth")
+    if arr.dtype.kind not in "fui":
+        raise CodecError(f"depth array must be numeric, got dtype {arr.dtype}", code="bad_depth")
+    d = arr.astype(np.float32)
+    d[~np.isfinite(d) | (d <= 0)] = np.nan
+    return d

@@ -1,0 +1,68 @@
+"""Per-frame post-processing shared by the CLI and the service: a model :class:`Prediction` plus
+optional sensor depth and intrinsics -> alignment, aligned and fused metric depth, point cloud."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from .errors import InputError
+from .geometry import Alignment, Intrinsics, backproject, recover_glass_depth
+
+#: Sensor depths beyond this many metres are refused as absurd (no RGB-D camera reaches it).
+MAX_SENSOR_DEPTH_M = 100.0
+
+
+@dataclass
+class FrameResult:
+    """Everything computed for one frame. Depths are float32 metres ``[H, W]``, NaN invalid;
+    ``points`` is ``[N, 3]`` float32 in the camera optical frame (from the fused depth)."""
+
+    alignment: Optional[Alignment]
+    aligned_depth: Optional[np.ndarray]
+    fused_depth: Optional[np.ndarray]
+    points: Optional[np.ndarray]
+
+
+def check_sensor_depth(depth: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
+    """Validate raw sensor depth for an image of ``image_hw``; returns float32 metres, NaN invalid."""
+    d = np.asarray(depth)
+    if d.ndim != 2:
+        raise InputError(f"depth must be 2-D [H, W], got shape {d.shape}", code="bad_depth")
+    if tuple(d.shape) != tuple(image_hw):
+        raise InputError(f"depth is {d.shape[1]}x{d.shape[0]} but the image is {image_hw[1]}x{image_hw[0]}; "
+                         "send depth registered to the image at the same size", code="shape_mismatch")
+    d = d.astype(np.float32, copy=True)
+    finite = np.isfinite(d)
+    if (d[finite] < 0).any():
+        raise InputError("depth has negative values (use 0 or NaN for invalid pixels)", code="bad_depth")
+    if (d[finite] > MAX_SENSOR_DEPTH_M).any():
+        raise InputError(f"depth has values above {MAX_SENSOR_DEPTH_M} m: wrong depth_scale?", code="bad_depth")
+    d[~finite | (d <= 0)] = np.nan
+    return d
+
+
+def process_frame(
+    disparity: np.ndarray,
+    mask: np.ndarray,
+    sensor_depth: Optional[np.ndarray] = None,
+    intrinsics: Optional[Intrinsics] = None,
+    *,
+    use_mask_filter: bool = True,
+    want_points: bool = True,
+    point_stride: int = 1,
+    min_points: int = 100,
+) -> FrameResult:
+    """Align the prediction to the sensor (background only), fuse, and back-project.
+
+    Without sensor depth there is no metric scale: all metric outputs are None.
+    """
+    if sensor_depth is None:
+        return FrameResult(None, None, None, None)
+    if intrinsics is not None:
+        intrinsics.check_image(*disparity.shape)
+    gd = recover_glass_depth(disparity, mask, sensor_depth, use_mask_filter=use_mask_filter, min_points=min_points)
+    pts = backproject(gd.fused_depth, intrinsics, stride=point_stride) if (intrinsics and want_points) else None
+    return FrameResult(gd.alignment, gd.aligned_depth, gd.fused_depth, pts)

@@ -1,0 +1,276 @@
+"""Metric depth for glass (paper section III-C): alignment, fusion and back-projection.
+
+Pure numpy functions. Conventions:
+
+- depth maps are float32 metres ``[H, W]`` with NaN = invalid (REP 118); 0 and negatives are
+  treated as invalid on input;
+- disparity is ``1 / depth`` in 1/m (sensor) or affine-invariant in [0, 1] (model);
+- masks are boolean ``[H, W]``; ``True`` = glass;
+- the camera frame is the optical frame: +x right, +y down, +z forward.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Optional
+
+import numpy as np
+
+from .errors import InputError
+
+#: Fewer valid background pixels than this and the fit is refused.
+DEFAULT_MIN_POINTS = 100
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels of the image as sent."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def __post_init__(self):
+        vals = (self.fx, self.fy, self.cx, self.cy)
+        if not all(np.isfinite(v) for v in vals):
+            raise InputError("intrinsics must be finite numbers", code="bad_intrinsics")
+        if self.fx <= 0 or self.fy <= 0:
+            raise InputError("intrinsics fx and fy must be positive", code="bad_intrinsics")
+
+    @classmethod
+    def parse(cls, text: str) -> "Intrinsics":
+        """Parse ``"fx,fy,cx,cy"``."""
+        parts = [p.strip() for p in str(text).split(",")]
+        if len(parts) != 4:
+            raise InputError("intrinsics must be four numbers 'fx,fy,cx,cy'", code="bad_intrinsics")
+        try:
+            return cls(*(float(p) for p in parts))
+        except ValueError as exc:
+            raise InputError(f"intrinsics are not numbers: {text!r}", code="bad_intrinsics") from exc
+
+    def check_image(self, height: int, width: int) -> None:
+        """Refuse a principal point outside the image (the usual sign of intrinsics for another size)."""
+        if not (0 <= self.cx <= width and 0 <= self.cy <= height):
+            raise InputError(
+                f"principal point ({self.cx}, {self.cy}) lies outside the {width}x{height} image",
+                code="bad_intrinsics")
+
+    def scaled(self, sx: float, sy: float) -> "Intrinsics":
+        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy)
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """Result of fitting ``s * d_hat + t = 1 / D_raw`` over valid background pixels.
+
+    ``ok`` is False when the fit was refused; ``reason`` then says why and ``scale``/``shift``
+    are NaN. ``residual_rms`` is in disparity units (1/m) over the pixels used.
+    """
+
+    scale: float
+    shift: float
+    points_used: int
+    residual_rms: float
+    ok: bool
+    reason: Optional[str] = None
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        for k in ("scale", "shift", "residual_rms"):
+            if not np.isfinite(d[k]):
+                d[k] = None
+        return d
+
+
+def valid_depth(depth: np.ndarray) -> np.ndarray:
+    """Boolean ``[H, W]``: finite and strictly positive."""
+    d = np.asarray(depth)
+    return np.isfinite(d) & (d > 0)
+
+
+def depth_to_disparity(depth: np.ndarray) -> np.ndarray:
+    """Metric depth ``[H, W]`` (m) -> disparity ``1/depth`` (1/m), NaN where depth is invalid.
+
+    >>> depth_to_disparity(np.array([[2.0, 0.0]], np.float32)).tolist()
+    [[0.5, nan]]
+    """
+    d = np.asarray(depth, dtype=np.float32)
+    out = np.full(d.shape, np.nan, dtype=np.float32)
+    v = valid_depth(d)
+    out[v] = 1.0 / d[v]
+    return out
+
+
+def disparity_to_depth(disparity: np.ndarray) -> np.ndarray:
+    """Disparity (1/m) -> depth (m); NaN where disparity <= 0 or not finite."""
+    p = np.asarray(disparity, dtype=np.float32)
+    out = np.full(p.shape, np.nan, dtype=np.float32)
+    v = np.isfinite(p) & (p > 0)
+    out[v] = 1.0 / p[v]
+    return out
+
+
+def _check_same_shape(**arrays: np.ndarray) -> tuple[int, int]:
+    shapes = {k: np.shape(v) for k, v in arrays.items() if v is not None}
+    first = next(iter(shapes.values()))
+    if len(first) != 2 or any(s != first for s in shapes.values()):
+        desc = ", ".join(f"{k}={s}" for k, s in shapes.items())
+        raise InputError(f"arrays must share one 2-D shape [H, W]: {desc}", code="shape_mismatch")
+    return first  # type: ignore[return-value]
+
+
+def fit_scale_shift(
+    pred_disparity: np.ndarray,
+    sensor_depth: np.ndarray,
+    exclude: Optional[np.ndarray] = None,
+    *,
+    min_points: int = DEFAULT_MIN_POINTS,
+) -> Alignment:
+    """Least-squares ``argmin_{s,t} sum (s * d_hat + t - 1/D_raw)^2`` over valid, non-excluded pixels.
+
+    Args:
+        pred_disparity: ``[H, W]`` affine-invariant disparity from the model.
+        sensor_depth: ``[H, W]`` raw sensor depth in metres (NaN/0 = invalid).
+        exclude: optional ``[H, W]`` bool; ``True`` pixels (predicted glass) are left out of the fit.
+        min_points: refuse the fit with fewer usable pixels.
+
+    Returns:
+        :class:`Alignment`; refused (``ok=False``) when too few points, when the prediction is
+        constant over them, or when the fitted scale is not positive.
+    """
+    _check_same_shape(pred_disparity=pred_disparity, sensor_depth=sensor_depth, exclude=exclude)
+    d_hat = np.asarray(pred_disparity, dtype=np.float64)
+    target = depth_to_disparity(sensor_depth).astype(np.float64)
+    use = np.isfinite(target) & np.isfinite(d_hat)
+    if exclude is not None:
+        use &= ~np.asarray(exclude, dtype=bool)
+    n = int(use.sum())
+    nan = float("nan")
+    if n < max(int(min_points), 2):
+        return Alignment(nan, nan, n, nan, False, f"too few valid background points ({n} < {min_points})")
+    x = d_hat[use]
+    y = target[use]
+    # closed-form normal equations for [x 1] @ [s t]^T = y, centred for stability
+    xm, ym = x.mean(), y.mean()
+    xc = x - xm
+    var = float(xc @ xc)
+    if var <= 1e-12 * n:
+        return Alignment(nan, nan, n, nan, False, "degenerate fit: prediction is constant over the valid points")
+    s = float(xc @ (y - ym)) / var
+    t = float(ym - s * xm)
+    resid = float(np.sqrt(np.mean((s * x + t - y) ** 2)))
+    if not s > 0:
+        return Alignment(s, t, n, resid, False, f"degenerate fit: non-positive scale ({s:.4g})")
+    return Alignment(s, t, n, resid, True, None)
+
+
+def aligned_depth(pred_disparity: np.ndarray, alignment: Alignment) -> np.ndarray:
+    """``1 / (s * d_hat + t)`` in metres; NaN where that disparity is <= 0 or the fit was refused."""
+    d_hat = np.asarray(pred_disparity, dtype=np.float32)
+    if not alignment.ok:
+        return np.full(d_hat.shape, np.nan, dtype=np.float32)
+    return disparity_to_depth(alignment.scale * d_hat + alignment.shift)
+
+
+def fuse_depth(sensor_depth: np.ndarray, aligned: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Sensor depth where valid and not glass; aligned model depth inside the glass mask.
+
+    Outside the mask, pixels where the sensor is invalid stay NaN (no model depth is invented
+    where the sensor is simply blind). Returns float32 metres, NaN invalid.
+    """
+    _check_same_shape(sensor_depth=sensor_depth, aligned=aligned, mask=mask)
+    sensor = np.asarray(sensor_depth, dtype=np.float32)
+    m = np.asarray(mask, dtype=bool)
+    out = np.where(valid_depth(sensor), sensor, np.nan).astype(np.float32)
+    out[m] = np.asarray(aligned, dtype=np.float32)[m]
+    return out
+
+
+def backproject(
+    depth: np.ndarray,
+    intrinsics: Intrinsics,
+    *,
+    stride: int = 1,
+    max_depth: float | None = None,
+) -> np.ndarray:
+    """Depth ``[H, W]`` (m) -> points ``[N, 3]`` float32 in the camera optical frame.
+
+    Invalid (NaN, <= 0, or beyond ``max_depth``) pixels are dropped. ``stride`` subsamples
+    rows and columns. Points are ordered row-major.
+
+    >>> backproject(np.ones((2, 3), np.float32), Intrinsics(1, 1, 0, 0)).shape
+    (6, 3)
+    """
+    d = np.asarray(depth, dtype=np.float32)
+    if d.ndim != 2:
+        raise InputError(f"depth must be 2-D [H, W], got shape {d.shape}")
+    if stride < 1:
+        raise InputError("stride must be >= 1")
+    v, u = np.mgrid[0:d.shape[0]:stride, 0:d.shape[1]:stride]
+    z = d[::stride, ::stride]
+    keep = valid_depth(z)
+    if max_depth is not None:
+        keep &= z <= max_depth
+    z = z[keep]
+    x = (u[keep].astype(np.float32) - intrinsics.cx) * z / intrinsics.fx
+    y = (v[keep].astype(np.float32) - intrinsics.cy) * z / intrinsics.fy
+    return np.stack([x, y, z], axis=1).astype(np.float32)
+
+
+def points_colors(image: np.ndarray, depth: np.ndarray, *, stride: int = 1) -> np.ndarray:
+    """RGB ``[N, 3]`` uint8 for the points :func:`backproject` returns for the same depth/stride."""
+    z = np.asarray(depth)[::stride, ::stride]
+    return np.asarray(image)[::stride, ::stride][valid_depth(z)]
+
+
+def ply_bytes(points: np.ndarray, colors: np.ndarray | None = None) -> bytes:
+    """Binary little-endian PLY of ``[N, 3]`` float32 points with optional ``[N, 3]`` uint8 colours."""
+    pts = np.asarray(points, dtype="<f4")
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InputError(f"points must be [N, 3], got {pts.shape}")
+    props = ["property float x", "property float y", "property float z"]
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if colors is not None:
+        cols = np.asarray(colors, dtype=np.uint8)
+        if cols.shape != pts.shape:
+            raise InputError(f"colors must be [N, 3] like points, got {cols.shape}")
+        props += ["property uchar red", "property uchar green", "property uchar blue"]
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    rec = np.empty(len(pts), dtype=fields)
+    rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+    if colors is not None:
+        rec["red"], rec["green"], rec["blue"] = cols[:, 0], cols[:, 1], cols[:, 2]
+    header = "\n".join(["ply", "format binary_little_endian 1.0", f"element vertex {len(pts)}", *props,
+                        "end_header"]) + "\n"
+    return header.encode("ascii") + rec.tobytes()
+
+
+def write_ply(path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
+    with open(path, "wb") as f:
+        f.write(ply_bytes(points, colors))
+
+
+@dataclass
+class GlassDepth:
+    """Everything the metric-depth step produces for one frame."""
+
+    alignment: Alignment
+    aligned_depth: np.ndarray  # [H, W] float32 m, NaN invalid
+    fused_depth: np.ndarray  # [H, W] float32 m, NaN invalid
+
+
+def recover_glass_depth(
+    pred_disparity: np.ndarray,
+    mask: np.ndarray,
+    sensor_depth: np.ndarray,
+    *,
+    use_mask_filter: bool = True,
+    min_points: int = DEFAULT_MIN_POINTS,
+) -> GlassDepth:
+    """The paper's III-C in one call: fit over background (mask excluded), align, fuse."""
+    al = fit_scale_shift(pred_disparity, sensor_depth, mask if use_mask_filter else None, min_points=min_points)
+    a = aligned_depth(pred_disparity, al)
+    # a refused fit leaves `a` all NaN: glass pixels then stay invalid rather than keep the
+    # sensor's wrong readings
+    return GlassDepth(al, a, fuse_depth(sensor_depth, a, mask))

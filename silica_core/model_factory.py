@@ -1,0 +1,221 @@
+"""Build SILICA checkpoints from the real diffusers / transformers classes.
+
+Two families of configs:
+
+- ``tiny``: a few-MB model with the Stable Diffusion 2 architecture shape (4-level VAE with an 8x
+  latent, 4-level cross-attention U-Net, CLIP text encoder + BPE tokenizer). It is what the
+  project trains on CPU and ships as the default (``silica_core/weights/default``).
+- ``sd2``: the full-size Stable Diffusion 2 configs (U-Net 866 M, VAE 84 M), with random weights,
+  for GPU benchmarks when no real checkpoint is at hand.
+
+``build_checkpoint(out_dir, ...)`` writes a diffusers-layout directory (``vae/``, ``unet/``,
+``text_encoder/``, ``tokenizer/``) plus ``silica.json`` that ``SilicaPipeline.from_pretrained``
+loads.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .config import SilicaConfig
+
+# ----------------------------------------------------------------------------------------------
+# tokenizer: a small byte-level BPE vocabulary in CLIP's format
+
+#: Words that get whole-word tokens; anything else still tokenises, byte by byte.
+TOKENIZER_WORDS = (
+    "predict", "glass", "segmentation", "depth", "map", "estimate", "mask", "the", "a", "of",
+    "transparent", "surface", "disparity", "normal", "image",
+)
+
+
+def _bytes_to_unicode() -> dict[int, str]:
+    """CLIP/GPT-2's reversible byte -> printable unicode mapping."""
+    bs = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
+    cs = bs[:]
+    n = 0
+    for b in range(256):
+        if b not in bs:
+            bs.append(b)
+            cs.append(256 + n)
+            n += 1
+    return dict(zip(bs, (chr(c) for c in cs)))
+
+
+def build_tokenizer_files(out_dir: str | os.PathLike, words=TOKENIZER_WORDS) -> None:
+    """Write ``vocab.json`` and ``merges.txt`` of a tiny CLIP BPE vocabulary to ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    chars = list(_bytes_to_unicode().values())
+    vocab: list[str] = chars + [c + "</w>" for c in chars]
+    merges: list[tuple[str, str]] = []
+    seen = set(vocab)
+    for word in words:
+        symbols = list(word[:-1]) + [word[-1] + "</w>"]
+        while len(symbols) > 1:
+            pair = (symbols[0], symbols[1])
+            merged = pair[0] + pair[1]
+            if pair not in merges:
+                merges.append(pair)
+            if merged not in seen:
+                vocab.append(merged)
+                seen.add(merged)
+            symbols = [merged] + symbols[2:]
+    vocab += ["<|startoftext|>", "<|endoftext|>"]
+    (out / "vocab.json").write_text(json.dumps({tok: i for i, tok in enumerate(vocab)}, ensure_ascii=False))
+    (out / "merges.txt").write_text("#version: 0.2\n" + "\n".join(f"{a} {b}" for a, b in merges) + "\n")
+
+
+def build_tokenizer(words=TOKENIZER_WORDS):
+    from transformers import CLIPTokenizer
+
+    with tempfile.TemporaryDirectory() as tmp:
+        build_tokenizer_files(tmp, words)
+        return CLIPTokenizer(vocab=str(Path(tmp) / "vocab.json"), merges=str(Path(tmp) / "merges.txt"),
+                             model_max_length=77)
+
+
+# ----------------------------------------------------------------------------------------------
+# configs
+
+
+def tiny_configs(*, positional_switcher: bool = False, vocab_size: int = 600) -> dict[str, dict[str, Any]]:
+    """Configs of the tiny SD2-shaped model (about 1 M VAE, 3-4 M U-Net, 0.1 M text parameters)."""
+    text_dim = 64
+    unet: dict[str, Any] = dict(
+        sample_size=32,
+        in_channels=4,
+        out_channels=4,
+        down_block_types=("CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"),
+        up_block_types=("UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"),
+        block_out_channels=(32, 64, 64, 96),
+        layers_per_block=1,
+        norm_num_groups=16,
+        cross_attention_dim=text_dim,
+        attention_head_dim=8,
+        use_linear_projection=True,
+    )
+    if positional_switcher:
+        unet.update(class_embed_type="projection", projection_class_embeddings_input_dim=4)
+    vae = dict(
+        in_channels=3,
+        out_channels=3,
+        down_block_types=("DownEncoderBlock2D",) * 4,
+        up_block_types=("UpDecoderBlock2D",) * 4,
+        block_out_channels=(16, 32, 64, 64),
+        layers_per_block=1,
+        latent_channels=4,
+        norm_num_groups=8,
+        sample_size=256,
+        scaling_factor=1.0,
+    )
+    text = dict(
+        vocab_size=vocab_size,
+        hidden_size=text_dim,
+        intermediate_size=128,
+        num_hidden_layers=2,
+        num_attention_heads=4,
+        max_position_embeddings=77,
+        projection_dim=text_dim,
+        bos_token_id=vocab_size - 2,
+        eos_token_id=vocab_size - 1,
+        pad_token_id=vocab_size - 1,
+    )
+    return {"unet": unet, "vae": vae, "text_encoder": text}
+
+
+def sd2_configs(*, positional_switcher: bool = False) -> dict[str, dict[str, Any]]:
+    """Stable Diffusion 2 (768-v) configs: U-Net 866 M, VAE 84 M, OpenCLIP-H text tower (1024-d)."""
+    unet: dict[str, Any] = dict(
+        sample_size=96,
+        in_channels=4,
+        out_channels=4,
+        down_block_types=("CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"),
+        up_block_types=("UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"),
+        block_out_channels=(320, 640, 1280, 1280),
+        layers_per_block=2,
+        cross_attention_dim=1024,
+        attention_head_dim=(5, 10, 20, 20),
+        use_linear_projection=True,
+        norm_num_groups=32,
+    )
+    if positional_switcher:
+        unet.update(class_embed_type="projection", projection_class_embeddings_input_dim=4)
+    vae = dict(
+        in_channels=3,
+        out_channels=3,
+        down_block_types=("DownEncoderBlock2D",) * 4,
+        up_block_types=("UpDecoderBlock2D",) * 4,
+        block_out_channels=(128, 256, 512, 512),
+        layers_per_block=2,
+        latent_channels=4,
+        norm_num_groups=32,
+        sample_size=768,
+        scaling_factor=0.18215,
+    )
+    text = dict(
+        vocab_size=49408,
+        hidden_size=1024,
+        intermediate_size=4096,
+        num_hidden_layers=23,
+        num_attention_heads=16,
+        max_position_embeddings=77,
+        projection_dim=512,
+        hidden_act="gelu",
+    )
+    return {"unet": unet, "vae": vae, "text_encoder": text}
+
+
+def build_modules(configs: dict[str, dict[str, Any]], *, seed: int = 0):
+    """Instantiate ``(unet, vae, text_encoder)`` with seeded random weights."""
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+    from transformers import CLIPTextConfig, CLIPTextModel
+
+    torch.manual_seed(seed)
+    unet = UNet2DConditionModel(**configs["unet"])
+    vae = AutoencoderKL(**configs["vae"])
+    text = CLIPTextModel(CLIPTextConfig(**configs["text_encoder"]))
+    return unet, vae, text
+
+
+def save_checkpoint(out_dir, unet, vae, text_encoder, tokenizer, config: SilicaConfig) -> Path:
+    """Write a diffusers-layout checkpoint with ``silica.json``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    unet.save_pretrained(out / "unet", safe_serialization=True)
+    vae.save_pretrained(out / "vae", safe_serialization=True)
+    text_encoder.save_pretrained(out / "text_encoder", safe_serialization=True)
+    tokenizer.save_pretrained(out / "tokenizer")
+    config.save(out / "silica.json")
+    return out
+
+
+def build_checkpoint(
+    out_dir,
+    *,
+    family: str = "tiny",
+    positional_switcher: bool = False,
+    seed: int = 0,
+    config: SilicaConfig | None = None,
+) -> Path:
+    """Build and save a randomly initialised checkpoint of the given family."""
+    tok = build_tokenizer()
+    if family == "tiny":
+        cfgs = tiny_configs(positional_switcher=positional_switcher, vocab_size=len(tok))
+    elif family == "sd2":
+        cfgs = sd2_configs(positional_switcher=positional_switcher)
+    else:
+        raise ValueError(f"unknown family {family!r} (tiny, sd2)")
+    unet, vae, text = build_modules(cfgs, seed=seed)
+    cfg = config or SilicaConfig(
+        name=f"silica-{family}-random",
+        task_switcher="positional" if positional_switcher else "clip",
+        processing_resolution=256 if family == "tiny" else 768,
+    )
+    return save_checkpoint(out_dir, unet, vae, text, tok, cfg)

@@ -1,0 +1,205 @@
+"""The SILICA wire format, shared by the service and the client SDK (numpy, Pillow, zstandard only).
+
+Two pieces:
+
+1. **Output encodings.** Each output array travels as one blob in one encoding, described by a small
+   metadata dict ``{"encoding", "dtype", "shape", "units", ...}``:
+
+   ============== ============================ =====================================================
+   output         encodings (first = default)  decoded as
+   ============== ============================ =====================================================
+   mask           png1, rle, u8.zst            bool [H, W]
+   glass_prob     png8, f16.zst, f32.zst       float32 [H, W] in [0, 1]
+   disparity      f16.zst, f32.zst, png8       float32 [H, W] in [0, 1] (affine-invariant)
+   aligned_depth  png16, f32.zst, f16.zst      float32 [H, W] metres, NaN invalid
+   fused_depth    png16, f32.zst, f16.zst      float32 [H, W] metres, NaN invalid
+   points         f32.zst, ply                 float32 [N, 3] metres, camera optical frame
+   ============== ============================ =====================================================
+
+   ``png16`` is millimetres (``"scale": 1000`` units per metre), 0 = invalid; ``*.zst`` is a
+   zstd-compressed little-endian ``.npy`` (never pickled); ``rle`` is COCO RLE, whose blob is the
+   pycocotools ``counts`` string in ASCII and whose metadata carries ``"size": [H, W]``.
+
+2. **The binary container** (``application/x-silica``): what binary HTTP responses, WebSocket replies
+   and WebSocket frames are made of::
+
+       bytes 0..3   magic: b"SLC1" (results) or b"SLF1" (frames sent to the service)
+       bytes 4..7   uint32 little-endian N: length of the JSON header
+       bytes 8..8+N UTF-8 JSON header; header["blobs"][name] = {"offset": o, "length": n}
+       then         the blobs, concatenated; blob `name` is payload[8+N+o : 8+N+o+n]
+
+   A C++ robot parses it with two reads and a JSON parser; nothing is base64-encoded.
+"""
+
+from __future__ import annotations
+
+import base64
+import struct
+from typing import Any
+
+import numpy as np
+import orjson
+
+from . import codecs
+from .errors import CodecError, InputError
+
+RESULT_MAGIC = b"SLC1"
+FRAME_MAGIC = b"SLF1"
+BINARY_MEDIA_TYPE = "application/x-silica"
+MAX_HEADER_BYTES = 1 << 20
+
+OUTPUTS: dict[str, tuple[str, ...]] = {
+    "mask": ("png1", "rle", "u8.zst"),
+    "glass_prob": ("png8", "f16.zst", "f32.zst"),
+    "disparity": ("f16.zst", "f32.zst", "png8"),
+    "aligned_depth": ("png16", "f32.zst", "f16.zst"),
+    "fused_depth": ("png16", "f32.zst", "f16.zst"),
+    "points": ("f32.zst", "ply"),
+}
+#: Outputs that need sensor depth (metric scale).
+METRIC_OUTPUTS = ("aligned_depth", "fused_depth", "points")
+DEFAULT_OUTPUTS = ("mask", "disparity", "fused_depth")
+
+_UNITS = {"mask": None, "glass_prob": "probability", "disparity": "relative", "aligned_depth": "m",
+          "fused_depth": "m", "points": "m"}
+
+
+def default_format(output: str) -> str:
+    return OUTPUTS[output][0]
+
+
+def check_format(output: str, fmt: str) -> None:
+    if output not in OUTPUTS:
+        raise InputError(f"unknown output {output!r}; choose from {', '.join(OUTPUTS)}", code="bad_outputs")
+    if fmt not in OUTPUTS[output]:
+        raise InputError(f"output {output!r} cannot be encoded as {fmt!r}; choose from {', '.join(OUTPUTS[output])}",
+                         code="bad_format")
+
+
+def encode_output(output: str, array: np.ndarray, fmt: str | None = None) -> tuple[dict, bytes]:
+    """Encode one output array; returns ``(metadata, blob)``."""
+    fmt = fmt or default_format(output)
+    check_format(output, fmt)
+    a = np.asarray(array)
+    meta: dict[str, Any] = {"encoding": fmt, "shape": list(a.shape), "units": _UNITS[output]}
+    if fmt == "png1":
+        blob, meta["dtype"] = codecs.encode_mask_png1(a), "bool"
+    elif fmt == "rle":
+        rle = codecs.encode_mask_rle(a, compressed=True)
+        blob, meta["dtype"], meta["size"] = rle["counts"].encode("ascii"), "bool", rle["size"]
+    elif fmt == "png8":
+        blob, meta["dtype"], meta["scale"] = codecs.encode_prob_png8(a), "uint8", 255
+    elif fmt == "png16":
+        blob, meta["dtype"], meta["scale"], meta["units"] = codecs.encode_depth_png16(a, 1000.0), "uint16", 1000, "mm"
+    elif fmt == "ply":
+        from .geometry import ply_bytes
+
+        blob, meta["dtype"] = ply_bytes(a), "float32"
+    else:  # u8.zst / f16.zst / f32.zst
+        dtype = {"u8.zst": "uint8", "f16.zst": "float16", "f32.zst": "float32"}[fmt]
+        blob, meta["dtype"] = codecs.encode_npy(a, dtype=dtype), dtype
+    return meta, blob
+
+
+def decode_output(output: str, meta: dict, blob: bytes) -> np.ndarray:
+    """Inverse of :func:`encode_output`, to the documented decoded dtype and units."""
+    fmt = meta.get("encoding")
+    check_format(output, fmt)
+    if fmt == "png1":
+        return codecs.decode_mask_png(blob)
+    if fmt == "rle":
+        return codecs.decode_mask_rle({"size": meta["size"], "counts": blob.decode("ascii")})
+    if fmt == "png8":
+        return codecs.decode_prob_png8(blob)
+    if fmt == "png16":
+        return codecs.decode_depth_png16(blob, float(meta.get("scale", 1000)))
+    if fmt == "ply":
+        return _decode_ply_points(blob)
+    arr = codecs.decode_npy(blob)
+    if output == "mask":
+        return arr.astype(bool)
+    return arr.astype(np.float32)
+
+
+def _decode_ply_points(blob: bytes) -> np.ndarray:
+    end = blob.find(b"end_header\n")
+    if end < 0:
+        raise CodecError("PLY has no end_header")
+    header = blob[:end].decode("ascii", errors="replace").split("\n")
+    n = next((int(l.split()[-1]) for l in header if l.startswith("element vertex")), None)
+    if n is None:
+        raise CodecError("PLY has no vertex count")
+    has_color = any("red" in l for l in header)
+    dtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + ([("r", "u1"), ("g", "u1"), ("b", "u1")] if has_color else [])
+    rec = np.frombuffer(blob, dtype=dtype, count=n, offset=end + len(b"end_header\n"))
+    return np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------------------
+# JSON form: blobs inline as base64 (rle: the counts string as is)
+
+
+def output_to_json(meta: dict, blob: bytes) -> dict:
+    out = dict(meta)
+    out["data"] = blob.decode("ascii") if meta["encoding"] == "rle" else base64.b64encode(blob).decode("ascii")
+    return out
+
+
+def output_from_json(item: dict) -> tuple[dict, bytes]:
+    meta = {k: v for k, v in item.items() if k != "data"}
+    data = item.get("data", "")
+    try:
+        blob = data.encode("ascii") if meta.get("encoding") == "rle" else base64.b64decode(data, validate=True)
+    except Exception as exc:
+        raise CodecError(f"output data is not valid base64: {exc}") from exc
+    return meta, blob
+
+
+# ----------------------------------------------------------------------------------------------
+# the binary container
+
+
+def pack(header: dict, blobs: dict[str, bytes], *, magic: bytes = RESULT_MAGIC) -> bytes:
+    """``magic | u32 len | JSON header (with "blobs" offsets) | blobs``."""
+    table, offset = {}, 0
+    for name, blob in blobs.items():
+        table[name] = {"offset": offset, "length": len(blob)}
+        offset += len(blob)
+    head = orjson.dumps({**header, "blobs": table}, option=orjson.OPT_SERIALIZE_NUMPY)
+    return b"".join([magic, struct.pack("<I", len(head)), head, *blobs.values()])
+
+
+def unpack(data: bytes, *, magic: bytes | tuple[bytes, ...] = (RESULT_MAGIC, FRAME_MAGIC)) -> tuple[dict, dict[str, bytes]]:
+    """Inverse of :func:`pack`; every length and offset is checked."""
+    magics = (magic,) if isinstance(magic, bytes) else magic
+    mv = memoryview(data)
+    if len(mv) < 8 or bytes(mv[:4]) not in magics:
+        raise CodecError(f"message does not start with {' or '.join(m.decode() for m in magics)}", code="bad_frame")
+    (n,) = struct.unpack_from("<I", mv, 4)
+    if n > MAX_HEADER_BYTES or 8 + n > len(mv):
+        raise CodecError(f"header length {n} does not fit in a {len(mv)}-byte message", code="bad_frame")
+    try:
+        header = orjson.loads(mv[8:8 + n])
+    except orjson.JSONDecodeError as exc:
+        raise CodecError(f"header is not JSON: {exc}", code="bad_frame") from exc
+    if not isinstance(header, dict):
+        raise CodecError("header must be a JSON object", code="bad_frame")
+    table = header.pop("blobs", {}) or {}
+    if not isinstance(table, dict):
+        raise CodecError("header 'blobs' must be an object", code="bad_frame")
+    body = mv[8 + n:]
+    blobs: dict[str, bytes] = {}
+    for name, loc in table.items():
+        try:
+            o, ln = int(loc["offset"]), int(loc["length"])
+        except Exception as exc:
+            raise CodecError(f"blob {name!r} needs integer offset and length", code="bad_frame") from exc
+        if o < 0 or ln < 0 or o + ln > len(body):
+            raise CodecError(f"blob {name!r} ({o}+{ln}) lies outside the {len(body)}-byte body", code="bad_frame")
+        blobs[name] = bytes(body[o:o + ln])
+    return header, blobs
+
+
+def decode_outputs(header: dict, blobs: dict[str, bytes]) -> dict[str, np.ndarray]:
+    """All arrays of an unpacked result message."""
+    return {name: decode_output(name, meta, blobs[name]) for name, meta in (header.get("outputs") or {}).items()}
