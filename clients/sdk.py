@@ -1,0 +1,350 @@
+"""``SilicaClient`` (sync) and ``AsyncSilicaClient`` (async) over httpx.
+
+Both keep one connection pool (HTTP keep-alive, connection reuse), ask for the binary response format
+(``application/x-silica``) unless ``response_format="json"``, retry 503 per :class:`RetryPolicy`
+(the server's ``Retry-After`` plus jittered backoff, a bounded number of times, never past the call's
+``timeout``) and never retry a 4xx.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Optional, Sequence, Union
+
+import httpx
+import orjson
+
+from silica_core import wire
+
+from . import inputs as _in
+from .errors import ConnectionFailed, SilicaClientError, error_for
+from .results import PredictResult
+from .retry import RetryPolicy, parse_retry_after
+
+DEFAULT_URL = "http://127.0.0.1:8000"
+JSON_MEDIA_TYPE = "application/json"
+#: Extra seconds given to the HTTP read beyond the request's own deadline (compute + transfer).
+READ_MARGIN_S = 30.0
+
+
+@dataclass
+class PreparedRequest:
+    """A predict request as it goes on the wire (built once, re-sent unchanged on retries)."""
+
+    files: dict
+    data: dict
+    headers: dict
+    deadline: Optional[float]  # time.monotonic() by which the call must be done, or None
+    response_format: str
+
+
+def build_predict_request(
+    image, depth=None, intrinsics=None, *, outputs=None, formats=None, timeout: Optional[float] = None,
+    depth_units: Optional[str] = None, depth_scale: Optional[float] = None, depth_encoding: str = "png16",
+    image_encoding: str = "png", frame_id: Optional[str] = None, seq: Optional[int] = None,
+    stamp: Optional[float] = None, response_format: str = "binary",
+) -> PreparedRequest:
+    """Validate and encode the caller's arguments into multipart fields (no I/O besides reading files)."""
+    if response_format not in ("binary", "json"):
+        raise ValueError(f"response_format must be 'binary' or 'json', not {response_format!r}")
+    img, media, ext = _in.encode_image(image, image_encoding=image_encoding)
+    files: dict[str, Any] = {"image": (f"image.{ext}", img, media)}
+    data: dict[str, str] = {}
+    if depth is not None:
+        dbytes, scale, dext = _in.encode_depth(depth, depth_units=depth_units, depth_scale=depth_scale,
+                                               depth_encoding=depth_encoding)
+        files["depth"] = (f"depth.{dext}", dbytes, "image/png" if dext == "png" else "application/octet-stream")
+        data["depth_scale"] = repr(float(scale))
+    elif depth_units is not None or depth_scale is not None:
+        raise ValueError("depth_units / depth_scale given without depth")
+    if intrinsics is not None:
+        data["intrinsics"] = _in.format_intrinsics(intrinsics)
+    if (o := _in.join_list(outputs)) is not None:
+        data["outputs"] = o
+    if (f := _in.join_formats(formats)) is not None:
+        data["formats"] = f
+    deadline = None
+    if timeout is not None:
+        if not timeout > 0:
+            raise ValueError(f"timeout must be positive seconds, got {timeout}")
+        data["timeout_ms"] = str(max(1, int(timeout * 1000)))
+        deadline = time.monotonic() + timeout
+    if frame_id is not None:
+        data["frame_id"] = str(frame_id)
+    if seq is not None:
+        data["seq"] = str(int(seq))
+    if stamp is not None:
+        data["stamp"] = repr(float(stamp))
+    accept = wire.BINARY_MEDIA_TYPE if response_format == "binary" else JSON_MEDIA_TYPE
+    return PreparedRequest(files, data, {"Accept": accept}, deadline, response_format)
+
+
+def _error_from_response(resp: httpx.Response, attempts: int):
+    code, message, rid = f"http_{resp.status_code}", resp.reason_phrase or "", resp.headers.get("x-request-id")
+    try:
+        doc = orjson.loads(resp.content)
+        err = doc.get("error") if isinstance(doc, dict) else None
+        if isinstance(err, dict):
+            code = err.get("code") or code
+            message = err.get("message") or message
+            rid = err.get("request_id") or rid
+        elif isinstance(doc, dict) and "detail" in doc:  # a framework-level error (e.g. 404 route)
+            message = str(doc["detail"])
+    except Exception:
+        message = resp.text[:200] or message
+    return error_for(resp.status_code, code, message, rid, parse_retry_after(resp.headers.get("retry-after")), attempts)
+
+
+def parse_response(resp: httpx.Response, *, attempts: int, round_trip_ms: float) -> PredictResult:
+    if resp.status_code != 200:
+        raise _error_from_response(resp, attempts)
+    ctype = resp.headers.get("content-type", "").split(";")[0].strip()
+    kw = {"attempts": attempts, "round_trip_ms": round_trip_ms}
+    if ctype == wire.BINARY_MEDIA_TYPE or resp.content[:4] == wire.RESULT_MAGIC:
+        return PredictResult.from_binary(resp.content, **kw)
+    return PredictResult.from_json(resp.content, **kw)
+
+
+class _Base:
+    def __init__(self, base_url: str = DEFAULT_URL, *, api_key: Optional[str] = None,
+                 retry: Union[RetryPolicy, int, None] = None, timeout: Optional[float] = 60.0,
+                 response_format: str = "binary", max_connections: int = 16, headers: Optional[dict] = None,
+                 sleep: Optional[Callable[[float], Any]] = None):
+        """
+        Args:
+            base_url: the service, e.g. ``http://127.0.0.1:8000``.
+            api_key: sent as ``Authorization: Bearer <key>`` (and ``X-API-Key``) when set.
+            retry: a :class:`RetryPolicy`, or an int = ``max_retries`` (0 disables retries).
+            timeout: default per-call budget in seconds (the server deadline and the HTTP timeout);
+                ``None`` = no deadline.
+            response_format: ``"binary"`` (default) or ``"json"``.
+            sleep: how retries wait (``time.sleep`` / ``asyncio.sleep`` by default); for embedding.
+        """
+        if isinstance(retry, int):
+            retry = RetryPolicy(max_retries=retry)
+        self.base_url = base_url.rstrip("/")
+        self.retry = retry or RetryPolicy()
+        self.timeout = timeout
+        self.response_format = response_format
+        self.api_key = api_key
+        self._headers = {"User-Agent": "silica-sdk/0.1"}
+        if api_key:
+            self._headers["Authorization"] = f"Bearer {api_key}"
+            self._headers["X-API-Key"] = api_key
+        self._headers.update(headers or {})
+        self._limits = httpx.Limits(max_connections=max_connections, max_keepalive_connections=max_connections,
+                                    keepalive_expiry=30.0)
+        self._sleep = sleep
+
+    def _url(self, path: str) -> str:
+        return self.base_url + path
+
+    def _build(self, image, depth, intrinsics, kw) -> PreparedRequest:
+        kw.setdefault("response_format", self.response_format)
+        if "timeout" not in kw:
+            kw["timeout"] = self.timeout
+        req = build_predict_request(image, depth, intrinsics, **kw)
+        req.headers = {**self._headers, **req.headers}
+        return req
+
+    @staticmethod
+    def _http_timeout(req: PreparedRequest) -> httpx.Timeout:
+        if req.deadline is None:
+            return httpx.Timeout(10.0, read=None)
+        left = max(0.001, req.deadline - time.monotonic())
+        return httpx.Timeout(10.0, read=left + READ_MARGIN_S)
+
+    def _next_delay(self, req: PreparedRequest, attempt: int, retry_after: Optional[float]) -> Optional[float]:
+        """Seconds to wait before the next try, or None to give up (out of retries or out of time)."""
+        if attempt >= self.retry.max_retries:
+            return None
+        delay = self.retry.delay(attempt, retry_after)
+        if req.deadline is not None and time.monotonic() + delay >= req.deadline:
+            return None
+        return delay
+
+    @staticmethod
+    def _remaining_timeout_ms(req: PreparedRequest) -> None:
+        if req.deadline is not None:  # a retry gets only what is left of the caller's budget
+            req.data["timeout_ms"] = str(max(1, int((req.deadline - time.monotonic()) * 1000)))
+
+
+class SilicaClient(_Base):
+    """Synchronous client. Thread-safe; use as a context manager or call :meth:`close`.
+
+    >>> with SilicaClient("http://127.0.0.1:8000") as c:          # doctest: +SKIP
+    ...     r = c.predict("photo.jpg")
+    ...     r.mask.shape, r.timings.compute
+    """
+
+    def __init__(self, base_url: str = DEFAULT_URL, *, transport: Optional[httpx.BaseTransport] = None,
+                 http_client: Optional[httpx.Client] = None, **kw):
+        """``transport`` / ``http_client``: use a given httpx transport or whole client (e.g. starlette's
+        ``TestClient(app)``, which is an ``httpx.Client``); a given client is not closed by :meth:`close`."""
+        super().__init__(base_url, **kw)
+        self._owns_http = http_client is None
+        self._http = http_client or httpx.Client(base_url=self.base_url, limits=self._limits, transport=transport,
+                                                 timeout=httpx.Timeout(10.0, read=None))
+        self._sleep = self._sleep or time.sleep
+
+    def __enter__(self) -> "SilicaClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._owns_http:
+            self._http.close()
+
+    def predict(self, image, depth=None, intrinsics=None, **kw) -> PredictResult:
+        """One frame -> :class:`PredictResult`.
+
+        Args:
+            image: path, bytes (JPEG/PNG/WebP), PIL image or numpy array.
+            depth: registered sensor depth: path/bytes of a 16-bit PNG or ``.npy``, or an array with
+                ``depth_units="m"|"mm"`` (or ``depth_scale`` units per metre).
+            intrinsics: ``(fx, fy, cx, cy)`` in pixels of the image as sent (needed for ``points``).
+            outputs: list or comma string of outputs; None = the service's default.
+            formats: ``{"mask": "rle"}`` or ``"mask:rle"``.
+            timeout: seconds; the server deadline (never computed if still queued past it) and the
+                budget retries must fit in.
+            frame_id, seq, stamp: echoed in ``result.frame``.
+            response_format: ``"binary"`` or ``"json"``.
+        Raises:
+            BadRequestError (4xx), AuthError (401), ServiceUnavailable (503 after the retries),
+            DeadlineExceeded (504), APIError (other), ConnectionFailed.
+        """
+        req = self._build(image, depth, intrinsics, kw)
+        return self._send(req)
+
+    def _send(self, req: PreparedRequest) -> PredictResult:
+        attempt = 0
+        while True:
+            t0 = time.perf_counter()
+            try:
+                resp = self._http.post(self._url("/v1/predict"), files=req.files, data=req.data, headers=req.headers,
+                                       timeout=self._http_timeout(req))
+            except httpx.ConnectError as exc:
+                delay = self._next_delay(req, attempt, None) if self.retry.retry_connect_errors else None
+                if delay is None:
+                    raise ConnectionFailed(f"cannot reach {self.base_url}: {exc}") from exc
+            except httpx.TimeoutException as exc:
+                raise ConnectionFailed(f"{self.base_url} did not answer in time: {exc}") from exc
+            else:
+                rt = (time.perf_counter() - t0) * 1000.0
+                if resp.status_code not in (503,) or not self.retry.should_retry(resp.status_code, attempt):
+                    return parse_response(resp, attempts=attempt + 1, round_trip_ms=rt)
+                delay = self._next_delay(req, attempt, parse_retry_after(resp.headers.get("retry-after")))
+                if delay is None:
+                    return parse_response(resp, attempts=attempt + 1, round_trip_ms=rt)
+            self._sleep(delay)
+            attempt += 1
+            self._remaining_timeout_ms(req)
+
+    def get(self, path: str) -> httpx.Response:
+        """A plain GET on the service (``/v1/info``, ``/readyz``, ...)."""
+        return self._http.get(self._url(path), headers=self._headers)
+
+    def info(self) -> dict:
+        resp = self._http.get(self._url("/v1/info"), headers=self._headers)
+        if resp.status_code != 200:
+            raise _error_from_response(resp, 1)
+        return resp.json()
+
+    def ready(self) -> bool:
+        try:
+            return self._http.get(self._url("/readyz"), headers=self._headers).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    def wait_ready(self, timeout: float = 60.0, interval: float = 0.2) -> None:
+        end = time.monotonic() + timeout
+        while not self.ready():
+            if time.monotonic() > end:
+                raise SilicaClientError(f"{self.base_url} not ready after {timeout} s")
+            time.sleep(interval)
+
+    def stream(self, **kw):
+        """A robot streaming session run on a background thread; see :class:`clients.stream.Stream`."""
+        from .stream import Stream
+
+        kw.setdefault("api_key", self.api_key)
+        return Stream(self.base_url, **kw)
+
+
+class AsyncSilicaClient(_Base):
+    """Asynchronous client; ``async with AsyncSilicaClient(url) as c: r = await c.predict(...)``."""
+
+    def __init__(self, base_url: str = DEFAULT_URL, *, transport: Optional[httpx.AsyncBaseTransport] = None,
+                 http_client: Optional[httpx.AsyncClient] = None, **kw):
+        super().__init__(base_url, **kw)
+        self._owns_http = http_client is None
+        self._http = http_client or httpx.AsyncClient(base_url=self.base_url, limits=self._limits,
+                                                      transport=transport, timeout=httpx.Timeout(10.0, read=None))
+        self._sleep = self._sleep or asyncio.sleep
+
+    async def __aenter__(self) -> "AsyncSilicaClient":
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        if self._owns_http:
+            await self._http.aclose()
+
+    async def predict(self, image, depth=None, intrinsics=None, **kw) -> PredictResult:
+        """As :meth:`SilicaClient.predict`; image encoding runs in a worker thread."""
+        req = await asyncio.to_thread(self._build, image, depth, intrinsics, kw)
+        return await self._send(req)
+
+    async def post_once(self, req: PreparedRequest) -> httpx.Response:
+        """One attempt, no retries, no parsing (what the load tool measures)."""
+        return await self._http.post(self._url("/v1/predict"), files=req.files, data=req.data, headers=req.headers,
+                                     timeout=self._http_timeout(req))
+
+    async def _send(self, req: PreparedRequest) -> PredictResult:
+        attempt = 0
+        while True:
+            t0 = time.perf_counter()
+            try:
+                resp = await self.post_once(req)
+            except httpx.ConnectError as exc:
+                delay = self._next_delay(req, attempt, None) if self.retry.retry_connect_errors else None
+                if delay is None:
+                    raise ConnectionFailed(f"cannot reach {self.base_url}: {exc}") from exc
+            except httpx.TimeoutException as exc:
+                raise ConnectionFailed(f"{self.base_url} did not answer in time: {exc}") from exc
+            else:
+                rt = (time.perf_counter() - t0) * 1000.0
+                if resp.status_code != 503 or not self.retry.should_retry(resp.status_code, attempt):
+                    return await asyncio.to_thread(parse_response, resp, attempts=attempt + 1, round_trip_ms=rt)
+                delay = self._next_delay(req, attempt, parse_retry_after(resp.headers.get("retry-after")))
+                if delay is None:
+                    return await asyncio.to_thread(parse_response, resp, attempts=attempt + 1, round_trip_ms=rt)
+            await self._sleep(delay)
+            attempt += 1
+            self._remaining_timeout_ms(req)
+
+    async def info(self) -> dict:
+        resp = await self._http.get(self._url("/v1/info"), headers=self._headers)
+        if resp.status_code != 200:
+            raise _error_from_response(resp, 1)
+        return resp.json()
+
+    async def ready(self) -> bool:
+        try:
+            return (await self._http.get(self._url("/readyz"), headers=self._headers)).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    def stream(self, **kw):
+        """``async with client.stream(outputs=[...]) as s: s.send(frame); async for ev in s: ...``"""
+        from .stream import AsyncStream
+
+        kw.setdefault("api_key", self.api_key)
+        return AsyncStream(self.base_url, **kw)
