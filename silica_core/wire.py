@@ -65,13 +65,14 @@ _UNITS = {"mask": None, "glass_prob": "probability", "disparity": "relative", "a
 
 
 def default_format(output: str) -> str:
+    check_format(output, None)
     return OUTPUTS[output][0]
 
 
-def check_format(output: str, fmt: str) -> None:
+def check_format(output: str, fmt: str | None) -> None:
     if output not in OUTPUTS:
         raise InputError(f"unknown output {output!r}; choose from {', '.join(OUTPUTS)}", code="bad_outputs")
-    if fmt not in OUTPUTS[output]:
+    if fmt is not None and fmt not in OUTPUTS[output]:
         raise InputError(f"output {output!r} cannot be encoded as {fmt!r}; choose from {', '.join(OUTPUTS[output])}",
                          code="bad_format")
 
@@ -104,6 +105,8 @@ def encode_output(output: str, array: np.ndarray, fmt: str | None = None) -> tup
 def decode_output(output: str, meta: dict, blob: bytes) -> np.ndarray:
     """Inverse of :func:`encode_output`, to the documented decoded dtype and units."""
     fmt = meta.get("encoding")
+    if fmt is None:
+        raise CodecError(f"output {output!r} has no encoding", code="bad_frame")
     check_format(output, fmt)
     if fmt == "png1":
         return codecs.decode_mask_png(blob)
