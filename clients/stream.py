@@ -33,9 +33,10 @@ import time
 from collections import deque
 from typing import Any, Callable, Optional
 
+import numpy as np
 import orjson
 
-from silica_core import wire
+from silica_core import codecs, wire
 
 from . import inputs as _in
 from .errors import SilicaClientError
@@ -97,9 +98,11 @@ class AsyncStream:
             self.config["intrinsics"] = _in.intrinsics_list(intrinsics)
         if deadline_ms is not None:
             self.config["deadline_ms"] = int(deadline_ms)
+        # units of depth *arrays* given to send(); PNG bytes are sent untouched, in the session's
+        # depth_scale (depth_scale if given, else 1000 = mm), and arrays are written in that scale too
         self._depth_scale = _in.resolve_depth_scale(depth_units, depth_scale)
         if self._depth_scale is not None:
-            self.config["depth_scale"] = 1000.0 if depth_units in ("m", "mm") else self._depth_scale
+            self.config["depth_scale"] = 1000.0 if depth_units is not None else self._depth_scale
         self.config.update(extra_config or {})
         self._depth_units, self._depth_encoding = depth_units, depth_encoding
         self._image_encoding, self._jpeg_quality = image_encoding, jpeg_quality
@@ -245,15 +248,17 @@ class AsyncStream:
     def _encode(self, p: _Pending) -> bytes:
         img, _, _ = _in.encode_image(p.image, image_encoding=self._image_encoding, jpeg_quality=self._jpeg_quality)
         blobs = {"image": img}
-        if p.depth is not None:
-            if self._depth_scale is None and not isinstance(p.depth, (bytes, bytearray, memoryview, str)):
-                raise ValueError("depth arrays need depth_units or depth_scale on the stream")
-            units = self._depth_units
-            scale = None if units else self._depth_scale
-            if isinstance(p.depth, (bytes, bytearray, memoryview, str)):
-                units, scale = None, None  # bytes go as they are; the session's depth_scale applies
-            blobs["depth"], _, _ = _in.encode_depth(p.depth, depth_units=units, depth_scale=scale,
-                                                    depth_encoding=self._depth_encoding)
+        d = p.depth
+        if isinstance(d, (str, bytes, bytearray, memoryview)) or hasattr(d, "__fspath__"):
+            blobs["depth"], _, _ = _in.encode_depth(d)  # a file's bytes, untouched
+        elif d is not None:
+            if self._depth_scale is None:
+                raise ValueError("depth arrays need depth_units ('m' / 'mm') or depth_scale on the stream")
+            metres = np.asarray(d, dtype=np.float64) / self._depth_scale
+            if self._depth_encoding == "npy":
+                blobs["depth"], _, _ = _in.encode_depth(metres, depth_units="m", depth_encoding="npy")
+            else:
+                blobs["depth"] = codecs.encode_depth_png16(metres, float(self.config.get("depth_scale", 1000.0)))
         return wire.pack({"seq": p.seq, "frame_id": p.frame_id, "stamp": p.stamp}, blobs, magic=wire.FRAME_MAGIC)
 
     async def _run(self) -> None:
