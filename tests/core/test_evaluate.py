@@ -1,0 +1,132 @@
+"""Evaluation on constructed cases gives exact, independently computed numbers."""
+
+import json
+
+import numpy as np
+import pytest
+
+from silica_core.codecs import encode_depth_png16, encode_mask_png1, encode_png_rgb
+from silica_core.datasets import cleargrasp_records, folder_records, load_item, open_records
+from silica_core.errors import InputError
+from silica_core.evaluate import evaluate_records, glass_region_scores
+from silica_core.pipeline import Prediction, SilicaOutput
+
+H, W = 40, 60
+
+
+class TablePredictor:
+    """Stands in for the model: returns given predictions per image (the evaluation is under test)."""
+
+    def __init__(self, preds):
+        self.preds = list(preds)
+        self.i = 0
+
+    def __call__(self, rgb):
+        p = self.preds[self.i]
+        self.i += 1
+        assert p.mask.shape == rgb.shape[:2]
+        return SilicaOutput([p.glass_prob], [p.mask], [p.disparity])
+
+
+def scene():
+    """Background wall at 4 m with a glass pane at 2 m in columns 20:40; sensor sees the wall."""
+    gt = np.full((H, W), 4.0, np.float32)
+    gt[:, :10] = 3.0  # some depth variation in the background
+    glass = np.zeros((H, W), bool)
+    glass[5:35, 20:40] = True
+    gt[glass] = 2.0
+    sensor = np.where(glass, 4.0, gt).astype(np.float32)
+    return gt, glass, sensor
+
+
+def write_ds(root, items):
+    for sub in ("images", "masks", "depth", "sensor_depth"):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+    for name, (gt, mask, sensor) in items.items():
+        (root / "images" / f"{name}.png").write_bytes(encode_png_rgb(np.zeros((H, W, 3), np.uint8)))
+        (root / "masks" / f"{name}.png").write_bytes(encode_mask_png1(mask))
+        (root / "depth" / f"{name}.png").write_bytes(encode_depth_png16(gt))
+        (root / "sensor_depth" / f"{name}.png").write_bytes(encode_depth_png16(sensor))
+    (root / "intrinsics.json").write_text(json.dumps({"fx": 50, "fy": 50, "cx": 30, "cy": 20}))
+
+
+def test_perfect_prediction_scores_perfectly(tmp_path):
+    gt, glass, sensor = scene()
+    write_ds(tmp_path, {"a": (gt, glass, sensor)})
+    disp = 0.5 * (1.0 / gt) + 0.1  # any positive affine map of the true disparity
+    pred = Prediction(glass.astype(np.float32), glass, disp.astype(np.float32))
+    res = evaluate_records(TablePredictor([pred]), folder_records(tmp_path), progress=False)
+    assert res.segmentation["glass_iou"] == 1.0 and res.segmentation["miou"] == 1.0
+    assert res.depth["abs_rel"] == pytest.approx(0.0, abs=1e-5) and res.depth["delta1"] == 1.0
+    g = res.glass_depth
+    assert g["mask_filter"]["abs_rel"] == pytest.approx(0.0, abs=1e-5)
+    assert g["sensor"]["abs_rel"] == pytest.approx(1.0)  # reads 4 m on 2 m glass: |4-2|/2
+    assert g["sensor"]["delta1"] == 0.0 and g["mask_filter"]["coverage"] == 1.0
+
+
+def test_iou_of_a_shifted_mask(tmp_path):
+    gt, glass, sensor = scene()
+    write_ds(tmp_path, {"a": (gt, glass, sensor), "b": (gt, np.zeros_like(glass), sensor)})
+    shifted = np.roll(glass, 5, axis=1)  # 30 x 20 box moved 5 columns: overlap 30 x 15
+    preds = [Prediction(shifted.astype(np.float32), shifted, (1 / gt).astype(np.float32)),
+             Prediction(np.zeros((H, W), np.float32), np.zeros((H, W), bool), (1 / gt).astype(np.float32))]
+    res = evaluate_records(TablePredictor(preds), folder_records(tmp_path), progress=False)
+    iou_glass = (30 * 15) / (30 * 25)
+    inter_bg = H * W - 30 * 25
+    iou_bg = inter_bg / (H * W - 30 * 15)
+    # image a: glass IoU and mean over both classes; image b: both empty -> glass IoU 1, mIoU = bg only = 1
+    assert res.segmentation["glass_iou"] == pytest.approx((iou_glass + 1.0) / 2)
+    assert res.segmentation["miou"] == pytest.approx(((iou_glass + iou_bg) / 2 + 1.0) / 2)
+    assert res.glass_depth["n_images"] == 1  # b has no glass: left out of table III
+
+
+def test_mask_filter_versus_no_filter_matches_a_direct_least_squares():
+    gt, glass, sensor = scene()
+    disp = (0.5 * (1.0 / gt) + 0.1).astype(np.float32)
+    s_f, cov_f, _ = glass_region_scores(disp, glass, sensor, gt, glass, use_mask_filter=True)
+    s_n, cov_n, fused = glass_region_scores(disp, glass, sensor, gt, glass, use_mask_filter=False)
+    # no filter: the fit uses every pixel, glass included, against the sensor's see-through 1/4 m
+    A = np.stack([disp.ravel().astype(np.float64), np.ones(H * W)], 1)
+    (s, t), *_ = np.linalg.lstsq(A, 1.0 / sensor.ravel().astype(np.float64), rcond=None)
+    expected = 1.0 / (s * disp[glass].astype(np.float64) + t)
+    np.testing.assert_allclose(fused[glass], expected, rtol=1e-5)
+    assert s_n.abs_rel == pytest.approx(np.mean(np.abs(expected - 2.0) / 2.0), rel=1e-5)
+    assert s_f.abs_rel == pytest.approx(0.0, abs=1e-6) and s_n.abs_rel > 0.05
+    assert cov_f == cov_n == 1.0
+
+
+def test_affine_depth_matches_hand_computed_abs_rel(tmp_path):
+    gt, glass, sensor = scene()
+    write_ds(tmp_path, {"a": (gt, glass, sensor)})
+    disp = (1.0 / gt).astype(np.float32)
+    disp[:, :10] = 1.0 / 2.0  # wrong on the 3 m strip
+    pred = Prediction(glass.astype(np.float32), glass, disp)
+    res = evaluate_records(TablePredictor([pred]), folder_records(tmp_path), progress=False)
+    A = np.stack([disp.ravel().astype(np.float64), np.ones(H * W)], 1)
+    (s, t), *_ = np.linalg.lstsq(A, 1.0 / gt.ravel().astype(np.float64), rcond=None)
+    a = 1.0 / np.maximum(s * disp.astype(np.float64) + t, 1.0 / 30.0)
+    assert res.depth["abs_rel"] == pytest.approx(np.mean(np.abs(a - gt) / gt), rel=1e-4)
+
+
+def test_grid_picture_is_written(tmp_path):
+    gt, glass, sensor = scene()
+    write_ds(tmp_path / "d", {"a": (gt, glass, sensor)})
+    pred = Prediction(glass.astype(np.float32), glass, (1 / gt).astype(np.float32))
+    evaluate_records(TablePredictor([pred]), folder_records(tmp_path / "d"), progress=False,
+                     grid_path=tmp_path / "g.png")
+    assert (tmp_path / "g.png").stat().st_size > 100
+
+
+def test_cleargrasp_adapter_reads_the_shared_frames():
+    recs = cleargrasp_records("/work/shared/data")
+    assert [r.name for r in recs] == ["cleargrasp_080", "cleargrasp_130"]
+    it = load_item(recs[0])
+    assert it.rgb.shape == (720, 1280, 3) and it.mask.shape == (720, 1280) and it.mask.any()
+    assert it.intrinsics.fx == 921.0
+    assert np.nanmax(it.depth) < 5 and np.isfinite(it.sensor_depth).any()
+    assert [r.name for r in open_records("/work/shared/data/glass_gt")] == [r.name for r in recs]
+
+
+def test_unknown_dataset_is_refused(tmp_path):
+    with pytest.raises(InputError):
+        open_records(tmp_path)
