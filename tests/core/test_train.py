@@ -1,0 +1,87 @@
+"""Training: loss goes down, resume is exact, exported checkpoints reproduce validation."""
+
+import numpy as np
+import pytest
+import torch
+
+from silica_core.datasets import folder_records
+from silica_core.errors import InputError
+from silica_core.synth import write_split
+from silica_core.train import TrainConfig, normalize_disparity, train
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    seg = write_split(root / "seg", "train", 6, height=64, width=64)
+    dep = write_split(root / "dep", "depth", 6, height=64, width=64, glass=False)
+    return str(seg), str(dep)
+
+
+def cfg(out, data, **kw):
+    base = dict(out_dir=str(out), seg_data=[data[0]], depth_data=[data[1]], height=64, width=64,
+                vae_steps=3, vae_batch=2, vae_crop=32, vae_samples=6, steps=6, batch_size=2, lr=1e-3,
+                warmup=2, ckpt_every=2, val_every=0, log_every=1, threads=1)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_normalize_disparity_quantiles():
+    d = np.linspace(1.0, 5.0, 1000, dtype=np.float32).reshape(20, 50)
+    d[0, 0] = np.nan
+    n = normalize_disparity(d)
+    assert n.min() == -1.0 and n.max() == 1.0 and n[0, 0] == -1.0
+    disp = 1.0 / d[np.isfinite(d)]
+    lo, hi = np.quantile(disp, [0.02, 0.98])
+    np.testing.assert_allclose(n[5, 5], np.clip((1 / d[5, 5] - lo) / (hi - lo) * 2 - 1, -1, 1), rtol=1e-5)
+    assert n[19, 49] == -1.0 and n[0, 1] == 1.0  # far = -1, near = +1
+
+
+def test_short_run_lowers_the_loss(tmp_path, data):
+    s = train(cfg(tmp_path, data, steps=40, ckpt_every=0, lr=2e-3), progress=False)
+    first = np.mean([h["loss"] for h in s["history_tail"]])
+    assert s["loss_last"] < 0.7 * s["loss_first"], (s["loss_first"], s["loss_last"], first)
+    assert s["vae"]["scaling_factor"] > 0
+    assert (tmp_path / "model" / "unet" / "config.json").exists()
+
+
+def test_resume_is_bitwise_exact(tmp_path, data):
+    full = train(cfg(tmp_path / "a", data), progress=False)
+    part = train(cfg(tmp_path / "b", data), progress=False, stop_after=4)
+    assert part["stopped_at"] == 4
+    train(cfg(tmp_path / "b", data), progress=False)  # resumes from step_0000004.pt
+    a = torch.load(tmp_path / "a" / "checkpoints" / "step_0000006.pt", weights_only=False)
+    b = torch.load(tmp_path / "b" / "checkpoints" / "step_0000006.pt", weights_only=False)
+    for k in a["unet"]:
+        assert torch.equal(a["unet"][k], b["unet"][k]), k
+    for sa, sb in zip(a["opt"]["state"].values(), b["opt"]["state"].values()):
+        for k in sa:
+            assert torch.equal(sa[k], sb[k]), k
+    assert a["history"] == b["history"] and torch.equal(a["gen"], b["gen"])
+    assert full["loss_last"] == pytest.approx(np.mean([h["loss"] for h in b["history"][-20:]]))
+
+
+def test_positional_switcher_export_reproduces_validation(tmp_path, data):
+    from silica_core.evaluate import evaluate_records
+    from silica_core.pipeline import SilicaPipeline
+
+    s = train(cfg(tmp_path, data, task_switcher="positional", val_data=data[0], val_samples=3, steps=4),
+              progress=False)
+    pipe = SilicaPipeline.from_pretrained(s["model_dir"])
+    assert pipe.uses_class_labels and pipe.config.task_switcher == "positional"
+    res = evaluate_records(pipe, folder_records(data[0])[:3], progress=False).headline()
+    val = s["val"][-1]
+    for k in ("glass_iou", "abs_rel", "glass_abs_rel_filter"):
+        if val[k] is None:
+            assert res[k] is None
+        else:
+            assert res[k] == pytest.approx(val[k], rel=1e-4, abs=1e-5), k
+
+
+def test_single_task_and_bad_configs(tmp_path, data):
+    s = train(cfg(tmp_path, data, tasks="segmentation", steps=2, ckpt_every=0), progress=False)
+    assert set(s["history_tail"][-1]) == {"step", "loss", "seg"}
+    with pytest.raises(InputError):
+        TrainConfig(height=100)
+    with pytest.raises(InputError):
+        train(cfg(tmp_path / "x", data, depth_data=[]), progress=False)
