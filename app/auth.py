@@ -1,0 +1,61 @@
+"""Optional API keys: ``Authorization: Bearer <key>`` or ``X-API-Key: <key>``, compared in constant time."""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+from typing import Iterable, Mapping, Optional
+
+from fastapi import Request
+
+from .errors import ServiceError
+
+
+def _digest(key: str) -> bytes:
+    return hashlib.sha256(key.encode("utf-8")).digest()
+
+
+class ApiKeys:
+    """The configured keys, kept as SHA-256 digests (equal lengths, so compare_digest leaks nothing)."""
+
+    def __init__(self, keys: Iterable[str]):
+        self._digests = [_digest(k) for k in keys if k]
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self._digests)
+
+    def check(self, presented: Optional[str]) -> bool:
+        if not self._digests:
+            return True
+        if not presented:
+            return False
+        d = _digest(presented)
+        ok = False
+        for k in self._digests:  # no early exit: every key is compared
+            ok |= hmac.compare_digest(d, k)
+        return ok
+
+    @staticmethod
+    def presented(headers: Mapping[str, str], query: Mapping[str, str] | None = None) -> Optional[str]:
+        auth = headers.get("authorization")
+        if auth:
+            scheme, _, token = auth.partition(" ")
+            if scheme.lower() == "bearer" and token.strip():
+                return token.strip()
+        key = headers.get("x-api-key")
+        if key:
+            return key.strip()
+        if query is not None and query.get("api_key"):  # browsers cannot set WebSocket headers
+            return query["api_key"]
+        return None
+
+
+UNAUTHORIZED_MESSAGE = "a valid API key is required: send `Authorization: Bearer <key>` or `X-API-Key: <key>`"
+
+
+def require_api_key(request: Request) -> None:
+    """FastAPI dependency for the protected routes."""
+    keys: ApiKeys = request.app.state.api_keys
+    if not keys.check(ApiKeys.presented(request.headers)):
+        raise ServiceError("unauthorized", UNAUTHORIZED_MESSAGE, headers={"WWW-Authenticate": "Bearer"})

@@ -1,0 +1,97 @@
+"""``silica serve``: one uvicorn process, one model (run one process per GPU).
+
+SIGTERM / SIGINT drain first: ``/readyz`` turns 503, new work is refused with 503, queued and
+in-flight frames are answered, streams are closed with 1012; then the server exits (code 0), at the
+latest ``SILICA_DRAIN_TIMEOUT_S`` (+ a few seconds for open connections) later. A second signal
+exits at once. A model that cannot be loaded exits with code 1 and says why.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import sys
+
+log = logging.getLogger("app.cli")
+
+#: seconds uvicorn waits for open connections after the drain
+GRACE_AFTER_DRAIN_S = 3.0
+
+
+def configure(p) -> None:
+    p.add_argument("--host", default=None, help="bind address (SILICA_HOST, default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="TCP port (SILICA_PORT, default 8000)")
+    p.add_argument("--model", default=None, help="checkpoint directory or hub id (SILICA_MODEL; default: embedded)")
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:N (SILICA_DEVICE; default: cuda if available)")
+    p.add_argument("--dtype", default=None, help="fp32, fp16, bf16 (SILICA_DTYPE; default: bf16/fp16 on GPU)")
+    p.add_argument("--log-level", default=None, help="debug, info, warning (SILICA_LOG_LEVEL)")
+
+
+def _server_class():
+    import uvicorn
+
+    class SilicaServer(uvicorn.Server):
+        """uvicorn that drains before it stops and exits non-zero when the model fails to load."""
+
+        def __init__(self, config, runtime):
+            super().__init__(config)
+            self.runtime = runtime
+            self.exit_code = 0
+            self._loop = None
+            self._draining = False
+            runtime.on_fatal = self._fatal
+
+        async def serve(self, sockets=None):
+            self._loop = asyncio.get_running_loop()
+            await super().serve(sockets)
+
+        def _fatal(self, exc: BaseException) -> None:
+            print(f"silica serve: error: the model failed to load: {exc}", file=sys.stderr)
+            self.exit_code = 1
+            self.should_exit = True
+
+        def handle_exit(self, sig, frame) -> None:
+            if self._draining or self._loop is None or not self.started:
+                super().handle_exit(sig, frame)  # second signal, or not serving yet: stop now
+                return
+            self._draining = True
+            log.info("signal %s: draining for up to %.1f s", sig, self.runtime.settings.drain_timeout_s)
+            self._loop.call_soon_threadsafe(self._start_drain)
+
+        def _start_drain(self) -> None:
+            task = self.runtime.begin_drain()
+            task.add_done_callback(lambda _t: setattr(self, "should_exit", True))
+
+    return SilicaServer
+
+
+def run(args) -> int:
+    from pydantic import ValidationError
+
+    from .main import create_app
+    from .runtime import preflight
+    from .settings import Settings
+
+    overrides = {k: getattr(args, k) for k in ("host", "port", "model", "device", "dtype", "log_level")
+                 if getattr(args, k, None) is not None}
+    try:
+        settings = Settings(**overrides)
+    except ValidationError as exc:
+        print(f"silica serve: invalid settings:\n{exc}", file=sys.stderr)
+        return 2
+    preflight(settings)  # a broken --model fails here, in seconds (ModelLoadError -> exit code 1)
+    import uvicorn
+
+    app = create_app(settings)
+    config = uvicorn.Config(
+        app, host=settings.host, port=settings.port, log_level=settings.log_level.lower(),
+        access_log=settings.access_log, lifespan="on", ws_max_size=settings.max_upload_bytes,
+        ws_ping_interval=settings.ws_ping_interval_s, ws_ping_timeout=settings.ws_ping_timeout_s,
+        timeout_graceful_shutdown=GRACE_AFTER_DRAIN_S, server_header=False,
+    )
+    server = _server_class()(config, app.state.runtime)
+    log.info("settings: %s", settings.public())
+    server.run()
+    if not server.started and server.exit_code == 0:
+        return 1
+    return server.exit_code

@@ -1,0 +1,59 @@
+"""``create_app(settings)``: the FastAPI application, its lifespan and its routes."""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+from typing import Optional
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.staticfiles import StaticFiles
+
+import silica_core
+
+from .auth import ApiKeys
+from .errors import install_handlers
+from .metrics import Metrics
+from .middleware import EdgeMiddleware
+from .routes import health, info, predict, stream, web
+from .runtime import Runtime
+from .settings import Settings
+
+DESCRIPTION = """SILICA: glass segmentation and glass-aware metric depth from one RGB image (+ sensor depth).
+
+See `docs/api.md` (the contract) and `docs/service.md` (running, configuration, the binary layout,
+the stream protocol, the scheduler). WebSocket: `WS /v1/stream` (not listed below)."""
+
+
+def create_app(settings: Optional[Settings] = None, *, pipeline=None) -> FastAPI:
+    """Build the app. ``pipeline`` (an already loaded ``SilicaPipeline`` or a stand-in with ``prepare``
+    / ``forward`` / ``finish`` / ``info``) skips loading; otherwise the lifespan loads ``settings.model``
+    in the background and ``/readyz`` turns 200 once it is warmed up."""
+    settings = settings or Settings()
+    metrics = Metrics(settings.max_batch_size)
+    runtime = Runtime(settings, metrics, pipeline)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        await runtime.startup()
+        try:
+            yield
+        finally:
+            await runtime.shutdown()
+
+    app = FastAPI(title="SILICA inference service", version=silica_core.__version__, description=DESCRIPTION,
+                  lifespan=lifespan, docs_url="/docs", redoc_url=None, openapi_url="/openapi.json")
+    app.state.settings = settings
+    app.state.metrics = metrics
+    app.state.runtime = runtime
+    app.state.api_keys = ApiKeys(settings.api_keys)
+    install_handlers(app)
+    for module in (health, info, predict, stream, web):
+        app.include_router(module.router)
+    app.mount("/static", StaticFiles(directory=web.STATIC_DIR), name="static")
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
+                           allow_headers=["Authorization", "X-API-Key", "Content-Type", "Accept", "X-Request-ID"],
+                           expose_headers=["X-Request-ID", "Retry-After"], max_age=600)
+    app.add_middleware(EdgeMiddleware, metrics=metrics, max_body=settings.max_upload_bytes)
+    return app

@@ -1,0 +1,1 @@
+"""Small route modules; each exposes ``router``."""

@@ -1,0 +1,46 @@
+"""``GET /v1/info``: the model, the batch settings, the outputs and their encodings, the limits."""
+
+from __future__ import annotations
+
+import time
+
+from fastapi import APIRouter, Depends, Request
+
+import silica_core
+from silica_core import wire
+
+from ..auth import require_api_key
+from ..service import MEDIA_TYPES
+
+router = APIRouter(tags=["info"])
+
+_NEEDS = {"aligned_depth": "depth", "fused_depth": "depth", "points": "depth+intrinsics"}
+
+
+@router.get("/v1/info", operation_id="info", summary="Model, device, batch settings, formats and limits",
+            dependencies=[Depends(require_api_key)])
+async def info(request: Request) -> dict:
+    rt = request.app.state.runtime
+    s = request.app.state.settings
+    m = rt.model_info or {}
+    return {
+        "service": {"version": silica_core.__version__, "phase": rt.phase, "ready": rt.ready,
+                    "uptime_s": round(time.time() - rt.started_at, 3), "warmup_s": rt.warmup_s},
+        "model": m or None,
+        "device": m.get("device"),
+        "dtype": m.get("dtype"),
+        "processing_resolution": m.get("processing_resolution"),
+        "batch": {"max_batch_size": s.max_batch_size, "max_batch_delay_ms": s.max_batch_delay_ms,
+                  "max_queue": s.max_queue, "isolate_failures": s.isolate_failures},
+        "outputs": {name: {"encodings": list(encs), "default": encs[0], "needs": _NEEDS.get(name)}
+                    for name, encs in wire.OUTPUTS.items()},
+        "default_outputs": "mask,disparity (+ fused_depth with depth, + points with depth and intrinsics)",
+        "response_types": list(MEDIA_TYPES.values()),
+        "limits": {"max_upload_bytes": s.max_upload_bytes, "max_pixels": s.max_pixels,
+                   "image_formats": s.image_formats, "depth_formats": ["png16", "npy"],
+                   "default_timeout_ms": s.default_timeout_ms, "max_timeout_ms": s.max_timeout_ms,
+                   "point_stride": s.point_stride},
+        "stream": {"default_deadline_ms": s.stream_deadline_ms, "max_streams": s.max_streams,
+                   "open_streams": len(rt.sessions), "ping_interval_s": s.ws_ping_interval_s},
+        "auth": {"api_keys": request.app.state.api_keys.enabled},
+    }

@@ -1,0 +1,187 @@
+"""``POST /v1/predict``: one frame in (multipart form or a raw image body), outputs out (JSON,
+``application/x-silica`` or msgpack by ``Accept``)."""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Optional
+
+from fastapi import APIRouter, Depends, Query, Request
+from fastapi.responses import Response
+from starlette.datastructures import UploadFile
+
+from silica_core.errors import InputError
+
+from ..auth import require_api_key
+from ..errors import ServiceError, error_response, request_id_of, to_service_error
+from ..service import MEDIA_TYPES, FrameOptions, choose_kind, parse_depth_scale, parse_formats, \
+    parse_intrinsics, parse_outputs, parse_timeout_ms
+
+router = APIRouter(tags=["predict"])
+
+RAW_IMAGE_TYPES = ("image/jpeg", "image/png", "image/webp")
+FILE_FIELDS = ("image", "depth")
+TEXT_FIELDS = ("depth_scale", "intrinsics", "outputs", "formats", "timeout_ms", "frame_id", "seq", "stamp")
+
+_FORM_SCHEMA = {
+    "type": "object",
+    "required": ["image"],
+    "properties": {
+        "image": {"type": "string", "format": "binary", "description": "JPEG, PNG or WebP"},
+        "depth": {"type": "string", "format": "binary",
+                  "description": "raw sensor depth registered to the image, same size: 16-bit PNG in depth_scale "
+                                 "units per metre (0 = invalid) or .npy float32 metres (NaN/0 = invalid)"},
+        "depth_scale": {"type": "number", "default": 1000, "description": "16-bit PNG units per metre"},
+        "intrinsics": {"type": "string", "example": "921,921,642,359", "description": "fx,fy,cx,cy in pixels"},
+        "outputs": {"type": "string", "example": "mask,fused_depth",
+                    "description": "comma list of mask, glass_prob, disparity, aligned_depth, fused_depth, points"},
+        "formats": {"type": "string", "example": "mask:rle,fused_depth:f32.zst",
+                    "description": "comma list output:encoding"},
+        "timeout_ms": {"type": "integer", "description": "deadline; still queued past it -> 504"},
+        "frame_id": {"type": "string"}, "seq": {"type": "integer"}, "stamp": {"type": "number"},
+    },
+}
+_OPENAPI = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {"schema": _FORM_SCHEMA},
+            **{t: {"schema": {"type": "string", "format": "binary"}} for t in RAW_IMAGE_TYPES},
+        },
+    }
+}
+_ERROR = {"content": {"application/json": {"example": {"error": {"code": "…", "message": "…", "request_id": "…"}}}}}
+_RESPONSES = {
+    200: {"description": "the outputs; JSON by default, `application/x-silica` (SLC1 container) or "
+                         "`application/msgpack` by Accept",
+          "content": {MEDIA_TYPES["binary"]: {}, MEDIA_TYPES["msgpack"]: {}}},
+    400: {"description": "malformed request", **_ERROR}, 401: {"description": "API key missing or wrong", **_ERROR},
+    406: {"description": "Accept names no supported type", **_ERROR},
+    413: {"description": "body or image too large", **_ERROR}, 415: {"description": "unsupported format", **_ERROR},
+    422: {"description": "invalid values", **_ERROR},
+    503: {"description": "queue full, not ready or draining (Retry-After)", **_ERROR},
+    504: {"description": "deadline passed while queued", **_ERROR},
+}
+
+
+async def _until_disconnect(receive) -> None:
+    while True:
+        message = await receive()
+        if message["type"] == "http.disconnect":
+            return
+
+
+def _parse_int(name: str, value) -> Optional[int]:
+    if value is None or value == "":
+        return None
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be an integer, got {value!r}", code="bad_parameter")
+
+
+def _parse_float(name: str, value) -> Optional[float]:
+    if value is None or value == "":
+        return None
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a number, got {value!r}", code="bad_parameter")
+
+
+async def _read_request(request: Request) -> tuple[bytes, Optional[bytes], dict]:
+    """(image bytes, depth bytes or None, text fields) from a multipart form or a raw image body."""
+    fields: dict = {}
+    for k, v in request.query_params.items():
+        if k in FILE_FIELDS:
+            raise ServiceError("bad_request", f"{k} cannot be a query parameter")
+        if k != "api_key":
+            fields[k] = v
+    ctype = request.headers.get("content-type", "")
+    media = ctype.split(";")[0].strip().lower()
+    if media == "multipart/form-data":
+        form = await request.form(max_files=len(FILE_FIELDS), max_fields=len(TEXT_FIELDS) + 4,
+                                  max_part_size=64 * 1024)
+        try:
+            files: dict[str, bytes] = {}
+            for k, v in form.multi_items():
+                if k in FILE_FIELDS:
+                    if not isinstance(v, UploadFile):
+                        raise ServiceError("missing_image" if k == "image" else "bad_request",
+                                           f"{k} must be a file part (filename=...), not a text field")
+                    if k in files:
+                        raise ServiceError("bad_request", f"{k} was sent twice")
+                    files[k] = await v.read()
+                else:
+                    fields[k] = v if isinstance(v, str) else None
+                    if fields[k] is None:
+                        raise ServiceError("bad_request", f"{k} must be a text field, not a file")
+        finally:
+            await form.close()
+        if "image" not in files:
+            raise ServiceError("missing_image", "the form has no `image` file part")
+        image, depth = files["image"], files.get("depth")
+    elif media in RAW_IMAGE_TYPES:
+        image, depth = await request.body(), None
+    else:
+        raise ServiceError("unsupported_media_type",
+                           f"Content-Type {media or '(none)'!r} is not accepted; send multipart/form-data or "
+                           f"a raw {', '.join(RAW_IMAGE_TYPES)} body")
+    unknown = sorted(set(fields) - set(TEXT_FIELDS))
+    if unknown:
+        raise ServiceError("unknown_field", f"unknown fields {unknown}; accepted: {', '.join(FILE_FIELDS + TEXT_FIELDS)}")
+    return image, depth, fields
+
+
+@router.post("/v1/predict", operation_id="predict", summary="Glass mask, disparity and metric depth for one frame",
+             dependencies=[Depends(require_api_key)], openapi_extra=_OPENAPI, responses=_RESPONSES,
+             response_class=Response)
+async def predict(
+    request: Request,
+    outputs: Optional[str] = Query(None, description="raw-body form: comma list of outputs"),
+    formats: Optional[str] = Query(None, description="raw-body form: comma list output:encoding"),
+    intrinsics: Optional[str] = Query(None, description="raw-body form: fx,fy,cx,cy"),
+    timeout_ms: Optional[str] = Query(None, description="raw-body form: deadline in ms"),
+    frame_id: Optional[str] = Query(None), seq: Optional[str] = Query(None), stamp: Optional[str] = Query(None),
+) -> Response:
+    rt = request.app.state.runtime
+    settings = request.app.state.settings
+    rid = request_id_of(request)
+    loop = asyncio.get_running_loop()
+    arrival = loop.time()
+    rt.inflight += 1
+    rt.metrics.inflight.inc()
+    try:
+        service = rt.require_ready()
+        kind = choose_kind(request.headers.get("accept"))
+        image, depth, f = await _read_request(request)
+        options = FrameOptions(
+            outputs=parse_outputs(f.get("outputs")),
+            formats=parse_formats(f.get("formats")),
+            intrinsics=parse_intrinsics(f.get("intrinsics")),
+            depth_scale=parse_depth_scale(f.get("depth_scale")),
+            timeout_s=parse_timeout_ms(f.get("timeout_ms"), settings.default_timeout_ms, settings.max_timeout_ms),
+        )
+        options.resolve_outputs(depth is not None)  # refuse depth_required / intrinsics_required before queueing
+        head = {"request_id": rid, "frame": {"frame_id": f.get("frame_id"), "seq": _parse_int("seq", f.get("seq")),
+                                             "stamp": _parse_float("stamp", f.get("stamp"))}}
+        work = asyncio.create_task(service.predict(image, depth, options, kind=kind, head=head, arrival=arrival))
+        gone = asyncio.create_task(_until_disconnect(request.receive))
+        try:
+            await asyncio.wait({work, gone}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            gone.cancel()
+        if not work.done():  # the client went away: drop its queued frame
+            work.cancel()
+            try:
+                await work
+            except BaseException:
+                pass
+            return Response(status_code=499)
+        body = work.result()
+        return Response(body, media_type=MEDIA_TYPES[kind])
+    except Exception as exc:
+        return error_response(to_service_error(exc, rid, retry_after_s=settings.retry_after_s), rid)
+    finally:
+        rt.inflight -= 1
+        rt.metrics.inflight.dec()

@@ -1,0 +1,199 @@
+"""The process's life cycle: preflight, background model load and warm-up, readiness, drain, stop.
+
+Phases: ``starting`` -> ``loading`` -> ``warming`` -> ``ready`` -> ``draining`` -> ``stopped``
+(or ``failed`` when the model cannot be loaded). ``/readyz`` is 200 only in ``ready``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from typing import Callable, Optional
+
+from silica_core.errors import ModelLoadError
+
+from .errors import ServiceError
+from .metrics import Metrics
+from .service import Service
+from .settings import Settings
+
+log = logging.getLogger("app.runtime")
+
+
+def preflight(settings: Settings) -> None:
+    """Checks that fail fast, before any weights are read: the model source and the device.
+
+    Raises :class:`~silica_core.errors.ModelLoadError` with a message that says what to fix.
+    """
+    from silica_core.pipeline import _resolve_dtype, resolve_source
+
+    resolve_source(settings.model)
+    dev = (settings.device or "auto").lower()
+    if dev.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ModelLoadError(f"device {settings.device!r} was asked for but CUDA is not available")
+    elif dev not in ("auto", "cpu") and not dev.startswith(("mps", "xpu")):
+        raise ModelLoadError(f"unknown device {settings.device!r}; use cpu, cuda or cuda:N")
+    try:
+        import torch
+
+        _resolve_dtype(settings.dtype, torch.device("cuda" if dev.startswith("cuda") else "cpu"))
+    except Exception as exc:
+        raise ModelLoadError(str(exc)) from exc
+
+
+class Runtime:
+    """Owns the :class:`Service` once the model is loaded; routes reach it through ``app.state.runtime``."""
+
+    def __init__(self, settings: Settings, metrics: Metrics, pipeline=None):
+        self.settings = settings
+        self.metrics = metrics
+        self._given_pipeline = pipeline
+        self.phase = "starting"
+        self.error: Optional[str] = None
+        self.service: Optional[Service] = None
+        self.model_info: dict = {}
+        self.warmup_s: Optional[float] = None
+        self.sessions: set = set()
+        self.inflight = 0
+        self.started_at = time.time()
+        #: called with the exception when the background load fails (the CLI exits non-zero)
+        self.on_fatal: Optional[Callable[[BaseException], None]] = None
+        self._load_task: Optional[asyncio.Task] = None
+        self._drain_task: Optional[asyncio.Task] = None
+
+    # --- readiness
+
+    @property
+    def ready(self) -> bool:
+        return self.phase == "ready"
+
+    def require_ready(self) -> Service:
+        """The service, or a 503 that says why there is none."""
+        if self.phase == "ready" and self.service is not None:
+            return self.service
+        if self.phase in ("draining", "stopped"):
+            self.metrics.on_reject("shutting_down")
+            raise ServiceError("shutting_down", "the service is shutting down; retry on another instance")
+        self.metrics.on_reject("not_ready")
+        why = f" ({self.error})" if self.error else ""
+        raise ServiceError("not_ready", f"the model is not ready yet: {self.phase}{why}")
+
+    def status(self) -> dict:
+        return {"status": "ready" if self.ready else self.phase, "phase": self.phase, "error": self.error,
+                "warmup_s": self.warmup_s}
+
+    # --- startup
+
+    async def startup(self) -> None:
+        """Preflight (raises on a broken model path), then load and warm up in the background."""
+        if self._given_pipeline is None:
+            await asyncio.to_thread(preflight, self.settings)
+        self._load_task = asyncio.create_task(self._load(), name="silica-model-load")
+
+    async def wait_ready(self, timeout: float | None = None) -> bool:
+        if self._load_task is not None:
+            try:
+                async with asyncio.timeout(timeout):
+                    await asyncio.shield(self._load_task)
+            except TimeoutError:
+                return False
+        return self.ready
+
+    async def _load(self) -> None:
+        try:
+            self.phase = "loading"
+            pipe = self._given_pipeline
+            if pipe is None:
+                from silica_core.pipeline import SilicaPipeline
+
+                t0 = time.perf_counter()
+                pipe = await asyncio.to_thread(SilicaPipeline.from_pretrained, self.settings.model,
+                                               self.settings.device, self.settings.dtype)
+                log.info("loaded %s in %.1f s", self.settings.model or "the embedded default model",
+                         time.perf_counter() - t0)
+            self.model_info = pipe.info()
+            self.service = Service(self.settings, pipe, self.metrics)
+            await self.service.start()
+            if self.settings.warmup:
+                self.phase = "warming"
+                self.warmup_s = await self.service.warmup()
+                log.info("warm-up took %.2f s", self.warmup_s)
+            if self.phase == "warming" or self.phase == "loading":
+                self.phase = "ready"
+                self.metrics.ready.set(1)
+                log.info("ready: %s on %s (%s)", self.model_info.get("name"), self.model_info.get("device"),
+                         self.model_info.get("dtype"))
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:
+            self.phase = "failed"
+            self.error = f"{type(exc).__name__}: {exc}"
+            log.error("the model failed to load: %s", self.error, exc_info=exc)
+            if self.on_fatal is not None:
+                self.on_fatal(exc)
+
+    # --- drain and stop
+
+    def begin_drain(self) -> asyncio.Task:
+        """Start draining (idempotent); returns the drain task."""
+        if self._drain_task is None:
+            self._drain_task = asyncio.create_task(self._drain(), name="silica-drain")
+        return self._drain_task
+
+    async def drain(self) -> bool:
+        return await asyncio.shield(self.begin_drain())
+
+    async def _drain(self) -> bool:
+        """Refuse new work, answer everything queued and in flight, close the streams.
+
+        Returns True when all of it finished within ``drain_timeout_s``.
+        """
+        prior = self.phase
+        self.phase = "draining"
+        self.metrics.ready.set(0)
+        log.info("draining (up to %.1f s): %d queued, %d in flight, %d streams", self.settings.drain_timeout_s,
+                 self.service.scheduler.depth if self.service else 0, self.inflight, len(self.sessions))
+        if self._load_task is not None and prior in ("starting", "loading", "warming"):
+            self._load_task.cancel()
+        deadline = time.monotonic() + self.settings.drain_timeout_s
+        if self.service is not None:
+            self.service.scheduler.close()
+        for session in list(self.sessions):
+            session.begin_drain()
+
+        async def everything_answered():
+            if self.service is not None:
+                await self.service.scheduler.wait_idle()
+            while self.inflight or self.sessions:
+                await asyncio.sleep(0.02)
+
+        try:
+            async with asyncio.timeout(max(0.0, deadline - time.monotonic())):
+                await everything_answered()
+            clean = True
+        except TimeoutError:
+            clean = False
+            log.warning("drain timed out: %d queued, %d in flight, %d streams left",
+                        self.service.scheduler.depth if self.service else 0, self.inflight, len(self.sessions))
+        log.info("drained (%s)", "clean" if clean else "timed out")
+        return clean
+
+    async def shutdown(self) -> None:
+        """Lifespan end: drain if nobody did, then stop the worker and the pools."""
+        try:
+            async with asyncio.timeout(self.settings.drain_timeout_s + 5):
+                await self.drain()
+        except TimeoutError:
+            pass
+        for session in list(self.sessions):
+            await session.abort()
+        if self._load_task is not None and not self._load_task.done():
+            self._load_task.cancel()
+        if self.service is not None:
+            await self.service.stop()
+        self.phase = "stopped"
+        self.metrics.ready.set(0)

@@ -1,0 +1,434 @@
+"""A dynamic batch scheduler in plain asyncio: one worker owns the model.
+
+What it guarantees (each has a unit test in ``tests/app/test_scheduler.py``):
+
+- **Bounded queue.** :meth:`BatchScheduler.submit` raises :class:`QueueFull` at once when
+  ``max_queue`` jobs are waiting; nothing is queued that the caller did not hear about.
+- **Batches.** The worker takes up to ``max_batch_size`` jobs whose ``key`` (the processed tensor
+  shape, ``PreparedImage.batch_key``) matches, waiting at most ``max_batch_delay_s`` after the oldest
+  one arrived for batch mates. The model's ``run_batch(items) -> results`` runs in one dedicated
+  thread, so the event loop never blocks on it.
+- **Lanes and fairness.** Every job belongs to a lane (a stream session, or ``"http"``). Batch slots
+  are dealt round-robin, one job per lane per pass, and lanes that got a slot move to the back, so
+  no lane can starve another, and a rarely seen key still heads a batch on its lane's turn.
+- **Latest wins.** ``submit(..., latest_wins=True)`` replaces the lane's queued job, which is
+  answered :class:`Superseded`. A job already in the model is never replaced.
+- **Deadlines.** A job still queued at its deadline is answered :class:`DeadlineExceeded` by a
+  timer and is never computed.
+- **Cancellation.** :meth:`cancel`, :meth:`cancel_lane`, or cancelling the job's future (the
+  awaiting task was cancelled, e.g. its client went away) drops a queued job.
+- **Failure isolation.** An exception in ``run_batch`` fails only that batch's jobs (with
+  ``isolate_failures``, each is first rerun alone, so only the culprit fails); the worker carries on.
+- **Drain.** :meth:`close` stops new work (:class:`ShuttingDown`); :meth:`wait_idle` waits until the
+  queue is empty and no batch is running; :meth:`stop` answers what is left and ends the worker.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from concurrent.futures import Executor, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Callable, Hashable, Optional, Sequence
+
+from silica_core.errors import SilicaError
+
+log = logging.getLogger("app.scheduler")
+
+
+# ----------------------------------------------------------------------------------------------
+# outcomes other than a result
+
+
+class SchedulerError(SilicaError):
+    """Why a job got no result."""
+
+    code = "scheduler_error"
+
+
+class QueueFull(SchedulerError):
+    code = "queue_full"
+
+
+class ShuttingDown(SchedulerError):
+    code = "shutting_down"
+
+
+class DeadlineExceeded(SchedulerError):
+    code = "deadline_exceeded"
+
+
+class Cancelled(SchedulerError):
+    code = "cancelled"
+
+
+class Superseded(SchedulerError):
+    code = "superseded"
+
+
+class SchedulerObserver:
+    """Hooks for metrics; every method is a no-op here."""
+
+    def on_batch(self, size: int, compute_s: float) -> None: ...
+
+    def on_start(self, queue_s: float) -> None: ...
+
+    def on_drop(self, reason: str) -> None: ...  # expired / cancelled / superseded / shutting_down
+
+    def on_reject(self, reason: str) -> None: ...  # queue_full / shutting_down
+
+    def on_failure(self, size: int) -> None: ...
+
+
+@dataclass(eq=False)
+class Job:
+    """One item waiting for (or in) the model. Await :attr:`future` for the model's result."""
+
+    item: Any
+    key: Hashable
+    lane: Hashable
+    deadline: float  # loop.time() units
+    future: asyncio.Future
+    enqueued: float  # loop.time()
+    state: str = "queued"  # queued | running | done | failed | expired | cancelled | superseded | shutting_down
+    started: Optional[float] = None
+    finished: Optional[float] = None
+    batch_size: int = 0
+    compute_s: float = 0.0
+    _timer: Optional[asyncio.TimerHandle] = field(default=None, repr=False)
+
+    @property
+    def queue_s(self) -> float:
+        """Seconds from submit to the start of its batch (or to now, while queued)."""
+        end = self.started if self.started is not None else asyncio.get_running_loop().time()
+        return max(0.0, end - self.enqueued)
+
+
+def _timed_call(fn: Callable[[list], Sequence], items: list) -> tuple[Sequence, float]:
+    t0 = time.perf_counter()
+    out = fn(items)
+    return out, time.perf_counter() - t0
+
+
+class BatchScheduler:
+    """See the module docstring. Create inside a running event loop, then ``await start()``."""
+
+    def __init__(
+        self,
+        run_batch: Callable[[list], Sequence],
+        *,
+        max_batch_size: int = 4,
+        max_batch_delay_s: float = 0.005,
+        max_queue: int = 64,
+        isolate_failures: bool = True,
+        observer: Optional[SchedulerObserver] = None,
+        executor: Optional[Executor] = None,
+    ):
+        if max_batch_size < 1 or max_queue < 1 or max_batch_delay_s < 0:
+            raise ValueError("max_batch_size >= 1, max_queue >= 1 and max_batch_delay_s >= 0 are required")
+        self.run_batch = run_batch
+        self.max_batch_size = max_batch_size
+        self.max_batch_delay_s = max_batch_delay_s
+        self.max_queue = max_queue
+        self.isolate_failures = isolate_failures
+        self.observer = observer or SchedulerObserver()
+        self._own_executor = executor is None
+        self._executor = executor or ThreadPoolExecutor(max_workers=1, thread_name_prefix="silica-model")
+        self._lanes: dict[Hashable, list[Job]] = {}  # insertion order = round-robin order
+        self._depth = 0
+        self._running: list[Job] = []
+        self._accepting = True
+        self._wakeup = asyncio.Event()
+        self._idle = asyncio.Event()
+        self._idle.set()
+        self._worker: Optional[asyncio.Task] = None
+        self._loop: Optional[asyncio.AbstractEventLoop] = None
+        self.batches = 0  # batches run, for tests and info
+
+    # ------------------------------------------------------------------------------------------
+    # state
+
+    @property
+    def depth(self) -> int:
+        """Jobs waiting (not yet in the model)."""
+        return self._depth
+
+    @property
+    def running(self) -> int:
+        return len(self._running)
+
+    @property
+    def accepting(self) -> bool:
+        return self._accepting
+
+    @property
+    def full(self) -> bool:
+        return self._depth >= self.max_queue
+
+    def queued(self, lane: Hashable | None = None) -> list[Job]:
+        if lane is not None:
+            return list(self._lanes.get(lane, ()))
+        return [j for jobs in self._lanes.values() for j in jobs]
+
+    # ------------------------------------------------------------------------------------------
+    # life cycle
+
+    async def start(self) -> None:
+        if self._worker is None:
+            self._loop = asyncio.get_running_loop()
+            self._worker = asyncio.create_task(self._run(), name="silica-batch-worker")
+
+    def close(self) -> None:
+        """Stop accepting work; queued and running jobs still complete."""
+        self._accepting = False
+        self._wakeup.set()
+
+    async def wait_idle(self, timeout: float | None = None) -> bool:
+        """Wait until nothing is queued or running; False on timeout."""
+        try:
+            async with asyncio.timeout(timeout):
+                while self._depth or self._running:
+                    self._idle.clear()
+                    await self._idle.wait()
+        except TimeoutError:
+            return False
+        return True
+
+    async def stop(self) -> None:
+        """Answer every queued job :class:`ShuttingDown` and end the worker (a running batch's
+        thread finishes on its own; its jobs are answered ShuttingDown too)."""
+        self.close()
+        for job in self.queued():
+            self._drop(job, "shutting_down", ShuttingDown("the service is shutting down"))
+        for job in list(self._running):
+            if not job.future.done():
+                job.future.set_exception(ShuttingDown("the service shut down while this frame was computed"))
+        if self._worker is not None:
+            self._worker.cancel()
+            try:
+                await self._worker
+            except (asyncio.CancelledError, Exception):
+                pass
+            self._worker = None
+        if self._own_executor:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+
+    # ------------------------------------------------------------------------------------------
+    # submit / cancel
+
+    def submit(self, item: Any, *, key: Hashable, lane: Hashable = "default", deadline: float | None = None,
+               timeout: float | None = None, latest_wins: bool = False) -> Job:
+        """Queue ``item``; ``deadline`` is absolute (``loop.time()``), ``timeout`` relative seconds.
+
+        Raises :class:`ShuttingDown`, :class:`QueueFull` or :class:`DeadlineExceeded` at once.
+        """
+        loop = asyncio.get_running_loop()
+        now = loop.time()
+        if not self._accepting:
+            self.observer.on_reject("shutting_down")
+            raise ShuttingDown("the service is shutting down and takes no new work")
+        if deadline is None:
+            deadline = now + timeout if timeout is not None else float("inf")
+        if deadline <= now:
+            self.observer.on_drop("expired")
+            raise DeadlineExceeded("the deadline passed before the frame was queued")
+        queue = self._lanes.get(lane)
+        replaced = queue[-1] if (latest_wins and queue) else None
+        if replaced is None and self._depth >= self.max_queue:
+            self.observer.on_reject("queue_full")
+            raise QueueFull(f"the queue is full ({self.max_queue} frames waiting); retry later")
+        job = Job(item, key, lane, deadline, loop.create_future(), now)
+        if replaced is not None:  # keep the lane's place in the round-robin order
+            self._drop(replaced, "superseded", Superseded("a newer frame of this stream arrived"))
+        self._lanes.setdefault(lane, []).append(job)
+        self._depth += 1
+        self._idle.clear()
+        if deadline != float("inf"):
+            job._timer = loop.call_at(deadline, self._expire, job)
+        job.future.add_done_callback(lambda f, j=job: self._on_future_done(j))
+        self._wakeup.set()
+        return job
+
+    def cancel(self, job: Job, reason: str = "cancelled") -> bool:
+        """Drop a queued job (answered :class:`Cancelled` or :class:`Superseded`); False if it is
+        no longer queued."""
+        if job.state != "queued":
+            return False
+        exc = Superseded("a newer frame of this stream arrived") if reason == "superseded" else Cancelled(
+            "the request was cancelled")
+        self._drop(job, reason, exc)
+        return True
+
+    def cancel_lane(self, lane: Hashable, reason: str = "cancelled") -> int:
+        """Drop every queued job of ``lane``; returns how many."""
+        return sum(self.cancel(j, reason) for j in list(self._lanes.get(lane, ())))
+
+    # ------------------------------------------------------------------------------------------
+    # internals
+
+    def _remove(self, job: Job) -> None:
+        queue = self._lanes.get(job.lane)
+        if queue is not None and job in queue:
+            queue.remove(job)
+            self._depth -= 1
+            if not queue:
+                del self._lanes[job.lane]
+        if job._timer is not None:
+            job._timer.cancel()
+            job._timer = None
+        self._check_idle()
+
+    def _drop(self, job: Job, state: str, exc: BaseException) -> None:
+        self._remove(job)
+        job.state = state
+        job.finished = self._loop.time() if self._loop else None
+        self.observer.on_drop(state)
+        if not job.future.done():
+            job.future.set_exception(exc)
+            job.future.exception()  # mark retrieved: nobody may be waiting any more
+
+    def _expire(self, job: Job) -> None:
+        if job.state == "queued":
+            self._drop(job, "expired", DeadlineExceeded("the deadline passed while the frame was queued"))
+
+    def _on_future_done(self, job: Job) -> None:
+        if job.future.cancelled() and job.state == "queued":  # the waiter went away
+            self._remove(job)
+            job.state = "cancelled"
+            self.observer.on_drop("cancelled")
+
+    def _check_idle(self) -> None:
+        if not self._depth and not self._running:
+            self._idle.set()
+
+    def _head(self) -> Optional[Job]:
+        for queue in self._lanes.values():
+            if queue:
+                return queue[0]
+        return None
+
+    def _count_key(self, key: Hashable) -> int:
+        return sum(1 for queue in self._lanes.values() for j in queue if j.key == key)
+
+    def _take_batch(self) -> list[Job]:
+        """Round-robin over lanes, one job of the head's key per lane per pass."""
+        now = asyncio.get_running_loop().time()
+        for job in [j for j in self.queued() if j.deadline <= now]:  # a timer may be a tick late
+            self._expire(job)
+        head = self._head()
+        if head is None:
+            return []
+        key = head.key
+        batch: list[Job] = []
+        served: list[Hashable] = []
+        progressed = True
+        while progressed and len(batch) < self.max_batch_size:
+            progressed = False
+            for lane, queue in list(self._lanes.items()):
+                if len(batch) >= self.max_batch_size:
+                    break
+                job = next((j for j in queue if j.key == key), None)
+                if job is None:
+                    continue
+                self._remove(job)
+                batch.append(job)
+                progressed = True
+                if lane not in served:
+                    served.append(lane)
+        for lane in served:  # served lanes go to the back, in the order they were served
+            if lane in self._lanes:
+                self._lanes[lane] = self._lanes.pop(lane)
+        return batch
+
+    async def _wait_for_batch_mates(self) -> None:
+        loop = asyncio.get_running_loop()
+        while self._accepting:
+            head = self._head()
+            if head is None:
+                return
+            remaining = head.enqueued + self.max_batch_delay_s - loop.time()
+            if remaining <= 0 or self._count_key(head.key) >= self.max_batch_size:
+                return
+            self._wakeup.clear()
+            try:
+                async with asyncio.timeout(remaining):
+                    await self._wakeup.wait()
+            except TimeoutError:
+                return
+
+    async def _run(self) -> None:
+        while True:
+            if not self._depth:
+                self._wakeup.clear()
+                await self._wakeup.wait()
+                continue
+            await self._wait_for_batch_mates()
+            batch = self._take_batch()
+            if not batch:
+                continue
+            try:
+                await self._execute(batch)
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # never let the worker die
+                log.exception("batch worker error")
+            finally:
+                self._running = []
+                self._check_idle()
+
+    async def _execute(self, batch: list[Job]) -> None:
+        loop = asyncio.get_running_loop()
+        now = loop.time()
+        for job in batch:
+            job.state = "running"
+            job.started = now
+            job.batch_size = len(batch)
+            self.observer.on_start(job.queue_s)
+        self._running = batch
+        self.batches += 1
+        try:
+            results, compute_s = await loop.run_in_executor(self._executor, _timed_call, self.run_batch,
+                                                            [j.item for j in batch])
+            if len(results) != len(batch):
+                raise RuntimeError(f"run_batch returned {len(results)} results for {len(batch)} items")
+        except Exception as exc:
+            self.observer.on_failure(len(batch))
+            if self.isolate_failures and len(batch) > 1:
+                log.warning("a batch of %d failed (%s: %s); rerunning its frames one by one",
+                            len(batch), type(exc).__name__, exc)
+                for job in batch:
+                    await self._execute_one(job)
+                return
+            log.error("a batch of %d failed: %s: %s", len(batch), type(exc).__name__, exc, exc_info=exc)
+            self._finish(batch, exc=exc)
+            return
+        self.observer.on_batch(len(batch), compute_s)
+        self._finish(batch, results=results, compute_s=compute_s)
+
+    async def _execute_one(self, job: Job) -> None:
+        loop = asyncio.get_running_loop()
+        job.batch_size = 1
+        try:
+            (result,), compute_s = await loop.run_in_executor(self._executor, _timed_call, self.run_batch, [job.item])
+        except Exception as exc:
+            log.error("a frame failed alone too: %s: %s", type(exc).__name__, exc, exc_info=exc)
+            self.observer.on_failure(1)
+            self._finish([job], exc=exc)
+            return
+        self.observer.on_batch(1, compute_s)
+        self._finish([job], results=[result], compute_s=compute_s)
+
+    def _finish(self, jobs: list[Job], *, results: Sequence | None = None, exc: BaseException | None = None,
+                compute_s: float = 0.0) -> None:
+        now = asyncio.get_running_loop().time()
+        for i, job in enumerate(jobs):
+            job.finished = now
+            job.compute_s = compute_s
+            job.state = "failed" if exc is not None else "done"
+            if job.future.done():  # cancelled by its waiter while it ran: the result is dropped
+                continue
+            if exc is not None:
+                job.future.set_exception(exc)
+            else:
+                job.future.set_result(results[i])

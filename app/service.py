@@ -1,0 +1,373 @@
+"""One frame's path, shared by HTTP and WebSocket: options -> decode -> schedule -> finish -> encode.
+
+CPU stages (image / depth decoding and validation, ``pipeline.prepare``, ``pipeline.finish``,
+alignment / fusion / back-projection, output encoding) run in a thread pool; the model's
+``forward`` runs in the scheduler's single model thread. The event loop only moves bytes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import logging
+import math
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+import msgpack
+import numpy as np
+import orjson
+
+from silica_core import wire
+from silica_core.codecs import NPY_MAGIC, PNG_MAGIC, ZSTD_MAGIC, decode_depth_npy, decode_depth_png16, decode_image
+from silica_core.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError
+from silica_core.frame import check_sensor_depth, process_frame
+from silica_core.geometry import Intrinsics
+
+from .errors import ServiceError
+from .metrics import Metrics
+from .scheduler import BatchScheduler, Job
+from .settings import Settings
+
+log = logging.getLogger("app.service")
+
+#: response kinds and their media types
+MEDIA_TYPES = {"json": "application/json", "binary": wire.BINARY_MEDIA_TYPE, "msgpack": "application/msgpack"}
+_ACCEPT_ALIASES = {"application/json": "json", wire.BINARY_MEDIA_TYPE: "binary", "application/msgpack": "msgpack",
+                   "application/x-msgpack": "msgpack", "application/vnd.msgpack": "msgpack"}
+
+
+# ----------------------------------------------------------------------------------------------
+# options
+
+
+@dataclass(frozen=True)
+class FrameOptions:
+    """What the client asked for, validated. ``outputs=None`` means the default for each frame."""
+
+    outputs: Optional[tuple[str, ...]] = None
+    formats: dict = field(default_factory=dict)
+    intrinsics: Optional[Intrinsics] = None
+    depth_scale: float = 1000.0
+    timeout_s: float = 30.0
+
+    def resolve_outputs(self, has_depth: bool) -> tuple[str, ...]:
+        """The outputs for one frame; refuses metric outputs without depth, points without intrinsics."""
+        if self.outputs is None:
+            outs = ["mask", "disparity"]
+            if has_depth:
+                outs.append("fused_depth")
+                if self.intrinsics is not None:
+                    outs.append("points")
+            return tuple(outs)
+        missing_depth = [o for o in self.outputs if o in wire.METRIC_OUTPUTS]
+        if missing_depth and not has_depth:
+            raise InputError(f"{', '.join(missing_depth)} need sensor depth: send `depth` with the image",
+                             code="depth_required")
+        if "points" in self.outputs and self.intrinsics is None:
+            raise InputError("points need intrinsics 'fx,fy,cx,cy'", code="intrinsics_required")
+        return self.outputs
+
+    def public(self) -> dict:
+        i = self.intrinsics
+        return {"outputs": list(self.outputs) if self.outputs is not None else None, "formats": dict(self.formats),
+                "intrinsics": [i.fx, i.fy, i.cx, i.cy] if i else None, "depth_scale": self.depth_scale,
+                "deadline_ms": round(self.timeout_s * 1000.0, 3)}
+
+
+def parse_outputs(value: Any) -> Optional[tuple[str, ...]]:
+    """``"mask,disparity"`` or a list -> validated tuple; empty / None -> None (the default)."""
+    if value is None:
+        return None
+    items = value.split(",") if isinstance(value, str) else value
+    if not isinstance(items, (list, tuple)):
+        raise InputError("outputs must be a comma list or a list of names", code="bad_outputs")
+    names = [str(v).strip() for v in items if str(v).strip()]
+    if not names:
+        return None
+    for n in names:
+        if n not in wire.OUTPUTS:
+            raise InputError(f"unknown output {n!r}; choose from {', '.join(wire.OUTPUTS)}", code="bad_outputs")
+    return tuple(dict.fromkeys(names))
+
+
+def parse_formats(value: Any) -> dict[str, str]:
+    """``"mask:rle,fused_depth:f32.zst"`` or ``{"mask": "rle"}`` -> validated dict."""
+    if value is None or value == "":
+        return {}
+    if isinstance(value, str):
+        pairs = {}
+        for part in value.split(","):
+            part = part.strip()
+            if not part:
+                continue
+            if ":" not in part:
+                raise InputError(f"formats entries are 'output:encoding', got {part!r}", code="bad_format")
+            k, v = part.split(":", 1)
+            pairs[k.strip()] = v.strip()
+        value = pairs
+    if not isinstance(value, dict):
+        raise InputError("formats must be 'output:encoding,...' or an object", code="bad_format")
+    out = {}
+    for k, v in value.items():
+        wire.check_format(str(k), str(v))
+        out[str(k)] = str(v)
+    return out
+
+
+def parse_intrinsics(value: Any) -> Optional[Intrinsics]:
+    if value is None or value == "":
+        return None
+    if isinstance(value, (list, tuple)):
+        if len(value) != 4:
+            raise InputError("intrinsics must be four numbers [fx, fy, cx, cy]", code="bad_intrinsics")
+        try:
+            return Intrinsics(*(float(v) for v in value))
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"intrinsics are not numbers: {value!r}", code="bad_intrinsics") from exc
+    return Intrinsics.parse(str(value))
+
+
+def parse_depth_scale(value: Any) -> float:
+    if value is None or value == "":
+        return 1000.0
+    try:
+        scale = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"depth_scale must be a number (units per metre), got {value!r}", code="bad_depth_scale")
+    if not (math.isfinite(scale) and scale > 0):
+        raise InputError(f"depth_scale must be a positive number, got {value!r}", code="bad_depth_scale")
+    return scale
+
+
+def parse_timeout_ms(value: Any, default_ms: int, max_ms: int, name: str = "timeout_ms") -> float:
+    """Milliseconds -> seconds, within (0, max_ms]."""
+    if value is None or value == "":
+        return default_ms / 1000.0
+    try:
+        ms = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a number of milliseconds, got {value!r}", code="bad_timeout")
+    if not (math.isfinite(ms) and 0 < ms <= max_ms):
+        raise InputError(f"{name} must lie in (0, {max_ms}], got {value!r}", code="bad_timeout")
+    return ms / 1000.0
+
+
+def choose_kind(accept: Optional[str]) -> str:
+    """Response kind from an ``Accept`` header (q-values honoured); JSON when anything goes."""
+    if not accept or not accept.strip():
+        return "json"
+    best, best_q, wildcard = None, -1.0, False
+    for part in accept.split(","):
+        bits = [b.strip() for b in part.split(";")]
+        media = bits[0].lower()
+        q = 1.0
+        for b in bits[1:]:
+            if b.startswith("q="):
+                try:
+                    q = float(b[2:])
+                except ValueError:
+                    q = 0.0
+        if q <= 0:
+            continue
+        if media in _ACCEPT_ALIASES and q > best_q:
+            best, best_q = _ACCEPT_ALIASES[media], q
+        elif media in ("*/*", "application/*"):
+            wildcard = True
+    if best is not None:
+        return best
+    if wildcard:
+        return "json"
+    raise ServiceError("not_acceptable", f"cannot answer with {accept!r}; accept one of {', '.join(_ACCEPT_ALIASES)}")
+
+
+# ----------------------------------------------------------------------------------------------
+# the frame path
+
+
+@dataclass
+class Decoded:
+    prepared: Any  # silica_core.pipeline.PreparedImage
+    height: int
+    width: int
+    sensor: Optional[np.ndarray]
+    outputs: tuple[str, ...]
+    options: FrameOptions
+    decode_s: float
+
+
+def _bounded_zstd(data: bytes, limit: int) -> bytes:
+    import zstandard
+
+    try:
+        with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)) as reader:
+            out = reader.read(limit + 1)
+    except zstandard.ZstdError as exc:
+        raise CodecError(f"cannot decompress zstd depth: {exc}") from exc
+    if len(out) > limit:
+        raise TooLargeError(f"depth decompresses to more than {limit} bytes")
+    return out
+
+
+def _check_npy_size(data: bytes) -> None:
+    """Refuse a .npy whose header promises more data than it carries (a memory bomb)."""
+    from numpy.lib import format as npy_format
+
+    f = io.BytesIO(data)
+    try:
+        version = npy_format.read_magic(f)
+        reader = npy_format.read_array_header_1_0 if version == (1, 0) else npy_format.read_array_header_2_0
+        shape, _, dtype = reader(f)
+    except Exception as exc:
+        raise CodecError(f"depth .npy header is unreadable: {exc}", code="bad_depth") from exc
+    if dtype.hasobject:
+        raise CodecError("pickled / object .npy payloads are refused", code="pickle_refused")
+    need = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    if need > len(data) - f.tell():
+        raise CodecError(f"depth .npy header says {shape} {dtype} but the payload is shorter", code="bad_depth")
+
+
+class Service:
+    """The model plus the scheduler plus the CPU pool; one per process."""
+
+    def __init__(self, settings: Settings, pipeline, metrics: Metrics):
+        self.settings = settings
+        self.pipe = pipeline
+        self.metrics = metrics
+        self.model_name = getattr(getattr(pipeline, "config", None), "name", "silica")
+        self.cpu = ThreadPoolExecutor(max_workers=settings.cpu_threads, thread_name_prefix="silica-cpu")
+        self.scheduler = BatchScheduler(
+            pipeline.forward,
+            max_batch_size=settings.max_batch_size,
+            max_batch_delay_s=settings.max_batch_delay_ms / 1000.0,
+            max_queue=settings.max_queue,
+            isolate_failures=settings.isolate_failures,
+            observer=metrics,
+        )
+        metrics.bind_queue(lambda: self.scheduler.depth, lambda: self.scheduler.running)
+
+    async def start(self) -> None:
+        await self.scheduler.start()
+
+    async def stop(self) -> None:
+        await self.scheduler.stop()
+        self.cpu.shutdown(wait=False, cancel_futures=True)
+
+    async def _in_pool(self, fn, *args):
+        return await asyncio.get_running_loop().run_in_executor(self.cpu, fn, *args)
+
+    # --- 1. decode (thread pool)
+
+    def _decode_depth(self, data: bytes, scale: float) -> np.ndarray:
+        if data.startswith(PNG_MAGIC):
+            return decode_depth_png16(data, scale, max_pixels=self.settings.max_pixels)
+        if data.startswith(ZSTD_MAGIC):
+            data = _bounded_zstd(data, self.settings.max_pixels * 8 + 4096)
+        if data.startswith(NPY_MAGIC):
+            _check_npy_size(data)
+            return decode_depth_npy(data)
+        raise UnsupportedFormatError("depth must be a 16-bit PNG (depth_scale units per metre) or a float32 .npy "
+                                     "in metres")
+
+    def _decode(self, image: bytes, depth: Optional[bytes], options: FrameOptions) -> Decoded:
+        t0 = time.perf_counter()
+        outputs = options.resolve_outputs(depth is not None)
+        rgb = decode_image(image, max_pixels=self.settings.max_pixels, formats=self.settings.image_formats)
+        H, W = rgb.shape[:2]
+        if options.intrinsics is not None:
+            options.intrinsics.check_image(H, W)
+        sensor = None
+        if depth is not None:
+            if not depth:
+                raise CodecError("the depth part is empty", code="empty_payload")
+            sensor = check_sensor_depth(self._decode_depth(depth, options.depth_scale), (H, W))
+        prepared = self.pipe.prepare(rgb)
+        dt = time.perf_counter() - t0
+        self.metrics.observe_stage("decode", dt)
+        return Decoded(prepared, H, W, sensor, outputs, options, dt)
+
+    async def decode(self, image: bytes, depth: Optional[bytes], options: FrameOptions) -> Decoded:
+        return await self._in_pool(self._decode, image, depth, options)
+
+    # --- 2. schedule
+
+    def submit(self, decoded: Decoded, *, lane: str, deadline: float, latest_wins: bool = False) -> Job:
+        return self.scheduler.submit(decoded.prepared, key=decoded.prepared.batch_key, lane=lane, deadline=deadline,
+                                     latest_wins=latest_wins)
+
+    # --- 3. finish + encode (thread pool)
+
+    def _finish(self, decoded: Decoded, raw, job: Job, kind: str, head: dict, arrival: float,
+                loop_now) -> bytes:
+        t0 = time.perf_counter()
+        pred = self.pipe.finish(decoded.prepared, raw)
+        want_points = "points" in decoded.outputs
+        res = process_frame(pred.disparity, pred.mask, decoded.sensor, decoded.options.intrinsics,
+                            want_points=want_points, point_stride=self.settings.point_stride)
+        t1 = time.perf_counter()
+        arrays = {"mask": pred.mask, "glass_prob": pred.glass_prob, "disparity": pred.disparity,
+                  "aligned_depth": res.aligned_depth, "fused_depth": res.fused_depth, "points": res.points}
+        metas, blobs = {}, {}
+        for name in decoded.outputs:
+            metas[name], blobs[name] = wire.encode_output(name, arrays[name], decoded.options.formats.get(name))
+        if kind == "json":
+            outputs: dict = {n: wire.output_to_json(metas[n], blobs[n]) for n in decoded.outputs}
+        elif kind == "msgpack":
+            outputs = {n: {**metas[n], "data": blobs[n]} for n in decoded.outputs}
+        else:
+            outputs = metas
+        t2 = time.perf_counter()
+        self.metrics.observe_stage("postprocess", t1 - t0)
+        self.metrics.observe_stage("encode", t2 - t1)
+        timings = {"decode": decoded.decode_s * 1e3, "queue": job.queue_s * 1e3, "compute": job.compute_s * 1e3,
+                   "postprocess": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3,
+                   "total": (loop_now() - arrival) * 1e3}
+        doc = {
+            **head,
+            "model": self.model_name,
+            "image": {"height": decoded.height, "width": decoded.width},
+            "outputs": outputs,
+            "alignment": res.alignment.to_dict() if res.alignment is not None else None,
+            "glass_fraction": float(np.mean(pred.mask)),
+            "batch_size": job.batch_size,
+            "timings_ms": {k: round(v, 3) for k, v in timings.items()},
+        }
+        if kind == "json":
+            return orjson.dumps(doc, option=orjson.OPT_SERIALIZE_NUMPY)
+        if kind == "msgpack":
+            return msgpack.packb(doc, use_bin_type=True)
+        return wire.pack(doc, blobs)
+
+    async def finish(self, decoded: Decoded, raw, job: Job, *, kind: str, head: dict, arrival: float) -> bytes:
+        loop = asyncio.get_running_loop()
+        return await self._in_pool(self._finish, decoded, raw, job, kind, head, arrival, loop.time)
+
+    # --- the whole path for one HTTP request
+
+    async def predict(self, image: bytes, depth: Optional[bytes], options: FrameOptions, *, kind: str, head: dict,
+                      arrival: float, lane: str = "http") -> bytes:
+        if self.scheduler.full:  # refuse before spending CPU on decoding
+            self.metrics.on_reject("queue_full")
+            raise ServiceError("queue_full", f"the queue is full ({self.settings.max_queue} frames waiting); "
+                                             "retry later")
+        decoded = await self.decode(image, depth, options)
+        job = self.submit(decoded, lane=lane, deadline=arrival + options.timeout_s)
+        raw = await job.future
+        return await self.finish(decoded, raw, job, kind=kind, head=head, arrival=arrival)
+
+    async def warmup(self, height: int = 480, width: int = 640) -> float:
+        """One synthetic frame (with depth and intrinsics) through the whole path; returns seconds."""
+        from silica_core.codecs import encode_depth_png16, encode_jpeg
+
+        t0 = time.perf_counter()
+        yy, xx = np.mgrid[0:height, 0:width]
+        rgb = np.stack([xx * 255 // width, yy * 255 // height, np.full_like(xx, 128)], -1).astype(np.uint8)
+        depth = encode_depth_png16(np.full((height, width), 1.5, np.float32) + yy / height)
+        opts = FrameOptions(intrinsics=Intrinsics(500.0, 500.0, width / 2, height / 2), timeout_s=600.0)
+        loop = asyncio.get_running_loop()
+        arrival = loop.time()
+        await self.predict(await self._in_pool(encode_jpeg, rgb), depth, opts, kind="binary", head={},
+                           arrival=arrival, lane="warmup")
+        return time.perf_counter() - t0

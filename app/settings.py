@@ -1,0 +1,110 @@
+"""One pydantic-settings class for the whole service; every field is a ``SILICA_<NAME>`` variable."""
+
+from __future__ import annotations
+
+import os
+from typing import Annotated, Optional
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+_IMAGE_FORMATS = ("JPEG", "PNG", "WEBP")
+
+
+def _split_list(value):
+    """``"a,b"`` or ``'["a", "b"]'`` or a list -> list of stripped non-empty strings."""
+    if value is None:
+        return []
+    if isinstance(value, str):
+        text = value.strip()
+        if text.startswith("["):
+            import json
+
+            value = json.loads(text)
+        else:
+            value = text.split(",")
+    return [str(v).strip() for v in value if str(v).strip()]
+
+
+class Settings(BaseSettings):
+    """Service configuration. CLI flags override environment variables, which override defaults."""
+
+    model_config = SettingsConfigDict(env_prefix="SILICA_", extra="ignore", validate_default=True,
+                                      protected_namespaces=())
+
+    # --- process and model
+    host: str = Field("127.0.0.1", description="bind address of `silica serve`")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port of `silica serve` (0 = any free port)")
+    model: Optional[str] = Field(None, description="checkpoint directory or hub id `owner/name`; unset = embedded default")
+    device: Optional[str] = Field(None, description="`cuda`, `cuda:1`, `cpu`; unset = cuda if available")
+    dtype: Optional[str] = Field(None, description="`fp32`, `fp16`, `bf16`; unset = bf16/fp16 on GPU, fp32 on CPU")
+    warmup: bool = Field(True, description="run one 640x480 frame through the model before /readyz turns 200")
+    log_level: str = Field("info", description="uvicorn / service log level")
+    access_log: bool = Field(True, description="uvicorn access log")
+
+    # --- batch scheduler
+    max_batch_size: int = Field(4, ge=1, le=256, description="most frames per model call")
+    max_batch_delay_ms: float = Field(5.0, ge=0, le=10_000, description="longest a frame waits for batch mates")
+    max_queue: int = Field(64, ge=1, description="frames waiting for the model before new ones get 503")
+    isolate_failures: bool = Field(True, description="when a batch fails, rerun its frames one by one so only the culprit fails")
+    default_timeout_ms: int = Field(30_000, ge=1, description="deadline of a POST /v1/predict without timeout_ms")
+    max_timeout_ms: int = Field(300_000, ge=1, description="largest timeout_ms / deadline_ms accepted")
+    retry_after_s: int = Field(1, ge=0, description="Retry-After seconds on 503")
+    cpu_workers: int = Field(0, ge=0, description="threads for decode / geometry / encode; 0 = min(4, cores)")
+
+    # --- stream
+    stream_deadline_ms: int = Field(1000, ge=1, description="per-frame deadline of a stream without deadline_ms")
+    max_streams: int = Field(64, ge=1, description="concurrent WebSocket sessions")
+    stream_config_timeout_s: float = Field(10.0, gt=0, description="time a new socket has to send its config")
+    ws_ping_interval_s: float = Field(20.0, gt=0, description="WebSocket protocol ping interval")
+    ws_ping_timeout_s: float = Field(20.0, gt=0, description="close a socket whose pong is this late")
+
+    # --- limits and security
+    max_upload_bytes: int = Field(32 * 1024 * 1024, ge=1024, description="largest request body / WebSocket message")
+    max_pixels: int = Field(40_000_000, ge=1, description="largest image (width x height), checked before decoding")
+    image_formats: Annotated[list[str], NoDecode] = Field(list(_IMAGE_FORMATS),
+                                                          description="accepted image formats (JPEG, PNG, WEBP)")
+    point_stride: int = Field(1, ge=1, description="back-project every n-th row and column for `points`")
+    api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list,
+                                                     description="comma list; set = /v1/* needs `Authorization: Bearer` or `X-API-Key`")
+    metrics_require_key: bool = Field(False, description="also protect /metrics with the API keys")
+    cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list,
+                                                         description="comma list of allowed browser origins; empty = CORS off")
+    drain_timeout_s: float = Field(30.0, ge=0, description="on SIGTERM, longest wait for queued and in-flight work")
+
+    @field_validator("image_formats", "api_keys", "cors_origins", mode="before")
+    @classmethod
+    def _lists(cls, value):
+        return _split_list(value)
+
+    @field_validator("image_formats")
+    @classmethod
+    def _formats(cls, value: list[str]) -> list[str]:
+        out = [v.upper().replace("JPG", "JPEG") for v in value]
+        bad = [v for v in out if v not in _IMAGE_FORMATS]
+        if bad or not out:
+            raise ValueError(f"image_formats must be a non-empty subset of {', '.join(_IMAGE_FORMATS)}; got {value}")
+        return list(dict.fromkeys(out))
+
+    @field_validator("model", "device", "dtype", mode="before")
+    @classmethod
+    def _empty_is_none(cls, value):
+        return None if value is None or str(value).strip() in ("", "auto") else value
+
+    @model_validator(mode="after")
+    def _bounds(self):
+        if self.default_timeout_ms > self.max_timeout_ms:
+            raise ValueError("default_timeout_ms must not exceed max_timeout_ms")
+        if self.stream_deadline_ms > self.max_timeout_ms:
+            raise ValueError("stream_deadline_ms must not exceed max_timeout_ms")
+        return self
+
+    @property
+    def cpu_threads(self) -> int:
+        return self.cpu_workers or max(1, min(4, os.cpu_count() or 1))
+
+    def public(self) -> dict:
+        """The settings as shown in logs: API keys are never printed."""
+        d = self.model_dump()
+        d["api_keys"] = f"<{len(self.api_keys)} keys>"
+        return d

@@ -1,0 +1,314 @@
+"""``WS /v1/stream``: one robot session. Protocol in docs/api.md and docs/service.md.
+
+Per session, frames move through three places, and only the first two are "waiting":
+
+1. ``_waiting``: received, not yet decoding (one slot; a newer frame supersedes it at arrival);
+2. the scheduler's lane of this session (``latest_wins``: a newer decoded frame supersedes it; a
+   newer *arrival* supersedes it too, so the GPU never computes a frame that is already stale);
+3. decoding / computing / finishing: never superseded, always answered.
+
+Every frame gets exactly one reply: a ``result`` (binary ``SLC1``) or a JSON status
+(``superseded``, ``expired`` or ``error``). Closing the socket cancels the queued frames.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+import uuid
+from dataclasses import dataclass
+from typing import Any, Optional
+
+import orjson
+from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
+
+from silica_core import wire
+from silica_core.errors import CodecError, InputError, SilicaError
+
+from .errors import ServiceError, to_service_error
+from .scheduler import Cancelled, DeadlineExceeded, Job, ShuttingDown, Superseded
+from .service import FrameOptions, parse_depth_scale, parse_formats, parse_intrinsics, parse_outputs, \
+    parse_timeout_ms
+
+log = logging.getLogger("app.stream")
+
+CONFIG_KEYS = {"type", "outputs", "formats", "intrinsics", "depth_scale", "deadline_ms"}
+#: WebSocket close codes
+CLOSE_NORMAL, CLOSE_POLICY, CLOSE_RESTART, CLOSE_TRY_LATER = 1000, 1008, 1012, 1013
+
+
+def parse_config(msg: Any, settings) -> FrameOptions:
+    """The session's first message -> :class:`FrameOptions` (raises InputError ``bad_config``...)."""
+    if not isinstance(msg, dict):
+        raise InputError("the first message must be a JSON object (the session config)", code="bad_config")
+    if msg.get("type", "config") != "config":
+        raise InputError("the first message must be the session config", code="bad_config")
+    unknown = sorted(set(msg) - CONFIG_KEYS)
+    if unknown:
+        raise InputError(f"unknown config keys {unknown}; allowed: {sorted(CONFIG_KEYS - {'type'})}",
+                         code="bad_config")
+    outputs = parse_outputs(msg.get("outputs"))
+    intrinsics = parse_intrinsics(msg.get("intrinsics"))
+    if outputs is not None and "points" in outputs and intrinsics is None:
+        raise InputError("points need intrinsics [fx, fy, cx, cy] in the config", code="intrinsics_required")
+    return FrameOptions(
+        outputs=outputs,
+        formats=parse_formats(msg.get("formats")),
+        intrinsics=intrinsics,
+        depth_scale=parse_depth_scale(msg.get("depth_scale")),
+        timeout_s=parse_timeout_ms(msg.get("deadline_ms"), settings.stream_deadline_ms, settings.max_timeout_ms,
+                                   "deadline_ms"),
+    )
+
+
+@dataclass(eq=False)
+class Frame:
+    meta: dict  # seq, frame_id, stamp: echoed untouched
+    image: bytes
+    depth: Optional[bytes]
+    arrival: float
+    deadline: float
+    job: Optional[Job] = None
+    answered: bool = False
+
+
+def _frame_meta(header: dict) -> dict:
+    return {"seq": header.get("seq"), "frame_id": header.get("frame_id"), "stamp": header.get("stamp")}
+
+
+class StreamSession:
+    def __init__(self, ws: WebSocket, runtime, options: FrameOptions):
+        self.ws = ws
+        self.runtime = runtime
+        self.service = runtime.service
+        self.metrics = runtime.metrics
+        self.options = options
+        self.id = "ws-" + uuid.uuid4().hex[:16]
+        self._loop = asyncio.get_running_loop()
+        self._send_lock = asyncio.Lock()
+        self._waiting: Optional[Frame] = None
+        self._wake = asyncio.Event()
+        self._pending: set[Frame] = set()  # received and not yet answered
+        self._tasks: set[asyncio.Task] = set()
+        self._draining = False
+        self._closed = False
+        self._decoder: Optional[asyncio.Task] = None
+
+    # --- sending
+
+    async def _send_text(self, doc: dict) -> None:
+        if self._closed:
+            return
+        async with self._send_lock:
+            try:
+                await self.ws.send_text(orjson.dumps(doc).decode())
+            except Exception:  # the socket went away: the receive loop notices
+                self._closed = True
+
+    async def _send_bytes(self, data: bytes) -> None:
+        if self._closed:
+            return
+        async with self._send_lock:
+            try:
+                await self.ws.send_bytes(data)
+            except Exception:
+                self._closed = True
+
+    def _settle(self, frame: Frame) -> bool:
+        """Mark a frame answered; False when it already was (one reply per frame)."""
+        if frame.answered:
+            return False
+        frame.answered = True
+        self._pending.discard(frame)
+        return True
+
+    async def _status(self, frame: Frame, kind: str, err: Optional[ServiceError] = None) -> None:
+        if not self._settle(frame):
+            return
+        self.metrics.stream_frames.labels(kind).inc()
+        doc = {"type": kind, **frame.meta}
+        if err is not None:
+            doc["error"] = {"code": err.code, "message": err.message, "request_id": self.id}
+        await self._send_text(doc)
+
+    async def _error(self, frame: Frame, exc: BaseException) -> None:
+        await self._status(frame, "error", to_service_error(exc, self.id))
+
+    def _spawn(self, coro) -> None:
+        task = asyncio.create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    # --- the session
+
+    async def run(self) -> None:
+        self.runtime.sessions.add(self)
+        self.metrics.streams.inc()
+        self._decoder = asyncio.create_task(self._decode_loop(), name=f"{self.id}-decode")
+        try:
+            while True:
+                msg = await self.ws.receive()
+                if msg["type"] == "websocket.disconnect":
+                    break
+                if msg.get("bytes") is not None:
+                    await self._on_frame(msg["bytes"])
+                elif msg.get("text") is not None:
+                    await self._on_text(msg["text"])
+        except WebSocketDisconnect:
+            pass
+        except RuntimeError as exc:  # receive after close
+            log.debug("%s: %s", self.id, exc)
+        finally:
+            self._closed = True
+            await self.abort()
+
+    async def _on_text(self, text: str) -> None:
+        try:
+            msg = orjson.loads(text)
+        except orjson.JSONDecodeError:
+            await self._send_text({"type": "error", "error": {"code": "bad_request", "message":
+                                   "text messages must be JSON", "request_id": self.id}})
+            return
+        kind = msg.get("type") if isinstance(msg, dict) else None
+        if kind == "ping":
+            await self._send_text({"type": "pong", "t": time.time(), **({"id": msg["id"]} if "id" in msg else {})})
+        else:
+            await self._send_text({"type": "error", "error": {"code": "bad_request", "message":
+                                   f"unknown message type {kind!r}; send binary frames or {{'type': 'ping'}}",
+                                   "request_id": self.id}})
+
+    async def _on_frame(self, data: bytes) -> None:
+        arrival = self._loop.time()
+        try:
+            header, blobs = wire.unpack(data, magic=wire.FRAME_MAGIC)
+        except CodecError as exc:
+            await self._send_text({"type": "error", "seq": None, "frame_id": None, "stamp": None,
+                                   "error": {"code": exc.code, "message": str(exc), "request_id": self.id}})
+            return
+        frame = Frame(_frame_meta(header), blobs.get("image", b""), blobs.get("depth"), arrival,
+                      arrival + self.options.timeout_s)
+        self._pending.add(frame)
+        if self._draining:
+            await self._status(frame, "error", ServiceError("shutting_down", "the service is shutting down"))
+            return
+        if not frame.image:
+            await self._status(frame, "error", ServiceError("bad_frame", "the frame has no 'image' blob"))
+            return
+        # latest wins: anything of this stream still waiting is stale now
+        older, self._waiting = self._waiting, frame
+        if older is not None:
+            self.metrics.on_drop("superseded")
+            await self._status(older, "superseded")
+        self.service.scheduler.cancel_lane(self.id, "superseded")
+        self._wake.set()
+
+    async def _decode_loop(self) -> None:
+        while True:
+            await self._wake.wait()
+            self._wake.clear()
+            frame, self._waiting = self._waiting, None
+            if frame is None:
+                continue
+            try:
+                await self._process(frame)
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # never leave a frame unanswered
+                await self._error(frame, exc)
+
+    async def _process(self, frame: Frame) -> None:
+        if self._loop.time() >= frame.deadline:
+            self.metrics.on_drop("expired")
+            await self._status(frame, "expired")
+            return
+        try:
+            decoded = await self.service.decode(frame.image, frame.depth, self.options)
+        except SilicaError as exc:
+            await self._error(frame, exc)
+            return
+        try:
+            job = self.service.submit(decoded, lane=self.id, deadline=frame.deadline, latest_wins=True)
+        except DeadlineExceeded:
+            await self._status(frame, "expired")
+            return
+        except SilicaError as exc:  # queue full, shutting down
+            await self._error(frame, exc)
+            return
+        frame.job = job
+        self._spawn(self._finish(frame, decoded, job))
+
+    async def _finish(self, frame: Frame, decoded, job: Job) -> None:
+        try:
+            raw = await job.future
+        except Superseded:
+            await self._status(frame, "superseded")
+            return
+        except DeadlineExceeded:
+            await self._status(frame, "expired")
+            return
+        except Cancelled:
+            self._settle(frame)
+            return
+        except ShuttingDown as exc:
+            await self._error(frame, exc)
+            return
+        except Exception as exc:
+            await self._error(frame, exc)
+            return
+        try:
+            head = {"type": "result", **frame.meta}
+            body = await self.service.finish(decoded, raw, job, kind="binary", head=head, arrival=frame.arrival)
+        except Exception as exc:
+            await self._error(frame, exc)
+            return
+        if self._settle(frame):
+            self.metrics.stream_frames.labels("result").inc()
+            await self._send_bytes(body)
+
+    # --- drain / abort
+
+    def begin_drain(self) -> None:
+        """Take no new frames; answer the pending ones, then close with 1012 (service restart)."""
+        if not self._draining:
+            self._draining = True
+            self._spawn(self._drain())
+
+    async def _drain(self) -> None:
+        while self._pending and not self._closed:
+            await asyncio.sleep(0.01)
+        await self._send_text({"type": "error", "seq": None, "frame_id": None, "stamp": None,
+                               "error": {"code": "shutting_down", "message": "the service is shutting down",
+                                         "request_id": self.id}})
+        await self.close(CLOSE_RESTART, "service restart")
+
+    async def close(self, code: int = CLOSE_NORMAL, reason: str = "") -> None:
+        if self.ws.application_state != WebSocketState.DISCONNECTED:
+            try:
+                async with self._send_lock:
+                    await self.ws.close(code, reason)
+            except Exception:
+                pass
+        self._closed = True
+
+    async def abort(self) -> None:
+        """The socket is gone: drop queued frames (cancelled), stop the tasks, leave the runtime."""
+        if self not in self.runtime.sessions:
+            return
+        self.runtime.sessions.discard(self)
+        self.metrics.streams.dec()
+        n = self.service.scheduler.cancel_lane(self.id, "cancelled")
+        if self._waiting is not None:
+            self._settle(self._waiting)
+            self.metrics.on_drop("cancelled")
+            self._waiting = None
+            n += 1
+        if n:
+            log.info("%s closed: %d queued frames cancelled", self.id, n)
+        if self._decoder is not None:
+            self._decoder.cancel()
+        me = asyncio.current_task()
+        for task in list(self._tasks):
+            if task is not me:
+                task.cancel()
+        self._pending.clear()
