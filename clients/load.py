@@ -169,6 +169,10 @@ def _http_sample(resp: httpx.Response, t_send: float, latency_ms: float) -> Samp
         try:
             if resp.content[:4] == wire.RESULT_MAGIC:
                 header, _ = wire.unpack(resp.content, magic=wire.RESULT_MAGIC)
+            elif "msgpack" in resp.headers.get("content-type", ""):
+                import msgpack
+
+                header = msgpack.unpackb(resp.content, raw=False)
             else:
                 header = orjson.loads(resp.content)
             t = header.get("timings_ms") or {}
@@ -407,8 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-scale", type=float, help="units per metre of --depth PNGs (default 1000)")
     p.add_argument("--intrinsics", help="fx,fy,cx,cy")
     p.add_argument("--timeout", type=float, default=30.0, help="per-request deadline, seconds (sent as timeout_ms)")
-    p.add_argument("--json", dest="response_format", action="store_const", const="json", default="binary",
-                   help="ask for JSON responses instead of the binary container")
+    p.add_argument("--format", dest="response_format", choices=("binary", "json", "msgpack"), default="binary",
+                   help="response format to ask for (default: the binary container)")
     p.add_argument("--api-key")
     p.add_argument("--max-in-flight", type=int, default=512, help="open loop: cap on outstanding requests")
     p.add_argument("--seed", type=int, default=0)

@@ -92,7 +92,7 @@ class PredictResult:
         timings: server stages and client round trip, ms.
         meta: per-output metadata as sent (encoding, dtype, shape, units).
         header: the whole response document without the array data.
-        format: ``"binary"`` or ``"json"``; ``nbytes``: response body size; ``attempts``: tries made.
+        format: ``"binary"``, ``"json"`` or ``"msgpack"``; ``nbytes``: response body size; ``attempts``: tries made.
     """
 
     request_id: Optional[str]
@@ -145,6 +145,19 @@ class PredictResult:
     def from_binary(cls, body: bytes, **kw) -> "PredictResult":
         header, blobs = wire.unpack(body, magic=wire.RESULT_MAGIC)
         return cls.from_document(header, blobs, fmt="binary", nbytes=len(body), **kw)
+
+    @classmethod
+    def from_msgpack(cls, body: bytes, **kw) -> "PredictResult":
+        import msgpack
+
+        doc = msgpack.unpackb(body, raw=False)
+        blobs = {}
+        outs = {}
+        for name, item in (doc.get("outputs") or {}).items():
+            outs[name] = {k: v for k, v in item.items() if k != "data"}
+            blobs[name] = bytes(item.get("data") or b"")
+        doc["outputs"] = outs
+        return cls.from_document(doc, blobs, fmt="msgpack", nbytes=len(body), **kw)
 
     @classmethod
     def from_json(cls, body: bytes, **kw) -> "PredictResult":

@@ -26,6 +26,9 @@ from .retry import RetryPolicy, parse_retry_after
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 JSON_MEDIA_TYPE = "application/json"
+MSGPACK_MEDIA_TYPE = "application/msgpack"
+#: response_format -> Accept header. Binary (SLC1) is the default: raw blobs, no base64.
+RESPONSE_MEDIA_TYPES = {"binary": wire.BINARY_MEDIA_TYPE, "json": JSON_MEDIA_TYPE, "msgpack": MSGPACK_MEDIA_TYPE}
 #: Extra seconds given to the HTTP read beyond the request's own deadline (compute + transfer).
 READ_MARGIN_S = 30.0
 
@@ -48,8 +51,8 @@ def build_predict_request(
     stamp: Optional[float] = None, response_format: str = "binary",
 ) -> PreparedRequest:
     """Validate and encode the caller's arguments into multipart fields (no I/O besides reading files)."""
-    if response_format not in ("binary", "json"):
-        raise ValueError(f"response_format must be 'binary' or 'json', not {response_format!r}")
+    if response_format not in RESPONSE_MEDIA_TYPES:
+        raise ValueError(f"response_format must be one of {', '.join(RESPONSE_MEDIA_TYPES)}, not {response_format!r}")
     img, media, ext = _in.encode_image(image, image_encoding=image_encoding)
     files: dict[str, Any] = {"image": (f"image.{ext}", img, media)}
     data: dict[str, str] = {}
@@ -78,8 +81,7 @@ def build_predict_request(
         data["seq"] = str(int(seq))
     if stamp is not None:
         data["stamp"] = repr(float(stamp))
-    accept = wire.BINARY_MEDIA_TYPE if response_format == "binary" else JSON_MEDIA_TYPE
-    return PreparedRequest(files, data, {"Accept": accept}, deadline, response_format)
+    return PreparedRequest(files, data, {"Accept": RESPONSE_MEDIA_TYPES[response_format]}, deadline, response_format)
 
 
 def _error_from_response(resp: httpx.Response, attempts: int):
@@ -105,6 +107,8 @@ def parse_response(resp: httpx.Response, *, attempts: int, round_trip_ms: float)
     kw = {"attempts": attempts, "round_trip_ms": round_trip_ms}
     if ctype == wire.BINARY_MEDIA_TYPE or resp.content[:4] == wire.RESULT_MAGIC:
         return PredictResult.from_binary(resp.content, **kw)
+    if "msgpack" in ctype:
+        return PredictResult.from_msgpack(resp.content, **kw)
     return PredictResult.from_json(resp.content, **kw)
 
 
@@ -120,7 +124,7 @@ class _Base:
             retry: a :class:`RetryPolicy`, or an int = ``max_retries`` (0 disables retries).
             timeout: default per-call budget in seconds (the server deadline and the HTTP timeout);
                 ``None`` = no deadline.
-            response_format: ``"binary"`` (default) or ``"json"``.
+            response_format: ``"binary"`` (default), ``"json"`` or ``"msgpack"``.
             sleep: how retries wait (``time.sleep`` / ``asyncio.sleep`` by default); for embedding.
         """
         if isinstance(retry, int):
@@ -213,7 +217,7 @@ class SilicaClient(_Base):
             timeout: seconds; the server deadline (never computed if still queued past it) and the
                 budget retries must fit in.
             frame_id, seq, stamp: echoed in ``result.frame``.
-            response_format: ``"binary"`` or ``"json"``.
+            response_format: ``"binary"`` (default), ``"json"`` or ``"msgpack"``.
         Raises:
             BadRequestError (4xx), AuthError (401), ServiceUnavailable (503 after the retries),
             DeadlineExceeded (504), APIError (other), ConnectionFailed.

@@ -1,0 +1,123 @@
+"""The SDK against the real app (in-process ASGI; a loopback uvicorn where a socket matters)."""
+
+from __future__ import annotations
+
+import asyncio
+
+import httpx
+import numpy as np
+import pytest
+
+from clients import (AsyncSilicaClient, AuthError, BadRequestError, RetryPolicy, ServiceUnavailable, SilicaClient)
+from clients.asgi import SyncASGITransport, lifespan
+from silica_core.io import read_depth, read_image
+
+from client_helpers import LoopbackServer, make_app
+
+TUM_K = (525.0, 525.0, 319.5, 239.5)
+
+
+@pytest.fixture(scope="module")
+def client(small_pipeline):
+    t = SyncASGITransport(make_app(small_pipeline))
+    with SilicaClient("http://silica", transport=t) as c:
+        c.wait_ready(30)
+        yield c
+
+
+def test_predict_rgbd_decodes_every_output_to_documented_types(client, data_dir):
+    rgb = data_dir / "rgbd" / "tum_color.png"
+    depth = data_dir / "rgbd" / "tum_depth_x5000.png"
+    r = client.predict(rgb, depth=depth, depth_scale=5000, intrinsics=TUM_K,
+                       outputs=["mask", "glass_prob", "disparity", "aligned_depth", "fused_depth", "points"],
+                       frame_id="tum", seq=5, stamp=1765620000.5)
+    assert (r.height, r.width) == (480, 640) and r.model == "silica-tiny-random"
+    assert r.mask.dtype == bool and r.mask.shape == (480, 640)
+    for name in ("glass_prob", "disparity", "aligned_depth", "fused_depth"):
+        assert r.outputs[name].dtype == np.float32 and r.outputs[name].shape == (480, 640)
+    assert r.points.dtype == np.float32 and r.points.ndim == 2 and r.points.shape[1] == 3
+    assert (r.frame.frame_id, r.frame.seq, r.frame.stamp) == ("tum", 5, 1765620000.5)
+    assert r.alignment is not None and r.alignment.points_used > 100
+    # outside the mask, the fused depth is the sensor's (millimetre PNG on the way back)
+    sensor = read_depth(depth, 5000)
+    keep = ~r.mask & np.isfinite(sensor)
+    np.testing.assert_allclose(r.fused_depth[keep], sensor[keep], atol=6e-4)
+    assert np.isnan(r.fused_depth[~np.isfinite(sensor) & ~r.mask]).all()
+    assert r.timings.compute > 0 and r.timings.queue >= 0 and r.timings.total >= r.timings.compute
+    assert r.format == "binary" and r.attempts == 1
+
+
+def test_array_inputs_and_units(client, data_dir):
+    rgb = read_image(data_dir / "rgbd" / "tum_color.png")
+    metres = read_depth(data_dir / "rgbd" / "tum_depth_x5000.png", 5000)
+    a = client.predict(rgb, depth=metres, depth_units="m", outputs=["mask", "fused_depth"],
+                       formats={"fused_depth": "f32.zst"})
+    b = client.predict(rgb, depth=metres * 1000.0, depth_units="mm", outputs=["mask", "fused_depth"],
+                       formats={"fused_depth": "f32.zst"})
+    c = client.predict(rgb, depth=metres, depth_units="m", depth_encoding="npy", outputs=["mask", "fused_depth"],
+                       formats={"fused_depth": "f32.zst"})
+    keep = ~a.mask & np.isfinite(metres)
+    for r in (a, b, c):
+        np.testing.assert_allclose(r.fused_depth[keep], metres[keep], atol=6e-4)
+    np.testing.assert_array_equal(c.fused_depth[keep], metres[keep])  # npy: bit exact
+
+
+def test_formats_json_msgpack_binary_agree(client, data_dir):
+    rgb = data_dir / "glass_gt" / "cleargrasp_080_rgb.jpg"
+    res = {f: client.predict(rgb, formats={"mask": "rle"}, response_format=f) for f in ("binary", "json", "msgpack")}
+    assert {r.format for r in res.values()} == {"binary", "json", "msgpack"}
+    for f in ("json", "msgpack"):
+        np.testing.assert_array_equal(res[f].mask, res["binary"].mask)
+        np.testing.assert_allclose(res[f].disparity, res["binary"].disparity, atol=1e-3)
+    assert res["json"].nbytes > res["binary"].nbytes
+
+
+def test_4xx_from_the_app_is_typed_and_not_retried(client, data_dir):
+    with pytest.raises(BadRequestError) as ei:
+        client.predict(data_dir / "rgbd" / "tum_color.png", outputs=["fused_depth"])
+    assert ei.value.status == 422 and ei.value.code == "depth_required" and ei.value.attempts == 1
+    assert ei.value.request_id
+    with pytest.raises(BadRequestError) as ei:
+        client.predict(b"not an image at all")
+    assert ei.value.status in (400, 415) and ei.value.attempts == 1
+
+
+def test_api_key(small_pipeline, data_dir):
+    t = SyncASGITransport(make_app(small_pipeline, api_keys="s3cret"))
+    img = data_dir / "nyu" / "nyu_bookstore_160x120_rgb.jpg"
+    with SilicaClient("http://silica", transport=t) as anon:
+        anon.wait_ready(30)
+        with pytest.raises(AuthError):
+            anon.predict(img)
+    with SilicaClient("http://silica", transport=SyncASGITransport(make_app(small_pipeline, api_keys="s3cret")),
+                      api_key="s3cret") as c:
+        c.wait_ready(30)
+        assert c.predict(img).mask.shape == (120, 160)
+
+
+async def test_async_client_queue_full_503_then_retries(small_pipeline, data_dir):
+    app = make_app(small_pipeline, max_queue=1, max_batch_size=1, retry_after_s=0)
+    img = (data_dir / "rgbd" / "tum_color.png").read_bytes()
+    async with lifespan(app):
+        tr = httpx.ASGITransport(app)
+        async with AsyncSilicaClient("http://silica", transport=tr, retry=0) as c:
+            while not await c.ready():
+                await asyncio.sleep(0.02)
+            got = await asyncio.gather(*(c.predict(img) for _ in range(6)), return_exceptions=True)
+            full = [g for g in got if isinstance(g, ServiceUnavailable)]
+            assert full and all(g.code == "queue_full" and g.retry_after == 0 for g in full)
+            assert all(not isinstance(g, Exception) or isinstance(g, ServiceUnavailable) for g in got)
+        policy = RetryPolicy(max_retries=50, backoff_base=0.02, backoff_max=0.2)
+        async with AsyncSilicaClient("http://silica", transport=tr, retry=policy) as c:
+            got = await asyncio.gather(*(c.predict(img, outputs="mask") for _ in range(6)))
+            assert all(r.mask.shape == (480, 640) for r in got)
+            assert max(r.attempts for r in got) > 1  # someone met the full queue and came back
+
+
+def test_keep_alive_reuses_one_connection(served, data_dir):
+    img = (data_dir / "nyu" / "nyu_bookstore_160x120_rgb.jpg").read_bytes()
+    with SilicaClient(served.url) as c:
+        for _ in range(4):
+            c.predict(img, outputs="mask")
+        pool = c._http._transport._pool
+        assert len(pool.connections) == 1

@@ -1,0 +1,120 @@
+"""The robot stream against the real app on a loopback uvicorn: results, latest-wins, expiry,
+config errors, ping, and reconnect with the session config re-sent."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+import pytest
+
+from clients import AsyncSilicaClient, SilicaClient
+from clients.stream import StreamConfigError
+from silica_core.io import read_depth, read_image
+
+from client_helpers import LoopbackServer, free_port, make_app
+
+
+@pytest.fixture(scope="module")
+def frame(data_dir):
+    rgb = read_image(data_dir / "rgbd" / "tum_color.png")
+    depth = read_depth(data_dir / "rgbd" / "tum_depth_x5000.png", 5000)
+    return rgb, depth
+
+
+def test_sync_stream_results_echo_and_decode(served, frame):
+    rgb, depth = frame
+    with SilicaClient(served.url).stream(outputs=["mask", "fused_depth"], depth_units="m",
+                                         deadline_ms=5000) as s:
+        assert s.session_id and s.stream.server_config["outputs"] == ["mask", "fused_depth"]
+        evs = []
+        for i in range(3):
+            t = time.time()
+            s.send(rgb, depth, frame_id=f"f{i}", stamp=t)
+            ev = s.get(timeout=10)
+            assert ev is not None and ev.kind == "result", ev
+            assert (ev.seq, ev.frame_id, ev.stamp) == (i, f"f{i}", t)
+            evs.append(ev)
+    r = evs[-1].result
+    assert r.mask.dtype == bool and r.mask.shape == (480, 640)
+    assert r.fused_depth.dtype == np.float32
+    keep = ~r.mask & np.isfinite(depth)
+    np.testing.assert_allclose(r.fused_depth[keep], depth[keep], atol=6e-4)
+    assert all(0 < ev.age < 10 for ev in evs) and r.timings.compute > 0
+
+
+async def test_latest_wins_every_frame_gets_exactly_one_event(served, frame):
+    rgb, _ = frame
+    async with AsyncSilicaClient(served.url).stream(outputs=["mask"], deadline_ms=10000) as s:
+        seqs = [s.send(rgb) for _ in range(8)]  # a burst, faster than the model: never blocks
+        events = []
+        while len(events) < 8:
+            ev = await s.next_event(timeout=15)
+            assert ev is not None, f"only {len(events)} events"
+            events.append(ev)
+    assert sorted(ev.seq for ev in events) == seqs
+    kinds = {ev.seq: ev.kind for ev in events}
+    assert kinds[seqs[-1]] == "result"  # the newest frame is always computed
+    assert any(k in ("superseded", "dropped") for k in kinds.values())
+    assert set(kinds.values()) <= {"result", "superseded", "dropped"}
+
+
+async def test_expired_frames_are_reported(served, frame):
+    rgb, _ = frame
+    async with AsyncSilicaClient(served.url).stream(outputs=["mask"], deadline_ms=1) as s:
+        s.send(rgb)
+        ev = await s.next_event(timeout=10)
+    assert ev.kind == "expired" and ev.seq == 0
+
+
+async def test_bad_config_is_refused_at_start(served):
+    with pytest.raises(StreamConfigError) as ei:
+        async with AsyncSilicaClient(served.url).stream(outputs=["points"]):
+            pass
+    assert ei.value.error["code"] == "intrinsics_required"
+
+
+async def test_async_iterator_and_ping(served, frame):
+    rgb, _ = frame
+    async with AsyncSilicaClient(served.url).stream(outputs=["mask"], formats={"mask": "rle"}) as s:
+        assert 0 < await s.ping() < 5
+        s.send(rgb, frame_id="x")
+        async for ev in s:
+            assert ev.kind == "result" and ev.frame_id == "x" and ev.result.meta["mask"]["encoding"] == "rle"
+            break
+
+
+def test_reconnect_resends_the_session_config(small_pipeline, frame):
+    rgb, _ = frame
+    port = free_port()
+    events = []
+    srv = LoopbackServer(make_app(small_pipeline), port=port).start()
+    s = SilicaClient(srv.url).stream(outputs=["mask"], formats={"mask": "rle"}, deadline_ms=5000,
+                                     on_event=events.append)
+    s.start()
+    try:
+        first = s.session_id
+        s.send(rgb)
+        _wait(lambda: len(events) == 1)
+        srv.stop()  # the service goes away under the robot
+        _wait(lambda: not s.stream.connected)
+        srv = LoopbackServer(make_app(small_pipeline), port=port).start()
+        _wait(lambda: s.stream.connected, timeout=20)
+        assert s.session_id != first and s.stream.connects == 2
+        assert s.stream.server_config["formats"] == {"mask": "rle"}  # the config went again
+        s.send(rgb)
+        _wait(lambda: len(events) == 2)
+        assert [e.kind for e in events] == ["result", "result"]
+        assert events[1].result.meta["mask"]["encoding"] == "rle"
+    finally:
+        s.close()
+        srv.stop()
+
+
+def _wait(cond, timeout: float = 10.0) -> None:
+    end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError("condition not met in time")
+        time.sleep(0.02)
