@@ -375,7 +375,9 @@ async def sweep(cfg: LoadConfig, *, bound_ms: float, rate_max: float, step_durat
             "max_error": max_error, "max_rate_under_bound": good, "first_rate_over_bound": bad, "steps": steps}
 
 
-def _print(rep: dict, out=sys.stdout) -> None:
+def _print(rep: dict, out=None) -> None:
+    out = out or sys.stdout
+
     def line(r: dict) -> str:
         lat = r["latency_ms"]
         f = lambda v: "-" if v is None else f"{v:.0f}"

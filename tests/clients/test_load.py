@@ -1,0 +1,85 @@
+"""silica-load against the real app on loopback: open loop, closed loop, WebSocket, sweep, outputs."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import orjson
+import pytest
+
+from clients.load import LoadConfig, _meets, find_images, main, percentiles, run_once, summarise, Sample
+
+
+def _read(path):
+    return orjson.loads(path.read_bytes())
+
+
+def test_open_loop_http_report_and_plot(served, data_dir, tmp_path, capsys):
+    out = tmp_path / "run.json"
+    rc = main([served.url, "--images", str(data_dir / "nyu" / "nyu_bookstore_160x120_rgb.jpg"),
+               str(data_dir / "rgbd" / "tum_color.png"), "--rate", "8", "--duration", "2", "--outputs", "mask",
+               "--out", str(out), "--no-progress"])
+    assert rc == 0
+    rep = _read(out)
+    c = rep["status_counts"]
+    assert set(c) >= {"200", "503", "504", "other"} and sum(c.values()) == rep["completed"] == rep["issued"]
+    assert c["200"] > 0 and rep["issued"] > 4  # Poisson at 8/s for 2 s
+    assert 2 < rep["offered_rate"] < 20
+    lat = rep["latency_ms"]
+    assert 0 < lat["p50"] <= lat["p90"] <= lat["p95"] <= lat["p99"] <= lat["max"]
+    assert rep["server"]["compute_ms"]["p50"] > 0 and rep["server"]["queue_ms"]["p50"] is not None
+    assert out.with_suffix(".png").stat().st_size > 10_000
+    assert "achieved" in capsys.readouterr().out
+
+
+def test_closed_loop_keeps_n_in_flight(served, data_dir, tmp_path):
+    cfg = LoadConfig(url=served.url, images=[data_dir / "nyu" / "nyu_bookstore_160x120_rgb.jpg"], mode="closed",
+                     concurrency=2, duration=1.5, outputs="mask", progress=False)
+    rep = asyncio.run(run_once(cfg))
+    assert rep["status_counts"]["200"] == rep["completed"] >= 2
+    assert rep["achieved_rate"] > 0
+
+
+def test_websocket_open_loop(served, data_dir, tmp_path):
+    out = tmp_path / "ws.json"
+    main([served.url, "--images", str(data_dir / "rgbd" / "tum_color.png"), "--transport", "ws", "--rate", "20",
+          "--streams", "2", "--duration", "1.5", "--outputs", "mask", "--out", str(out), "--no-progress"])
+    rep = _read(out)
+    c = rep["status_counts"]
+    assert c.get("result", 0) > 0
+    # every frame offered is accounted for: a result, or superseded / expired / dropped
+    assert sum(c.values()) == rep["issued"]
+
+
+def test_sweep_finds_a_rate_under_the_bound(served, data_dir, tmp_path):
+    out = tmp_path / "sweep.json"
+    main([served.url, "--images", str(data_dir / "nyu" / "nyu_bookstore_160x120_rgb.jpg"), "--sweep", "--rate", "2",
+          "--rate-max", "8", "--step-duration", "1", "--bisect", "1", "--p99-max", "60000", "--outputs", "mask",
+          "--out", str(out), "--no-progress"])
+    rep = _read(out)
+    assert rep["sweep"] and len(rep["steps"]) >= 2
+    assert rep["max_rate_under_bound"] is not None and rep["max_rate_under_bound"] >= 2
+    assert out.with_suffix(".png").exists()
+
+
+def test_summary_statistics_and_bound_logic():
+    cfg = LoadConfig(url="http://x", images=[], duration=10.0)
+    samples = [Sample(i * 0.1, float(i + 1), "200", 1.0, 2.0, 3.0) for i in range(100)]
+    samples += [Sample(0.0, 1.0, "503"), Sample(0.0, 9.0, "504"), Sample(0.0, 1.0, "422"),
+                Sample(0.0, 1.0, "error:ConnectError")]
+    rep = summarise(cfg, samples, issued=104, client_dropped=0, elapsed=10.0)
+    assert rep["status_counts"] == {"200": 100, "503": 1, "504": 1, "other": 2}
+    assert rep["other_statuses"] == {"422": 1, "error:ConnectError": 1}
+    assert rep["offered_rate"] == pytest.approx(10.4) and rep["achieved_rate"] == pytest.approx(10.0)
+    assert rep["latency_ms"]["p50"] == pytest.approx(np.percentile(np.arange(1, 101), 50))
+    assert rep["latency_ms"]["max"] == 100.0
+    assert _meets(rep, 100.0, 0.05) and not _meets(rep, 50.0, 0.05) and not _meets(rep, 100.0, 0.01)
+    assert percentiles([])["p99"] is None
+
+
+def test_find_images_skips_depth_and_masks(data_dir):
+    found = find_images([str(data_dir / "glass_gt")])
+    assert [p.name for p in found] == ["cleargrasp_080_rgb.jpg", "cleargrasp_130_rgb.jpg"]
+    with pytest.raises(SystemExit):
+        find_images([str(data_dir / "nope")])
