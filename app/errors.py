@@ -84,6 +84,11 @@ def to_service_error(exc: BaseException, request_id: str = "", *, retry_after_s:
     """Any exception -> a :class:`ServiceError`; unexpected ones become a generic 500 (logged here)."""
     if isinstance(exc, ServiceError):
         err = exc
+    elif isinstance(exc, StarletteHTTPException) and exc.status_code < 500:  # e.g. request.form() on bad multipart
+        message = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        code = "bad_multipart" if exc.status_code == 400 and "multipart" in message.lower() else \
+            _HTTP_CODES.get(exc.status_code, "bad_request")
+        err = ServiceError(code, message, status=exc.status_code)
     elif isinstance(exc, SilicaError) and (status_for(exc) < 500 or exc.code in STATUS_BY_CODE):
         err = ServiceError(exc.code, str(exc), status=status_for(exc))
     else:

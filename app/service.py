@@ -221,12 +221,12 @@ def _check_npy_size(data: bytes) -> None:
         reader = npy_format.read_array_header_1_0 if version == (1, 0) else npy_format.read_array_header_2_0
         shape, _, dtype = reader(f)
     except Exception as exc:
-        raise CodecError(f"depth .npy header is unreadable: {exc}", code="bad_depth") from exc
+        raise CodecError(f"depth .npy header is unreadable: {exc}") from exc
     if dtype.hasobject:
         raise CodecError("pickled / object .npy payloads are refused", code="pickle_refused")
     need = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
     if need > len(data) - f.tell():
-        raise CodecError(f"depth .npy header says {shape} {dtype} but the payload is shorter", code="bad_depth")
+        raise CodecError(f"depth .npy header says {shape} {dtype} but the payload is shorter")
 
 
 class Service:
