@@ -102,7 +102,9 @@ def percentiles(values: list[float]) -> dict:
 
 
 def summarise(cfg: LoadConfig, samples: list[Sample], issued: int, client_dropped: int, elapsed: float,
-              keep_samples: bool = True) -> dict:
+              keep_samples: bool = True, duration: Optional[float] = None) -> dict:
+    """The report of one run; ``duration`` is the load window (default ``cfg.duration``)."""
+    duration = cfg.duration if duration is None else duration
     ok_kind = "result" if cfg.transport == "ws" else "200"
     counts: dict[str, int] = {}
     for s in samples:
@@ -118,7 +120,7 @@ def summarise(cfg: LoadConfig, samples: list[Sample], issued: int, client_droppe
         if s.status not in ("200", "503", "504", "result"):
             detail[s.status] = detail.get(s.status, 0) + 1
     ok = [s for s in samples if s.status == ok_kind]
-    offered = issued / cfg.duration if cfg.mode == "open" else len(samples) / cfg.duration
+    offered = issued / duration if cfg.mode == "open" else len(samples) / duration
     server = {}
     for name in ("queue_ms", "compute_ms", "server_total_ms"):
         vals = [getattr(s, name) for s in ok if getattr(s, name) is not None]
@@ -126,7 +128,10 @@ def summarise(cfg: LoadConfig, samples: list[Sample], issued: int, client_droppe
     return {
         "config": cfg.public(),
         "offered_rate": offered,
-        "achieved_rate": len(ok) / elapsed if elapsed > 0 else 0.0,
+        # successes completed inside the load window, per second of window (a backlog drained after
+        # the window does not count, so an overloaded server cannot look faster than it is)
+        "achieved_rate": sum(1 for s in ok if s.t_send + s.latency_ms / 1000.0 <= duration) / duration,
+        "ok_per_s_incl_drain": len(ok) / elapsed if elapsed > 0 else 0.0,
         "issued": issued,
         "completed": len(samples),
         "client_dropped": client_dropped,
@@ -254,7 +259,7 @@ async def _run_http(cfg: LoadConfig, rate: float, duration: float) -> dict:
         prog.close()
         if cfg.mode == "closed":
             issued = len(samples)
-    return summarise(cfg, samples, issued, dropped, elapsed)
+    return summarise(cfg, samples, issued, dropped, elapsed, duration=duration)
 
 
 async def _run_ws(cfg: LoadConfig, rate: float, duration: float) -> dict:
@@ -322,7 +327,7 @@ async def _run_ws(cfg: LoadConfig, rate: float, duration: float) -> dict:
                              return_exceptions=True)
     elapsed = time.perf_counter() - t0
     prog.close()
-    rep = summarise(cfg, samples, issued, sum(s.stats["dropped"] for s in streams), elapsed)
+    rep = summarise(cfg, samples, issued, sum(s.stats["dropped"] for s in streams), elapsed, duration=duration)
     rep["reconnects"] = sum(max(0, s.connects - 1) for s in streams)
     return rep
 

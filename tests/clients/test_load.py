@@ -71,7 +71,11 @@ def test_summary_statistics_and_bound_logic():
     rep = summarise(cfg, samples, issued=104, client_dropped=0, elapsed=10.0)
     assert rep["status_counts"] == {"200": 100, "503": 1, "504": 1, "other": 2}
     assert rep["other_statuses"] == {"422": 1, "error:ConnectError": 1}
-    assert rep["offered_rate"] == pytest.approx(10.4) and rep["achieved_rate"] == pytest.approx(10.0)
+    assert rep["offered_rate"] == pytest.approx(10.4)
+    # sample i is sent at 0.1 i s and takes (i + 1) ms: all 100 complete inside the 10 s window
+    assert rep["achieved_rate"] == pytest.approx(10.0) and rep["ok_per_s_incl_drain"] == pytest.approx(10.0)
+    late = summarise(cfg, [Sample(9.99, 500.0, "200")], issued=1, client_dropped=0, elapsed=10.5)
+    assert late["achieved_rate"] == 0.0 and late["ok_per_s_incl_drain"] == pytest.approx(1 / 10.5)
     assert rep["latency_ms"]["p50"] == pytest.approx(np.percentile(np.arange(1, 101), 50))
     assert rep["latency_ms"]["max"] == 100.0
     assert _meets(rep, 100.0, 0.05) and not _meets(rep, 50.0, 0.05) and not _meets(rep, 100.0, 0.01)

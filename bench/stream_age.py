@@ -1,0 +1,246 @@
+"""A robot stream offering 30 frames/s to a service that computes about 5/s: how old are the results
+it gets (capture stamp -> reply received), with latest-frame-wins versus a plain FIFO queue?
+
+1. **app, latest wins**: the real service (``silica serve``, the embedded tiny model with its
+   processing resolution calibrated so one frame takes ~200 ms here) and the SDK stream client over
+   WebSocket on loopback; 640x480 JPEG + 16-bit depth PNG per frame.
+2. **in-process FIFO**: the service has no FIFO switch (a stream is always latest-wins), so the
+   baseline is a plain ``queue.Queue`` consumer in this process doing the same per-frame work
+   (decode JPEG + depth, prepare, forward, finish, align/fuse, encode mask + fused depth) on the same
+   model at the same resolution.
+3. **in-process latest wins**: the same consumer with a one-slot queue, to separate the policy from
+   the transport.
+
+Ages are counted for results received during the ``--duration`` window.
+
+    nice -n 10 python bench/stream_age.py --duration 15 --out bench/results/stream_age.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import json
+import os
+import queue
+import shutil
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import orjson
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from clients.stream import AsyncStream  # noqa: E402
+from silica_core import codecs, wire  # noqa: E402
+from silica_core.frame import process_frame  # noqa: E402
+
+DATA = REPO.parent / "shared" / "data"
+
+
+def stats(ages: list[float]) -> dict:
+    if not ages:
+        return {"n": 0}
+    a = np.asarray(ages) * 1000.0
+    return {"n": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p90_ms": float(np.percentile(a, 90)),
+            "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max()), "mean_ms": float(a.mean())}
+
+
+class Work:
+    """The service's per-frame work, in-process."""
+
+    def __init__(self, pipe):
+        self.pipe = pipe
+
+    def __call__(self, jpeg: bytes, depth_png: bytes) -> bytes:
+        rgb = codecs.decode_image(jpeg)
+        depth = codecs.decode_depth_png16(depth_png, 1000.0)
+        prep = self.pipe.prepare(rgb)
+        raw = self.pipe.forward([prep])[0]
+        pred = self.pipe.finish(prep, raw)
+        res = process_frame(pred.disparity, pred.mask, depth, None, want_points=False)
+        blobs = {"mask": wire.encode_output("mask", pred.mask)[1],
+                 "fused_depth": wire.encode_output("fused_depth", res.fused_depth)[1]}
+        return wire.pack({"type": "result"}, blobs)
+
+
+def calibrate(pipe, jpeg: bytes, depth: bytes, target_s: float) -> tuple[int, dict]:
+    work = Work(pipe)
+    times = {}
+    for res in (128, 192, 256, 320):
+        pipe.config = dataclasses.replace(pipe.config, processing_resolution=res)
+        work(jpeg, depth)
+        ts = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            work(jpeg, depth)
+            ts.append(time.perf_counter() - t0)
+        times[res] = statistics.median(ts)
+        if times[res] > 2 * target_s:
+            break
+    best = min(times, key=lambda r: abs(times[r] - target_s))
+    pipe.config = dataclasses.replace(pipe.config, processing_resolution=best)
+    return best, {str(k): round(v * 1000, 1) for k, v in times.items()}
+
+
+def in_process(pipe, jpeg, depth, *, fps: float, duration: float, latest_wins: bool) -> dict:
+    work = Work(pipe)
+    q: queue.Queue = queue.Queue(maxsize=1 if latest_wins else 0)
+    ages, computes, superseded = [], [], 0
+    t0 = time.time()
+    end = t0 + duration
+    stop = threading.Event()
+
+    def producer():
+        nonlocal superseded
+        k = 0
+        while True:
+            t = t0 + k / fps
+            if t >= end:
+                break
+            time.sleep(max(0.0, t - time.time()))
+            stamp = time.time()
+            if latest_wins:
+                try:
+                    q.get_nowait()
+                    superseded += 1
+                except queue.Empty:
+                    pass
+            q.put((stamp, jpeg, depth))
+            k += 1
+        stop.set()
+
+    th = threading.Thread(target=producer, daemon=True)
+    th.start()
+    while time.time() < end:
+        try:
+            stamp, j, d = q.get(timeout=0.05)
+        except queue.Empty:
+            continue
+        c0 = time.perf_counter()
+        work(j, d)
+        computes.append(time.perf_counter() - c0)
+        now = time.time()
+        if now <= end:
+            ages.append(now - stamp)
+    th.join()
+    backlog = q.qsize()
+    return {"policy": "latest_wins" if latest_wins else "fifo", "where": "in-process", "offered": int(fps * duration),
+            "results": len(ages), "superseded": superseded, "backlog_at_end": backlog,
+            "results_per_s": len(ages) / duration, "compute_ms_median": 1000 * statistics.median(computes),
+            "age": stats(ages)}
+
+
+async def app_stream(url: str, jpeg: bytes, depth: bytes, *, fps: float, duration: float) -> dict:
+    events = []
+    s = AsyncStream(url, outputs=["mask", "fused_depth"], deadline_ms=10_000, depth_scale=1000,
+                    on_event=events.append)
+    await s.start()
+    t0 = time.time()
+    end = t0 + duration
+    k = 0
+    while True:
+        t = t0 + k / fps
+        if t >= end:
+            break
+        await asyncio.sleep(max(0.0, t - time.time()))
+        s.send(jpeg, depth)  # never blocks: JPEG + PNG bytes as a camera driver hands them over
+        k += 1
+    await asyncio.sleep(max(0.0, end - time.time()))
+    in_window = [e for e in events if e.received_at <= end]
+    await s.close()
+    res = [e for e in in_window if e.kind == "result"]
+    kinds = {}
+    for e in in_window:
+        kinds[e.kind] = kinds.get(e.kind, 0) + 1
+    return {"policy": "latest_wins", "where": "app over WebSocket", "offered": k, "results": len(res),
+            "events_in_window": kinds, "results_per_s": len(res) / duration,
+            "compute_ms_median": statistics.median(e.result.timings.compute for e in res) if res else None,
+            "queue_ms_median": statistics.median(e.result.timings.queue for e in res) if res else None,
+            "age": stats([e.age for e in res])}
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        return sk.getsockname()[1]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--fps", type=float, default=30.0)
+    ap.add_argument("--duration", type=float, default=15.0)
+    ap.add_argument("--target-ms", type=float, default=200.0, help="per-frame compute to calibrate to")
+    ap.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "stream_age.json")
+    a = ap.parse_args()
+
+    from PIL import Image
+
+    from silica_core.pipeline import SilicaPipeline
+
+    rgb = np.asarray(Image.open(DATA / "rgbd" / "tum_color.png").convert("RGB"))
+    jpeg = codecs.encode_jpeg(rgb, quality=90)
+    depth_m = codecs.decode_depth_png16((DATA / "rgbd" / "tum_depth_x5000.png").read_bytes(), 5000)
+    depth = codecs.encode_depth_png16(depth_m, 1000.0)  # what a robot sends: 16UC1 millimetres
+
+    pipe = SilicaPipeline.from_pretrained(device="cpu")
+    res, cal = calibrate(pipe, jpeg, depth, a.target_ms / 1000.0)
+    print(f"calibration (ms per frame by processing resolution): {cal} -> {res}", flush=True)
+
+    tmp = Path(tempfile.mkdtemp(prefix="silica_age_"))
+    model = tmp / "model"
+    shutil.copytree(REPO / "silica_core" / "weights" / "default", model)
+    cfg = json.loads((model / "silica.json").read_text())
+    cfg["processing_resolution"] = res
+    (model / "silica.json").write_text(json.dumps(cfg, indent=2))
+
+    runs = []
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    log = open(tmp / "serve.log", "wb")
+    proc = subprocess.Popen([str(Path(sys.executable).parent / "silica"), "serve", "--host", "127.0.0.1", "--port",
+                             str(port), "--model", str(model)], cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+                            env={**os.environ, "SILICA_ACCESS_LOG": "false", "SILICA_LOG_LEVEL": "warning"},
+                            start_new_session=True)
+    try:
+        end = time.monotonic() + 120
+        while time.monotonic() < end:
+            try:
+                if httpx.get(url + "/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.3)
+        else:
+            raise RuntimeError("service not ready")
+        runs.append(asyncio.run(app_stream(url, jpeg, depth, fps=a.fps, duration=a.duration)))
+        print(runs[-1], flush=True)
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(30)
+    for lw in (False, True):
+        runs.append(in_process(pipe, jpeg, depth, fps=a.fps, duration=a.duration, latest_wins=lw))
+        print(runs[-1], flush=True)
+    doc = {"fps_offered": a.fps, "duration_s": a.duration, "processing_resolution": res,
+           "calibration_ms": cal, "frame": "rgbd/tum_color.png as JPEG q90 + depth as 16-bit mm PNG, 640x480",
+           "load_average": os.getloadavg(), "runs": runs}
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_bytes(orjson.dumps(doc, option=orjson.OPT_INDENT_2))
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
