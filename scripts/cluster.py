@@ -137,6 +137,7 @@ class Cluster:
     max_body: str = "32m"
     read_timeout: str = "310s"
     ready_timeout: float = 120.0
+    with_nginx: bool = True  # False: replicas only (lifecycle tests)
     nodes: list[Replica] = field(default_factory=list)
     nginx: Optional[subprocess.Popen] = None
 
@@ -205,7 +206,8 @@ class Cluster:
             self._spawn(node, env)
         for node in self.nodes:
             self.wait_ready(node)
-        self.start_nginx()
+        if self.with_nginx:
+            self.start_nginx()
 
     def _spawn(self, node: Replica, env: dict) -> None:
         env = dict(env, SILICA_PORT=str(node.port))
