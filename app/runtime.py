@@ -160,8 +160,9 @@ class Runtime:
         if self._load_task is not None and prior in ("starting", "loading", "warming"):
             self._load_task.cancel()
         deadline = time.monotonic() + self.settings.drain_timeout_s
-        if self.service is not None:
-            self.service.scheduler.close()
+        # New work is refused at the door (phase "draining": require_ready -> 503, sessions take no new
+        # frames). The scheduler stays open until then: a request accepted before the signal may still
+        # be decoding and must be able to queue its frame, or it would get a 503 instead of its answer.
         for session in list(self.sessions):
             session.begin_drain()
 
@@ -179,6 +180,8 @@ class Runtime:
             clean = False
             log.warning("drain timed out: %d queued, %d in flight, %d streams left",
                         self.service.scheduler.depth if self.service else 0, self.inflight, len(self.sessions))
+        if self.service is not None:
+            self.service.scheduler.close()
         log.info("drained (%s)", "clean" if clean else "timed out")
         return clean
 

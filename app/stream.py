@@ -281,6 +281,7 @@ class StreamSession:
                                "error": {"code": "shutting_down", "message": "the service is shutting down",
                                          "request_id": self.id}})
         await self.close(CLOSE_RESTART, "service restart")
+        await self.abort()  # do not wait for the client's side of the closing handshake
 
     async def close(self, code: int = CLOSE_NORMAL, reason: str = "") -> None:
         if self.ws.application_state != WebSocketState.DISCONNECTED:

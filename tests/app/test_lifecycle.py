@@ -1,0 +1,226 @@
+"""Backpressure, deadlines, disconnects and the process life cycle, on a real socket where it matters."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import httpx
+import pytest
+from pydantic import ValidationError
+
+from app.main import create_app
+from app.settings import Settings
+
+from conftest import ProxyPipeline, free_port, make_settings
+
+RAW = {"Content-Type": "image/jpeg"}
+
+
+def test_queue_full_is_503_with_retry_after_at_once(small_pipeline, small_jpeg, loopback):
+    proxy = ProxyPipeline(small_pipeline, delay=0.5)
+    srv = loopback(create_app(make_settings(max_batch_size=1, max_queue=2), pipeline=proxy))
+
+    async def go():
+        async with httpx.AsyncClient(base_url=srv.url, timeout=30) as c:
+            return await asyncio.gather(*(c.post("/v1/predict", content=small_jpeg, headers=RAW) for _ in range(8)))
+
+    t0 = time.perf_counter()
+    rs = asyncio.run(go())
+    statuses = sorted(r.status_code for r in rs)
+    assert set(statuses) == {200, 503} and statuses.count(503) >= 3, statuses
+    rejected = [r for r in rs if r.status_code == 503]
+    assert all(r.headers["retry-after"] == "1" and r.json()["error"]["code"] == "queue_full" for r in rejected)
+    assert time.perf_counter() - t0 < 8
+    metrics = httpx.get(srv.url + "/metrics").text
+    assert 'silica_rejected_total{reason="queue_full"}' in metrics
+
+
+def test_deadline_in_queue_is_504_and_never_computed(small_pipeline, small_jpeg, loopback):
+    from PIL import Image
+    import io
+
+    marked = io.BytesIO()
+    Image.new("RGB", (90, 70), (1, 2, 3)).save(marked, format="JPEG")
+    proxy = ProxyPipeline(small_pipeline, delay=0.6)
+    srv = loopback(create_app(make_settings(max_batch_size=1), pipeline=proxy))
+
+    async def go():
+        async with httpx.AsyncClient(base_url=srv.url, timeout=30) as c:
+            first = asyncio.create_task(c.post("/v1/predict", content=small_jpeg, headers=RAW))
+            await asyncio.sleep(0.2)
+            t0 = time.perf_counter()
+            late = await c.post("/v1/predict?timeout_ms=150", content=marked.getvalue(), headers=RAW)
+            waited = time.perf_counter() - t0
+            return await first, late, waited
+
+    first, late, waited = asyncio.run(go())
+    assert first.status_code == 200
+    assert late.status_code == 504 and late.json()["error"]["code"] == "deadline_exceeded"
+    assert waited < 0.5  # answered at its deadline, not after the model freed up
+    time.sleep(0.7)
+    assert (70, 90) not in proxy.computed_sizes()
+
+
+def test_client_disconnect_drops_its_queued_request(small_pipeline, small_jpeg, loopback):
+    from PIL import Image
+    import io
+
+    marked = io.BytesIO()
+    Image.new("RGB", (91, 71), (1, 2, 3)).save(marked, format="JPEG")
+    body = marked.getvalue()
+    proxy = ProxyPipeline(small_pipeline, delay=0.8)
+    srv = loopback(create_app(make_settings(max_batch_size=1), pipeline=proxy))
+
+    async def go():
+        async with httpx.AsyncClient(base_url=srv.url, timeout=30) as c:
+            first = asyncio.create_task(c.post("/v1/predict", content=small_jpeg, headers=RAW))
+            await asyncio.sleep(0.2)
+            s = socket.create_connection(("127.0.0.1", srv.port))
+            s.sendall(b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\n"
+                      + f"Content-Length: {len(body)}\r\n\r\n".encode() + body)
+            await asyncio.sleep(0.2)  # decoded and queued behind the first
+            s.close()  # the client goes away
+            return await first
+
+    assert asyncio.run(go()).status_code == 200
+    time.sleep(1.0)
+    assert (71, 91) not in proxy.computed_sizes()
+    metrics = httpx.get(srv.url + "/metrics").text
+    assert "silica_cancelled_total 1.0" in metrics
+    assert 'status="499"' in metrics
+
+
+def test_in_process_drain_answers_queued_work_and_refuses_new(small_pipeline, small_jpeg, loopback):
+    proxy = ProxyPipeline(small_pipeline, delay=0.3)
+    app = create_app(make_settings(max_batch_size=1), pipeline=proxy)
+    srv = loopback(app)
+
+    async def go():
+        async with httpx.AsyncClient(base_url=srv.url, timeout=30) as c:
+            queued = [asyncio.create_task(c.post("/v1/predict", content=small_jpeg, headers=RAW)) for _ in range(4)]
+            await asyncio.sleep(0.2)
+            srv.server_loop.call_soon_threadsafe(app.state.runtime.begin_drain)
+            await asyncio.sleep(0.05)
+            ready = await c.get("/readyz")
+            refused = await c.post("/v1/predict", content=small_jpeg, headers=RAW)
+            return await asyncio.gather(*queued), ready, refused
+
+    srv.server_loop = _server_loop(srv)
+    done, ready, refused = asyncio.run(go())
+    assert [r.status_code for r in done] == [200] * 4
+    assert ready.status_code == 503 and ready.json()["status"] == "draining"
+    assert refused.status_code == 503 and refused.json()["error"]["code"] == "shutting_down"
+
+
+def _server_loop(srv):
+    """The event loop uvicorn runs in, from its thread."""
+    end = time.monotonic() + 5
+    while time.monotonic() < end:
+        for server in getattr(srv.server, "servers", []):
+            return server.get_loop()
+        time.sleep(0.01)
+    raise RuntimeError("no server loop")
+
+
+# ----------------------------------------------------------------------------------------------
+# the real process: `silica serve`
+
+
+def _serve(*args, env=None):
+    silica = os.path.join(os.path.dirname(sys.executable), "silica")
+    full_env = {**os.environ, "SILICA_ACCESS_LOG": "false", **(env or {})}
+    return subprocess.Popen([silica, "serve", *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env=full_env, text=True)
+
+
+@pytest.mark.slow
+def test_sigterm_drains_then_exits_zero(small_jpeg):
+    port = free_port()
+    proc = _serve("--port", str(port), env={"SILICA_MAX_BATCH_SIZE": "1", "SILICA_DRAIN_TIMEOUT_S": "20",
+                                            "SILICA_WARMUP": "false"})
+    url = f"http://127.0.0.1:{port}"
+    try:
+        end = time.monotonic() + 90
+        while time.monotonic() < end:
+            try:
+                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert proc.poll() is None, proc.stdout.read()
+            time.sleep(0.1)
+
+        async def go():
+            async with httpx.AsyncClient(base_url=url, timeout=60) as c:
+                inflight = [asyncio.create_task(c.post("/v1/predict", content=small_jpeg, headers=RAW))
+                            for _ in range(6)]
+                await asyncio.sleep(0.3)
+                proc.send_signal(signal.SIGTERM)
+                t0 = time.monotonic()
+                await asyncio.sleep(0.2)
+                ready = await c.get("/readyz")
+                refused = await c.post("/v1/predict", content=small_jpeg, headers=RAW)
+                return await asyncio.gather(*inflight), ready, refused, t0
+
+        done, ready, refused, t0 = asyncio.run(go())
+        code = proc.wait(timeout=30)
+        elapsed = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    out = proc.stdout.read()
+    assert [r.status_code for r in done] == [200] * 6, out
+    assert ready.status_code == 503 and refused.status_code == 503
+    assert refused.json()["error"]["code"] == "shutting_down"
+    assert code == 0, out
+    assert elapsed < 20 + 5, elapsed
+    assert "drained (clean)" in out
+
+
+def test_broken_model_path_fails_fast_with_a_clear_message(tmp_path):
+    t0 = time.monotonic()
+    proc = _serve("--model", str(tmp_path / "no-such-checkpoint"), "--port", str(free_port()))
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 1
+    assert "does not exist" in out and "model_load_error" in out
+    assert time.monotonic() - t0 < 30
+    (tmp_path / "empty").mkdir()
+    proc = _serve("--model", str(tmp_path / "empty"), "--port", str(free_port()))
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 1 and "missing unet, vae/" in out
+
+
+def test_unavailable_device_fails_fast():
+    proc = _serve("--device", "cuda:3", "--port", str(free_port()))
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 1 and "CUDA is not available" in out
+
+
+# ----------------------------------------------------------------------------------------------
+# settings
+
+
+def test_settings_from_environment(monkeypatch):
+    monkeypatch.setenv("SILICA_API_KEYS", "a, b,,c")
+    monkeypatch.setenv("SILICA_IMAGE_FORMATS", "jpg,png")
+    monkeypatch.setenv("SILICA_CORS_ORIGINS", '["https://x.example"]')
+    monkeypatch.setenv("SILICA_MAX_BATCH_SIZE", "8")
+    monkeypatch.setenv("SILICA_DRAIN_TIMEOUT_S", "2.5")
+    monkeypatch.setenv("SILICA_MODEL", "")
+    s = Settings()
+    assert s.api_keys == ["a", "b", "c"] and s.image_formats == ["JPEG", "PNG"]
+    assert s.cors_origins == ["https://x.example"] and s.max_batch_size == 8 and s.drain_timeout_s == 2.5
+    assert s.model is None and "a" not in str(s.public()["api_keys"])
+    assert Settings(max_batch_size=2).max_batch_size == 2  # init (CLI) wins over the environment
+    with pytest.raises(ValidationError):
+        Settings(image_formats="gif")
+    with pytest.raises(ValidationError):
+        Settings(max_batch_size=0)
+    with pytest.raises(ValidationError):
+        Settings(default_timeout_ms=10, max_timeout_ms=5)
