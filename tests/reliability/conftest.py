@@ -54,9 +54,10 @@ def cluster():
 
 
 def five_xx(metrics_text: str) -> int:
-    """Sum of ``silica_requests_total`` samples with a 5xx status in a /metrics page."""
+    """Sum of ``silica_requests_total`` samples with a 5xx status in a /metrics page, except
+    ``/readyz`` (its 503 while warming up is the readiness signal, not an error)."""
     total = 0
     for line in metrics_text.splitlines():
-        if line.startswith("silica_requests_total{") and 'status="5' in line:
+        if line.startswith("silica_requests_total{") and 'status="5' in line and 'route="/readyz"' not in line:
             total += int(float(line.rsplit(" ", 1)[1]))
     return total

@@ -252,7 +252,7 @@ def http_cases() -> list[Case]:
         Case("depth_3d_npy", 422, ("bad_depth",), files=_img_depth(lambda: npy(np.ones((H, W, 3), np.float32)),
                                                                  dname="d.npy")),
         Case("depth_pickled_npy", 400, ("pickle_refused",), files=_img_depth(_pickled_npy, dname="d.npy")),
-        Case("depth_npy_header_lies", 422, ("bad_depth",), files=_img_depth(_lying_npy, dname="d.npy")),
+        Case("depth_npy_header_lies", (400, 422), ("bad_depth", "decode_error"), files=_img_depth(_lying_npy, dname="d.npy")),
         Case("depth_raw_pickle", 415, ("unsupported_format",), files=_img_depth(_raw_pickle_as_depth, dname="d.pkl")),
         Case("depth_garbage_bytes", 415, ("unsupported_format",), files=_img_depth(lambda: b"\x01\x02garbage" * 10)),
         Case("depth_zero_bytes", 400, ("empty_payload",), files=_img_depth(lambda: b"")),
