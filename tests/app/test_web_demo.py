@@ -1,0 +1,74 @@
+"""The web demo in a real headless Chromium (Debian `chromium`, installed by scripts/install-system-deps.sh)
+against a real uvicorn on loopback: upload a real photo and its depth, wait, check the pictures rendered."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+
+from app.main import create_app
+
+from conftest import make_settings
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+# mean and spread of a canvas's pixels, to tell a drawn picture from a blank one
+_CANVAS_STATS = """(id) => {
+  const c = document.getElementById(id);
+  const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+  let n = 0, s = 0, s2 = 0;
+  for (let i = 0; i < d.length; i += 4 * 7) { const v = d[i] + d[i + 1] + d[i + 2]; n++; s += v; s2 += v * v; }
+  const mean = s / n;
+  return {w: c.width, h: c.height, mean, std: Math.sqrt(Math.max(0, s2 / n - mean * mean))};
+}"""
+
+
+@pytest.mark.browser
+def test_web_demo_renders_a_real_photo(small_pipeline, loopback, data, tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    srv = loopback(create_app(make_settings(), pipeline=small_pipeline))
+    photo = data / "glass_gt" / "cleargrasp_080_rgb.jpg"
+    depth = data / "glass_gt" / "cleargrasp_080_depth_sensor_mm.png"
+    errors: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 1100})
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(srv.url + "/")
+            page.wait_for_function("document.getElementById('model').textContent.includes('silica-tiny-random')")
+            assert page.is_visible("#model-warning")  # random weights are said so on the page
+            page.set_input_files("#image", str(photo))
+            page.set_input_files("#depth", str(depth))
+            page.fill("#intrinsics", "921,921,642,359")
+            page.click("#run")
+            page.wait_for_function("['done', 'error'].includes(document.body.dataset.state)", timeout=60_000)
+            status = page.inner_text("#status")
+            assert page.evaluate("document.body.dataset.state") == "done", status
+            stats = {cid: page.evaluate(_CANVAS_STATS, cid) for cid in ("c-input", "c-overlay", "c-disparity", "c-depth")}
+            for cid, st in stats.items():
+                assert (st["w"], st["h"]) == (1280, 720), (cid, st)
+                assert st["std"] > 10, (cid, st)  # a picture, not a blank canvas
+            assert abs(stats["c-overlay"]["mean"] - stats["c-input"]["mean"]) > 0.5  # the mask is drawn over it
+            timings = page.inner_text("#timings")
+            for key in ("queue", "compute", "encode"):
+                assert key in timings
+            links = page.eval_on_selector_all("#downloads a", "as => as.map(a => a.download)")
+            assert {"mask.png", "fused_depth_mm.png", "disparity.png", "response.json"} <= set(links)
+            with page.expect_download() as dl:
+                page.click("#downloads a[download='fused_depth_mm.png']")
+            saved = tmp_path / "fused_depth_mm.png"
+            dl.value.save_as(saved)
+            from silica_core.codecs import decode_depth_png16
+
+            assert decode_depth_png16(saved.read_bytes()).shape == (720, 1280)
+            shot = tmp_path / "web_demo.png"
+            page.screenshot(path=str(shot), full_page=True)
+            assert shot.stat().st_size > 20_000
+        finally:
+            browser.close()
+    assert not errors, errors
