@@ -4,7 +4,7 @@ Stages: prepare (resize/pad), VAE encode, U-Net (both tasks, batch 2), VAE decod
 finish (unpad/resize back), geometry (alignment + fusion + back-projection) and wire encoding
 (mask png1 + fused depth png16). Medians over --repeats runs after one warm-up.
 
-    python bench/pipeline.py [--sizes 480x640,1280x720] [--resolutions default,0] [--repeats 5]
+    python bench/pipeline.py [--sizes 480x640,720x1280 (HxW)] [--resolutions default,0] [--repeats 5]
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ def main(argv=None):
     from silica_core.pipeline import SilicaPipeline
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", default="480x640,1280x720")
+    ap.add_argument("--sizes", default="480x640,720x1280", help="input sizes as HxW")
     ap.add_argument("--resolutions", default="default,0", help="processing resolutions: 'default' (silica.json) or pixels; 0 = native")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--model", default=None)
