@@ -61,3 +61,57 @@ def five_xx(metrics_text: str) -> int:
         if line.startswith("silica_requests_total{") and 'status="5' in line and 'route="/readyz"' not in line:
             total += int(float(line.rsplit(" ", 1)[1]))
     return total
+
+
+class Loopback:
+    """The real app under uvicorn on 127.0.0.1 in a background thread (real sockets, in-process)."""
+
+    def __init__(self, app):
+        import threading
+
+        import uvicorn
+
+        from cluster import free_port
+
+        self.app = app
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        cfg = uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning", access_log=False,
+                             lifespan="on", ws_ping_interval=5, ws_ping_timeout=5, timeout_graceful_shutdown=2)
+        self.server = uvicorn.Server(cfg)
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    def __enter__(self) -> "Loopback":
+        import httpx
+
+        self.thread.start()
+        end = time.monotonic() + 30
+        while time.monotonic() < end:
+            try:
+                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.05)
+        raise RuntimeError("loopback app not ready")
+
+    def __exit__(self, *exc) -> None:
+        self.server.should_exit = True
+        self.thread.join(20)
+
+    def metric(self, name: str, labels: str = "") -> float:
+        import re
+
+        import httpx
+
+        text = httpx.get(self.url + "/metrics", timeout=5).text
+        m = re.search(rf"^{re.escape(name)}{re.escape(labels)} ([0-9.e+-]+)$", text, re.M)
+        return float(m.group(1)) if m else 0.0
+
+    def wait_metric(self, name: str, at_least: float, labels: str = "", timeout: float = 10.0) -> float:
+        end = time.monotonic() + timeout
+        while True:
+            v = self.metric(name, labels)
+            if v >= at_least or time.monotonic() > end:
+                return v
+            time.sleep(0.02)
