@@ -1,0 +1,54 @@
+"""Fuzz the HTTP API from its own OpenAPI schema (schemathesis): whatever schemathesis generates for
+every documented operation, the real app on loopback never answers 5xx, and every error is the
+service's JSON error document. Bounded: ``MAX_EXAMPLES`` per operation, derandomized (reproducible)."""
+
+from __future__ import annotations
+
+import orjson
+import pytest
+import schemathesis
+from hypothesis import HealthCheck, settings
+
+from app.main import create_app
+from app.settings import Settings
+
+from .conftest import Loopback, make_app
+
+MAX_EXAMPLES = 30
+#: (method path, status) -> count, printed at the end of the module (figures for the report)
+SEEN: dict = {}
+
+# the schema the service publishes at /openapi.json (built without loading any model)
+schema = schemathesis.openapi.from_dict(create_app(Settings(warmup=False)).openapi())
+
+
+@pytest.fixture(scope="module")
+def served(small_pipeline):
+    with Loopback(make_app(small_pipeline)) as srv:
+        yield srv
+
+
+def test_schema_covers_the_api():
+    ops = {(op.method.upper(), op.path) for op in (r.ok() for r in schema.get_all_operations())}
+    assert {("POST", "/v1/predict"), ("GET", "/v1/info"), ("GET", "/readyz"), ("GET", "/healthz")} <= ops, ops
+
+
+@schema.parametrize()
+@settings(max_examples=MAX_EXAMPLES, deadline=None, derandomize=True, database=None,
+          suppress_health_check=list(HealthCheck))
+def test_no_5xx_from_fuzzed_requests(case, served):
+    response = case.call(base_url=served.url, timeout=60)
+    key = (f"{case.method} {case.path}", response.status_code)
+    SEEN[key] = SEEN.get(key, 0) + 1
+    assert response.status_code < 500, (response.status_code, response.text[:300], case.as_curl_command())
+    if response.status_code >= 400:
+        err = orjson.loads(response.content)["error"]
+        assert err["code"] and err["message"] and err["request_id"], response.text[:300]
+
+
+def test_fuzz_summary():
+    """Runs after the fuzz cases: they reached every operation, predict included, and got no 5xx."""
+    ops = {k[0] for k in SEEN}
+    assert "POST /v1/predict" in ops and sum(v for k, v in SEEN.items() if k[0] == "POST /v1/predict") >= 10
+    assert not [k for k in SEEN if k[1] >= 500]
+    print("\nschemathesis:", sum(SEEN.values()), "requests;", dict(sorted(SEEN.items())))
