@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import orjson
 
 REPO = Path(__file__).resolve().parents[1]
@@ -70,6 +71,21 @@ def main() -> int:
                     print(f"{fmt:8s} mask={mask_enc:7s} fused_depth={depth_enc:8s} {len(body):9d} B "
                           f"decode {statistics.median(times):7.2f} ms (server encode {r.timings.encode:.1f} ms)",
                           flush=True)
+    # the naive baseline's way: JSON lists of numbers (NaN -> null)
+    lists = orjson.dumps({"mask": r.mask.tolist(), "fused_depth": np.where(np.isfinite(r.fused_depth), r.fused_depth,
+                                                                             None).tolist()})
+    times = []
+    for _ in range(max(3, a.repeats // 3)):
+        t0 = time.perf_counter()
+        doc = orjson.loads(lists)
+        m = np.asarray(doc["mask"], dtype=bool)
+        d = np.asarray(doc["fused_depth"], dtype=np.float64).astype(np.float32)  # None -> nan
+        times.append((time.perf_counter() - t0) * 1000.0)
+    assert m.shape == (480, 640) and d.shape == (480, 640)
+    rows.append({"format": "json lists (naive)", "mask": "list of bool", "fused_depth": "list of float",
+                 "bytes": len(lists), "decode_ms_median": statistics.median(times), "decode_ms_min": min(times),
+                 "server_encode_ms": None})
+    print(f"json lists: {len(lists)} B decode {statistics.median(times):.1f} ms", flush=True)
     raw = 640 * 480 * (1 + 4)  # bool mask + float32 depth, uncompressed
     doc = {"frame": "rgbd/tum_color.png + tum_depth_x5000.png (640x480)", "outputs": ["mask", "fused_depth"],
            "raw_uncompressed_bytes": raw, "repeats": a.repeats, "rows": rows}

@@ -77,7 +77,7 @@ class Work:
 def calibrate(pipe, jpeg: bytes, depth: bytes, target_s: float) -> tuple[int, dict]:
     work = Work(pipe)
     times = {}
-    for res in (128, 192, 256, 320):
+    for res in (64, 128, 192, 256, 320):
         pipe.config = dataclasses.replace(pipe.config, processing_resolution=res)
         work(jpeg, depth)
         ts = []

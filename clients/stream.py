@@ -45,6 +45,12 @@ from .results import PredictResult, StreamEvent
 log = logging.getLogger("silica.stream")
 
 _STATUS_KINDS = ("superseded", "expired", "error")
+#: handshake refusals worth reconnecting for (the others, e.g. a bad config or API key, are final)
+TRANSIENT_CODES = frozenset({"not_ready", "shutting_down", "too_many_streams"})
+
+
+class _Transient(Exception):
+    """The service refused the session for now; reconnect with backoff."""
 
 
 class StreamConfigError(SilicaClientError):
@@ -273,7 +279,10 @@ class AsyncStream:
                     await ws.send(orjson.dumps(self.config).decode())
                     hello = orjson.loads(await asyncio.wait_for(ws.recv(), self.connect_timeout))
                     if hello.get("type") != "ready":
-                        raise StreamConfigError(hello.get("error") or {"code": "unexpected", "message": str(hello)})
+                        err = hello.get("error") or {"code": "unexpected", "message": str(hello)}
+                        if err.get("code") in TRANSIENT_CODES:  # warming up, restarting, full: try again
+                            raise _Transient(err)
+                        raise StreamConfigError(err)
                     self._ws, self.session_id, self.server_config = ws, hello.get("session_id"), hello.get("config")
                     self.connects += 1
                     attempt = 0
@@ -289,7 +298,7 @@ class AsyncStream:
                 self._emit("error", error=exc.error)
                 self._events.put_nowait(None)
                 raise
-            except (OSError, asyncio.TimeoutError, websockets.exceptions.WebSocketException) as exc:
+            except (OSError, asyncio.TimeoutError, websockets.exceptions.WebSocketException, _Transient) as exc:
                 if not self._closing:
                     log.info("stream connection to %s failed or dropped: %s", self.url, exc)
             finally:
@@ -395,7 +404,14 @@ class Stream:
         self._thread.start()
         started.wait()
         fut = asyncio.run_coroutine_threadsafe(self._astream.start(), self._loop)
-        fut.result(self._astream.connect_timeout + 5)
+        try:
+            fut.result(self._astream.connect_timeout + 5)
+        except BaseException:
+            asyncio.run_coroutine_threadsafe(self._astream.close(), self._loop).result(10)
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(5)
+            self._loop = None
+            raise
 
     @property
     def stream(self) -> AsyncStream:

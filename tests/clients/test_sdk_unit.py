@@ -202,3 +202,14 @@ async def test_async_client_same_contract(server):
         np.testing.assert_allclose(r.fused_depth, 1.0)
         np.testing.assert_array_equal(r.mask, IMG[..., 0] > 127)
         assert r.frame.seq == 3
+
+
+def test_the_sdk_imports_without_torch_diffusers_or_app():
+    import subprocess
+    import sys
+
+    code = ("import sys, clients, clients.stream, clients.load, clients.asgi, clients.results; "
+            "bad = [m for m in ('torch', 'diffusers', 'transformers', 'app', 'fastapi') if m in sys.modules]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stdout + out.stderr

@@ -118,3 +118,35 @@ def _wait(cond, timeout: float = 10.0) -> None:
         if time.monotonic() > end:
             raise AssertionError("condition not met in time")
         time.sleep(0.02)
+
+
+def test_transient_refusal_is_retried_until_the_service_has_room(small_pipeline, frame):
+    rgb, _ = frame
+    with LoopbackServer(make_app(small_pipeline, max_streams=1)) as srv:
+        first = SilicaClient(srv.url).stream(outputs=["mask"])
+        first.start()
+        second = SilicaClient(srv.url).stream(outputs=["mask"], connect_timeout=15)
+        import threading
+
+        opened = threading.Thread(target=second.start)
+        opened.start()  # refused with too_many_streams, retried with backoff
+        time.sleep(0.5)
+        assert not (second.stream and second.stream.connected)
+        first.close()  # room now
+        opened.join(15)
+        assert second.stream.connected
+        second.send(rgb)
+        ev = second.get(timeout=10)
+        assert ev.kind == "result"
+        second.close()
+
+
+def test_unauthorized_stream_is_final(small_pipeline):
+    with LoopbackServer(make_app(small_pipeline, api_keys="k")) as srv:
+        with pytest.raises(StreamConfigError) as ei:
+            SilicaClient(srv.url).stream(outputs=["mask"]).start()
+        assert ei.value.error["code"] == "unauthorized"
+        s = SilicaClient(srv.url, api_key="k").stream(outputs=["mask"])
+        s.start()
+        assert s.stream.connected
+        s.close()
