@@ -55,6 +55,7 @@ class TrainConfig:
     max_seg_samples: int = 0  # 0 = all
     max_depth_samples: int = 0
     hflip: bool = False  # cache horizontally flipped copies too
+    latent_crop: int = 0  # train the U-Net on random square latent crops of this size (0 = whole latents)
     # stage 1: VAE
     train_vae: Optional[bool] = None  # None = only for init="tiny"
     vae_steps: int = 1500
@@ -322,12 +323,25 @@ def joint_step(unet, cond: Conditioning, seg: Optional[LatentSet], dep: Optional
                device, positional: bool, autocast) -> tuple[torch.Tensor, dict]:
     """Eq. 4 on one batch: sum of the two latent MSEs (a single-task run has one term)."""
     xs, ys, n_s, n_d = [], [], 0, 0
+
+    def draw(ls: LatentSet):
+        i = torch.randint(0, len(ls.x), (cfg.batch_size,), generator=gen)
+        x, y = ls.x[i], ls.y[i]
+        c = cfg.latent_crop
+        if c and (c < x.shape[2] or c < x.shape[3]):
+            c0, c1 = min(c, x.shape[2]), min(c, x.shape[3])
+            oy = torch.randint(0, x.shape[2] - c0 + 1, (len(i),), generator=gen).tolist()
+            ox = torch.randint(0, x.shape[3] - c1 + 1, (len(i),), generator=gen).tolist()
+            x = torch.stack([x[k, :, a:a + c0, b:b + c1] for k, (a, b) in enumerate(zip(oy, ox))])
+            y = torch.stack([y[k, :, a:a + c0, b:b + c1] for k, (a, b) in enumerate(zip(oy, ox))])
+        return x, y
+
     if seg is not None:
-        i = torch.randint(0, len(seg.x), (cfg.batch_size,), generator=gen)
-        xs.append(seg.x[i]); ys.append(seg.y[i]); n_s = cfg.batch_size
+        x, y = draw(seg)
+        xs.append(x); ys.append(y); n_s = cfg.batch_size
     if dep is not None:
-        i = torch.randint(0, len(dep.x), (cfg.batch_size,), generator=gen)
-        xs.append(dep.x[i]); ys.append(dep.y[i]); n_d = cfg.batch_size
+        x, y = draw(dep)
+        xs.append(x); ys.append(y); n_d = cfg.batch_size
     x = torch.cat(xs).to(device)
     y = torch.cat(ys).to(device)
     c, labels = cond.batch(n_s, n_d, positional)
@@ -381,6 +395,36 @@ def export(out_dir: Path, init_dir: Path, unet, vae, config: SilicaConfig, *, ha
 
         u, v, text = copy.deepcopy(unet).half(), copy.deepcopy(vae).half(), text.half()
     return save_checkpoint(out_dir, u, v, text, tok, config)
+
+
+def ship(model_dir: str | Path, dest: str | Path, *, card: str | None = None, half: bool = False) -> Path:
+    """Copy a trained checkpoint to ``dest`` (atomically replacing it), optionally with the U-Net and
+    VAE in float16 (the pipeline casts to the dtype it is asked for; outputs move by ~1e-3); the text
+    encoder stays float32 so the task embeddings match."""
+    import shutil
+
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+
+    src, dst = Path(model_dir), Path(dest)
+    tmp = dst.with_name(dst.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    unet = UNet2DConditionModel.from_pretrained(src / "unet")
+    vae = AutoencoderKL.from_pretrained(src / "vae")
+    if half:
+        unet, vae = unet.half(), vae.half()
+    unet.save_pretrained(tmp / "unet", safe_serialization=True)
+    vae.save_pretrained(tmp / "vae", safe_serialization=True)
+    for sub in ("text_encoder", "tokenizer"):
+        shutil.copytree(src / sub, tmp / sub)
+    shutil.copy(src / "silica.json", tmp / "silica.json")
+    if card:
+        (tmp / "MODEL_CARD.md").write_text(card)
+    if dst.exists():
+        shutil.rmtree(dst)
+    tmp.rename(dst)
+    return dst
 
 
 def train(cfg: TrainConfig, *, resume: bool = True, progress: bool = True, stop_after: Optional[int] = None) -> dict:
