@@ -9,6 +9,7 @@ from typing import Optional
 from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import Response
 from starlette.datastructures import UploadFile
+from starlette.requests import ClientDisconnect
 
 from silica_core.errors import InputError
 
@@ -180,6 +181,8 @@ async def predict(
             return Response(status_code=499)
         body = work.result()
         return Response(body, media_type=MEDIA_TYPES[kind])
+    except ClientDisconnect:  # gone while uploading: nobody to answer
+        return Response(status_code=499)
     except Exception as exc:
         return error_response(to_service_error(exc, rid, retry_after_s=settings.retry_after_s), rid)
     finally:
