@@ -66,7 +66,8 @@ def test_smoke_run_writes_the_bench_json(tmp_path):
     assert "needs CUDA" in skipped["cuda_graphs"]
     assert "combined" in skipped  # nothing CUDA-only could help on the CPU
     assert r["stages"] and set(r["stages"][0]["seconds"]) == {"vae_encode", "unet", "vae_decode"}
-    assert r["aims"] == {"measured": False}  # no bf16 480x640 cell in a smoke run
+    assert r["aims"] == {"measured": False}  # no bf16 cell at a 480x640-frame size in a smoke run
+    assert r["scheduler"]["fp32 64x128"]["measured"] and r["scheduler"]["fp32 64x128"]["max_batch_size"] in (1, 2)
     assert not r["errors"]
     # the table comes last
     assert "SILICA GPU bench on cpu" in proc.stdout
@@ -80,7 +81,7 @@ def test_flops_only_matches_the_recorded_sd2_counts(tmp_path):
     got = json.loads(target.read_text())
     recorded = json.loads((REPO / "bench" / "results" / "flops_sd2.json").read_text())
     assert got["unet_parameters"] == recorded["unet_parameters"]
-    for size in ("480x640", "768x1024"):
+    for size in ("480x640", "768x1024"):  # the issue's sizes (unpadded 480x640 as the issue counts it)
         assert got["sizes"][size]["per_image_flops"] == recorded["sizes"][size]["per_image_flops"]
         assert got["sizes"][size]["linear_in_batch"] is True
     assert got["sizes"]["480x640"]["tflop"]["total"] == pytest.approx(9.16, abs=0.01)
