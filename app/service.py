@@ -207,6 +207,9 @@ def _bounded_zstd(data: bytes, limit: int) -> bytes:
     except zstandard.ZstdError as exc:
         raise CodecError(f"cannot decompress zstd depth: {exc}") from exc
     if len(out) > limit:
+        # drop the buffer before raising: the traceback keeps this frame (and its locals) alive in a
+        # reference cycle until the cyclic GC runs, i.e. hundreds of MB per refused bomb
+        del out
         raise TooLargeError(f"depth decompresses to more than {limit} bytes")
     return out
 
