@@ -42,7 +42,6 @@ import argparse
 import copy
 import gc
 import json
-import math
 import os
 import platform
 import statistics
