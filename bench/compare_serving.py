@@ -93,8 +93,35 @@ def slim(rep: dict) -> dict:
     return {k: v for k, v in rep.items() if k != "samples"}
 
 
+def plot(results: dict, path: Path) -> None:
+    """Latency (p50, p99) against achieved load per server: the two open-loop points + saturation."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for (name, e), color in zip(results["servers"].items(), ("tab:blue", "tab:orange", "tab:red")):
+        runs = [(e["open_50"]["offered_rate"], e["open_50"]), (e["open_80"]["offered_rate"], e["open_80"]),
+                (e["saturation"]["achieved_rate"], e["saturation"])]
+        runs.sort(key=lambda t: t[0])
+        x = [t[0] for t in runs]
+        ax.plot(x, [t[1]["latency_ms"]["p99"] for t in runs], "o-", color=color, label=f"{name} p99")
+        ax.plot(x, [t[1]["latency_ms"]["p50"] for t in runs], "s--", color=color, alpha=0.6, label=f"{name} p50")
+    ax.set_xlabel("offered (open loop, 50% / 80% of our saturation) or achieved (closed-loop saturation) req/s")
+    ax.set_ylabel("latency (ms)")
+    ax.set_yscale("log")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("SILICA vs LitServe vs naive FastAPI (tiny model, 2 shared CPU cores)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
+    ap.add_argument("--replot", type=Path, help="only redraw the PNG of an existing results JSON")
     ap.add_argument("--duration", type=float, default=20.0, help="seconds per measurement")
     ap.add_argument("--concurrency", type=int, default=8, help="closed-loop clients for saturation")
     ap.add_argument("--max-batch-size", type=int, default=4)
@@ -102,6 +129,9 @@ def main() -> int:
     ap.add_argument("--servers", default="silica,litserve,naive")
     ap.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "compare_serving.json")
     a = ap.parse_args()
+    if a.replot:
+        plot(orjson.loads(a.replot.read_bytes()), a.replot.with_suffix(".png"))
+        return 0
 
     tmp = Path(tempfile.mkdtemp(prefix="silica_bench_"))
     images = make_inputs(tmp)
@@ -162,6 +192,7 @@ def main() -> int:
     results["config"]["load_average_at_end"] = os.getloadavg()
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_bytes(orjson.dumps(results, option=orjson.OPT_INDENT_2))
+    plot(results, a.out.with_suffix(".png"))
     print(orjson.dumps(ratios, option=orjson.OPT_INDENT_2).decode())
     print(f"wrote {a.out}")
     return 0

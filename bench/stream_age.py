@@ -4,12 +4,13 @@ it gets (capture stamp -> reply received), with latest-frame-wins versus a plain
 1. **app, latest wins**: the real service (``silica serve``, the embedded tiny model with its
    processing resolution calibrated so one frame takes ~200 ms here) and the SDK stream client over
    WebSocket on loopback; 640x480 JPEG + 16-bit depth PNG per frame.
-2. **in-process FIFO**: the service has no FIFO switch (a stream is always latest-wins), so the
-   baseline is a plain ``queue.Queue`` consumer in this process doing the same per-frame work
-   (decode JPEG + depth, prepare, forward, finish, align/fuse, encode mask + fused depth) on the same
-   model at the same resolution.
-3. **in-process latest wins**: the same consumer with a one-slot queue, to separate the policy from
-   the transport.
+2. **app, FIFO**: the service has no FIFO switch (a stream is always latest-wins), so the FIFO
+   baseline is a plain queue in this process: the robot's loop appends every frame, one consumer posts
+   them in order to the same service's ``/v1/predict`` and waits for each reply (same model, same
+   compute).
+3. **in-process FIFO** and 4. **in-process latest wins**: a plain ``queue.Queue`` consumer (unbounded,
+   or one slot) doing the service's per-frame work (decode JPEG + depth, prepare, forward, finish,
+   align/fuse, encode) on the same model in this process, no network: the policy without the service.
 
 Ages are counted for results received during the ``--duration`` window.
 
@@ -86,7 +87,7 @@ def calibrate(pipe, jpeg: bytes, depth: bytes, target_s: float) -> tuple[int, di
             work(jpeg, depth)
             ts.append(time.perf_counter() - t0)
         times[res] = statistics.median(ts)
-        if times[res] > 2 * target_s:
+        if times[res] > 4 * target_s and len(times) >= 2:
             break
     best = min(times, key=lambda r: abs(times[r] - target_s))
     pipe.config = dataclasses.replace(pipe.config, processing_resolution=best)
@@ -170,6 +171,51 @@ async def app_stream(url: str, jpeg: bytes, depth: bytes, *, fps: float, duratio
             "age": stats([e.age for e in res])}
 
 
+async def app_fifo(url: str, jpeg: bytes, depth: bytes, *, fps: float, duration: float) -> dict:
+    """The same service and model, frames consumed from a plain FIFO queue: the robot's loop appends
+    every frame; one consumer posts them in order to ``/v1/predict`` and waits for each reply."""
+    from clients import AsyncSilicaClient
+
+    q: asyncio.Queue = asyncio.Queue()
+    ages, computes = [], []
+    t0 = time.time()
+    end = t0 + duration
+
+    async def robot():
+        k = 0
+        while True:
+            t = t0 + k / fps
+            if t >= end:
+                return k
+            await asyncio.sleep(max(0.0, t - time.time()))
+            q.put_nowait(time.time())
+            k += 1
+
+    async with AsyncSilicaClient(url, retry=0, timeout=None) as c:
+        async def consumer():
+            while True:
+                stamp = await q.get()
+                r = await c.predict(jpeg, depth=depth, depth_scale=1000, outputs=["mask", "fused_depth"],
+                                    stamp=stamp)
+                now = time.time()
+                if now > end:
+                    return
+                ages.append(now - stamp)
+                computes.append(r.timings.compute)
+
+        prod = asyncio.create_task(robot())
+        cons = asyncio.create_task(consumer())
+        offered = await prod
+        await asyncio.sleep(max(0.0, end - time.time()))
+        try:
+            await asyncio.wait_for(cons, timeout=30)
+        except asyncio.TimeoutError:
+            cons.cancel()
+    return {"policy": "fifo", "where": "app over HTTP, one consumer", "offered": offered, "results": len(ages),
+            "backlog_at_end": q.qsize(), "results_per_s": len(ages) / duration,
+            "compute_ms_median": statistics.median(computes) if computes else None, "age": stats(ages)}
+
+
 def free_port() -> int:
     import socket
 
@@ -226,6 +272,8 @@ def main() -> int:
         else:
             raise RuntimeError("service not ready")
         runs.append(asyncio.run(app_stream(url, jpeg, depth, fps=a.fps, duration=a.duration)))
+        print(runs[-1], flush=True)
+        runs.append(asyncio.run(app_fifo(url, jpeg, depth, fps=a.fps, duration=a.duration)))
         print(runs[-1], flush=True)
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
