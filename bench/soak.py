@@ -6,8 +6,9 @@ requests from the reliability corpus mixed in; reports RSS growth per process an
 Load: ``--http`` closed-loop SDK clients (binary responses; every ``--hostile-every``-th request of
 each client is a corpus case instead, which must get exactly its contract answer), and ``--streams``
 WebSocket sessions sending frames at ``--hz`` (latest wins, so ``superseded``/``expired`` are normal
-outcomes, ``error`` is not). RSS of each replica and nginx is sampled every 5 s; growth is measured
-from the end of the first minute (warm-up: allocator pools, thread stacks) to the end.
+outcomes, ``error`` is not). RSS of each replica and nginx is sampled every 5 s; growth is the rise of its
+floor (min over 30 s) from just after the first minute (warm-up: allocator pools, thread stacks) to
+the last 30 s, with the end value and the peak beside it.
 Writes bench/results/soak.json (or --out).
 """
 
@@ -176,9 +177,14 @@ def main(argv=None) -> int:
         entries = c.access_entries()
         five_xx = [e for e in entries if e["status"] >= 500]
         per_replica = Counter(e["upstream"] for e in entries if e["status"] == 200)
-    warm = next((s for s in samples if s["t"] >= min(60, seconds / 3)), samples[0])
-    last = samples[-1]
-    growth = {k: {"after_warmup_mb": warm[k], "end_mb": last[k], "growth_mb": round(last[k] - warm[k], 1)}
+    # growth of the floor (min over a 30 s window) from just after warm-up to the end: a leak raises
+    # the floor; a refused bomb's transient buffer (one sample) does not
+    t_warm = min(60.0, seconds / 3)
+    early = [s for s in samples if t_warm <= s["t"] < t_warm + 30] or samples[:1]
+    late = [s for s in samples if s["t"] >= samples[-1]["t"] - 30] or samples[-1:]
+    growth = {k: {"after_warmup_floor_mb": min(s[k] for s in early), "end_floor_mb": min(s[k] for s in late),
+                  "growth_mb": round(min(s[k] for s in late) - min(s[k] for s in early), 1),
+                  "end_mb": samples[-1][k], "peak_mb": max(s[k] for s in samples)}
               for k in procs}
     lat.sort()
     res = {
