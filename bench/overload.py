@@ -148,6 +148,8 @@ def main(argv=None) -> int:
     ap.add_argument("--probe-s", type=float, default=4.0)
     ap.add_argument("--max-queue", type=int, default=8)
     ap.add_argument("--processing-resolution", type=int, default=128)
+    ap.add_argument("--nginx", type=int, default=0, metavar="N",
+                    help="start N replicas behind nginx (scripts/cluster.py) and offer the load to nginx")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "overload.json"))
     args = ap.parse_args(argv)
     from tests.reliability.corpus import jpeg
@@ -162,12 +164,17 @@ def main(argv=None) -> int:
         from cluster import Cluster
 
         env = {"SILICA_MAX_QUEUE": str(args.max_queue), "SILICA_MAX_BATCH_SIZE": "4"}
-        with Cluster(replicas=1, with_nginx=False, processing_resolution=args.processing_resolution, env=env) as c:
+        replicas = max(1, args.nginx)
+        with Cluster(replicas=replicas, with_nginx=bool(args.nginx), processing_resolution=args.processing_resolution,
+                     env=env) as c:
             node = c.nodes[0]
-            res = run(node.url, node.proc.pid, factor=args.factor, seconds=args.seconds,
-                      deadline_ms=args.deadline_ms, concurrency=args.concurrency, probe_s=args.probe_s, image=image)
+            url = c.url if args.nginx else node.url
+            res = run(url, node.proc.pid, factor=args.factor, seconds=args.seconds,
+                      deadline_ms=args.deadline_ms, concurrency=args.concurrency * replicas, probe_s=args.probe_s,
+                      image=image)
             meta["server"] = {"max_queue": args.max_queue, "max_batch_size": 4,
-                              "processing_resolution": args.processing_resolution, "replicas": 1}
+                              "processing_resolution": args.processing_resolution, "replicas": replicas,
+                              "via": "nginx" if args.nginx else "direct", "rss_of": node.name}
     res = {**meta, **res}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=2))
