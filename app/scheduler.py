@@ -239,8 +239,8 @@ class BatchScheduler:
             self.observer.on_reject("queue_full")
             raise QueueFull(f"the queue is full ({self.max_queue} frames waiting); retry later")
         job = Job(item, key, lane, deadline, loop.create_future(), now)
-        if replaced is not None:  # keep the lane's place in the round-robin order
-            self._drop(replaced, "superseded", Superseded("a newer frame of this stream arrived"))
+        if replaced is not None:  # the lane keeps its place in the round-robin order
+            self._drop(replaced, "superseded", Superseded("a newer frame of this stream arrived"), keep_lane=True)
         self._lanes.setdefault(lane, []).append(job)
         self._depth += 1
         self._idle.clear()
@@ -252,35 +252,40 @@ class BatchScheduler:
 
     def cancel(self, job: Job, reason: str = "cancelled") -> bool:
         """Drop a queued job (answered :class:`Cancelled` or :class:`Superseded`); False if it is
-        no longer queued."""
+        no longer queued. A superseded job's lane keeps its round-robin place for the newer frame."""
         if job.state != "queued":
             return False
-        exc = Superseded("a newer frame of this stream arrived") if reason == "superseded" else Cancelled(
+        superseded = reason == "superseded"
+        exc = Superseded("a newer frame of this stream arrived") if superseded else Cancelled(
             "the request was cancelled")
-        self._drop(job, reason, exc)
+        self._drop(job, reason, exc, keep_lane=superseded)
         return True
 
     def cancel_lane(self, lane: Hashable, reason: str = "cancelled") -> int:
-        """Drop every queued job of ``lane``; returns how many."""
-        return sum(self.cancel(j, reason) for j in list(self._lanes.get(lane, ())))
+        """Drop every queued job of ``lane``; returns how many. ``reason="cancelled"`` (the stream
+        closed) also forgets the lane."""
+        n = sum(self.cancel(j, reason) for j in list(self._lanes.get(lane, ())))
+        if reason != "superseded" and lane in self._lanes and not self._lanes[lane]:
+            del self._lanes[lane]
+        return n
 
     # ------------------------------------------------------------------------------------------
     # internals
 
-    def _remove(self, job: Job) -> None:
+    def _remove(self, job: Job, keep_lane: bool = False) -> None:
         queue = self._lanes.get(job.lane)
         if queue is not None and job in queue:
             queue.remove(job)
             self._depth -= 1
-            if not queue:
+            if not queue and not keep_lane:
                 del self._lanes[job.lane]
         if job._timer is not None:
             job._timer.cancel()
             job._timer = None
         self._check_idle()
 
-    def _drop(self, job: Job, state: str, exc: BaseException) -> None:
-        self._remove(job)
+    def _drop(self, job: Job, state: str, exc: BaseException, keep_lane: bool = False) -> None:
+        self._remove(job, keep_lane)
         job.state = state
         job.finished = self._loop.time() if self._loop else None
         self.observer.on_drop(state)

@@ -361,7 +361,9 @@ class Service:
         return await self.finish(decoded, raw, job, kind=kind, head=head, arrival=arrival)
 
     async def warmup(self, height: int = 480, width: int = 640) -> float:
-        """One synthetic frame (with depth and intrinsics) through the whole path; returns seconds."""
+        """Synthetic frames (with depth and intrinsics) through the whole path, alone and then as a full
+        batch (the first calls of each batch shape set kernels up and are several times slower); returns
+        seconds."""
         from silica_core.codecs import encode_depth_png16, encode_jpeg
 
         t0 = time.perf_counter()
@@ -370,7 +372,9 @@ class Service:
         depth = encode_depth_png16(np.full((height, width), 1.5, np.float32) + yy / height)
         opts = FrameOptions(intrinsics=Intrinsics(500.0, 500.0, width / 2, height / 2), timeout_s=600.0)
         loop = asyncio.get_running_loop()
-        arrival = loop.time()
-        await self.predict(await self._in_pool(encode_jpeg, rgb), depth, opts, kind="binary", head={},
-                           arrival=arrival, lane="warmup")
+        jpeg = await self._in_pool(encode_jpeg, rgb)
+        n = min(self.settings.max_batch_size, self.settings.max_queue)
+        for size in dict.fromkeys((1, n)):
+            await asyncio.gather(*(self.predict(jpeg, depth, opts, kind="binary", head={}, arrival=loop.time(),
+                                                lane="warmup") for _ in range(size)))
         return time.perf_counter() - t0

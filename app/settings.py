@@ -38,7 +38,7 @@ class Settings(BaseSettings):
     model: Optional[str] = Field(None, description="checkpoint directory or hub id `owner/name`; unset = embedded default")
     device: Optional[str] = Field(None, description="`cuda`, `cuda:1`, `cpu`; unset = cuda if available")
     dtype: Optional[str] = Field(None, description="`fp32`, `fp16`, `bf16`; unset = bf16/fp16 on GPU, fp32 on CPU")
-    warmup: bool = Field(True, description="run one 640x480 frame through the model before /readyz turns 200")
+    warmup: bool = Field(True, description="run 640x480 frames (one, then a full batch) through the model before /readyz turns 200")
     log_level: str = Field("info", description="uvicorn / service log level")
     access_log: bool = Field(True, description="uvicorn access log")
 

@@ -53,23 +53,29 @@ def pct(xs, q):
 # 1. model only
 
 
-def bench_model(pipe, rgb, batch: int, seconds: float) -> dict:
+def bench_model(pipe, rgb, batch: int, seconds: float, warm_calls: int = 3) -> dict:
+    """frames/s of ``forward`` (and of prepare + forward + finish) from the median call time.
+
+    The first calls after loading are several times slower (lazy kernel set-up), so ``warm_calls``
+    are made first; the median keeps a call slowed by another job on shared CPUs from deciding it."""
     prepared = [pipe.prepare(rgb) for _ in range(batch)]
-    pipe.forward(prepared)  # warm
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
+    for _ in range(warm_calls):
         pipe.forward(prepared)
-        n += batch
-    fwd_fps = n / (time.perf_counter() - t0)
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
+    fwd, t0 = [], time.perf_counter()
+    while time.perf_counter() - t0 < seconds or len(fwd) < 3:
+        t = time.perf_counter()
+        pipe.forward(prepared)
+        fwd.append(time.perf_counter() - t)
+    full, t0 = [], time.perf_counter()
+    while time.perf_counter() - t0 < seconds or len(full) < 3:
+        t = time.perf_counter()
         preps = [pipe.prepare(rgb) for _ in range(batch)]
-        raws = pipe.forward(preps)
-        for p, r in zip(preps, raws):
+        for p, r in zip(preps, pipe.forward(preps)):
             pipe.finish(p, r)
-        n += batch
-    full_fps = n / (time.perf_counter() - t0)
-    return {"batch": batch, "forward_fps": round(fwd_fps, 3), "prepare_forward_finish_fps": round(full_fps, 3),
+        full.append(time.perf_counter() - t)
+    return {"batch": batch, "forward_fps": round(batch / statistics.median(fwd), 3),
+            "forward_ms_per_batch_median": round(statistics.median(fwd) * 1e3, 1), "forward_calls": len(fwd),
+            "prepare_forward_finish_fps": round(batch / statistics.median(full), 3),
             "padded_size": list(prepared[0].batch_key)}
 
 
@@ -119,6 +125,8 @@ async def drive(url: str, jpeg: bytes, depth_png: bytes, concurrency: int, secon
     busy_ms = sum(c / b for c, b in zip(server["compute"], server["batch_size"]))
     return {
         "model_busy_fraction": round(busy_ms / 1e3 / wall, 3),
+        # the same model calls, timed inside the server in the same window: frames per model-busy second
+        "model_fps_inside_server": round(ok / (busy_ms / 1e3), 3) if busy_ms else None,
         "concurrency": concurrency, "seconds": round(wall, 2), "requests_ok": ok, "statuses": statuses,
         "fps": round(ok / wall, 3),
         "latency_ms": {"p50": round(pct(lat, 50) * 1e3, 1), "p95": round(pct(lat, 95) * 1e3, 1),
@@ -176,19 +184,23 @@ def bench_encoding(pipe, rgb, depth_m, reps: int) -> dict:
             "timings_ms": {"decode": 1.0, "queue": 1.0, "compute": 1.0, "postprocess": 1.0, "encode": 1.0, "total": 1.0}}
     out = {}
     for kind in ("json", "binary"):
-        times, body = [], b""
+        times, container, body = [], [], b""
         for _ in range(reps):
             t0 = time.perf_counter()
             metas, blobs = {}, {}
             for n, a in arrays.items():
                 metas[n], blobs[n] = wire.encode_output(n, a)
+            t1 = time.perf_counter()
             if kind == "json":
                 body = orjson.dumps({**head, "outputs": {n: wire.output_to_json(metas[n], blobs[n]) for n in metas}})
             else:
                 body = wire.pack({**head, "outputs": metas}, blobs)
-            times.append(time.perf_counter() - t0)
+            t2 = time.perf_counter()
+            times.append(t2 - t0)
+            container.append(t2 - t1)
         out[kind] = {"bytes": len(body), "encode_ms_median": round(statistics.median(times) * 1e3, 3),
-                     "encode_ms_p95": round(pct(times, 95) * 1e3, 3)}
+                     "encode_ms_p95": round(pct(times, 95) * 1e3, 3),
+                     "container_ms_median": round(statistics.median(container) * 1e3, 4)}
     out["codec_blob_bytes"] = {n: len(wire.encode_output(n, a)[1]) for n, a in arrays.items()}
     out["json_over_binary_bytes"] = round(out["json"]["bytes"] / out["binary"]["bytes"], 3)
     out["raw_array_bytes"] = {"mask_bool": int(pred.mask.size), "fused_depth_f32": int(res.fused_depth.nbytes)}
@@ -220,8 +232,10 @@ def main(argv=None) -> int:
     print(f"model only   : forward {model['forward_fps']:.2f} frames/s, prepare+forward+finish "
           f"{model['prepare_forward_finish_fps']:.2f} frames/s (batch {args.batch})")
     enc = bench_encoding(pipe, rgb, depth_m, args.reps)
-    print(f"encoding     : JSON {enc['json']['bytes']} B in {enc['json']['encode_ms_median']} ms, binary "
-          f"{enc['binary']['bytes']} B in {enc['binary']['encode_ms_median']} ms (x{enc['json_over_binary_bytes']})")
+    print(f"encoding     : JSON {enc['json']['bytes']} B in {enc['json']['encode_ms_median']} ms "
+          f"(base64 + orjson {enc['json']['container_ms_median']} ms), binary {enc['binary']['bytes']} B in "
+          f"{enc['binary']['encode_ms_median']} ms (pack {enc['binary']['container_ms_median']} ms); "
+          f"JSON is x{enc['json_over_binary_bytes']} the bytes")
     del pipe  # the server process loads its own copy
     http = bench_http(args, jpeg, depth_png)
     pipe = SilicaPipeline.from_pretrained(args.model, device=args.device)  # again after: shared CPUs drift
@@ -234,7 +248,8 @@ def main(argv=None) -> int:
     ratio = http["fps"] / model["forward_fps_mean"] if model["forward_fps_mean"] else float("nan")
     print(f"model after  : forward {model_after['forward_fps']:.2f} frames/s")
     print(f"HTTP / model : {ratio:.1%} of model-only forward throughput (mean of before and after); "
-          f"model busy {http['model_busy_fraction']:.1%} of the HTTP run")
+          f"model busy {http['model_busy_fraction']:.1%} of the HTTP run, whose own model calls ran at "
+          f"{http['model_fps_inside_server']} frames/s")
     result = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__,
                     "loadavg_1m_before_after": [round(load_before[0], 2), round(os.getloadavg()[0], 2)],
@@ -243,6 +258,9 @@ def main(argv=None) -> int:
                                  "jpeg_bytes": len(jpeg), "depth_png_bytes": len(depth_png)},
         "model_only": model, "end_to_end_http": http,
         "http_over_model_forward": round(ratio, 4),
+        "http_over_model_inside_server": http["model_busy_fraction"],
+        "note": "2 shared CPU cores; other jobs ran (see loadavg), so separate timing loops drift by several x; "
+                "model_busy_fraction compares HTTP with the model calls of the same run",
         "response_encoding_mask_fused_depth": enc,
         "command": "python bench/serve_overhead.py " + " ".join(argv if argv is not None else sys.argv[1:]),
     }

@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 from app.main import create_app
 from silica_core import codecs, wire
 
-from conftest import ProxyPipeline, make_settings, wait_ready
+from service_helpers import ProxyPipeline, make_settings, wait_ready
 
 
 def post(client, image, depth=None, headers=None, **fields):

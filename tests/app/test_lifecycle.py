@@ -17,7 +17,7 @@ from pydantic import ValidationError
 from app.main import create_app
 from app.settings import Settings
 
-from conftest import ProxyPipeline, free_port, make_settings
+from service_helpers import ProxyPipeline, free_port, make_settings
 
 RAW = {"Content-Type": "image/jpeg"}
 

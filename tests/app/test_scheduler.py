@@ -250,6 +250,30 @@ async def test_fairness_round_robin_across_lanes():
     await s.stop()
 
 
+async def test_a_superseding_stream_keeps_its_turn():
+    """A robot that re-sends faster than the model runs must not lose its place to slower streams."""
+    model = FakeModel()
+    model.gate.clear()
+    s = await make(model, max_batch_size=1)
+    s.submit("busy", key="k", lane="z")
+    await asyncio.sleep(0.02)
+    a1 = s.submit("a1", key="k", lane="A", latest_wins=True)
+    b1 = s.submit("b1", key="k", lane="B", latest_wins=True)
+    c1 = s.submit("c1", key="k", lane="C", latest_wins=True)
+    a2 = s.submit("a2", key="k", lane="A", latest_wins=True)  # replaces a1 in place
+    assert s.cancel_lane("A", "superseded") == 1  # what a new arrival does before it is decoded
+    a3 = s.submit("a3", key="k", lane="A", latest_wins=True)
+    model.gate.set()
+    await asyncio.gather(b1.future, c1.future, a3.future)
+    for old in (a1, a2):
+        with pytest.raises(Superseded):
+            await old.future
+    assert model.batches[1:] == [["a3"], ["b1"], ["c1"]]
+    s.cancel_lane("A")  # a closed stream is forgotten
+    assert "A" not in s._lanes
+    await s.stop()
+
+
 async def test_fairness_many_streams_none_starves():
     """More streams than batch slots, each always re-sending: every stream still gets computed."""
     model = FakeModel(delay=0.005)

@@ -9,7 +9,7 @@ import pytest
 
 from app.main import create_app
 
-from conftest import make_settings
+from service_helpers import make_settings
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

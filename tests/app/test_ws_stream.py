@@ -13,7 +13,7 @@ from starlette.websockets import WebSocketDisconnect
 from app.main import create_app
 from silica_core import wire
 
-from conftest import ProxyPipeline, make_settings, wait_ready
+from service_helpers import ProxyPipeline, make_settings, wait_ready
 
 
 def frame(seq, image, depth=None, **extra):
