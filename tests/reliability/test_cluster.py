@@ -129,11 +129,16 @@ MALFORMED_UPGRADES = {
 
 @pytest.mark.parametrize("name", sorted(MALFORMED_UPGRADES))
 def test_malformed_websocket_handshake_is_a_4xx(cluster, name):
-    """Through nginx and straight at a replica: a 4xx, never a 5xx or a hang (the body is the HTTP
-    server's own for handshake errors; see docs/deployment.md)."""
-    for port in (cluster.port, cluster.nodes[0].port):
-        status, headers, body = _raw_http(port, MALFORMED_UPGRADES[name])
-        assert 400 <= status < 500, (name, port, status, body[:200])
+    """Straight at a replica: a 4xx, never a 5xx or a hang (for a broken handshake the body is uvicorn's
+    own text/plain: the app never runs). Through nginx: the same 4xx as a JSON error document."""
+    status, headers, body = _raw_http(cluster.nodes[0].port, MALFORMED_UPGRADES[name])
+    assert 400 <= status < 500, (name, status, body[:200])
+    status, headers, body = _raw_http(cluster.port, MALFORMED_UPGRADES[name])
+    assert 400 <= status < 500, (name, status, body[:200])
+    if name != "upgrade_on_predict":  # that one is uvicorn's bare 403 on a non-WebSocket route
+        assert headers["content-type"].startswith("application/json"), (name, headers, body[:200])
+        err = orjson.loads(body)["error"]
+        assert err["code"] in ("bad_handshake", "not_found") and err["request_id"], err
 
 
 # --- stopping a replica under load (these run last: they stop r1) ---------------------------------
