@@ -71,8 +71,8 @@ spec:
           lifecycle:
             preStop:
               # let kube-proxy / ingress controllers drop this endpoint before SIGTERM arrives
-              # (the `sleep` action needs Kubernetes >= 1.30; older: exec ["sleep", "5"] is not in
-              # the slim image's PATH-free form, use exec ["python", "-c", "import time; time.sleep(5)"])
+              # (the `sleep` action needs Kubernetes >= 1.30; on older clusters use
+              # exec: {command: ["python", "-c", "import time; time.sleep(5)"]})
               sleep: {seconds: 5}
           volumeMounts:
             - {name: models, mountPath: /models, readOnly: true}
