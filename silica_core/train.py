@@ -397,6 +397,28 @@ def export(out_dir: Path, init_dir: Path, unet, vae, config: SilicaConfig, *, ha
     return save_checkpoint(out_dir, u, v, text, tok, config)
 
 
+def export_state(run_dir: str | Path, state: str | Path | None = None, out: str | Path | None = None) -> Path:
+    """Export the U-Net of a saved training state (default: the latest) of ``run_dir`` as a
+    checkpoint (``run_dir/model_step_N`` unless ``out``), with the run's frozen VAE; for a run
+    stopped before its last step."""
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+
+    run = Path(run_dir)
+    st = Path(state) if state else latest_state(run)
+    if st is None or not st.exists():
+        raise InputError(f"no training state in {run / 'checkpoints'}")
+    s = torch.load(st, map_location="cpu", weights_only=False)
+    unet = UNet2DConditionModel.from_pretrained(run / "init" / "unet")
+    unet.load_state_dict(s["unet"])
+    vae_dir = run / "vae" if (run / "vae" / "config.json").exists() else run / "init" / "vae"
+    vae = AutoencoderKL.from_pretrained(vae_dir)
+    cfg = TrainConfig(**{k: v for k, v in json.loads((run / "train_config.json").read_text()).items()})
+    scfg = SilicaConfig.load(run / "init" / "silica.json")
+    scfg.name, scfg.task_switcher, scfg.processing_resolution = cfg.name, cfg.task_switcher, cfg.processing_resolution
+    dst = Path(out) if out else run / f"model_step_{int(s['step'])}"
+    return export(dst, run / "init", unet.eval(), vae.eval(), scfg)
+
+
 def ship(model_dir: str | Path, dest: str | Path, *, card: str | None = None, half: bool = False) -> Path:
     """Copy a trained checkpoint to ``dest`` (atomically replacing it), optionally with the U-Net and
     VAE in float16 (the pipeline casts to the dtype it is asked for; outputs move by ~1e-3); the text

@@ -85,3 +85,17 @@ def test_single_task_and_bad_configs(tmp_path, data):
         TrainConfig(height=100)
     with pytest.raises(InputError):
         train(cfg(tmp_path / "x", data, depth_data=[]), progress=False)
+
+
+def test_export_state_matches_the_final_export(tmp_path, data):
+    from silica_core.pipeline import SilicaPipeline
+    from silica_core.train import export_state
+
+    train(cfg(tmp_path, data, steps=2, ckpt_every=2), progress=False)
+    d = export_state(tmp_path)
+    assert d.name == "model_step_2"
+    a = SilicaPipeline.from_pretrained(tmp_path / "model")
+    b = SilicaPipeline.from_pretrained(d)
+    for (ka, va), (kb, vb) in zip(a.unet.state_dict().items(), b.unet.state_dict().items()):
+        assert ka == kb and torch.equal(va, vb)
+    assert torch.equal(a.seg_embedding, b.seg_embedding)
