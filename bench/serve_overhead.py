@@ -1,7 +1,7 @@
 """What the service costs on top of the model, measured in one run on this machine.
 
 1. model only: ``SilicaPipeline.forward`` on batches of ``--batch`` prepared 640x480 frames (and the
-   whole prepare + forward + finish path), frames per second;
+   whole prepare + forward + finish path), frames per second, in a process of its own;
 2. end to end: a real ``silica serve`` process on loopback, driven at saturation by ``--concurrency``
    httpx clients posting the same 640x480 frame + 16-bit depth (outputs mask + fused_depth, binary
    response) for ``--seconds``; frames per second and latency percentiles;
@@ -11,7 +11,8 @@
 Frame: the TUM RGB-D frame from ../shared/data/rgbd (640x480, real Kinect depth). Writes
 bench/results/serve_overhead.json and prints a table.
 
-    python bench/serve_overhead.py [--batch 4] [--concurrency 8] [--seconds 20] [--model PATH] [--device D]
+    python bench/serve_overhead.py [--batch 4] [--concurrency 8] [--seconds 25] [--warm-seconds 30]
+                                   [--model PATH] [--device D]
 """
 
 from __future__ import annotations
@@ -27,8 +28,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("SILICA_SHARED_DATA", REPO.parent / "shared" / "data"))
@@ -53,14 +52,17 @@ def pct(xs, q):
 # 1. model only
 
 
-def bench_model(pipe, rgb, batch: int, seconds: float, warm_calls: int = 3) -> dict:
+def bench_model(pipe, rgb, batch: int, seconds: float, warm_seconds: float, warm_calls: int = 3) -> dict:
     """frames/s of ``forward`` (and of prepare + forward + finish) from the median call time.
 
-    The first calls after loading are several times slower (lazy kernel set-up), so ``warm_calls``
-    are made first; the median keeps a call slowed by another job on shared CPUs from deciding it."""
+    On CPU the calls of the first ~30 s after loading were several times slower than later ones here,
+    so the model is first warmed for ``warm_seconds`` (and at least ``warm_calls`` calls); the median
+    keeps a call slowed by another job on shared CPUs from deciding the figure."""
     prepared = [pipe.prepare(rgb) for _ in range(batch)]
-    for _ in range(warm_calls):
+    n, t0 = 0, time.perf_counter()
+    while n < warm_calls or time.perf_counter() - t0 < warm_seconds:
         pipe.forward(prepared)
+        n += 1
     fwd, t0 = [], time.perf_counter()
     while time.perf_counter() - t0 < seconds or len(fwd) < 3:
         t = time.perf_counter()
@@ -79,6 +81,18 @@ def bench_model(pipe, rgb, batch: int, seconds: float, warm_calls: int = 3) -> d
             "padded_size": list(prepared[0].batch_key)}
 
 
+def model_in_subprocess(args) -> dict:
+    """:func:`bench_model` in a fresh process of its own, as the server is one (same footing)."""
+    code = ("import json, sys; sys.path.insert(0, {bench!r}); import serve_overhead as so; "
+            "from silica_core.pipeline import SilicaPipeline; rgb = so.load_frame()[0]; "
+            "pipe = SilicaPipeline.from_pretrained({model!r}, device={device!r}); "
+            "print(json.dumps(so.bench_model(pipe, rgb, {batch}, {secs}, {warm})))").format(
+        bench=str(REPO / "bench"), model=args.model, device=args.device, batch=args.batch,
+        secs=args.model_seconds, warm=args.warm_seconds)
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
 # ----------------------------------------------------------------------------------------------
 # 2. end to end
 
@@ -89,7 +103,8 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-async def drive(url: str, jpeg: bytes, depth_png: bytes, concurrency: int, seconds: float) -> dict:
+async def drive(url: str, jpeg: bytes, depth_png: bytes, concurrency: int, seconds: float,
+                warm_seconds: float) -> dict:
     import httpx
 
     files = {"image": ("f.jpg", jpeg, "image/jpeg"), "depth": ("d.png", depth_png, "image/png")}
@@ -101,8 +116,12 @@ async def drive(url: str, jpeg: bytes, depth_png: bytes, concurrency: int, secon
     from silica_core import wire
 
     async with httpx.AsyncClient(base_url=url, timeout=120, limits=httpx.Limits(max_connections=concurrency)) as c:
-        for _ in range(3):  # warm
-            await c.post("/v1/predict", files=files, data=data, headers=headers)
+        async def warm_worker(until):
+            while time.perf_counter() < until:
+                await c.post("/v1/predict", files=files, data=data, headers=headers)
+
+        warm_until = time.perf_counter() + warm_seconds  # the same warm-up the model-only loop gets
+        await asyncio.gather(*(warm_worker(warm_until) for _ in range(concurrency)))
         stop = time.perf_counter() + seconds
 
         async def worker():
@@ -160,7 +179,7 @@ def bench_http(args, jpeg, depth_png) -> dict:
             if proc.poll() is not None:
                 raise RuntimeError("silica serve exited")
             time.sleep(0.2)
-        return asyncio.run(drive(url, jpeg, depth_png, args.concurrency, args.seconds))
+        return asyncio.run(drive(url, jpeg, depth_png, args.concurrency, args.seconds, args.warm_seconds))
     finally:
         proc.terminate()
         proc.wait(60)
@@ -211,8 +230,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--concurrency", type=int, default=8)
-    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--seconds", type=float, default=25.0)
     ap.add_argument("--model-seconds", type=float, default=10.0)
+    ap.add_argument("--warm-seconds", type=float, default=30.0, help="unmeasured warm-up of each part")
     ap.add_argument("--reps", type=int, default=30)
     ap.add_argument("--model", default=None)
     ap.add_argument("--device", default=None)
@@ -228,7 +248,7 @@ def main(argv=None) -> int:
     pipe = SilicaPipeline.from_pretrained(args.model, device=args.device)
     info = pipe.info()
     print(f"model {info['name']} on {info['device']} ({info['dtype']}), processing {info['processing_resolution']} px")
-    model = bench_model(pipe, rgb, args.batch, args.model_seconds)
+    model = model_in_subprocess(args)
     print(f"model only   : forward {model['forward_fps']:.2f} frames/s, prepare+forward+finish "
           f"{model['prepare_forward_finish_fps']:.2f} frames/s (batch {args.batch})")
     enc = bench_encoding(pipe, rgb, depth_m, args.reps)
@@ -238,16 +258,12 @@ def main(argv=None) -> int:
           f"JSON is x{enc['json_over_binary_bytes']} the bytes")
     del pipe  # the server process loads its own copy
     http = bench_http(args, jpeg, depth_png)
-    pipe = SilicaPipeline.from_pretrained(args.model, device=args.device)  # again after: shared CPUs drift
-    model_after = bench_model(pipe, rgb, args.batch, args.model_seconds)
-    model["forward_fps_after_http"] = model_after["forward_fps"]
-    model["forward_fps_mean"] = round((model["forward_fps"] + model_after["forward_fps"]) / 2, 3)
+
     print(f"end to end   : {http['fps']:.2f} frames/s at concurrency {args.concurrency} "
           f"(p50 {http['latency_ms']['p50']} ms, p95 {http['latency_ms']['p95']} ms, mean batch "
           f"{http['mean_batch_size']}), statuses {http['statuses']}")
-    ratio = http["fps"] / model["forward_fps_mean"] if model["forward_fps_mean"] else float("nan")
-    print(f"model after  : forward {model_after['forward_fps']:.2f} frames/s")
-    print(f"HTTP / model : {ratio:.1%} of model-only forward throughput (mean of before and after); "
+    ratio = http["fps"] / model["forward_fps"] if model["forward_fps"] else float("nan")
+    print(f"HTTP / model : {ratio:.1%} of the model-only loop; "
           f"model busy {http['model_busy_fraction']:.1%} of the HTTP run, whose own model calls ran at "
           f"{http['model_fps_inside_server']} frames/s")
     result = {
@@ -259,8 +275,9 @@ def main(argv=None) -> int:
         "model_only": model, "end_to_end_http": http,
         "http_over_model_forward": round(ratio, 4),
         "http_over_model_inside_server": http["model_busy_fraction"],
-        "note": "2 shared CPU cores; other jobs ran (see loadavg), so separate timing loops drift by several x; "
-                "model_busy_fraction compares HTTP with the model calls of the same run",
+        "note": "2 CPU cores shared with other jobs (see loadavg): timing loops run at different moments drift, so "
+                "model_busy_fraction (model time / wall time inside the server during the HTTP run) is the "
+                "overhead figure to trust; model_fps_inside_server is the same model calls timed in that run",
         "response_encoding_mask_fused_depth": enc,
         "command": "python bench/serve_overhead.py " + " ".join(argv if argv is not None else sys.argv[1:]),
     }
