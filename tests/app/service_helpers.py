@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 
 from fastapi.testclient import TestClient
 
 from app.settings import Settings
+from loopback import LoopbackServer as Loopback, free_port  # noqa: F401  (re-exported for the tests)
 
 
 def make_settings(**overrides) -> Settings:
@@ -58,39 +58,3 @@ def wait_ready(client: TestClient, timeout: float = 60.0) -> None:
     raise AssertionError(f"not ready after {timeout} s: {client.get('/readyz').json()}")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Loopback:
-    """The real app under a real uvicorn on 127.0.0.1 (random free port), in a thread."""
-
-    def __init__(self, app):
-        import uvicorn
-
-        self.app = app
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning",
-                                                    access_log=False, lifespan="on", timeout_graceful_shutdown=2))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-
-    def __enter__(self):
-        import httpx
-
-        self.thread.start()
-        end = time.monotonic() + 60
-        while time.monotonic() < end:
-            try:
-                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.05)
-        raise RuntimeError("loopback app not ready")
-
-    def __exit__(self, *exc):
-        self.server.should_exit = True
-        self.thread.join(20)

@@ -56,10 +56,6 @@ class ContractServer:
 # ----------------------------------------------------------------------------------------------
 # the real app: in-process (ASGI) and on loopback (uvicorn in a thread)
 
-import contextlib  # noqa: E402
-import socket  # noqa: E402
-import threading  # noqa: E402
-import time  # noqa: E402
 
 
 def make_app(pipeline, **overrides):
@@ -70,45 +66,3 @@ def make_app(pipeline, **overrides):
     return create_app(Settings(**opts), pipeline=pipeline)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class LoopbackServer:
-    """The real app under uvicorn on 127.0.0.1 in a background thread."""
-
-    def __init__(self, app, port: int | None = None):
-        import uvicorn
-
-        self.port = port or free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        cfg = uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning", access_log=False,
-                             lifespan="on", ws_ping_interval=5, ws_ping_timeout=5, timeout_graceful_shutdown=1)
-        self.server = uvicorn.Server(cfg)
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-
-    def start(self, timeout: float = 30.0) -> "LoopbackServer":
-        import httpx
-
-        self.thread.start()
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            try:
-                if httpx.get(self.url + "/readyz", timeout=1).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.05)
-        raise RuntimeError(f"app on {self.url} not ready after {timeout} s")
-
-    def stop(self) -> None:
-        self.server.should_exit = True
-        self.thread.join(15)
-
-    def __enter__(self):
-        return self.start()
-
-    def __exit__(self, *exc):
-        self.stop()

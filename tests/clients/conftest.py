@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from client_helpers import ContractServer, LoopbackServer, make_app
+from client_helpers import ContractServer, make_app
+from loopback import LoopbackServer
 
 
 @pytest.fixture

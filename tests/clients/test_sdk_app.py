@@ -12,7 +12,8 @@ from clients import (AsyncSilicaClient, AuthError, BadRequestError, RetryPolicy,
 from clients.asgi import SyncASGITransport, lifespan
 from silica_core.io import read_depth, read_image
 
-from client_helpers import LoopbackServer, make_app
+from client_helpers import make_app
+from loopback import LoopbackServer
 
 TUM_K = (525.0, 525.0, 319.5, 239.5)
 

@@ -13,7 +13,8 @@ from clients import AsyncSilicaClient, SilicaClient
 from clients.stream import StreamConfigError
 from silica_core.io import read_depth, read_image
 
-from client_helpers import LoopbackServer, free_port, make_app
+from client_helpers import make_app
+from loopback import LoopbackServer, free_port
 
 
 @pytest.fixture(scope="module")

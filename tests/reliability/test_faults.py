@@ -21,7 +21,9 @@ import torch
 
 from silica_core import wire
 
-from .conftest import Loopback, make_app
+from loopback import LoopbackServer as Loopback
+
+from .conftest import make_app
 from .corpus import H, W, _multipart_bytes, _save, frame, png
 
 from PIL import Image

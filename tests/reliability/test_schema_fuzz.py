@@ -12,7 +12,9 @@ from hypothesis import HealthCheck, settings
 from app.main import create_app
 from app.settings import Settings
 
-from .conftest import Loopback, make_app
+from loopback import LoopbackServer as Loopback
+
+from .conftest import make_app
 
 MAX_EXAMPLES = 30
 #: (method path, status) -> count, printed at the end of the module (figures for the report)
