@@ -7,7 +7,7 @@
 # The CUDA wheels bundle their CUDA runtime libraries (nvidia-* wheels), so both variants share the
 # slim Python base; the GPU driver comes from the host through the NVIDIA container toolkit
 # (`docker run --gpus all` or compose's device reservation). Settings are SILICA_* variables
-# (app/settings.py; table in docs/deployment.md). Models go in the /models volume:
+# (app/settings.py; table in README.md ("Deployment and scale-out")). Models go in the /models volume:
 #
 #   docker run --gpus all -p 8000:8000 -v /srv/models:/models:ro -e SILICA_MODEL=/models/silica silica:gpu
 
