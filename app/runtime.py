@@ -11,7 +11,6 @@ import logging
 import time
 from typing import Callable, Optional
 
-from silica_core.errors import ModelLoadError
 
 from .errors import ServiceError
 from .metrics import Metrics
@@ -22,27 +21,10 @@ log = logging.getLogger("app.runtime")
 
 
 def preflight(settings: Settings) -> None:
-    """Checks that fail fast, before any weights are read: the model source and the device.
+    """Checks that fail fast, before any weights are read (model source, device, dtype)."""
+    from silica_core.pipeline import check_load_args
 
-    Raises :class:`~silica_core.errors.ModelLoadError` with a message that says what to fix.
-    """
-    from silica_core.pipeline import _resolve_dtype, resolve_source
-
-    resolve_source(settings.model)
-    dev = (settings.device or "auto").lower()
-    if dev.startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            raise ModelLoadError(f"device {settings.device!r} was asked for but CUDA is not available")
-    elif dev not in ("auto", "cpu") and not dev.startswith(("mps", "xpu")):
-        raise ModelLoadError(f"unknown device {settings.device!r}; use cpu, cuda or cuda:N")
-    try:
-        import torch
-
-        _resolve_dtype(settings.dtype, torch.device("cuda" if dev.startswith("cuda") else "cpu"))
-    except Exception as exc:
-        raise ModelLoadError(str(exc)) from exc
+    check_load_args(settings.model, settings.device, settings.dtype)
 
 
 class Runtime:

@@ -212,6 +212,24 @@ def resolve_source(source: str | os.PathLike | None) -> Path:
             "`silica serve --model /models/silica` or SILICA_MODEL=/models/silica") from exc
 
 
+def check_load_args(source: str | os.PathLike | None = None, device=None, dtype=None) -> None:
+    """Fail fast, before any weights are read: the model source, the device and the dtype.
+
+    Raises :class:`ModelLoadError` with a message that says what to fix.
+    """
+    resolve_source(source)
+    dev = str(device or "auto").lower()
+    if dev.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ModelLoadError(f"device {device!r} was asked for but CUDA is not available")
+    elif dev not in ("auto", "cpu") and not dev.startswith(("mps", "xpu")):
+        raise ModelLoadError(f"unknown device {device!r}; use cpu, cuda or cuda:N")
+    try:
+        _resolve_dtype(dtype, torch.device("cuda" if dev.startswith("cuda") else "cpu"))
+    except InputError as exc:
+        raise ModelLoadError(str(exc)) from exc
+
+
 class SilicaPipeline:
     """Single-step joint glass segmentation + disparity, on diffusers' U-Net and VAE.
 
