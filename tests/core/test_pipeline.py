@@ -157,3 +157,18 @@ def test_default_checkpoint_size_budget():
 
     total = sum(p.stat().st_size for p in DEFAULT_MODEL_DIR.rglob("*") if p.is_file())
     assert total <= 20 * 1024 * 1024
+
+
+def test_check_load_args_fails_fast_before_loading(tmp_path):
+    from silica_core.pipeline import check_load_args
+
+    check_load_args(None, "cpu", "fp32")
+    with pytest.raises(ModelLoadError, match="does not exist"):
+        check_load_args(tmp_path / "nope")
+    with pytest.raises(ModelLoadError, match="unknown device"):
+        check_load_args(None, "tpu")
+    with pytest.raises(ModelLoadError, match="dtype"):
+        check_load_args(None, "cpu", "int8")
+    if not torch.cuda.is_available():
+        with pytest.raises(ModelLoadError, match="CUDA is not available"):
+            check_load_args(None, "cuda")
