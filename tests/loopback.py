@@ -74,3 +74,17 @@ class LoopbackServer:
             if v >= at_least or time.monotonic() > end:
                 return v
             time.sleep(0.02)
+
+
+def pickled_npy(obj_array) -> bytes:
+    """A hostile ``.npy`` payload: an object array whose body is a pickle (what ``np.save`` writes for
+    object arrays), built by hand so no test code enables pickling. Decoders must refuse it."""
+    import io
+    import pickle
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": "|O", "fortran_order": False, "shape": obj_array.shape})
+    pickle.dump(obj_array, buf, protocol=3)
+    return buf.getvalue()

@@ -108,10 +108,12 @@ def test_npy_big_endian_is_written_little_endian():
 
 
 def test_npy_refuses_pickles_and_garbage():
-    buf = io.BytesIO()
-    np.save(buf, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    from loopback import pickled_npy
+
+    payload = pickled_npy(np.array([{"a": 1}], dtype=object))
+    assert b"'descr': '|O'" in payload[:128]  # an object-array header followed by a pickle
     with pytest.raises(CodecError) as e:
-        codecs.decode_npy(buf.getvalue())
+        codecs.decode_npy(payload)
     assert e.value.code == "pickle_refused"
     with pytest.raises(UnsupportedFormatError):
         codecs.decode_npy(b"\x00" * 64)

@@ -65,9 +65,9 @@ def depth_png16(h: int = H, w: int = W, metres: float = 1.5) -> bytes:
     return _save(Image.fromarray(mm), "PNG")
 
 
-def npy(arr: np.ndarray, allow_pickle: bool = False) -> bytes:
+def npy(arr: np.ndarray) -> bytes:
     buf = io.BytesIO()
-    np.save(buf, arr, allow_pickle=allow_pickle)
+    np.save(buf, arr, allow_pickle=False)
     return buf.getvalue()
 
 
@@ -121,7 +121,9 @@ def exif_rotated_jpeg(h: int = H, w: int = W, orientation: int = 6) -> bytes:
 
 
 def _pickled_npy() -> bytes:
-    return npy(np.array([{"evil": "payload"}, None], dtype=object), allow_pickle=True)
+    from loopback import pickled_npy
+
+    return pickled_npy(np.array([{"evil": "payload"}, None], dtype=object))
 
 
 def _lying_npy() -> bytes:
