@@ -35,12 +35,12 @@ def assert_error(resp, status: int, code: str):
 # health and info
 
 
-def test_health_info_openapi(client):
+def test_health_info_openapi(client, small_pipeline):
     assert client.get("/healthz").json() == {"status": "alive"}
     r = client.get("/readyz")
     assert r.status_code == 200 and r.json()["status"] == "ready"
     info = client.get("/v1/info").json()
-    assert info["model"]["name"] == "silica-tiny-random" and info["device"] == "cpu" and info["dtype"] == "float32"
+    assert info["model"]["name"] == small_pipeline.config.name and info["device"] == "cpu" and info["dtype"] == "float32"
     assert info["processing_resolution"] == 64
     assert info["batch"]["max_batch_size"] == 4 and info["outputs"]["mask"]["encodings"] == ["png1", "rle", "u8.zst"]
     assert info["limits"]["image_formats"] == ["JPEG", "PNG", "WEBP"]
@@ -338,6 +338,6 @@ def test_out_of_memory_for_one_frame_is_503(small_pipeline, small_jpeg):
         assert c.get("/healthz").status_code == 200
 
 
-def test_json_body_is_orjson_compatible(client, small_jpeg):
+def test_json_body_is_orjson_compatible(client, small_jpeg, small_pipeline):
     r = client.post("/v1/predict", content=small_jpeg, headers={"Content-Type": "image/jpeg"})
-    assert orjson.loads(r.content)["model"] == "silica-tiny-random"
+    assert orjson.loads(r.content)["model"] == small_pipeline.config.name

@@ -27,12 +27,12 @@ _CANVAS_STATS = """(id) => {
 
 
 @pytest.mark.browser
-def test_web_demo_renders_a_real_photo(small_pipeline, loopback, data, tmp_path):
+def test_web_demo_renders_a_real_photo(pipeline, loopback, data, tmp_path):
     from playwright.sync_api import sync_playwright
 
-    srv = loopback(create_app(make_settings(), pipeline=small_pipeline))
-    photo = data / "glass_gt" / "cleargrasp_080_rgb.jpg"
-    depth = data / "glass_gt" / "cleargrasp_080_depth_sensor_mm.png"
+    srv = loopback(create_app(make_settings(), pipeline=pipeline))  # the shipped 256 px setting: a real picture
+    photo = data / "glass_gt" / "cleargrasp_130_rgb.jpg"
+    depth = data / "glass_gt" / "cleargrasp_130_depth_sensor_mm.png"
     errors: list[str] = []
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
@@ -40,8 +40,9 @@ def test_web_demo_renders_a_real_photo(small_pipeline, loopback, data, tmp_path)
             page = browser.new_page(viewport={"width": 1280, "height": 1100})
             page.on("pageerror", lambda e: errors.append(str(e)))
             page.goto(srv.url + "/")
-            page.wait_for_function("document.getElementById('model').textContent.includes('silica-tiny-random')")
-            assert page.is_visible("#model-warning")  # random weights are said so on the page
+            name = pipeline.info()["name"]
+            page.wait_for_function(f"document.getElementById('model').textContent.includes({name!r})")
+            assert page.is_visible("#model-warning")  # the toy default is said so on the page
             page.set_input_files("#image", str(photo))
             page.set_input_files("#depth", str(depth))
             page.fill("#intrinsics", "921,921,642,359")
@@ -53,6 +54,8 @@ def test_web_demo_renders_a_real_photo(small_pipeline, loopback, data, tmp_path)
             for cid, st in stats.items():
                 assert (st["w"], st["h"]) == (1280, 720), (cid, st)
                 assert st["std"] > 10, (cid, st)  # a picture, not a blank canvas
+            glass_pct = float(page.inner_text("#facts").split("glass")[1].split("%")[0])
+            assert glass_pct > 1.0  # this frame gets glass from the shipped model, so the overlay must differ
             assert abs(stats["c-overlay"]["mean"] - stats["c-input"]["mean"]) > 0.5  # the mask is drawn over it
             timings = page.inner_text("#timings")
             for key in ("queue", "compute", "encode"):

@@ -26,13 +26,13 @@ def client(small_pipeline):
         yield c
 
 
-def test_predict_rgbd_decodes_every_output_to_documented_types(client, data_dir):
+def test_predict_rgbd_decodes_every_output_to_documented_types(client, data_dir, small_pipeline):
     rgb = data_dir / "rgbd" / "tum_color.png"
     depth = data_dir / "rgbd" / "tum_depth_x5000.png"
     r = client.predict(rgb, depth=depth, depth_scale=5000, intrinsics=TUM_K,
                        outputs=["mask", "glass_prob", "disparity", "aligned_depth", "fused_depth", "points"],
                        frame_id="tum", seq=5, stamp=1765620000.5)
-    assert (r.height, r.width) == (480, 640) and r.model == "silica-tiny-random"
+    assert (r.height, r.width) == (480, 640) and r.model == small_pipeline.config.name
     assert r.mask.dtype == bool and r.mask.shape == (480, 640)
     for name in ("glass_prob", "disparity", "aligned_depth", "fused_depth"):
         assert r.outputs[name].dtype == np.float32 and r.outputs[name].shape == (480, 640)
