@@ -275,7 +275,7 @@ def main(argv=None) -> int:
         "model_only": model, "end_to_end_http": http,
         "http_over_model_forward": round(ratio, 4),
         "http_over_model_inside_server": http["model_busy_fraction"],
-        "note": "2 CPU cores shared with other jobs (see loadavg): timing loops run at different moments drift, so "
+        "note": "on shared CPU cores (see loadavg): timing loops run at different moments drift, so "
                 "model_busy_fraction (model time / wall time inside the server during the HTTP run) is the "
                 "overhead figure to trust; model_fps_inside_server is the same model calls timed in that run",
         "response_encoding_mask_fused_depth": enc,
