@@ -8,7 +8,6 @@ alignment / fusion / back-projection, output encoding) run in a thread pool; the
 from __future__ import annotations
 
 import asyncio
-import io
 import logging
 import math
 import time
@@ -22,7 +21,7 @@ import orjson
 
 from silica_core import wire
 from silica_core.codecs import NPY_MAGIC, PNG_MAGIC, ZSTD_MAGIC, decode_depth_npy, decode_depth_png16, decode_image
-from silica_core.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError
+from silica_core.errors import CodecError, InputError, UnsupportedFormatError
 from silica_core.frame import check_sensor_depth, process_frame
 from silica_core.geometry import Intrinsics
 
@@ -198,40 +197,6 @@ class Decoded:
     decode_s: float
 
 
-def _bounded_zstd(data: bytes, limit: int) -> bytes:
-    import zstandard
-
-    try:
-        with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)) as reader:
-            out = reader.read(limit + 1)
-    except zstandard.ZstdError as exc:
-        raise CodecError(f"cannot decompress zstd depth: {exc}") from exc
-    if len(out) > limit:
-        # drop the buffer before raising: the traceback keeps this frame (and its locals) alive in a
-        # reference cycle until the cyclic GC runs, i.e. hundreds of MB per refused bomb
-        del out
-        raise TooLargeError(f"depth decompresses to more than {limit} bytes")
-    return out
-
-
-def _check_npy_size(data: bytes) -> None:
-    """Refuse a .npy whose header promises more data than it carries (a memory bomb)."""
-    from numpy.lib import format as npy_format
-
-    f = io.BytesIO(data)
-    try:
-        version = npy_format.read_magic(f)
-        reader = npy_format.read_array_header_1_0 if version == (1, 0) else npy_format.read_array_header_2_0
-        shape, _, dtype = reader(f)
-    except Exception as exc:
-        raise CodecError(f"depth .npy header is unreadable: {exc}") from exc
-    if dtype.hasobject:
-        raise CodecError("pickled / object .npy payloads are refused", code="pickle_refused")
-    need = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-    if need > len(data) - f.tell():
-        raise CodecError(f"depth .npy header says {shape} {dtype} but the payload is shorter")
-
-
 class Service:
     """The model plus the scheduler plus the CPU pool; one per process."""
 
@@ -263,14 +228,12 @@ class Service:
 
     # --- 1. decode (thread pool)
 
-    def _decode_depth(self, data: bytes, scale: float) -> np.ndarray:
+    def _decode_depth(self, data: bytes, scale: float, image_hw: tuple[int, int]) -> np.ndarray:
         if data.startswith(PNG_MAGIC):
             return decode_depth_png16(data, scale, max_pixels=self.settings.max_pixels)
-        if data.startswith(ZSTD_MAGIC):
-            data = _bounded_zstd(data, self.settings.max_pixels * 8 + 4096)
-        if data.startswith(NPY_MAGIC):
-            _check_npy_size(data)
-            return decode_depth_npy(data)
+        if data.startswith((ZSTD_MAGIC, NPY_MAGIC)):
+            # the header is checked before inflating: at most a float64 map of the image's size
+            return decode_depth_npy(data, shape=image_hw, max_bytes=image_hw[0] * image_hw[1] * 8)
         raise UnsupportedFormatError("depth must be a 16-bit PNG (depth_scale units per metre) or a float32 .npy "
                                      "in metres")
 
@@ -285,7 +248,7 @@ class Service:
         if depth is not None:
             if not depth:
                 raise CodecError("the depth part is empty", code="empty_payload")
-            sensor = check_sensor_depth(self._decode_depth(depth, options.depth_scale), (H, W))
+            sensor = check_sensor_depth(self._decode_depth(depth, options.depth_scale, (H, W)), (H, W))
         prepared = self.pipe.prepare(rgb)
         dt = time.perf_counter() - t0
         self.metrics.observe_stage("decode", dt)

@@ -306,34 +306,109 @@ def encode_npy(arr: np.ndarray, *, dtype: str | np.dtype | None = None, compress
     return zstandard.ZstdCompressor(level=_ZSTD_LEVEL).compress(raw) if compress else raw
 
 
-def decode_npy(data: bytes, *, max_bytes: int = 1 << 30) -> np.ndarray:
-    """``.npy`` bytes (optionally zstd-compressed) -> array. Pickled payloads are refused."""
-    if data.startswith(ZSTD_MAGIC):
-        try:
-            data = zstandard.ZstdDecompressor().decompress(data, max_output_size=max_bytes)
-        except zstandard.ZstdError as exc:
-            raise CodecError(f"cannot decompress zstd payload: {exc}") from exc
-    if not data.startswith(NPY_MAGIC):
+def _read_full(src, n: int) -> bytes:
+    """Up to ``n`` bytes from a stream that may return short reads (zstd)."""
+    parts, got = [], 0
+    while got < n:
+        b = src.read(n - got)
+        if not b:
+            break
+        parts.append(b)
+        got += len(b)
+    return b"".join(parts)
+
+
+def _read_npy_header(src) -> tuple[tuple, bool, np.dtype]:
+    """Read a ``.npy`` preamble and header from ``src``: ``(shape, fortran_order, dtype)``."""
+    from numpy.lib import format as npy_format
+
+    pre = _read_full(src, 8)
+    if len(pre) < 8 or not pre.startswith(NPY_MAGIC):
         raise UnsupportedFormatError("payload is not .npy bytes (bad magic)")
+    major, minor = pre[6], pre[7]
+    if (major, minor) not in ((1, 0), (2, 0)):
+        raise CodecError(f"unsupported .npy format version {major}.{minor}")
+    len_bytes = _read_full(src, 2 if major == 1 else 4)
+    hlen = int.from_bytes(len_bytes, "little")
+    if len(len_bytes) < (2 if major == 1 else 4) or hlen > 1 << 16:
+        raise CodecError("cannot read .npy payload: bad header length")
+    header = _read_full(src, hlen)
+    if len(header) < hlen:
+        raise CodecError("cannot read .npy payload: the header is cut short")
+    f = io.BytesIO(pre + len_bytes + header)
+    npy_format.read_magic(f)
+    reader = npy_format.read_array_header_1_0 if major == 1 else npy_format.read_array_header_2_0
     try:
-        return np.load(io.BytesIO(data), allow_pickle=False)
+        shape, fortran, dtype = reader(f)
     except ValueError as exc:
-        if "pickle" in str(exc).lower() or "object" in str(exc).lower():
-            raise CodecError("pickled / object .npy payloads are refused", code="pickle_refused") from exc
         raise CodecError(f"cannot read .npy payload: {exc}") from exc
-    except Exception as exc:
+    return tuple(shape), bool(fortran), dtype
+
+
+def decode_npy(data: bytes, *, max_bytes: int = 1 << 30, check_header=None) -> np.ndarray:
+    """``.npy`` bytes (optionally zstd-compressed) -> a writeable array. Pickled payloads are refused.
+
+    The header is checked before anything is inflated or allocated: an object dtype
+    (``pickle_refused``), more data than an uncompressed payload carries (``decode_error``), whatever
+    ``check_header(shape, dtype)`` raises and more than ``max_bytes`` of data (:class:`TooLargeError`)
+    are refused first, so a few KB of zstd cannot make the caller allocate more than ``max_bytes``.
+    """
+    compressed = data.startswith(ZSTD_MAGIC)
+    try:
+        src = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)) if compressed else io.BytesIO(data)
+        with src:
+            shape, fortran, dtype = _read_npy_header(src)
+            if dtype.hasobject:
+                raise CodecError("pickled / object .npy payloads are refused", code="pickle_refused")
+            need = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+            if not compressed and need > len(data) - src.tell():
+                raise CodecError(f"cannot read .npy payload: the header says {shape} {dtype} but the payload is "
+                                 "shorter")
+            if check_header is not None:
+                check_header(shape, dtype)
+            if need > max_bytes:
+                raise TooLargeError(f".npy payload declares {shape} {dtype} = {need} bytes, above the limit of "
+                                    f"{max_bytes}")
+            buf = bytearray(need)
+            got = 0
+            view = memoryview(buf)
+            while got < need:
+                n = src.readinto(view[got:])
+                if not n:
+                    break
+                got += n
+    except zstandard.ZstdError as exc:
+        raise CodecError(f"cannot decompress zstd payload: {exc}") from exc
+    if got < need:
+        raise CodecError(f"cannot read .npy payload: the header says {shape} {dtype} but the payload is shorter")
+    try:
+        arr = np.frombuffer(buf, dtype=dtype, count=int(np.prod(shape, dtype=np.int64)))
+        return arr.reshape(shape, order="F" if fortran else "C")
+    except (ValueError, TypeError) as exc:
         raise CodecError(f"cannot read .npy payload: {exc}") from exc
 
 
-def decode_depth_npy(data: bytes) -> np.ndarray:
-    """``.npy`` float depth in metres (NaN, 0 or negative = invalid) -> float32 metres, NaN invalid."""
-    arr = decode_npy(data)
-    if arr.ndim == 3 and arr.shape[-1] == 1:
+def _depth_header_check(shape_hw):
+    def check(shape: tuple, dtype: np.dtype) -> None:
+        if not (len(shape) == 2 or (len(shape) == 3 and shape[-1] == 1)):
+            raise CodecError(f"depth array must be 2-D [H, W], got shape {shape}", code="bad_depth")
+        if dtype.kind not in "fui":
+            raise CodecError(f"depth array must be numeric, got dtype {dtype}", code="bad_depth")
+        if shape_hw is not None and tuple(shape[:2]) != tuple(shape_hw):
+            raise InputError(f"depth is {shape[1]}x{shape[0]} but the image is {shape_hw[1]}x{shape_hw[0]}; "
+                             "send depth registered to the image at the same size", code="shape_mismatch")
+
+    return check
+
+
+def decode_depth_npy(data: bytes, *, shape: tuple[int, int] | None = None, max_bytes: int = 1 << 30) -> np.ndarray:
+    """``.npy`` float depth in metres (NaN, 0 or negative = invalid) -> float32 metres, NaN invalid.
+
+    ``shape``: the ``(H, W)`` the depth must have; checked from the header, before inflating.
+    """
+    arr = decode_npy(data, max_bytes=max_bytes, check_header=_depth_header_check(shape))
+    if arr.ndim == 3:
         arr = arr[..., 0]
-    if arr.ndim != 2:
-        raise CodecError(f"depth array must be 2-D [H, W], got shape {arr.shape}", code="bad_depth")
-    if arr.dtype.kind not in "fui":
-        raise CodecError(f"depth array must be numeric, got dtype {arr.dtype}", code="bad_depth")
     d = arr.astype(np.float32)
     d[~np.isfinite(d) | (d <= 0)] = np.nan
     return d

@@ -131,6 +131,82 @@ def test_depth_npy_marks_invalid_and_checks_shape():
         codecs.decode_depth_npy(codecs.encode_npy(np.zeros((2, 2, 2), np.float32)))
 
 
+def _npy_header(shape, descr="<f4", version=(1, 0)) -> bytes:
+    buf = io.BytesIO()
+    write = np.lib.format.write_array_header_1_0 if version == (1, 0) else np.lib.format.write_array_header_2_0
+    write(buf, {"descr": descr, "fortran_order": False, "shape": shape})
+    return buf.getvalue()
+
+
+def _zstd_bomb(shape=(4096, 4096)) -> bytes:
+    """A few KB of zstd that really inflate to a 64 MB float32 .npy."""
+    import zstandard
+
+    out = io.BytesIO()
+    with zstandard.ZstdCompressor(level=3).stream_writer(out, closefd=False) as w:
+        w.write(_npy_header(shape))
+        chunk = bytes(1 << 20)
+        for _ in range(int(np.prod(shape)) * 4 // len(chunk)):
+            w.write(chunk)
+    return out.getvalue()
+
+
+def test_npy_bomb_is_refused_from_its_header_before_anything_is_inflated():
+    import tracemalloc
+
+    bomb = _zstd_bomb()
+    assert len(bomb) < 20_000
+    tracemalloc.start()
+    try:
+        with pytest.raises(TooLargeError):
+            codecs.decode_npy(bomb, max_bytes=1 << 20)
+        with pytest.raises(TooLargeError):
+            codecs.decode_depth_npy(bomb, max_bytes=1 << 20)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 4 << 20, f"refusing a 64 MB bomb allocated {peak / 2**20:.1f} MB"
+    # under a limit it fits, the same payload decodes to what it declares
+    assert codecs.decode_npy(bomb, max_bytes=1 << 27).shape == (4096, 4096)
+
+
+def test_npy_header_that_promises_more_than_it_carries_is_a_decode_error():
+    with pytest.raises(CodecError) as e:
+        codecs.decode_npy(_npy_header((1_000_000, 1_000_000)) + bytes(16))
+    assert e.value.code == "decode_error"
+    import zstandard
+
+    short = zstandard.ZstdCompressor().compress(_npy_header((100, 100)) + bytes(64))
+    with pytest.raises(CodecError) as e:
+        codecs.decode_npy(short)
+    assert e.value.code == "decode_error"
+
+
+def test_npy_layouts_numpy_writes_all_decode():
+    a = np.arange(12, dtype=np.float32).reshape(3, 4)
+    for arr in (a, np.asfortranarray(a), a.astype(">f4"), np.zeros((0, 4), np.float32)):
+        buf = io.BytesIO()
+        np.save(buf, arr)
+        for data in (buf.getvalue(), codecs.encode_npy(arr)):
+            b = codecs.decode_npy(data)
+            np.testing.assert_array_equal(b, arr)
+            b[...] = 0  # decoded arrays are the caller's to modify
+    v2 = _npy_header((2, 3), version=(2, 0)) + a[:2, :3].tobytes()
+    np.testing.assert_array_equal(codecs.decode_npy(v2), a[:2, :3])
+
+
+def test_depth_npy_shape_and_dtype_are_checked_from_the_header():
+    data = codecs.encode_npy(np.ones((6, 5), np.float32))
+    assert codecs.decode_depth_npy(data, shape=(6, 5)).shape == (6, 5)
+    with pytest.raises(InputError) as e:
+        codecs.decode_depth_npy(data, shape=(4, 5))
+    assert e.value.code == "shape_mismatch"
+    with pytest.raises(CodecError) as e:
+        codecs.decode_depth_npy(_npy_header((6, 5), descr="<c8") + bytes(240))
+    assert e.value.code == "bad_depth"
+    assert codecs.decode_depth_npy(codecs.encode_npy(np.ones((6, 5, 1), np.float32)), shape=(6, 5)).shape == (6, 5)
+
+
 class TestDecodeImage:
     def test_modes_become_rgb_uint8(self):
         for mode in ("L", "RGBA", "CMYK", "P", "I;16", "LA", "1"):

@@ -94,13 +94,15 @@ def decompression_bomb(side: int = 8000) -> bytes:
 
 
 @functools.lru_cache(None)
-def zstd_bomb(size: int = 512 * 1024 * 1024) -> bytes:
-    """zstd frame that inflates to ``size`` bytes (an npy header then zeros), a few KB on the wire."""
+def zstd_bomb(size: int = 512 * 1024 * 1024, shape: tuple | None = None, descr: str = "<f4") -> bytes:
+    """zstd frame that inflates to ``size`` bytes (an npy header then zeros), a few KB on the wire.
+
+    ``shape``: what the header declares (default: as many float32 as the zeros hold)."""
     import zstandard
 
     header = io.BytesIO()
-    np.lib.format.write_array_header_1_0(header, {"descr": "<f4", "fortran_order": False,
-                                                  "shape": (size // 4 // 4096, 4096)})
+    np.lib.format.write_array_header_1_0(header, {"descr": descr, "fortran_order": False,
+                                                  "shape": shape or (size // 4 // 4096, 4096)})
     cctx = zstandard.ZstdCompressor(level=3)
     out = io.BytesIO()
     with cctx.stream_writer(out, closefd=False) as w:
@@ -260,8 +262,11 @@ def http_cases() -> list[Case]:
         Case("depth_zero_bytes", 400, ("empty_payload",), files=_img_depth(lambda: b"")),
         Case("depth_absurd_metres_npy", 422, ("bad_depth",),
              files=_img_depth(lambda: npy(np.full((H, W), 1e7, np.float32)), dname="d.npy")),
-        Case("depth_zstd_bomb", 413, ("too_large",), files=_img_depth(zstd_bomb, dname="d.npy.zst"),
-             note="a few KB of zstd inflating to 512 MB"),
+        Case("depth_zstd_bomb", 422, ("shape_mismatch",), files=_img_depth(zstd_bomb, dname="d.npy.zst"),
+             note="a few KB of zstd inflating to 512 MB: refused from its .npy header, before inflating"),
+        Case("depth_zstd_bomb_right_shape", 413, ("too_large",),
+             files=_img_depth(lambda: zstd_bomb(shape=(H, W), descr="<f16"), dname="d.npy.zst"),
+             note="a header of the image's size but 16-byte floats, then 512 MB of zeros"),
         Case("depth_scale_zero", 422, ("bad_depth_scale",), files=_img_depth(depth_png16), data={"depth_scale": "0"}),
         Case("depth_scale_nan", 422, ("bad_depth_scale",), files=_img_depth(depth_png16), data={"depth_scale": "nan"}),
         Case("depth_scale_text", 422, ("bad_depth_scale",), files=_img_depth(depth_png16), data={"depth_scale": "abc"}),

@@ -13,7 +13,7 @@ import httpx
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO / "bench"))
 
-BOMBS = ("depth_zstd_bomb", "image_decompression_bomb_64mpx", "depth_npy_header_lies", "image_huge_dimensions_header")
+BOMBS = ("depth_zstd_bomb", "depth_zstd_bomb_right_shape", "image_decompression_bomb_64mpx", "depth_npy_header_lies", "image_huge_dimensions_header")
 
 
 def test_bombs_leave_no_memory_behind():
