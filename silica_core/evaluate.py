@@ -170,14 +170,15 @@ def evaluate_records(pipe, records, *, options: EvalOptions | None = None, progr
 
 
 def _grid_row(it, p, fused) -> list:
-    """input | gt mask | predicted mask | gt depth | predicted disparity | fused depth."""
-    from .visualize import colorize, colorize_disparity, overlay_mask
+    """input | gt mask | predicted mask | gt depth | predicted disparity | fused depth (glass images with
+    sensor depth only: table III; blank otherwise)."""
+    from .visualize import colorize_depth, colorize_disparity, overlay_mask
 
     blank = np.zeros_like(it.rgb)
     row = [it.rgb, it.mask if it.mask is not None else blank, overlay_mask(it.rgb, p.mask)]
-    row.append(colorize(it.depth, cmap="Spectral_r") if it.depth is not None else blank)
+    row.append(colorize_depth(it.depth) if it.depth is not None else blank)
     row.append(colorize_disparity(p.disparity))
-    row.append(colorize(fused, cmap="Spectral_r") if fused is not None else blank)
+    row.append(colorize_depth(fused) if fused is not None else blank)
     return row
 
 

@@ -15,7 +15,7 @@ def _lut(name: str) -> np.ndarray:
     return (cmap(np.linspace(0.0, 1.0, 256))[:, :3] * 255.0 + 0.5).astype(np.uint8)  # [256, 3]
 
 
-def colorize(values: np.ndarray, *, cmap: str = "Spectral_r", vmin: float | None = None,
+def colorize(values: np.ndarray, *, cmap: str = "Spectral", vmin: float | None = None,
              vmax: float | None = None, invalid_rgb=(0, 0, 0)) -> np.ndarray:
     """``[H, W]`` float -> ``[H, W, 3]`` uint8; NaN pixels get ``invalid_rgb``.
 
@@ -36,13 +36,13 @@ def colorize(values: np.ndarray, *, cmap: str = "Spectral_r", vmin: float | None
 
 
 def colorize_disparity(disparity: np.ndarray) -> np.ndarray:
-    """Near = warm. Disparity in [0, 1] (larger = nearer)."""
-    return colorize(disparity, cmap="Spectral", vmin=0.0, vmax=1.0)
+    """Near = warm (red), far = cool (blue). Disparity in [0, 1] (larger = nearer)."""
+    return colorize(disparity, cmap="Spectral_r", vmin=0.0, vmax=1.0)
 
 
 def colorize_depth(depth_m: np.ndarray) -> np.ndarray:
-    """Metric depth with near = warm, percentile-scaled, invalid = black."""
-    return colorize(depth_m, cmap="Spectral_r")
+    """Metric depth with near = warm (red), far = cool (blue), percentile-scaled, invalid = black."""
+    return colorize(depth_m, cmap="Spectral")
 
 
 def overlay_mask(image: np.ndarray, mask: np.ndarray, *, color=(0, 200, 255), alpha: float = 0.5) -> np.ndarray:
