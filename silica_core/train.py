@@ -560,6 +560,16 @@ def train(cfg: TrainConfig, *, resume: bool = True, progress: bool = True, stop_
         step, history = int(s["step"]), list(s["history"])
         if scaler is not None and s.get("scaler"):
             scaler.load_state_dict(s["scaler"])
+        summary["resumed"] = {"step": step}
+        saved_lr = float(sched.base_lrs[0])
+        if saved_lr != cfg.lr:
+            # the scheduler's state would silently keep the saved peak lr: a new one is applied, and said
+            log.warning("resume: lr changed from %g to %g (the cosine over %d steps continues at step %d)",
+                        saved_lr, cfg.lr, cfg.steps, step)
+            sched.base_lrs = [cfg.lr for _ in opt.param_groups]
+            for g, lam in zip(opt.param_groups, sched.lr_lambdas):
+                g["initial_lr"], g["lr"] = cfg.lr, cfg.lr * lam(sched.last_epoch)
+            summary["resumed"]["lr"] = {"from": saved_lr, "to": cfg.lr}
         log.info("resumed from %s at step %d", st, step)
     val_records = open_records(cfg.val_data)[: cfg.val_samples] if cfg.val_data else []
     val_log = []

@@ -61,6 +61,20 @@ def test_resume_is_bitwise_exact(tmp_path, data):
     assert full["loss_last"] == pytest.approx(np.mean([h["loss"] for h in b["history"][-20:]]))
 
 
+def test_resume_with_a_new_lr_or_length_uses_them(tmp_path, data):
+    from silica_core.train import _lr_factor
+
+    train(cfg(tmp_path, data), progress=False, stop_after=4)
+    s = train(cfg(tmp_path, data, steps=10, lr=3e-4), progress=False)  # longer, lower lr
+    assert s["resumed"] == {"step": 4, "lr": {"from": 1e-3, "to": 3e-4}}
+    st = torch.load(tmp_path / "checkpoints" / "step_0000010.pt", weights_only=False)
+    assert st["sched"]["base_lrs"] == [3e-4]
+    assert st["opt"]["param_groups"][0]["lr"] == pytest.approx(3e-4 * _lr_factor(10, 10, 2))
+    # resuming with what was saved changes nothing (the bitwise-exact path)
+    s = train(cfg(tmp_path, data, steps=12, lr=3e-4), progress=False)
+    assert s["resumed"] == {"step": 10}
+
+
 def test_positional_switcher_export_reproduces_validation(tmp_path, data):
     from silica_core.evaluate import evaluate_records
     from silica_core.pipeline import SilicaPipeline
