@@ -1,7 +1,9 @@
 """Dataset evaluation with the paper's protocol (tables I, II, III).
 
 - Table I, segmentation: per-image glass-class IoU and mean IoU over {background, glass}
-  (:mod:`silica_core.metrics`), averaged over images with a ground-truth mask.
+  (:mod:`silica_core.metrics`), averaged over images with a ground-truth mask; also the same average
+  over the images that contain glass (negatives predicted clean score 1.0 and flatter the first), the
+  pooled all-pixel glass IoU and the share of glass-free images predicted clean.
 - Table II, depth: the predicted affine-invariant disparity is least-squares aligned to the
   ground-truth depth in disparity space over valid pixels, inverted and clipped to the depth range,
   then AbsRel / delta1 / delta2 per image, averaged over images.
@@ -71,6 +73,7 @@ class EvalResult:
         g = self.glass_depth
         return {
             "glass_iou": self.segmentation.get("glass_iou"), "miou": self.segmentation.get("miou"),
+            "glass_iou_glass_images": self.segmentation.get("glass_iou_glass_images"),
             "abs_rel": self.depth.get("abs_rel"), "delta1": self.depth.get("delta1"),
             "glass_abs_rel_filter": g.get("mask_filter", {}).get("abs_rel"),
             "glass_abs_rel_no_filter": g.get("no_filter", {}).get("abs_rel"),
@@ -85,6 +88,9 @@ class EvalResult:
         s, d, g = self.segmentation, self.depth, self.glass_depth
         lines = [f"Table I  segmentation ({s.get('n_images', 0)} images)",
                  f"  glass IoU {f(s.get('glass_iou'), True)} %   mIoU (bg, glass) {f(s.get('miou'), True)} %",
+                 f"  glass IoU on the {s.get('n_glass_images', 0)} images with glass {f(s.get('glass_iou_glass_images'), True)} %"
+                 f"   pooled over all pixels {f(s.get('pooled_glass_iou'), True)} %"
+                 f"   negatives predicted clean {f(s.get('negatives_clean'), True)} %",
                  f"Table II affine-aligned depth ({d.get('n_images', 0)} images)",
                  f"  AbsRel {f(d.get('abs_rel'))}   delta1 {f(d.get('delta1'), True)} %   delta2 {f(d.get('delta2'), True)} %",
                  f"Table III glass-region metric depth, aligned to sensor ({g.get('n_images', 0)} images with glass)"]

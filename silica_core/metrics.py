@@ -165,32 +165,49 @@ def mean_iou(pred: np.ndarray, target: np.ndarray) -> float:
 
 @dataclass
 class SegScores:
-    glass_iou: float
+    glass_iou: float  # per image, then averaged (a glass-free image predicted glass-free counts 1.0)
     miou: float
     n_images: int
+    glass_iou_glass_images: float = float("nan")  # the same average over the images that contain glass
+    n_glass_images: int = 0
+    negatives_clean: float = float("nan")  # share of glass-free images predicted glass-free
+    pooled_glass_iou: float = float("nan")  # one confusion matrix over every pixel of the dataset
 
     def to_dict(self) -> dict:
-        return {"glass_iou": self.glass_iou, "miou": self.miou, "n_images": self.n_images}
+        return {"glass_iou": self.glass_iou, "miou": self.miou, "n_images": self.n_images,
+                "glass_iou_glass_images": self.glass_iou_glass_images, "n_glass_images": self.n_glass_images,
+                "negatives_clean": self.negatives_clean, "pooled_glass_iou": self.pooled_glass_iou}
 
 
 class SegmentationAccumulator:
-    """Averages per-image glass IoU and mIoU over a dataset (per image, then over images)."""
+    """Averages per-image glass IoU and mIoU over a dataset (per image, then over images), and keeps
+    what a dataset with glass-free images needs besides: the average over glass images only, the share
+    of clean negatives and the pooled (all-pixel) glass IoU."""
 
     def __init__(self):
         self.glass: list[float] = []
         self.miou: list[float] = []
+        self.has_glass: list[bool] = []
+        self.cm = np.zeros((2, 2), np.int64)
 
     def update(self, pred: np.ndarray, target: np.ndarray) -> None:
         cm = confusion_2class(pred, target)
         iou = iou_from_confusion(cm)
         self.glass.append(1.0 if np.isnan(iou[1]) else float(iou[1]))
         self.miou.append(float(np.nanmean(iou)))
+        self.has_glass.append(bool(np.asarray(target).any()))
+        self.cm += cm
 
     def compute(self) -> SegScores:
         n = len(self.glass)
         if not n:
             return SegScores(float("nan"), float("nan"), 0)
-        return SegScores(float(np.mean(self.glass)), float(np.mean(self.miou)), n)
+        g, has = np.asarray(self.glass), np.asarray(self.has_glass)
+        return SegScores(float(g.mean()), float(np.mean(self.miou)), n,
+                         glass_iou_glass_images=float(g[has].mean()) if has.any() else float("nan"),
+                         n_glass_images=int(has.sum()),
+                         negatives_clean=float((g[~has] == 1.0).mean()) if (~has).any() else float("nan"),
+                         pooled_glass_iou=float(iou_from_confusion(self.cm)[1]))
 
 
 class DepthAccumulator:

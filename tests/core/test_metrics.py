@@ -32,6 +32,17 @@ def test_iou_constructed_cases():
     acc.update(z, z)
     s = acc.compute()
     assert s.n_images == 2 and s.glass_iou == pytest.approx(0.75)
+    # a negative with a false positive, so negatives no longer flatter the average
+    fp = np.zeros((3, 3), bool)
+    fp[0, 0] = True
+    acc.update(fp, z)
+    s = acc.compute()
+    assert s.glass_iou == pytest.approx(1.5 / 3)
+    assert s.n_glass_images == 1 and s.glass_iou_glass_images == pytest.approx(0.5)
+    assert s.negatives_clean == pytest.approx(0.5)  # one of two negatives predicted glass-free
+    # pooled over every pixel of the dataset: TP 4, FP 1, FN 4
+    assert s.pooled_glass_iou == pytest.approx(4 / 9)
+    assert set(s.to_dict()) >= {"glass_iou", "miou", "n_images", "glass_iou_glass_images", "pooled_glass_iou"}
 
 
 def test_align_affine_matches_lstsq_in_both_spaces(rng):
