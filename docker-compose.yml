@@ -18,6 +18,8 @@ x-silica-env: &silica-env
   SILICA_DRAIN_TIMEOUT_S: ${SILICA_DRAIN_TIMEOUT_S:-30}
   SILICA_API_KEYS: ${SILICA_API_KEYS:-}
   SILICA_LOG_LEVEL: ${SILICA_LOG_LEVEL:-info}
+  # replicas are only exposed to nginx, so its X-Forwarded-For is trusted (the client address for fairness)
+  SILICA_FORWARDED_ALLOW_IPS: ${SILICA_FORWARDED_ALLOW_IPS:-*}
   HF_HUB_OFFLINE: ${HF_HUB_OFFLINE:-1}
 
 services:

@@ -59,3 +59,15 @@ def require_api_key(request: Request) -> None:
     keys: ApiKeys = request.app.state.api_keys
     if not keys.check(ApiKeys.presented(request.headers)):
         raise ServiceError("unauthorized", UNAUTHORIZED_MESSAGE, headers={"WWW-Authenticate": "Bearer"})
+
+
+def client_identity(request: Request) -> str:
+    """Who a request is from, for fairness: its API key (as a short digest, never the key) when keys are
+    configured (so the key was checked), else its address (after uvicorn's trusted-proxy rewrite of
+    X-Forwarded-For). An unchecked key is ignored: made-up keys must not buy a client extra lanes."""
+    keys: ApiKeys = request.app.state.api_keys
+    key = ApiKeys.presented(request.headers) if keys.enabled else None
+    if key:
+        return "key:" + _digest(key).hex()[:16]
+    host = request.client.host if request.client else None
+    return f"addr:{host or 'unknown'}"

@@ -88,6 +88,7 @@ def run(args) -> int:
         access_log=settings.access_log, lifespan="on", ws_max_size=settings.max_upload_bytes,
         ws_ping_interval=settings.ws_ping_interval_s, ws_ping_timeout=settings.ws_ping_timeout_s,
         timeout_graceful_shutdown=GRACE_AFTER_DRAIN_S, server_header=False,
+        proxy_headers=True, forwarded_allow_ips=settings.forwarded_allow_ips,
     )
     server = _server_class()(config, app.state.runtime)
     log.info("settings: %s", settings.public())

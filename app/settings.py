@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -51,6 +51,12 @@ class Settings(BaseSettings):
     max_timeout_ms: int = Field(300_000, ge=1, description="largest timeout_ms / deadline_ms accepted")
     retry_after_s: int = Field(1, ge=0, description="Retry-After seconds on 503")
     cpu_workers: int = Field(0, ge=0, description="threads for decode / geometry / encode; 0 = min(4, cores)")
+    http_fairness: Literal["client", "shared"] = Field(
+        "client", description="`client`: each HTTP client (its API key, else its address) is its own round-robin "
+                              "lane, so one client's backlog cannot delay another's frames; `shared`: one lane for all HTTP")
+    forwarded_allow_ips: Annotated[list[str], NoDecode] = Field(
+        ["127.0.0.1"], description="proxies trusted for X-Forwarded-For (the client address used for fairness and "
+                                   "logs; uvicorn's forwarded_allow_ips); `*` = any, e.g. behind the compose nginx")
 
     # --- stream
     stream_deadline_ms: int = Field(1000, ge=1, description="per-frame deadline of a stream without deadline_ms")
@@ -72,7 +78,7 @@ class Settings(BaseSettings):
                                                          description="comma list of allowed browser origins; empty = CORS off")
     drain_timeout_s: float = Field(30.0, ge=0, description="on SIGTERM, longest wait for queued and in-flight work")
 
-    @field_validator("image_formats", "api_keys", "cors_origins", mode="before")
+    @field_validator("image_formats", "api_keys", "cors_origins", "forwarded_allow_ips", mode="before")
     @classmethod
     def _lists(cls, value):
         return _split_list(value)

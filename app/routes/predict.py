@@ -13,7 +13,7 @@ from starlette.requests import ClientDisconnect
 
 from silica_core.errors import InputError
 
-from ..auth import require_api_key
+from ..auth import client_identity, require_api_key
 from ..errors import ServiceError, error_response, request_id_of, to_service_error
 from ..service import MEDIA_TYPES, FrameOptions, choose_kind, parse_depth_scale, parse_formats, \
     parse_intrinsics, parse_outputs, parse_timeout_ms
@@ -166,7 +166,9 @@ async def predict(
         options.resolve_outputs(depth is not None)  # refuse depth_required / intrinsics_required before queueing
         head = {"request_id": rid, "frame": {"frame_id": f.get("frame_id"), "seq": _parse_int("seq", f.get("seq")),
                                              "stamp": _parse_float("stamp", f.get("stamp"))}}
-        work = asyncio.create_task(service.predict(image, depth, options, kind=kind, head=head, arrival=arrival))
+        lane = f"http:{client_identity(request)}" if settings.http_fairness == "client" else "http"
+        work = asyncio.create_task(service.predict(image, depth, options, kind=kind, head=head, arrival=arrival,
+                                                   lane=lane))
         gone = asyncio.create_task(_until_disconnect(request.receive))
         try:
             await asyncio.wait({work, gone}, return_when=asyncio.FIRST_COMPLETED)

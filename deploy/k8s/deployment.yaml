@@ -46,6 +46,8 @@ spec:
             - {name: SILICA_MAX_BATCH_SIZE, value: "8"}
             - {name: SILICA_MAX_QUEUE, value: "64"}
             - {name: SILICA_DRAIN_TIMEOUT_S, value: "30"}
+            # the ingress / service proxy in front: trust its X-Forwarded-For (client address for HTTP fairness)
+            - {name: SILICA_FORWARDED_ALLOW_IPS, value: "*"}
             - {name: HF_HUB_OFFLINE, value: "1"}
             - name: SILICA_API_KEYS
               valueFrom: {secretKeyRef: {name: silica-api-keys, key: keys, optional: true}}
