@@ -170,6 +170,22 @@ class _Base:
             return None
         return delay
 
+    def _after_try(self, req: PreparedRequest, attempt: int, resp: Optional[httpx.Response],
+                   exc: Optional[Exception]) -> Optional[float]:
+        """The retry rule, shared by both clients: after try ``attempt`` (0-based) gave ``resp`` or raised
+        ``exc``, the seconds to wait before the next try, or None when ``resp`` is the answer. Raises
+        :class:`ConnectionFailed` when the server cannot be reached (and retrying is over) or timed out."""
+        if exc is not None:
+            if isinstance(exc, httpx.ConnectError):
+                delay = self._next_delay(req, attempt, None) if self.retry.retry_connect_errors else None
+                if delay is None:
+                    raise ConnectionFailed(f"cannot reach {self.base_url}: {exc}") from exc
+                return delay
+            raise ConnectionFailed(f"{self.base_url} did not answer in time: {exc}") from exc
+        if resp.status_code != 503 or not self.retry.should_retry(resp.status_code, attempt):
+            return None
+        return self._next_delay(req, attempt, parse_retry_after(resp.headers.get("retry-after")))
+
     @staticmethod
     def _remaining_timeout_ms(req: PreparedRequest) -> None:
         if req.deadline is not None:  # a retry gets only what is left of the caller's budget
@@ -229,22 +245,16 @@ class SilicaClient(_Base):
         attempt = 0
         while True:
             t0 = time.perf_counter()
+            resp = exc = None
             try:
                 resp = self._http.post(self._url("/v1/predict"), files=req.files, data=req.data, headers=req.headers,
                                        timeout=self._http_timeout(req))
-            except httpx.ConnectError as exc:
-                delay = self._next_delay(req, attempt, None) if self.retry.retry_connect_errors else None
-                if delay is None:
-                    raise ConnectionFailed(f"cannot reach {self.base_url}: {exc}") from exc
-            except httpx.TimeoutException as exc:
-                raise ConnectionFailed(f"{self.base_url} did not answer in time: {exc}") from exc
-            else:
-                rt = (time.perf_counter() - t0) * 1000.0
-                if resp.status_code not in (503,) or not self.retry.should_retry(resp.status_code, attempt):
-                    return parse_response(resp, attempts=attempt + 1, round_trip_ms=rt)
-                delay = self._next_delay(req, attempt, parse_retry_after(resp.headers.get("retry-after")))
-                if delay is None:
-                    return parse_response(resp, attempts=attempt + 1, round_trip_ms=rt)
+            except (httpx.ConnectError, httpx.TimeoutException) as e:
+                exc = e
+            rt = (time.perf_counter() - t0) * 1000.0
+            delay = self._after_try(req, attempt, resp, exc)
+            if delay is None:
+                return parse_response(resp, attempts=attempt + 1, round_trip_ms=rt)
             self._sleep(delay)
             attempt += 1
             self._remaining_timeout_ms(req)
@@ -315,21 +325,15 @@ class AsyncSilicaClient(_Base):
         attempt = 0
         while True:
             t0 = time.perf_counter()
+            resp = exc = None
             try:
                 resp = await self.post_once(req)
-            except httpx.ConnectError as exc:
-                delay = self._next_delay(req, attempt, None) if self.retry.retry_connect_errors else None
-                if delay is None:
-                    raise ConnectionFailed(f"cannot reach {self.base_url}: {exc}") from exc
-            except httpx.TimeoutException as exc:
-                raise ConnectionFailed(f"{self.base_url} did not answer in time: {exc}") from exc
-            else:
-                rt = (time.perf_counter() - t0) * 1000.0
-                if resp.status_code != 503 or not self.retry.should_retry(resp.status_code, attempt):
-                    return await asyncio.to_thread(parse_response, resp, attempts=attempt + 1, round_trip_ms=rt)
-                delay = self._next_delay(req, attempt, parse_retry_after(resp.headers.get("retry-after")))
-                if delay is None:
-                    return await asyncio.to_thread(parse_response, resp, attempts=attempt + 1, round_trip_ms=rt)
+            except (httpx.ConnectError, httpx.TimeoutException) as e:
+                exc = e
+            rt = (time.perf_counter() - t0) * 1000.0
+            delay = self._after_try(req, attempt, resp, exc)
+            if delay is None:
+                return await asyncio.to_thread(parse_response, resp, attempts=attempt + 1, round_trip_ms=rt)
             await self._sleep(delay)
             attempt += 1
             self._remaining_timeout_ms(req)
