@@ -22,16 +22,15 @@ import signal
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-import httpx
 import orjson
 from PIL import Image
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from clients import SilicaClient, SilicaClientError  # noqa: E402
 from clients.load import LoadConfig, run_once  # noqa: E402
 
 DATA = REPO.parent / "shared" / "data"
@@ -67,17 +66,12 @@ class Server:
         self.log = open(Path(tempfile.gettempdir()) / f"bench_{self.name}.log", "wb")
         self.proc = subprocess.Popen(self.cmd, env={**os.environ, **self.env}, cwd=REPO, stdout=self.log,
                                      stderr=subprocess.STDOUT, start_new_session=True)
-        end = time.monotonic() + 180
-        while time.monotonic() < end:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"{self.name} exited with {self.proc.returncode}; see {self.log.name}")
-            try:
-                if httpx.get(self.url + "/readyz", timeout=2).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.5)
-        raise RuntimeError(f"{self.name} not ready in 180 s")
+        try:
+            with SilicaClient(self.url, timeout=2) as c:
+                c.wait_ready(180, 0.5, process=self.proc)
+        except SilicaClientError as exc:
+            raise RuntimeError(f"{self.name}: {exc}; see {self.log.name}") from exc
+        return self
 
     def __exit__(self, *exc):
         try:

@@ -156,7 +156,7 @@ async def drive(url: str, jpeg: bytes, depth_png: bytes, concurrency: int, secon
 
 
 def bench_http(args, jpeg, depth_png) -> dict:
-    import httpx
+    from clients import SilicaClient
 
     port = free_port()
     env = {**os.environ, "SILICA_MAX_BATCH_SIZE": str(args.batch), "SILICA_ACCESS_LOG": "false",
@@ -169,16 +169,8 @@ def bench_http(args, jpeg, depth_png) -> dict:
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     try:
-        end = time.monotonic() + 300
-        while time.monotonic() < end:
-            try:
-                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if proc.poll() is not None:
-                raise RuntimeError("silica serve exited")
-            time.sleep(0.2)
+        with SilicaClient(url, timeout=1) as c:
+            c.wait_ready(300, process=proc)
         return asyncio.run(drive(url, jpeg, depth_png, args.concurrency, args.seconds, args.warm_seconds))
     finally:
         proc.terminate()

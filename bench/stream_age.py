@@ -35,13 +35,13 @@ import threading
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 import orjson
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from clients import SilicaClient  # noqa: E402
 from clients.stream import AsyncStream  # noqa: E402
 from silica_core import codecs, wire  # noqa: E402
 from silica_core.frame import process_frame  # noqa: E402
@@ -261,16 +261,8 @@ def main() -> int:
                             env={**os.environ, "SILICA_ACCESS_LOG": "false", "SILICA_LOG_LEVEL": "warning"},
                             start_new_session=True)
     try:
-        end = time.monotonic() + 120
-        while time.monotonic() < end:
-            try:
-                if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.3)
-        else:
-            raise RuntimeError("service not ready")
+        with SilicaClient(url, timeout=2) as c:
+            c.wait_ready(120, 0.3, process=proc)
         runs.append(asyncio.run(app_stream(url, jpeg, depth, fps=a.fps, duration=a.duration)))
         print(runs[-1], flush=True)
         runs.append(asyncio.run(app_fifo(url, jpeg, depth, fps=a.fps, duration=a.duration)))

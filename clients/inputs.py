@@ -12,7 +12,6 @@ as float32 metres ``.npy`` (NaN = invalid) to keep sub-millimetre values.
 
 from __future__ import annotations
 
-import io
 import os
 from pathlib import Path
 from typing import Any, Optional, Sequence, Union

@@ -9,10 +9,9 @@ Both keep one connection pool (HTTP keep-alive, connection reuse), ask for the b
 from __future__ import annotations
 
 import asyncio
-import math
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Optional, Sequence, Union
+from typing import Any, Callable, Optional, Union
 
 import httpx
 import orjson
@@ -275,9 +274,14 @@ class SilicaClient(_Base):
         except httpx.HTTPError:
             return False
 
-    def wait_ready(self, timeout: float = 60.0, interval: float = 0.2) -> None:
+    def wait_ready(self, timeout: float = 60.0, interval: float = 0.2, *, process=None) -> None:
+        """Block until ``/readyz`` is 200. ``process``: the ``subprocess.Popen`` serving it, if you
+        started one; its exit ends the wait at once (with its return code) instead of at the timeout."""
         end = time.monotonic() + timeout
         while not self.ready():
+            if process is not None and process.poll() is not None:
+                raise SilicaClientError(f"the server process exited with {process.returncode} before "
+                                        f"{self.base_url} was ready")
             if time.monotonic() > end:
                 raise SilicaClientError(f"{self.base_url} not ready after {timeout} s")
             time.sleep(interval)

@@ -19,9 +19,11 @@ validation runs a ``SilicaPipeline`` over the in-memory modules, so inference re
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -273,6 +275,17 @@ def encode_targets(vae, t: torch.Tensor, scaling: float, device, batch: int = 32
         b = t[s:s + batch].float()[:, None].expand(-1, 3, -1, -1)
         outs.append(encode(vae, b, scaling, device, batch))
     return torch.cat(outs)
+
+
+def _latent_key(vae, scaling: float, images: torch.Tensor, targets: torch.Tensor, hflip: bool) -> str:
+    """Digest of what a latent set is computed from: the VAE weights, scaling, the pixels, the flip."""
+    h = hashlib.blake2b(digest_size=16)
+    for t in vae.state_dict().values():
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    h.update(f"{scaling!r}|{hflip}|{tuple(images.shape)}|{tuple(targets.shape)}".encode())
+    h.update(images.contiguous().numpy().tobytes())
+    h.update(targets.contiguous().numpy().tobytes())
+    return h.hexdigest()
 
 
 def latent_scaling(vae, images: torch.Tensor, device, n: int = 64) -> float:
@@ -529,17 +542,30 @@ def train(cfg: TrainConfig, *, resume: bool = True, progress: bool = True, stop_
     # ---- latents (cached once; the VAE is frozen)
     t0 = time.perf_counter()
 
-    def latents(img, tgt):
+    summary["latents_from_cache"] = []
+
+    def latents(task, img, tgt):
         if img is None:
             return None
+        # cached in the run dir, keyed by everything that went in: a resume does not re-encode
+        path, key = out / "latents" / f"{task}.pt", _latent_key(vae, sf, img, tgt, cfg.hflip)
+        if path.exists():
+            c = torch.load(path, map_location="cpu", weights_only=True)
+            if c.get("key") == key:
+                summary["latents_from_cache"].append(task)
+                return LatentSet(c["x"], c["y"])
         x, y = encode(vae, img, sf, device), encode_targets(vae, tgt, sf, device)
         if cfg.hflip:
             x = torch.cat([x, encode(vae, img.flip(-1), sf, device)])
             y = torch.cat([y, encode_targets(vae, tgt.flip(-1), sf, device)])
+        path.parent.mkdir(exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        torch.save({"key": key, "x": x, "y": y}, tmp)
+        os.replace(tmp, path)
         return LatentSet(x, y)
 
-    seg_lat = latents(seg_img, seg_tgt) if want_seg else None
-    dep_lat = latents(dep_img, dep_tgt) if want_depth else None
+    seg_lat = latents("segmentation", seg_img, seg_tgt) if want_seg else None
+    dep_lat = latents("depth", dep_img, dep_tgt) if want_depth else None
     summary["encode_seconds"] = time.perf_counter() - t0
 
     # ---- stage 2: U-Net

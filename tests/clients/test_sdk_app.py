@@ -13,7 +13,6 @@ from clients.asgi import SyncASGITransport, lifespan
 from silica_core.io import read_depth, read_image
 
 from client_helpers import make_app
-from loopback import LoopbackServer
 
 TUM_K = (525.0, 525.0, 319.5, 239.5)
 

@@ -3,7 +3,6 @@ config errors, ping, and reconnect with the session config re-sent."""
 
 from __future__ import annotations
 
-import asyncio
 import time
 
 import numpy as np

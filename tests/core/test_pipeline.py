@@ -7,7 +7,7 @@ import torch
 from PIL import Image
 
 from silica_core.errors import InputError, ModelLoadError
-from silica_core.pipeline import PreparedImage, SilicaPipeline, resolve_source
+from silica_core.pipeline import SilicaPipeline, resolve_source
 
 
 def _check_prediction(out, i, h, w):

@@ -49,7 +49,9 @@ def test_resume_is_bitwise_exact(tmp_path, data):
     full = train(cfg(tmp_path / "a", data), progress=False)
     part = train(cfg(tmp_path / "b", data), progress=False, stop_after=4)
     assert part["stopped_at"] == 4
-    train(cfg(tmp_path / "b", data), progress=False)  # resumes from step_0000004.pt
+    assert part["latents_from_cache"] == []
+    resumed = train(cfg(tmp_path / "b", data), progress=False)  # resumes from step_0000004.pt
+    assert resumed["latents_from_cache"] == ["segmentation", "depth"]  # a resume does not re-encode
     a = torch.load(tmp_path / "a" / "checkpoints" / "step_0000006.pt", weights_only=False)
     b = torch.load(tmp_path / "b" / "checkpoints" / "step_0000006.pt", weights_only=False)
     for k in a["unet"]:
@@ -113,3 +115,13 @@ def test_export_state_matches_the_final_export(tmp_path, data):
     for (ka, va), (kb, vb) in zip(a.unet.state_dict().items(), b.unet.state_dict().items()):
         assert ka == kb and torch.equal(va, vb)
     assert torch.equal(a.seg_embedding, b.seg_embedding)
+
+
+def test_latent_cache_is_keyed_by_what_was_encoded(tmp_path, data):
+    train(cfg(tmp_path, data, steps=2), progress=False)
+    again = train(cfg(tmp_path, data, steps=2), progress=False)
+    assert again["latents_from_cache"] == ["segmentation", "depth"]
+    flipped = train(cfg(tmp_path, data, steps=2, hflip=True), progress=False)  # other inputs: re-encoded
+    assert flipped["latents_from_cache"] == []
+    fewer = train(cfg(tmp_path, data, steps=2, hflip=True, max_seg_samples=3), progress=False)
+    assert fewer["latents_from_cache"] == ["depth"]
