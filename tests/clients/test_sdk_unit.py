@@ -212,3 +212,18 @@ def test_the_sdk_imports_without_torch_diffusers_or_app():
             "print(bad); sys.exit(1 if bad else 0)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_wait_ready_stops_when_the_server_process_exits():
+    import subprocess
+    import sys
+
+    from clients import SilicaClient, SilicaClientError
+    from loopback import free_port
+
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; sys.exit(3)"])
+    t0 = time.monotonic()
+    with SilicaClient(f"http://127.0.0.1:{free_port()}", timeout=1) as c:
+        with pytest.raises(SilicaClientError, match="exited with 3"):
+            c.wait_ready(60, 0.05, process=proc)
+    assert time.monotonic() - t0 < 20  # not the 60 s timeout
