@@ -1,6 +1,6 @@
 """Error codes -> HTTP status, the JSON error body, request ids, and the exception handlers.
 
-Every error a client sees is ``{"error": {"code", "message", "request_id"}}`` with a stable ``code``.
+Every error a client sees is ``{"error": {"code", "message", "request_id", "retryable"}}`` with a stable ``code``.
 Core code raises typed :mod:`silica_core.errors`; they are mapped here, at the edge.
 """
 
@@ -99,14 +99,21 @@ def to_service_error(exc: BaseException, request_id: str = "", *, retry_after_s:
     return err
 
 
-def error_body(code: str, message: str, request_id: str) -> dict:
-    return {"error": {"code": code, "message": message, "request_id": request_id}}
+def error_doc(code: str, message: str, request_id: Optional[str], *, status: Optional[int] = None) -> dict:
+    """The error object every client sees (HTTP body, WebSocket message): ``retryable`` is true when the
+    same request may succeed later unchanged (the 503 family), which a WebSocket has no status to say."""
+    status = status or STATUS_BY_CODE.get(code, 500)
+    return {"code": code, "message": message, "request_id": request_id, "retryable": status in RETRYABLE}
+
+
+def error_body(code: str, message: str, request_id: str, *, status: Optional[int] = None) -> dict:
+    return {"error": error_doc(code, message, request_id, status=status)}
 
 
 def error_response(err: ServiceError, request_id: str) -> Response:
     headers = {**err.headers, "X-Request-ID": request_id}
-    return Response(orjson.dumps(error_body(err.code, err.message, request_id)), status_code=err.status,
-                    media_type="application/json", headers=headers)
+    return Response(orjson.dumps(error_body(err.code, err.message, request_id, status=err.status)),
+                    status_code=err.status, media_type="application/json", headers=headers)
 
 
 def request_id_of(request) -> str:

@@ -26,7 +26,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 from silica_core import wire
 from silica_core.errors import CodecError, InputError, SilicaError
 
-from .errors import ServiceError, to_service_error
+from .errors import ServiceError, error_doc, to_service_error
 from .scheduler import Cancelled, DeadlineExceeded, Job, ShuttingDown, Superseded
 from .service import FrameOptions, parse_depth_scale, parse_formats, parse_intrinsics, parse_outputs, \
     parse_timeout_ms
@@ -129,7 +129,7 @@ class StreamSession:
         self.metrics.stream_frames.labels(kind).inc()
         doc = {"type": kind, **frame.meta}
         if err is not None:
-            doc["error"] = {"code": err.code, "message": err.message, "request_id": self.id}
+            doc["error"] = error_doc(err.code, err.message, self.id, status=err.status)
         await self._send_text(doc)
 
     async def _error(self, frame: Frame, exc: BaseException) -> None:
@@ -167,16 +167,15 @@ class StreamSession:
         try:
             msg = orjson.loads(text)
         except orjson.JSONDecodeError:
-            await self._send_text({"type": "error", "error": {"code": "bad_request", "message":
-                                   "text messages must be JSON", "request_id": self.id}})
+            await self._send_text({"type": "error", "error": error_doc("bad_request", "text messages must be JSON",
+                                                                       self.id)})
             return
         kind = msg.get("type") if isinstance(msg, dict) else None
         if kind == "ping":
             await self._send_text({"type": "pong", "t": time.time(), **({"id": msg["id"]} if "id" in msg else {})})
         else:
-            await self._send_text({"type": "error", "error": {"code": "bad_request", "message":
-                                   f"unknown message type {kind!r}; send binary frames or {{'type': 'ping'}}",
-                                   "request_id": self.id}})
+            await self._send_text({"type": "error", "error": error_doc(
+                "bad_request", f"unknown message type {kind!r}; send binary frames or {{'type': 'ping'}}", self.id)})
 
     async def _on_frame(self, data: bytes) -> None:
         arrival = self._loop.time()
@@ -184,7 +183,7 @@ class StreamSession:
             header, blobs = wire.unpack(data, magic=wire.FRAME_MAGIC)
         except CodecError as exc:
             await self._send_text({"type": "error", "seq": None, "frame_id": None, "stamp": None,
-                                   "error": {"code": exc.code, "message": str(exc), "request_id": self.id}})
+                                   "error": error_doc(exc.code, str(exc), self.id)})
             return
         frame = Frame(_frame_meta(header), blobs.get("image", b""), blobs.get("depth"), arrival,
                       arrival + self.options.timeout_s)
@@ -278,8 +277,7 @@ class StreamSession:
         while self._pending and not self._closed:
             await asyncio.sleep(0.01)
         await self._send_text({"type": "error", "seq": None, "frame_id": None, "stamp": None,
-                               "error": {"code": "shutting_down", "message": "the service is shutting down",
-                                         "request_id": self.id}})
+                               "error": error_doc("shutting_down", "the service is shutting down", self.id)})
         await self.close(CLOSE_RESTART, "service restart")
         await self.abort()  # do not wait for the client's side of the closing handshake
 

@@ -14,10 +14,10 @@ class ConnectionFailed(SilicaClientError):
 
 
 class APIError(SilicaClientError):
-    """The service answered with an error document ``{"error": {"code", "message", "request_id"}}``."""
+    """The service answered with an error document ``{"error": {"code", "message", "request_id", "retryable"}}``."""
 
     def __init__(self, status: int, code: str, message: str, request_id: Optional[str] = None,
-                 retry_after: Optional[float] = None, attempts: int = 1):
+                 retry_after: Optional[float] = None, attempts: int = 1, retryable: Optional[bool] = None):
         super().__init__(f"{status} {code}: {message}" + (f" (request {request_id})" if request_id else ""))
         self.status = status
         self.code = code
@@ -25,6 +25,8 @@ class APIError(SilicaClientError):
         self.request_id = request_id
         self.retry_after = retry_after
         self.attempts = attempts
+        #: the same request may succeed later unchanged: the server's flag, else status 503
+        self.retryable = retryable if retryable is not None else status == 503
 
 
 class BadRequestError(APIError):
@@ -44,7 +46,7 @@ class DeadlineExceeded(APIError):
 
 
 def error_for(status: int, code: str, message: str, request_id: Optional[str] = None,
-              retry_after: Optional[float] = None, attempts: int = 1) -> APIError:
+              retry_after: Optional[float] = None, attempts: int = 1, retryable: Optional[bool] = None) -> APIError:
     cls = APIError
     if status == 401:
         cls = AuthError
@@ -54,4 +56,4 @@ def error_for(status: int, code: str, message: str, request_id: Optional[str] = 
         cls = ServiceUnavailable
     elif status == 504:
         cls = DeadlineExceeded
-    return cls(status, code, message, request_id, retry_after, attempts)
+    return cls(status, code, message, request_id, retry_after, attempts, retryable)

@@ -85,6 +85,7 @@ def build_predict_request(
 
 def _error_from_response(resp: httpx.Response, attempts: int):
     code, message, rid = f"http_{resp.status_code}", resp.reason_phrase or "", resp.headers.get("x-request-id")
+    retryable = None
     try:
         doc = orjson.loads(resp.content)
         err = doc.get("error") if isinstance(doc, dict) else None
@@ -92,11 +93,13 @@ def _error_from_response(resp: httpx.Response, attempts: int):
             code = err.get("code") or code
             message = err.get("message") or message
             rid = err.get("request_id") or rid
+            retryable = err.get("retryable") if isinstance(err.get("retryable"), bool) else None
         elif isinstance(doc, dict) and "detail" in doc:  # a framework-level error (e.g. 404 route)
             message = str(doc["detail"])
     except Exception:
         message = resp.text[:200] or message
-    return error_for(resp.status_code, code, message, rid, parse_retry_after(resp.headers.get("retry-after")), attempts)
+    return error_for(resp.status_code, code, message, rid, parse_retry_after(resp.headers.get("retry-after")), attempts,
+                     retryable)
 
 
 def parse_response(resp: httpx.Response, *, attempts: int, round_trip_ms: float) -> PredictResult:

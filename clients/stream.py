@@ -45,8 +45,15 @@ from .results import PredictResult, StreamEvent
 log = logging.getLogger("silica.stream")
 
 _STATUS_KINDS = ("superseded", "expired", "error")
-#: handshake refusals worth reconnecting for (the others, e.g. a bad config or API key, are final)
+#: handshake refusals worth reconnecting for when the server does not say (servers before ``retryable``)
 TRANSIENT_CODES = frozenset({"not_ready", "shutting_down", "too_many_streams"})
+
+
+def _is_transient(err: dict) -> bool:
+    """A refusal worth reconnecting for: the server's ``retryable`` flag, else the known codes; a bad
+    config or API key is final."""
+    flag = err.get("retryable")
+    return bool(flag) if isinstance(flag, bool) else err.get("code") in TRANSIENT_CODES
 
 
 class _Transient(Exception):
@@ -280,7 +287,7 @@ class AsyncStream:
                     hello = orjson.loads(await asyncio.wait_for(ws.recv(), self.connect_timeout))
                     if hello.get("type") != "ready":
                         err = hello.get("error") or {"code": "unexpected", "message": str(hello)}
-                        if err.get("code") in TRANSIENT_CODES:  # warming up, restarting, full: try again
+                        if _is_transient(err):  # warming up, restarting, full: try again
                             raise _Transient(err)
                         raise StreamConfigError(err)
                     self._ws, self.session_id, self.server_config = ws, hello.get("session_id"), hello.get("config")

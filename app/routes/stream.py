@@ -11,6 +11,7 @@ from starlette.websockets import WebSocketState
 from silica_core.errors import InputError
 
 from ..auth import UNAUTHORIZED_MESSAGE, ApiKeys
+from ..errors import error_doc
 from ..stream import CLOSE_POLICY, CLOSE_RESTART, CLOSE_TRY_LATER, StreamSession, parse_config
 
 router = APIRouter()
@@ -18,8 +19,7 @@ router = APIRouter()
 
 async def _refuse(ws: WebSocket, code: str, message: str, close_code: int) -> None:
     try:
-        await ws.send_text(orjson.dumps({"type": "error", "error": {"code": code, "message": message,
-                                                                     "request_id": None}}).decode())
+        await ws.send_text(orjson.dumps({"type": "error", "error": error_doc(code, message, None)}).decode())
         await ws.close(close_code, code)
     except Exception:
         pass

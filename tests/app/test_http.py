@@ -28,6 +28,7 @@ def assert_error(resp, status: int, code: str):
     body = resp.json()
     assert set(body) == {"error"} and body["error"]["code"] == code, body
     assert body["error"]["message"] and body["error"]["request_id"] == resp.headers["x-request-id"]
+    assert body["error"]["retryable"] is (status == 503), body  # the 503 family only
     return body["error"]
 
 

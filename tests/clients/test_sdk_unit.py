@@ -227,3 +227,18 @@ def test_wait_ready_stops_when_the_server_process_exits():
         with pytest.raises(SilicaClientError, match="exited with 3"):
             c.wait_ready(60, 0.05, process=proc)
     assert time.monotonic() - t0 < 20  # not the 60 s timeout
+
+
+def test_retryable_comes_from_the_server_flag_else_the_status():
+    from clients.sdk import _error_from_response
+    from clients.stream import _is_transient
+
+    def resp(status, err):
+        return httpx.Response(status, json={"error": err}, request=httpx.Request("POST", "http://x/v1/predict"))
+
+    assert _error_from_response(resp(503, {"code": "queue_full", "message": "m", "retryable": True}), 1).retryable
+    assert not _error_from_response(resp(422, {"code": "bad_depth", "message": "m", "retryable": False}), 1).retryable
+    assert _error_from_response(resp(503, {"code": "queue_full", "message": "m"}), 1).retryable  # older server
+    assert _is_transient({"code": "too_many_streams", "retryable": True})
+    assert not _is_transient({"code": "too_many_streams", "retryable": False})  # the flag wins
+    assert _is_transient({"code": "not_ready"}) and not _is_transient({"code": "unauthorized"})

@@ -384,6 +384,8 @@ def check_response(case: Case, resp) -> list[str]:
         problems.append(f"code {err.get('code')!r}, expected one of {case.codes}")
     if not err.get("message") or not err.get("request_id"):
         problems.append("error document lacks message or request_id")
+    if err.get("retryable") is not (resp.status_code == 503):
+        problems.append(f"retryable is {err.get('retryable')!r} on a {resp.status_code}")
     return problems
 
 

@@ -43,6 +43,7 @@ def test_ws_case(client, case):
         first = _recv_json(ws)
         if case.then is None:  # the config itself is refused, then the socket closes
             assert first["type"] == "error" and first["error"]["code"] in case.codes, first
+            assert first["error"]["retryable"] is False, first  # a bad config: reconnecting will not help
             with pytest.raises(WebSocketDisconnect) as closed:
                 ws.receive_text()
             assert closed.value.code in (1008, 1003, 1011) and closed.value.code != 1011
@@ -52,6 +53,7 @@ def test_ws_case(client, case):
         ws.send_bytes(bad) if isinstance(bad, bytes) else ws.send_text(bad)
         reply = _recv_json(ws)
         assert reply["type"] == "error" and reply["error"]["code"] in case.codes, reply
+        assert reply["error"]["retryable"] is False, reply
         # the session survives: a heartbeat and a good frame still work
         ws.send_text('{"type": "ping"}')
         assert _recv_json(ws)["type"] == "pong"
