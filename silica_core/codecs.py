@@ -16,6 +16,7 @@ specific :class:`InputError` subclass) with a message that says what was wrong.
 from __future__ import annotations
 
 import io
+import math
 from typing import Iterable
 
 import numpy as np
@@ -360,7 +361,8 @@ def decode_npy(data: bytes, *, max_bytes: int = 1 << 30, check_header=None) -> n
             shape, fortran, dtype = _read_npy_header(src)
             if dtype.hasobject:
                 raise CodecError("pickled / object .npy payloads are refused", code="pickle_refused")
-            need = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+            count = math.prod(shape)  # Python ints: a crafted shape cannot wrap around
+            need = count * dtype.itemsize
             if not compressed and need > len(data) - src.tell():
                 raise CodecError(f"cannot read .npy payload: the header says {shape} {dtype} but the payload is "
                                  "shorter")
@@ -382,7 +384,7 @@ def decode_npy(data: bytes, *, max_bytes: int = 1 << 30, check_header=None) -> n
     if got < need:
         raise CodecError(f"cannot read .npy payload: the header says {shape} {dtype} but the payload is shorter")
     try:
-        arr = np.frombuffer(buf, dtype=dtype, count=int(np.prod(shape, dtype=np.int64)))
+        arr = np.frombuffer(buf, dtype=dtype, count=count)
         return arr.reshape(shape, order="F" if fortran else "C")
     except (ValueError, TypeError) as exc:
         raise CodecError(f"cannot read .npy payload: {exc}") from exc

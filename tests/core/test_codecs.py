@@ -254,3 +254,12 @@ class TestDecodeImage:
         assert len(data) < 1_000_000
         with pytest.raises(TooLargeError):
             codecs.decode_image(data, max_pixels=20_000_000)
+
+
+def test_npy_header_whose_element_count_overflows_int64_is_refused():
+    import zstandard
+
+    huge = _npy_header((1 << 40, 1 << 40, 1 << 40))  # 2^120 elements: wraps to 0 in int64
+    for data in (huge + bytes(64), zstandard.ZstdCompressor().compress(huge + bytes(64))):
+        with pytest.raises((CodecError, TooLargeError)):
+            codecs.decode_npy(data)
