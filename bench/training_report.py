@@ -59,11 +59,50 @@ def _env() -> dict:
     return {"machine": f"{os.cpu_count()}-core CPU, no GPU", "python": platform.python_version(), "commit": commit}
 
 
+def _pct(x) -> str:
+    return "-" if x is None or x != x else f"{100 * x:.1f}"
+
+
+def _num(x) -> str:
+    return "-" if x is None or x != x else f"{x:.3f}"
+
+
+def _row(label: str, ev: dict | None) -> str:
+    """One markdown row: table I (all images, glass images, pooled), II, III and the filter gain."""
+    if not ev:
+        return f"| {label} | (not evaluated) |"
+    s, d, g = ev["segmentation"], ev["depth"], ev.get("glass_depth", {})
+    raw, nf, mf = (g.get(k, {}).get("abs_rel") for k in ("sensor", "no_filter", "mask_filter"))
+    gain = f"{nf / mf:.2f}x" if nf and mf else "-"
+    return (f"| {label} | {_pct(s.get('glass_iou'))} | {_pct(s.get('glass_iou_glass_images'))} | "
+            f"{_pct(s.get('pooled_glass_iou'))} | {_pct(s.get('miou'))} | {_num(d.get('abs_rel'))} | "
+            f"{_pct(d.get('delta1'))} | {_num(raw)} | {_num(nf)} | {_num(mf)} | {gain} |")
+
+
+HEADER = ("| model / data | glass IoU % | glass IoU %, glass images | pooled glass IoU % | mIoU % | AbsRel | "
+          "delta1 % | glass AbsRel, raw sensor | fused, no filter | fused, mask filter | filter gain |\n"
+          "|---|---|---|---|---|---|---|---|---|---|---|")
+
+
+def markdown(default: dict, abl: dict) -> str:
+    """The README / model-card tables, from the two JSON documents."""
+    lines = [HEADER]
+    for label, m in default["models"].items():
+        lines.append(_row(f"{label}, synthetic test", m["synthetic_test"]))
+        lines.append(_row(f"{label}, ClearGrasp real", m["cleargrasp"]))
+    lines += ["", HEADER.replace("model / data", "ablation (synthetic test)")]
+    for v, r in abl["runs"].items():
+        loss = (r.get("train") or {}).get("loss_last")
+        lines.append(_row(f"{r['variant']} (final loss {_num(loss)})", r["test"]))
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", default="runs")
     ap.add_argument("--out", default="bench/results")
     ap.add_argument("--ablation-prefix", default="abl6k_", help="ablation run dirs are RUNS/PREFIX{clip,...}")
+    ap.add_argument("--markdown", action="store_true", help="also print the README / model-card tables")
     a = ap.parse_args(argv)
     runs, out = Path(a.runs), Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -92,6 +131,8 @@ def main(argv=None) -> int:
                           "test": _eval(runs / "eval" / name / "test" / "results.json")}
     (out / "training_ablations.json").write_text(json.dumps(abl, indent=2, default=float) + "\n")
     print(f"wrote {out / 'training_default.json'} and {out / 'training_ablations.json'}")
+    if a.markdown:
+        print(markdown(default, abl))
     return 0
 
 

@@ -19,14 +19,16 @@ def test_report_collects_stages_models_and_ablations(tmp_path):
     ev = runs / "eval" / "xl" / "test"
     ev.mkdir(parents=True)
     ev.joinpath("results.json").write_text(json.dumps(
-        {"n_images": 3, "segmentation": {"glass_iou": 0.7}, "per_image": [{"name": "a"}],
-         "model": {"name": "m", "source": "/somewhere/local"}}))
+        {"n_images": 3, "segmentation": {"glass_iou": 0.7, "glass_iou_glass_images": 0.5}, "depth": {"abs_rel": 0.25},
+         "glass_depth": {"sensor": {"abs_rel": 1.2}, "no_filter": {"abs_rel": 0.9}, "mask_filter": {"abs_rel": 0.3}},
+         "per_image": [{"name": "a"}], "model": {"name": "m", "source": "/somewhere/local"}}))
     abl = runs / "eval" / "abl6k_positional" / "test"
     abl.mkdir(parents=True)
-    abl.joinpath("results.json").write_text(json.dumps({"n_images": 3, "segmentation": {"glass_iou": 0.2}}))
+    abl.joinpath("results.json").write_text(json.dumps({"n_images": 3, "segmentation": {"glass_iou": 0.2},
+                                                        "depth": {}}))
     out = tmp_path / "results"
     r = subprocess.run([sys.executable, str(REPO / "bench" / "training_report.py"), "--runs", str(runs),
-                        "--out", str(out)], capture_output=True, text=True, cwd=REPO, timeout=60)
+                        "--out", str(out), "--markdown"], capture_output=True, text=True, cwd=REPO, timeout=60)
     assert r.returncode == 0, r.stderr
     d = json.loads((out / "training_default.json").read_text())
     stages = {s["run_dir"].rsplit("/", 1)[-1]: s for s in d["stages"]}
@@ -38,3 +40,6 @@ def test_report_collects_stages_models_and_ablations(tmp_path):
     a = json.loads((out / "training_ablations.json").read_text())
     assert a["runs"]["positional"]["test"]["segmentation"]["glass_iou"] == 0.2
     assert a["runs"]["clip"]["test"] is None and "--task-switcher positional" in a["runs"]["positional"]["command"]
+    # the markdown row of the shipped model: IoU 70.0 / 50.0, AbsRel 0.250, filter gain 0.9 / 0.3
+    assert "| shipped: stage 4, synthetic test | 70.0 | 50.0 | - | - | 0.250 | - | 1.200 | 0.900 | 0.300 | 3.00x |" in r.stdout
+    assert "(not evaluated)" in r.stdout
