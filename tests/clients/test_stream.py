@@ -120,6 +120,32 @@ def _wait(cond, timeout: float = 10.0) -> None:
         time.sleep(0.02)
 
 
+def test_a_frame_in_flight_when_the_link_drops_is_reported_lost_then_the_stream_recovers(small_pipeline, frame):
+    """Wi-Fi goes under the robot while the server computes its frame: exactly one ``lost`` event for
+    it, then the stream reconnects by itself and the next frame gets its result."""
+    from pipeline_proxy import ProxyPipeline
+
+    rgb, _ = frame
+    events = []
+    with LoopbackServer(make_app(ProxyPipeline(small_pipeline, delay=1.0))) as srv:
+        s = SilicaClient(srv.url).stream(outputs=["mask"], deadline_ms=10000, on_event=events.append)
+        s.start()
+        try:
+            s.send(rgb)
+            _wait(lambda: s.stream.stats["sent"] == 1)
+            time.sleep(0.3)  # the server is computing it
+            s.stream._loop.call_soon_threadsafe(s.stream._ws.transport.abort)  # the link dies, no close frame
+            _wait(lambda: len(events) == 1)
+            assert events[0].kind == "lost" and s.stream.stats["lost"] == 1
+            _wait(lambda: s.stream.connected, timeout=20)
+            assert s.stream.connects == 2
+            s.send(rgb)
+            _wait(lambda: len(events) == 2, timeout=20)
+            assert events[1].kind == "result"
+        finally:
+            s.close()
+
+
 def test_transient_refusal_is_retried_until_the_service_has_room(small_pipeline, frame):
     rgb, _ = frame
     with LoopbackServer(make_app(small_pipeline, max_streams=1)) as srv:
