@@ -72,16 +72,17 @@ def _row(label: str, ev: dict | None) -> str:
     if not ev:
         return f"| {label} | (not evaluated) |"
     s, d, g = ev["segmentation"], ev["depth"], ev.get("glass_depth", {})
-    raw, nf, mf = (g.get(k, {}).get("abs_rel") for k in ("sensor", "no_filter", "mask_filter"))
+    raw, nf, mf, gtm = (g.get(k, {}).get("abs_rel") for k in ("sensor", "no_filter", "mask_filter", "gt_mask_filter"))
     gain = f"{nf / mf:.2f}x" if nf and mf else "-"
     return (f"| {label} | {_pct(s.get('glass_iou'))} | {_pct(s.get('glass_iou_glass_images'))} | "
             f"{_pct(s.get('pooled_glass_iou'))} | {_pct(s.get('miou'))} | {_num(d.get('abs_rel'))} | "
-            f"{_pct(d.get('delta1'))} | {_num(raw)} | {_num(nf)} | {_num(mf)} | {gain} |")
+            f"{_pct(d.get('delta1'))} | {_num(raw)} | {_num(nf)} | {_num(mf)} | {gain} | {_num(gtm)} |")
 
 
 HEADER = ("| model / data | glass IoU % | glass IoU %, glass images | pooled glass IoU % | mIoU % | AbsRel | "
-          "delta1 % | glass AbsRel, raw sensor | fused, no filter | fused, mask filter | filter gain |\n"
-          "|---|---|---|---|---|---|---|---|---|---|---|")
+          "delta1 % | glass AbsRel, raw sensor | fused, no filter | fused, mask filter | filter gain | "
+          "GT mask (oracle) |\n"
+          "|---|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def markdown(default: dict, abl: dict) -> str:

@@ -11,7 +11,9 @@
   (``fit_scale_shift``) with the predicted glass mask excluded from the fit ("mask filter") or not,
   fused (sensor outside the predicted mask, aligned model depth inside), and scored against the
   glass-aware ground truth inside the ground-truth glass region. The raw sensor depth there is
-  scored too, as the baseline the robot would otherwise have. ``coverage`` is the share of
+  scored too, as the baseline the robot would otherwise have, and so is the fusion with the
+  ground-truth mask in place of the predicted one (``gt_mask_filter``, an oracle that separates the
+  model's depth on glass from its segmentation). ``coverage`` is the share of
   ground-truth glass pixels with a finite value (holes are left out of AbsRel / delta, so read
   both).
 """
@@ -77,6 +79,7 @@ class EvalResult:
             "abs_rel": self.depth.get("abs_rel"), "delta1": self.depth.get("delta1"),
             "glass_abs_rel_filter": g.get("mask_filter", {}).get("abs_rel"),
             "glass_abs_rel_no_filter": g.get("no_filter", {}).get("abs_rel"),
+            "glass_abs_rel_gt_mask": g.get("gt_mask_filter", {}).get("abs_rel"),
         }
 
     def tables(self) -> str:
@@ -95,7 +98,7 @@ class EvalResult:
                  f"  AbsRel {f(d.get('abs_rel'))}   delta1 {f(d.get('delta1'), True)} %   delta2 {f(d.get('delta2'), True)} %",
                  f"Table III glass-region metric depth, aligned to sensor ({g.get('n_images', 0)} images with glass)"]
         for key, label in (("sensor", "raw sensor      "), ("no_filter", "fused, no filter"),
-                           ("mask_filter", "fused, mask filt")):
+                           ("mask_filter", "fused, mask filt"), ("gt_mask_filter", "GT mask (oracle)")):
             r = g.get(key, {})
             lines.append(f"  {label}  AbsRel {f(r.get('abs_rel'))}   delta1 {f(r.get('delta1'), True)} %   "
                          f"delta2 {f(r.get('delta2'), True)} %   coverage {f(r.get('coverage'), True)} %")
@@ -120,7 +123,7 @@ def evaluate_records(pipe, records, *, options: EvalOptions | None = None, progr
     opt = options or EvalOptions()
     seg = SegmentationAccumulator()
     dep = DepthAccumulator()
-    gl = {k: DepthAccumulator() for k in ("sensor", "no_filter", "mask_filter")}
+    gl = {k: DepthAccumulator() for k in ("sensor", "no_filter", "mask_filter", "gt_mask_filter")}
     cov: dict[str, list] = {k: [] for k in gl}
     n_seg = n_dep = n_gl = 0
     per_image, rows = [], []
@@ -148,13 +151,16 @@ def evaluate_records(pipe, records, *, options: EvalOptions | None = None, progr
                 sens = np.where(np.isfinite(it.sensor_depth), it.sensor_depth, np.nan)
                 gl["sensor"].update(depth_scores(sens, gt, region))
                 cov["sensor"].append(float(np.isfinite(sens[region]).mean()) if region.any() else float("nan"))
-                for key, filt in (("no_filter", False), ("mask_filter", True)):
-                    s, c, fu = glass_region_scores(p.disparity, p.mask, it.sensor_depth, np.where(valid, gt, np.nan),
+                # the predicted mask without / with the filter (tables III), and the ground-truth mask in its
+                # place (an oracle: what the model's depth alone would give with a perfect segmentation)
+                for key, mask, filt in (("no_filter", p.mask, False), ("mask_filter", p.mask, True),
+                                        ("gt_mask_filter", it.mask, True)):
+                    s, c, fu = glass_region_scores(p.disparity, mask, it.sensor_depth, np.where(valid, gt, np.nan),
                                                    it.mask, use_mask_filter=filt, min_points=opt.min_points)
                     gl[key].update(s)
                     cov[key].append(c)
                     row[f"glass_abs_rel_{key}"] = s.abs_rel
-                    if filt:
+                    if key == "mask_filter":
                         fused = fu
         per_image.append(row)
         if grid_path is not None and len(rows) < opt.grid_images:

@@ -64,6 +64,19 @@ def test_perfect_prediction_scores_perfectly(tmp_path):
     assert g["sensor"]["delta1"] == 0.0 and g["mask_filter"]["coverage"] == 1.0
 
 
+def test_gt_mask_row_separates_the_depth_from_the_segmentation(tmp_path):
+    """A model with perfect disparity but no mask repairs nothing (mask filter row = the sensor's error);
+    the ground-truth-mask row (an oracle) shows its depth would have repaired the glass perfectly."""
+    gt, glass, sensor = scene()
+    write_ds(tmp_path, {"a": (gt, glass, sensor)})
+    disp = (0.5 / gt + 0.1).astype(np.float32)
+    pred = Prediction(np.zeros((H, W), np.float32), np.zeros((H, W), bool), disp)
+    g = evaluate_records(TablePredictor([pred]), folder_records(tmp_path), progress=False).glass_depth
+    assert g["mask_filter"]["abs_rel"] == pytest.approx(1.0) == g["sensor"]["abs_rel"]
+    assert g["gt_mask_filter"]["abs_rel"] == pytest.approx(0.0, abs=1e-5)
+    assert g["gt_mask_filter"]["coverage"] == 1.0
+
+
 def test_iou_of_a_shifted_mask(tmp_path):
     gt, glass, sensor = scene()
     write_ds(tmp_path, {"a": (gt, glass, sensor), "b": (gt, np.zeros_like(glass), sensor)})
