@@ -33,7 +33,12 @@ def _position_of_the_light_client(srv, proxy) -> int:
                 return c.post("/v1/predict", content=body, headers={"Content-Type": "image/jpeg", "X-API-Key": key})
 
             backlog = [asyncio.create_task(post(heavy, "key-a")) for _ in range(6)]
-            await asyncio.sleep(0.2)  # A's six frames are queued (one computing) before B sends one
+            scheduler = srv.app.state.runtime.service.scheduler
+            for _ in range(500):  # A's six frames are in (one computing, five queued) before B sends one
+                if len(proxy.calls) + scheduler.depth >= 6:
+                    break
+                await asyncio.sleep(0.01)
+            assert scheduler.depth >= 4, "A's backlog did not build up"
             rs = await asyncio.gather(post(light, "key-b"), *backlog)
             assert [r.status_code for r in rs] == [200] * 7
 
