@@ -15,6 +15,7 @@ import pytest
 from pydantic import ValidationError
 
 from app.main import create_app
+from clients import SilicaClient
 from app.settings import Settings
 
 from service_helpers import ProxyPipeline, free_port, make_settings
@@ -146,15 +147,8 @@ def test_sigterm_drains_then_exits_zero(small_jpeg):
                                             "SILICA_WARMUP": "false"})
     url = f"http://127.0.0.1:{port}"
     try:
-        end = time.monotonic() + 90
-        while time.monotonic() < end:
-            try:
-                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            assert proc.poll() is None, proc.stdout.read()
-            time.sleep(0.1)
+        with SilicaClient(url, timeout=1) as c:
+            c.wait_ready(180, 0.1, process=proc)  # a clear failure if it dies or never gets ready
 
         async def go():
             async with httpx.AsyncClient(base_url=url, timeout=60) as c:
