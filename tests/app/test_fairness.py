@@ -43,6 +43,7 @@ def _position_of_the_light_client(srv, proxy) -> int:
             assert [r.status_code for r in rs] == [200] * 7
 
     asyncio.run(go())
+    assert srv.app.state.runtime.service.scheduler._lanes == {}  # per-client lanes go when they empty
     sizes = proxy.computed_sizes()
     assert sorted(sizes) == sorted([(40, 50)] + [(48, 64)] * 6)  # (h, w)
     return sizes.index((40, 50))
