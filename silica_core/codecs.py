@@ -22,7 +22,7 @@ from typing import Iterable
 import numpy as np
 from PIL import Image, ImageOps
 
-from .errors import CodecError, InputError, TooLargeError, UnsupportedFormatError
+from .errors import CodecError, InputError, TooLargeError, UnsupportedFormatError, depth_size_mismatch
 
 try:  # zstandard is a hard dependency of the package; keep import errors readable
     import zstandard
@@ -397,8 +397,7 @@ def _depth_header_check(shape_hw):
         if dtype.kind not in "fui":
             raise CodecError(f"depth array must be numeric, got dtype {dtype}", code="bad_depth")
         if shape_hw is not None and tuple(shape[:2]) != tuple(shape_hw):
-            raise InputError(f"depth is {shape[1]}x{shape[0]} but the image is {shape_hw[1]}x{shape_hw[0]}; "
-                             "send depth registered to the image at the same size", code="shape_mismatch")
+            raise depth_size_mismatch(shape[:2], shape_hw)
 
     return check
 

@@ -50,3 +50,9 @@ class ModelLoadError(SilicaError):
     """A checkpoint could not be found or loaded."""
 
     code = "model_load_error"
+
+
+def depth_size_mismatch(depth_hw, image_hw) -> InputError:
+    """The one error for a sensor depth map whose size is not its image's (``shape_mismatch``)."""
+    return InputError(f"depth is {depth_hw[1]}x{depth_hw[0]} but the image is {image_hw[1]}x{image_hw[0]}; "
+                      "send depth registered to the image at the same size", code="shape_mismatch")

@@ -8,7 +8,7 @@ from typing import Optional
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, depth_size_mismatch
 from .geometry import Alignment, Intrinsics, backproject, recover_glass_depth
 
 #: Sensor depths beyond this many metres are refused as absurd (no RGB-D camera reaches it).
@@ -32,8 +32,7 @@ def check_sensor_depth(depth: np.ndarray, image_hw: tuple[int, int]) -> np.ndarr
     if d.ndim != 2:
         raise InputError(f"depth must be 2-D [H, W], got shape {d.shape}", code="bad_depth")
     if tuple(d.shape) != tuple(image_hw):
-        raise InputError(f"depth is {d.shape[1]}x{d.shape[0]} but the image is {image_hw[1]}x{image_hw[0]}; "
-                         "send depth registered to the image at the same size", code="shape_mismatch")
+        raise depth_size_mismatch(d.shape, image_hw)
     d = d.astype(np.float32, copy=True)
     finite = np.isfinite(d)
     if (d[finite] < 0).any():
