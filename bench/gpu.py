@@ -312,7 +312,7 @@ def make_pipe(master, dtype_name: str, device: torch.device) -> SilicaPipeline:
     if device.type == "cuda":  # as SilicaPipeline.from_pretrained does
         u.to(memory_format=torch.channels_last)
         v.to(memory_format=torch.channels_last)
-    return SilicaPipeline(u, v, seg, depth, config, device=device, dtype=dt, source="bench")
+    return SilicaPipeline(u, v, {"segmentation": seg, "depth": depth}, config, device=device, dtype=dt, source="bench")
 
 
 # ----------------------------------------------------------------------------------------------

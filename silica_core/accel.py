@@ -352,6 +352,11 @@ def accelerate_pipeline(pipe, *, compile: bool = False, cuda_graphs: bool = Fals
     when ``cuda_graphs`` is set too); ``"max-autotune-no-cudagraphs"`` trades minutes of start-up
     for autotuned GEMM / convolution kernels.
     """
+    if pipe.profile.family != "silica":
+        from .errors import ModelLoadError
+
+        raise ModelLoadError(f"the accelerated forward computes the silica family's step only; a "
+                             f"{pipe.profile.family} checkpoint runs on the pipeline's own forward")
     prev = pipe.__dict__.get("_forward_tensor")
     if isinstance(prev, AcceleratedForward):
         prev.restore()

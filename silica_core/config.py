@@ -24,9 +24,11 @@ class SilicaConfig:
         pad_multiple: processed images are padded (edge-replicate) to a multiple of this.
         task_switcher: ``"clip"`` (the paper's text conditioning) or ``"positional"`` (eq. 3,
             a U-Net with ``class_embed_type="projection"`` gets the switcher vector as ``class_labels``).
-        depth_output: what the depth head predicts; only ``"disparity"`` (affine-invariant) is supported.
+        depth_output: what the depth head predicts: ``"disparity"`` (affine-invariant, the paper's) or ``"depth"``.
+        family: the checkpoint family (``silica``, ``lotus-d``, ``marigold``); see :mod:`silica_core.profile`.
     """
 
+    family: str = "silica"
     name: str = "silica"
     description: str = ""
     prompts: dict = field(default_factory=lambda: {"segmentation": SEGMENTATION_PROMPT, "depth": DEPTH_PROMPT})
@@ -40,8 +42,8 @@ class SilicaConfig:
     def __post_init__(self):
         if self.task_switcher not in ("clip", "positional"):
             raise ModelLoadError(f"silica.json: task_switcher must be 'clip' or 'positional', got {self.task_switcher!r}")
-        if self.depth_output != "disparity":
-            raise ModelLoadError(f"silica.json: depth_output {self.depth_output!r} is not supported (disparity)")
+        if self.depth_output not in ("disparity", "depth"):
+            raise ModelLoadError(f"silica.json: depth_output must be 'disparity' or 'depth', got {self.depth_output!r}")
         if not 0.0 < float(self.mask_threshold) < 1.0:
             raise ModelLoadError("silica.json: mask_threshold must lie in (0, 1)")
         if self.processing_resolution < 0 or self.pad_multiple < 1:

@@ -1,45 +1,44 @@
-"""The SILICA single-step joint pipeline: one RGB image -> glass probability, mask and disparity.
+"""The SILICA single-step pipeline: one RGB image -> glass probability, mask and depth map.
 
 The call is split into three stages so a server can run them on different threads:
 
 1. :meth:`SilicaPipeline.prepare` (CPU, any thread): image -> :class:`PreparedImage`
-   (resized, edge-padded tensor plus what is needed to undo both);
+   (resized, padded tensor plus what is needed to undo both);
 2. :meth:`SilicaPipeline.forward` (the device worker): a batch of same-shaped prepared images ->
-   raw ``[N, Hp, Wp]`` glass and disparity maps, the paper's single deterministic step;
+   raw maps, the single deterministic step;
 3. :meth:`SilicaPipeline.finish` (CPU, any thread): raw maps -> :class:`Prediction` at input size.
 
 ``__call__`` runs all three for a list of images of any sizes, grouping equal processed shapes.
+How each stage computes (resizing, padding, conditioning, prediction type, decoding) is the
+checkpoint's :class:`~silica_core.profile.CheckpointProfile`, resolved once at load time.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence, Union
+from typing import Iterable, Optional, Sequence, Union
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from PIL import Image, ImageOps
 
+from .checkpoint import DEFAULT_MODEL_DIR, check_modules, resolve_source, weight_variant
 from .codecs import pil_to_rgb_array
 from .config import SilicaConfig
 from .errors import InputError, ModelLoadError, SilicaError
+from .profile import CheckpointProfile, resolve_profile
+
+__all__ = ["SilicaPipeline", "SilicaOutput", "Prediction", "PreparedImage", "RawMaps", "DEFAULT_MODEL_DIR",
+           "resolve_source", "check_load_args", "profile_from_config", "encode_prompts"]
 
 log = logging.getLogger(__name__)
 
 ImageLike = Union[np.ndarray, Image.Image]
-
-#: The embedded default checkpoint shipped inside the package.
-DEFAULT_MODEL_DIR = Path(__file__).parent / "weights" / "default"
-
-#: The positional task switcher vectors (paper eq. 3, as GeoWizard / Lotus): one-hot, then sin/cos.
-_SWITCH_SEG = (0.0, 1.0)
-_SWITCH_DEPTH = (1.0, 0.0)
 
 
 class ResourceExhaustedError(SilicaError):
@@ -53,7 +52,7 @@ class PreparedImage:
     """A preprocessed image and what postprocessing needs to undo the preprocessing.
 
     Attributes:
-        tensor: ``[3, Hp, Wp]`` float32 in [-1, 1] on the CPU, edge-padded.
+        tensor: ``[3, Hp, Wp]`` float32 in [-1, 1] on the CPU, padded as the profile says.
         original_size: ``(H, W)`` of the input image.
         processed_size: ``(h, w)`` after resizing, before padding.
     """
@@ -74,25 +73,38 @@ class PreparedImage:
 
 @dataclass
 class RawMaps:
-    """Forward output for one image at padded processing size: ``[Hp, Wp]`` float32 in [0, 1]."""
+    """Forward output for one image at decoded size, float32 in [0, 1]: ``glass`` (None for a
+    depth-only model) and ``depth`` (the depth head's map: disparity or depth, as the profile says)."""
 
-    glass: np.ndarray
-    disparity: np.ndarray
+    glass: Optional[np.ndarray]
+    depth: np.ndarray
+
+    @property
+    def disparity(self) -> np.ndarray:  # the name before depth-only checkpoints were served
+        return self.depth
 
 
 @dataclass
 class Prediction:
-    """SILICA's output for one image, at the input resolution.
+    """The model's output for one image, at the input resolution.
 
     Attributes:
-        glass_prob: ``[H, W]`` float32 in [0, 1], the averaged decoded segmentation map.
-        mask: ``[H, W]`` bool, ``glass_prob > mask_threshold``.
-        disparity: ``[H, W]`` float32 in [0, 1], affine-invariant disparity (larger = nearer).
+        glass_prob: ``[H, W]`` float32 in [0, 1], the averaged decoded segmentation map (None when the
+            checkpoint has no glass head).
+        mask: ``[H, W]`` bool, ``glass_prob > mask_threshold`` (None without a glass head).
+        depth_map: ``[H, W]`` float32 in [0, 1], the depth head's map exactly as the model predicts it.
+        depth_kind: ``"disparity"`` (affine-invariant, larger = nearer) or ``"depth"`` (larger = farther).
     """
 
-    glass_prob: np.ndarray
-    mask: np.ndarray
-    disparity: np.ndarray
+    glass_prob: Optional[np.ndarray]
+    mask: Optional[np.ndarray]
+    depth_map: np.ndarray
+    depth_kind: str = "disparity"
+
+    @property
+    def disparity(self) -> Optional[np.ndarray]:
+        """The depth map when the model predicts disparity, else None."""
+        return self.depth_map if self.depth_kind == "disparity" else None
 
 
 @dataclass
@@ -100,22 +112,29 @@ class SilicaOutput:
     """Outputs for a batch of images; lists are in input order (sizes may differ per image).
 
     Attributes:
-        glass_prob: list of ``[H_i, W_i]`` float32 in [0, 1].
-        mask: list of ``[H_i, W_i]`` bool.
-        disparity: list of ``[H_i, W_i]`` float32 in [0, 1], affine-invariant disparity.
+        glass_prob: list of ``[H_i, W_i]`` float32 in [0, 1] (entries None without a glass head).
+        mask: list of ``[H_i, W_i]`` bool (entries None without a glass head).
+        depth_map: list of ``[H_i, W_i]`` float32 in [0, 1], as the model predicts it.
+        depth_kind: ``"disparity"`` or ``"depth"``: what ``depth_map`` holds.
+        disparity: ``depth_map`` for disparity models, else a list of None.
         timings: seconds spent in ``prepare``, ``forward`` and ``finish`` for the whole batch.
     """
 
-    glass_prob: list[np.ndarray]
-    mask: list[np.ndarray]
-    disparity: list[np.ndarray]
+    glass_prob: list
+    mask: list
+    depth_map: list[np.ndarray]
+    depth_kind: str = "disparity"
     timings: dict = field(default_factory=dict)
 
+    @property
+    def disparity(self) -> list:
+        return list(self.depth_map) if self.depth_kind == "disparity" else [None] * len(self.depth_map)
+
     def __len__(self) -> int:
-        return len(self.mask)
+        return len(self.depth_map)
 
     def __getitem__(self, i: int) -> Prediction:
-        return Prediction(self.glass_prob[i], self.mask[i], self.disparity[i])
+        return Prediction(self.glass_prob[i], self.mask[i], self.depth_map[i], self.depth_kind)
 
 
 def _is_oom(exc: BaseException) -> bool:
@@ -175,49 +194,13 @@ def _resolve_dtype(dtype, device: torch.device) -> torch.dtype:
     return table[dtype]
 
 
-def resolve_source(source: str | os.PathLike | None) -> Path:
-    """A local checkpoint directory for ``source`` (None = embedded default, path, or hub id)."""
-    if source is None or str(source) in ("", "default"):
-        if not (DEFAULT_MODEL_DIR / "unet").is_dir():
-            raise ModelLoadError(f"the embedded default model is missing from {DEFAULT_MODEL_DIR}; "
-                                 "reinstall the package or build it with `silica build-default`")
-        return DEFAULT_MODEL_DIR
-    path = Path(source).expanduser()
-    if path.exists():
-        if not path.is_dir():
-            raise ModelLoadError(f"model path {path} is not a directory")
-        missing = [d for d in ("unet", "vae") if not (path / d).is_dir()]
-        if missing:
-            raise ModelLoadError(f"{path} is not a diffusers-layout checkpoint: missing {', '.join(missing)}/")
-        return path
-    text = str(source)
-    if text.startswith((".", "/", "~")) or text.count("/") != 1:
-        raise ModelLoadError(f"model path {text!r} does not exist (and is not a hub id 'owner/name')")
-    try:
-        from huggingface_hub import snapshot_download
-    except ImportError as exc:  # pragma: no cover
-        raise ModelLoadError("huggingface_hub is needed to load a hub id") from exc
-    try:  # cached copy first: no network needed
-        return Path(snapshot_download(text, local_files_only=True))
-    except Exception:
-        pass
-    os.environ.setdefault("HF_HUB_ETAG_TIMEOUT", "5")
-    os.environ.setdefault("HF_HUB_DOWNLOAD_TIMEOUT", "10")
-    try:
-        return Path(snapshot_download(text, allow_patterns=["*.json", "*.txt", "*.safetensors", "*.model"]))
-    except Exception as exc:
-        raise ModelLoadError(
-            f"cannot fetch {text!r} from the Hugging Face hub ({type(exc).__name__}: {exc}). "
-            "Download the checkpoint elsewhere and pass its local directory instead, e.g. "
-            "`silica serve --model /models/silica` or SILICA_MODEL=/models/silica") from exc
-
-
-def check_load_args(source: str | os.PathLike | None = None, device=None, dtype=None) -> None:
-    """Fail fast, before any weights are read: the model source, the device and the dtype.
+def check_load_args(source: str | os.PathLike | None = None, device=None, dtype=None, family=None) -> None:
+    """Fail fast, before any weights are read: the model source, its profile, the device and the dtype.
 
     Raises :class:`ModelLoadError` with a message that says what to fix.
     """
-    resolve_source(source)
+    path = resolve_source(source)
+    resolve_profile(path, family=family, label=str(source or ""))
     dev = str(device or "auto").lower()
     if dev.startswith("cuda"):
         if not torch.cuda.is_available():
@@ -230,18 +213,68 @@ def check_load_args(source: str | os.PathLike | None = None, device=None, dtype=
         raise ModelLoadError(str(exc)) from exc
 
 
-class SilicaPipeline:
-    """Single-step joint glass segmentation + disparity, on diffusers' U-Net and VAE.
+def profile_from_config(config: SilicaConfig) -> CheckpointProfile:
+    """The ``silica``-family profile of a :class:`SilicaConfig` (what training writes as silica.json)."""
+    from .profile import SWITCHERS
 
-    Build with :meth:`from_pretrained`. Holds the VAE, the U-Net and the two constant task
-    conditionings; the text encoder is used once at load time and then freed.
+    positional = config.task_switcher == "positional"
+    return CheckpointProfile(
+        family="silica", name=config.name, description=config.description, depth_output=config.depth_output,
+        timestep=config.timestep, conditioning="switcher" if positional else "prompt",
+        prompts={"segmentation": "", "depth": ""} if positional else dict(config.prompts),
+        switcher=dict(SWITCHERS["silica"]) if positional else None,
+        processing_resolution=config.processing_resolution, pad_multiple=config.pad_multiple,
+        mask_threshold=config.mask_threshold, sources={"family": "silica.json"}).check()
+
+
+def encode_prompts(path: Path, profile: CheckpointProfile, dtype: torch.dtype = torch.float32
+                   ) -> dict[str, torch.Tensor]:
+    """Each task's text embedding ``[1, L, C]`` (equal L), computed once; the text encoder is freed.
+
+    ``prompt_padding="max_length"`` pads to the tokenizer's 77 tokens as Stable Diffusion does;
+    ``"none"`` keeps the unpadded tokens (2 for the empty prompt), as Marigold and Lotus do.
+    """
+    from transformers import CLIPTextModel, CLIPTokenizer
+
+    check_modules(path)
+    try:
+        tokenizer = CLIPTokenizer.from_pretrained(path / "tokenizer")
+        variant = weight_variant(path / "text_encoder")
+        text_encoder = CLIPTextModel.from_pretrained(path / "text_encoder", torch_dtype=dtype, variant=variant).eval()
+    except ModelLoadError:
+        raise
+    except Exception as exc:
+        raise ModelLoadError(f"cannot load the text encoder / tokenizer from {path}: {exc}") from exc
+    texts = [profile.prompts[t] for t in profile.tasks]
+    if profile.prompt_padding == "max_length":
+        ids = tokenizer(texts, padding="max_length", max_length=tokenizer.model_max_length, truncation=True,
+                        return_tensors="pt").input_ids
+    else:
+        rows = [tokenizer(t, padding="do_not_pad", max_length=tokenizer.model_max_length, truncation=True,
+                          return_tensors="pt").input_ids for t in texts]
+        if len({r.shape[1] for r in rows}) != 1:
+            raise ModelLoadError("unpadded prompts of different token lengths cannot share one U-Net batch")
+        ids = torch.cat(rows)
+    with torch.no_grad():
+        emb = text_encoder(ids)[0]  # [T, L, C]
+    del text_encoder
+    return {t: emb[i:i + 1].clone() for i, t in enumerate(profile.tasks)}
+
+
+class SilicaPipeline:
+    """Single-step glass segmentation + depth on diffusers' U-Net and VAE, as the checkpoint's
+    profile says.
+
+    Build with :meth:`from_pretrained`. Holds the VAE, the U-Net and each task's constant
+    conditioning; the text encoder is used once at load time and then freed.
     """
 
-    def __init__(self, unet, vae, seg_embedding: torch.Tensor, depth_embedding: torch.Tensor,
-                 config: SilicaConfig, *, device: torch.device, dtype: torch.dtype, source: str = ""):
+    def __init__(self, unet, vae, conditions: dict[str, torch.Tensor], profile: CheckpointProfile | SilicaConfig, *,
+                 device: torch.device, dtype: torch.dtype, source: str = ""):
+        if isinstance(profile, SilicaConfig):  # training's in-memory pipelines
+            profile = profile_from_config(profile)
         self.unet = unet
         self.vae = vae
-        self.config = config
         self.device = device
         self.dtype = dtype
         self.source = source
@@ -255,18 +288,62 @@ class SilicaPipeline:
         self.uses_class_labels = unet.config.class_embed_type is not None
         if self.uses_class_labels and unet.config.class_embed_type != "projection":
             raise ModelLoadError(f"unsupported class_embed_type {unet.config.class_embed_type!r} (projection only)")
-        # [1, L, C] each; equal L so both tasks run as one batched U-Net call
-        self.seg_embedding = seg_embedding.to(device=device, dtype=dtype)
-        self.depth_embedding = depth_embedding.to(device=device, dtype=dtype)
-        switch = torch.tensor([_SWITCH_SEG, _SWITCH_DEPTH], dtype=torch.float32)
-        self.switch_labels = torch.cat([torch.sin(switch), torch.cos(switch)], dim=-1).to(device=device, dtype=dtype)
+        if self.uses_class_labels != (profile.conditioning == "switcher"):
+            raise ModelLoadError(f"the U-Net's class_embed_type={unet.config.class_embed_type!r} contradicts the "
+                                 f"profile's conditioning {profile.conditioning!r}")
+        self.profile = profile
+        # [1, L, C] each; equal L so all tasks run as one batched U-Net call
+        self.conditions = {t: conditions[t].to(device=device, dtype=dtype) for t in profile.tasks}
+        self.switch_labels = None
+        if profile.conditioning == "switcher":
+            sw = torch.tensor([profile.switcher[t] for t in profile.tasks], dtype=torch.float32)
+            self.switch_labels = torch.cat([torch.sin(sw), torch.cos(sw)], dim=-1).to(device=device, dtype=dtype)
+
+    # --- the profile under its older name, and the per-task conditionings
+
+    @property
+    def config(self) -> CheckpointProfile:
+        return self.profile
+
+    @config.setter
+    def config(self, value: CheckpointProfile) -> None:
+        self.profile = value.check()
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        return self.profile.tasks
+
+    @property
+    def has_mask(self) -> bool:
+        return self.profile.has_mask
+
+    @property
+    def depth_kind(self) -> str:
+        return self.profile.depth_output
+
+    @property
+    def seg_embedding(self) -> Optional[torch.Tensor]:
+        return self.conditions.get("segmentation")
+
+    @property
+    def depth_embedding(self) -> torch.Tensor:
+        return self.conditions["depth"]
 
     # ------------------------------------------------------------------------------------------
     # loading
 
     @classmethod
-    def from_pretrained(cls, source: str | os.PathLike | None = None, device=None, dtype=None) -> "SilicaPipeline":
-        """Load a checkpoint: ``None`` = embedded default, a local directory, or a hub id."""
+    def from_pretrained(cls, source: str | os.PathLike | None = None, device=None, dtype=None, *,
+                        family: Optional[str] = None, variant: Optional[str] = None,
+                        processing_resolution: Optional[int] = None) -> "SilicaPipeline":
+        """Load a checkpoint: ``None`` = embedded default, a local directory, or a hub id.
+
+        Args:
+            family: force the checkpoint family (``silica``, ``lotus-d``, ``marigold``) instead of
+                reading it from ``silica.json`` / the checkpoint's files.
+            variant: weight variant (``"fp16"``); found by itself when only variant files exist.
+            processing_resolution: override the checkpoint's default long edge (0 = native).
+        """
         from diffusers import AutoencoderKL, UNet2DConditionModel
 
         path = resolve_source(source)
@@ -274,13 +351,19 @@ class SilicaPipeline:
         if dev.type == "cuda" and not torch.cuda.is_available():
             raise ModelLoadError("device 'cuda' was asked for but CUDA is not available")
         dt = _resolve_dtype(dtype, dev)
-        config = SilicaConfig.load(path / "silica.json")
+        profile = resolve_profile(path, family=family, label=str(source or ""),
+                                  overrides={"processing_resolution": processing_resolution})
+        check_modules(path)
         try:
-            unet = UNet2DConditionModel.from_pretrained(path / "unet", torch_dtype=dt)
-            vae = AutoencoderKL.from_pretrained(path / "vae", torch_dtype=dt)
+            unet = UNet2DConditionModel.from_pretrained(path / "unet", torch_dtype=dt,
+                                                        variant=weight_variant(path / "unet", variant))
+            vae = AutoencoderKL.from_pretrained(path / "vae", torch_dtype=dt,
+                                                variant=weight_variant(path / "vae", variant))
+        except ModelLoadError:
+            raise
         except Exception as exc:
             raise ModelLoadError(f"cannot load the U-Net / VAE from {path}: {exc}") from exc
-        seg_emb, depth_emb = cls._task_embeddings(path, config)
+        conditions = encode_prompts(path, profile, dt)
         unet.eval().requires_grad_(False)
         vae.eval().requires_grad_(False)
         unet.to(device=dev)
@@ -289,81 +372,90 @@ class SilicaPipeline:
             unet.to(memory_format=torch.channels_last)
             vae.to(memory_format=torch.channels_last)
         label = "default" if path == DEFAULT_MODEL_DIR else str(source)
-        return cls(unet, vae, seg_emb, depth_emb, config, device=dev, dtype=dt, source=label)
-
-    @staticmethod
-    def _task_embeddings(path: Path, config: SilicaConfig) -> tuple[torch.Tensor, torch.Tensor]:
-        """Encode both prompts once (``[1, L, C]`` each) and drop the text encoder."""
-        from transformers import CLIPTextModel, CLIPTokenizer
-
-        try:
-            tokenizer = CLIPTokenizer.from_pretrained(path / "tokenizer")
-            text_encoder = CLIPTextModel.from_pretrained(path / "text_encoder").eval()
-        except Exception as exc:
-            raise ModelLoadError(f"cannot load the text encoder / tokenizer from {path}: {exc}") from exc
-        if config.task_switcher == "positional":  # eq. 3: the switcher carries the task; text is empty
-            prompts = ["", ""]
-        else:
-            prompts = [config.prompts["segmentation"], config.prompts["depth"]]
-        ids = tokenizer(prompts, padding="max_length", max_length=tokenizer.model_max_length,
-                        truncation=True, return_tensors="pt").input_ids
-        with torch.no_grad():
-            emb = text_encoder(ids)[0].float()  # [2, L, C]
-        del text_encoder
-        return emb[0:1].clone(), emb[1:2].clone()
+        return cls(unet, vae, conditions, profile, device=dev, dtype=dt, source=label)
 
     # ------------------------------------------------------------------------------------------
     # 1. prepare
 
-    def processed_size(self, height: int, width: int) -> tuple[int, int]:
+    def processed_size(self, height: int, width: int, resolution: Optional[int] = None) -> tuple[int, int]:
         """``(h, w)`` the image is resized to: long edge = processing_resolution (0 = native)."""
-        res = self.config.processing_resolution
-        if res <= 0:
-            return height, width
-        scale = res / max(height, width)
-        return max(1, round(height * scale)), max(1, round(width * scale))
+        return self.profile.processed_size(height, width, resolution)
 
-    def padded_size(self, height: int, width: int) -> tuple[int, int]:
-        h, w = self.processed_size(height, width)
-        m = self.config.pad_multiple
-        return math.ceil(h / m) * m, math.ceil(w / m) * m
+    def padded_size(self, height: int, width: int, resolution: Optional[int] = None) -> tuple[int, int]:
+        return self.profile.padded_size(height, width, resolution)
 
-    def prepare(self, image: ImageLike) -> PreparedImage:
-        """Image -> resized, edge-padded ``[3, Hp, Wp]`` tensor in [-1, 1] (CPU, thread-safe)."""
+    def prepare(self, image: ImageLike, *, processing_resolution: Optional[int] = None) -> PreparedImage:
+        """Image -> resized, padded ``[3, Hp, Wp]`` tensor in [-1, 1] (CPU, thread-safe).
+
+        ``processing_resolution`` overrides the checkpoint's long edge for this image (0 = native);
+        images of different resolutions get different batch keys.
+        """
+        if processing_resolution is not None and int(processing_resolution) < 0:
+            raise InputError("processing_resolution must be >= 0", code="bad_request")
+        p = self.profile
         rgb = to_rgb_array(image)  # [H, W, 3] uint8
         H, W = rgb.shape[:2]
-        h, w = self.processed_size(H, W)
-        if (h, w) != (H, W):
-            rgb = np.asarray(Image.fromarray(rgb).resize((w, h), Image.BILINEAR, reducing_gap=None))
-        Hp, Wp = self.padded_size(H, W)
+        h, w = self.processed_size(H, W, processing_resolution)
+        Hp, Wp = self.padded_size(H, W, processing_resolution)
+        if p.resize_input == "pil-bilinear":
+            if (h, w) != (H, W):
+                rgb = np.asarray(Image.fromarray(rgb).resize((w, h), Image.BILINEAR, reducing_gap=None))
+            if (Hp, Wp) != (h, w):
+                rgb = np.pad(rgb, ((0, Hp - h), (0, Wp - w), (0, 0)), mode="edge")
+            t = torch.from_numpy(np.require(rgb, requirements=["C", "W"])).permute(2, 0, 1).float()
+            return PreparedImage(t.div_(127.5).sub_(1.0), (H, W), (h, w))
+        # float resizing, as diffusers' Marigold image processor and Lotus do it
+        t = torch.from_numpy(rgb).permute(2, 0, 1)[None].float()  # [1, 3, H, W]
+        t = t / 127.5 - 1.0 if p.normalize == "div127.5" else (t / 255.0) * 2.0 - 1.0
+        if p.processing_resolution if processing_resolution is None else processing_resolution:
+            t = F.interpolate(t, (h, w), mode="bilinear", antialias=True)
         if (Hp, Wp) != (h, w):
-            rgb = np.pad(rgb, ((0, Hp - h), (0, Wp - w), (0, 0)), mode="edge")
-        t = torch.from_numpy(np.require(rgb, requirements=["C", "W"])).permute(2, 0, 1).float().div_(127.5).sub_(1.0)
-        return PreparedImage(t, (H, W), (h, w))
+            t = F.pad(t, (0, Wp - w, 0, Hp - h), mode="replicate")
+        return PreparedImage(t[0].contiguous(), (H, W), (h, w))
 
     # ------------------------------------------------------------------------------------------
     # 2. forward
 
+    def _to_latent(self, out: torch.Tensor) -> torch.Tensor:
+        """The U-Net's output (the noisy latent being zero) -> the latent to decode (see the profile)."""
+        kx, ke, cx, ce = self.profile.latent_coefficients()
+        if (kx, ke, cx, ce) == (1.0, 0.0, 1.0, 0.0):
+            return out
+        x0 = out * kx
+        if self.profile.clip_sample is not None:
+            r = self.profile.clip_sample
+            x0 = x0.clamp(-r, r)
+            a = float(self.profile.alpha_t)
+            eps = x0 * (-(a ** 0.5) / (1.0 - a) ** 0.5)
+        else:
+            eps = out * ke
+        return x0 if ce == 0.0 and cx == 1.0 else cx * x0 + ce * eps
+
     @torch.inference_mode()
     def _forward_tensor(self, x: torch.Tensor) -> torch.Tensor:
-        """``[N, 3, Hp, Wp]`` in [-1, 1] -> ``[2N, Hp, Wp]`` float32 in [0, 1] (N glass, then N depth)."""
+        """``[N, 3, Hp, Wp]`` in [-1, 1] -> ``[T*N, Hd, Wd]`` float32 in [0, 1], task-major (for the
+        two-task model: N glass, then N depth)."""
         n = x.shape[0]
+        k = len(self.profile.tasks)
         x = x.to(self.device, dtype=self.dtype, non_blocking=True)
         if self.device.type == "cuda":
             x = x.contiguous(memory_format=torch.channels_last)
         # encode once, deterministically
         z = self.vae.encode(x).latent_dist.mode() * self.scaling_factor  # [N, 4, h, w]
-        z = torch.cat([z, z], dim=0)  # [2N, 4, h, w]: glass task, then depth task
-        if self.unet_in_channels == 2 * self.latent_channels:  # Marigold-style input: no noise latent
-            z = torch.cat([z, torch.zeros_like(z)], dim=1)  # [2N, 8, h, w]
-        cond = torch.cat([self.seg_embedding.expand(n, -1, -1), self.depth_embedding.expand(n, -1, -1)])  # [2N, L, C]
-        t = torch.full((2 * n,), self.config.timestep, device=self.device, dtype=torch.long)
+        z = torch.cat([z] * k, dim=0)  # [kN, 4, h, w]: one copy per task
+        if self.unet_in_channels == 2 * self.latent_channels:  # Marigold-style input: zero prediction latent
+            z = torch.cat([z, torch.zeros_like(z)], dim=1)  # [kN, 8, h, w]
+        cond = torch.cat([self.conditions[t].expand(n, -1, -1) for t in self.profile.tasks])  # [kN, L, C]
+        t = torch.full((k * n,), self.profile.timestep, device=self.device, dtype=torch.long)
         labels = None
-        if self.uses_class_labels:
-            labels = torch.cat([self.switch_labels[0:1].expand(n, -1), self.switch_labels[1:2].expand(n, -1)])  # [2N, 4]
-        pred = self.unet(z, t, encoder_hidden_states=cond, class_labels=labels, return_dict=False)[0]  # [2N, 4, h, w]
-        img = self.vae.decode(pred / self.scaling_factor, return_dict=False)[0]  # [2N, 3, Hp, Wp]
-        maps = img.float().clamp_(-1.0, 1.0).mean(dim=1).add_(1.0).mul_(0.5)  # [2N, Hp, Wp] in [0, 1]
+        if self.switch_labels is not None:
+            labels = torch.cat([self.switch_labels[i:i + 1].expand(n, -1) for i in range(k)])  # [kN, 4]
+        pred = self.unet(z, t, encoder_hidden_states=cond, class_labels=labels, return_dict=False)[0]
+        img = self.vae.decode(self._to_latent(pred) / self.scaling_factor, return_dict=False)[0]  # [kN, 3, Hd, Wd]
+        if self.profile.decode_reduce == "clamp-mean":
+            maps = img.float().clamp_(-1.0, 1.0).mean(dim=1).add_(1.0).mul_(0.5)
+        else:  # Marigold: channel mean, then clamp
+            maps = (img.mean(dim=1).clamp(-1.0, 1.0).float() + 1.0) / 2.0
         return maps.cpu()
 
     def forward(self, batch: Sequence[PreparedImage], *, split_on_oom: bool = True) -> list[RawMaps]:
@@ -387,28 +479,49 @@ class SilicaPipeline:
             return self.forward(batch[:half]) + self.forward(batch[half:])
         n = len(batch)
         arr = maps.numpy()
-        return [RawMaps(arr[i], arr[n + i]) for i in range(n)]
+        if self.profile.has_mask:
+            return [RawMaps(arr[i], arr[n + i]) for i in range(n)]
+        return [RawMaps(None, arr[i]) for i in range(n)]
 
     # ------------------------------------------------------------------------------------------
     # 3. finish
 
+    def _resize_back(self, maps: torch.Tensor, prepared: PreparedImage) -> torch.Tensor:
+        """``[1, C, Hd, Wd]`` decoded maps -> ``[1, C, H, W]`` at the input size, as the profile says."""
+        p = self.profile
+        H, W = prepared.original_size
+        if p.pad_mode == "none":  # nothing to unpad: the whole decoded map is resized (Lotus)
+            pass
+        else:
+            h, w = prepared.processed_size
+            maps = maps[:, :, :h, :w]
+        if p.resize_output == "nearest-exact":
+            return F.interpolate(maps, size=(H, W), mode="nearest-exact")
+        if p.resize_output == "bilinear":  # Marigold: always, without antialias
+            return F.interpolate(maps, size=(H, W), mode="bilinear", antialias=False)
+        h, w = maps.shape[-2:]
+        if (h, w) == (H, W):
+            return maps
+        return F.interpolate(maps, size=(H, W), mode="bilinear", align_corners=False, antialias=(H < h or W < w))
+
     def finish(self, prepared: PreparedImage, raw: RawMaps) -> Prediction:
         """Unpad and resize raw maps back to the input size (CPU, thread-safe)."""
-        h, w = prepared.processed_size
-        H, W = prepared.original_size
-        both = torch.from_numpy(np.stack([raw.glass[:h, :w], raw.disparity[:h, :w]]))[None]  # [1, 2, h, w]
-        if (h, w) != (H, W):
-            both = F.interpolate(both, size=(H, W), mode="bilinear", align_corners=False,
-                                 antialias=(H < h or W < w))
-        both = both[0].clamp_(0.0, 1.0).numpy()
+        planes = [raw.depth] if raw.glass is None else [raw.glass, raw.depth]
+        both = self._resize_back(torch.from_numpy(np.stack(planes))[None], prepared)[0].clamp_(0.0, 1.0).numpy()
+        depth = np.ascontiguousarray(both[-1], dtype=np.float32)
+        if raw.glass is None:
+            return Prediction(None, None, depth, self.depth_kind)
         glass = np.ascontiguousarray(both[0], dtype=np.float32)
-        disp = np.ascontiguousarray(both[1], dtype=np.float32)
-        return Prediction(glass, glass > self.config.mask_threshold, disp)
+        return Prediction(glass, glass > self.profile.mask_threshold, depth, self.depth_kind)
 
     # ------------------------------------------------------------------------------------------
 
-    def __call__(self, images: ImageLike | Iterable[ImageLike], *, batch_size: int = 8) -> SilicaOutput:
-        """Predict for one image or a list of images of any sizes (input order kept)."""
+    def __call__(self, images: ImageLike | Iterable[ImageLike], *, batch_size: int = 8,
+                 processing_resolution: Optional[int] = None) -> SilicaOutput:
+        """Predict for one image or a list of images of any sizes (input order kept).
+
+        ``processing_resolution`` overrides the checkpoint's long edge for this call (0 = native).
+        """
         if isinstance(images, (np.ndarray, Image.Image)):
             images = [images]
         images = list(images)
@@ -417,7 +530,7 @@ class SilicaPipeline:
         if batch_size < 1:
             raise InputError("batch_size must be >= 1")
         t0 = time.perf_counter()
-        prepared = [self.prepare(im) for im in images]
+        prepared = [self.prepare(im, processing_resolution=processing_resolution) for im in images]
         t1 = time.perf_counter()
         groups: dict[tuple[int, int], list[int]] = {}
         for i, p in enumerate(prepared):
@@ -431,21 +544,25 @@ class SilicaPipeline:
         t2 = time.perf_counter()
         preds = [self.finish(p, r) for p, r in zip(prepared, raw)]  # type: ignore[arg-type]
         t3 = time.perf_counter()
-        return SilicaOutput([p.glass_prob for p in preds], [p.mask for p in preds], [p.disparity for p in preds],
-                            {"prepare_s": t1 - t0, "forward_s": t2 - t1, "finish_s": t3 - t2})
+        return SilicaOutput([p.glass_prob for p in preds], [p.mask for p in preds], [p.depth_map for p in preds],
+                            self.depth_kind, {"prepare_s": t1 - t0, "forward_s": t2 - t1, "finish_s": t3 - t2})
 
     def info(self) -> dict:
         """Model facts for ``/v1/info`` and logs."""
         return {
-            "name": self.config.name,
+            "name": self.profile.name,
+            "family": self.profile.family,
+            "tasks": list(self.profile.tasks),
+            "depth_kind": self.profile.depth_output,
             "source": self.source,
             "device": str(self.device),
             "dtype": str(self.dtype).replace("torch.", ""),
-            "processing_resolution": self.config.processing_resolution,
-            "pad_multiple": self.config.pad_multiple,
-            "mask_threshold": self.config.mask_threshold,
-            "task_switcher": self.config.task_switcher,
-            "timestep": self.config.timestep,
+            "processing_resolution": self.profile.processing_resolution,
+            "pad_multiple": self.profile.pad_multiple if self.profile.pad_mode != "none" else 1,
+            "mask_threshold": self.profile.mask_threshold if self.profile.has_mask else None,
+            "task_switcher": self.profile.task_switcher,
+            "prediction_type": self.profile.prediction_type,
+            "timestep": self.profile.timestep,
             "unet_parameters": sum(p.numel() for p in self.unet.parameters()),
             "vae_parameters": sum(p.numel() for p in self.vae.parameters()),
         }

@@ -317,11 +317,12 @@ class Conditioning:
     """The exact task conditioning :class:`SilicaPipeline` uses (text embeddings, switcher labels)."""
 
     def __init__(self, ckpt: Path, config: SilicaConfig, device):
-        from .pipeline import _SWITCH_DEPTH, _SWITCH_SEG, SilicaPipeline
+        from .pipeline import encode_prompts, profile_from_config
+        from .profile import SWITCHERS
 
-        seg, dep = SilicaPipeline._task_embeddings(ckpt, config)  # [1, L, C] each
-        self.seg, self.depth = seg.to(device), dep.to(device)
-        sw = torch.tensor([_SWITCH_SEG, _SWITCH_DEPTH], dtype=torch.float32)
+        emb = encode_prompts(ckpt, profile_from_config(config))  # [1, L, C] each
+        self.seg, self.depth = emb["segmentation"].float().to(device), emb["depth"].float().to(device)
+        sw = torch.tensor([SWITCHERS["silica"]["segmentation"], SWITCHERS["silica"]["depth"]], dtype=torch.float32)
         self.labels = torch.cat([torch.sin(sw), torch.cos(sw)], dim=-1).to(device)  # [2, 4]
 
     def batch(self, n_seg: int, n_depth: int, positional: bool):
@@ -391,7 +392,8 @@ def build_pipeline(unet, vae, cond: Conditioning, config: SilicaConfig, device):
     """A :class:`SilicaPipeline` over the in-memory modules (validation = inference)."""
     from .pipeline import SilicaPipeline
 
-    return SilicaPipeline(unet, vae, cond.seg, cond.depth, config, device=device, dtype=torch.float32, source="training")
+    conditions = {"segmentation": cond.seg, "depth": cond.depth}
+    return SilicaPipeline(unet, vae, conditions, config, device=device, dtype=torch.float32, source="training")
 
 
 def export(out_dir: Path, init_dir: Path, unet, vae, config: SilicaConfig, *, half: bool = False) -> Path:
