@@ -24,6 +24,11 @@ def configure(p) -> None:
     p.add_argument("--model", default=None, help="checkpoint directory or hub id (SILICA_MODEL; default: embedded)")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:N (SILICA_DEVICE; default: cuda if available)")
     p.add_argument("--dtype", default=None, help="fp32, fp16, bf16 (SILICA_DTYPE; default: bf16/fp16 on GPU)")
+    p.add_argument("--family", dest="model_family", default=None,
+                   help="silica, lotus-d, marigold (SILICA_MODEL_FAMILY; default: read from the checkpoint)")
+    p.add_argument("--variant", dest="model_variant", default=None, help="weight variant, e.g. fp16 (SILICA_MODEL_VARIANT)")
+    p.add_argument("--processing-resolution", type=int, default=None,
+                   help="long edge the model sees, 0 = native (SILICA_PROCESSING_RESOLUTION; default: the checkpoint's)")
     p.add_argument("--log-level", default=None, help="debug, info, warning (SILICA_LOG_LEVEL)")
 
 
@@ -72,7 +77,8 @@ def run(args) -> int:
     from .runtime import preflight
     from .settings import Settings
 
-    overrides = {k: getattr(args, k) for k in ("host", "port", "model", "device", "dtype", "log_level")
+    overrides = {k: getattr(args, k) for k in ("host", "port", "model", "device", "dtype", "model_family",
+                                               "model_variant", "processing_resolution", "log_level")
                  if getattr(args, k, None) is not None}
     try:
         settings = Settings(**overrides)

@@ -33,7 +33,7 @@ STATUS_BY_CODE: dict[str, int] = {
     # 422: well-formed but invalid values
     "invalid_input": 422, "bad_parameter": 422, "bad_image": 422, "bad_depth": 422, "bad_depth_scale": 422,
     "shape_mismatch": 422, "bad_intrinsics": 422, "bad_outputs": 422, "bad_format": 422, "bad_timeout": 422,
-    "depth_required": 422, "intrinsics_required": 422, "bad_config": 422,
+    "depth_required": 422, "intrinsics_required": 422, "bad_config": 422, "output_unavailable": 422,
     # 5xx
     "internal_error": 500, "queue_full": 503, "not_ready": 503, "shutting_down": 503, "resource_exhausted": 503,
     "too_many_streams": 503, "deadline_exceeded": 504,

@@ -24,7 +24,7 @@ def preflight(settings: Settings) -> None:
     """Checks that fail fast, before any weights are read (model source, device, dtype)."""
     from silica_core.pipeline import check_load_args
 
-    check_load_args(settings.model, settings.device, settings.dtype)
+    check_load_args(settings.model, settings.device, settings.dtype, settings.model_family)
 
 
 class Runtime:
@@ -93,8 +93,10 @@ class Runtime:
                 from silica_core.pipeline import SilicaPipeline
 
                 t0 = time.perf_counter()
-                pipe = await asyncio.to_thread(SilicaPipeline.from_pretrained, self.settings.model,
-                                               self.settings.device, self.settings.dtype)
+                s = self.settings
+                pipe = await asyncio.to_thread(SilicaPipeline.from_pretrained, s.model, s.device, s.dtype,
+                                               family=s.model_family, variant=s.model_variant,
+                                               processing_resolution=s.processing_resolution)
                 log.info("loaded %s in %.1f s", self.settings.model or "the embedded default model",
                          time.perf_counter() - t0)
             self.model_info = pipe.info()

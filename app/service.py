@@ -52,10 +52,18 @@ class FrameOptions:
     depth_scale: float = 1000.0
     timeout_s: float = 30.0
 
-    def resolve_outputs(self, has_depth: bool) -> tuple[str, ...]:
-        """The outputs for one frame; refuses metric outputs without depth, points without intrinsics."""
+    def resolve_outputs(self, has_depth: bool, available: tuple[str, ...] = tuple(wire.OUTPUTS),
+                        base: tuple[str, ...] = ("mask", "disparity")) -> tuple[str, ...]:
+        """The outputs for one frame; refuses outputs the model does not have (``output_unavailable``),
+        metric outputs without depth, points without intrinsics. ``available`` and ``base`` (the
+        default without depth) are the model's (:attr:`Service.outputs`)."""
+        missing = [o for o in (self.outputs or ()) if o not in available]
+        if missing:
+            raise InputError(f"this model cannot give {', '.join(missing)}: "
+                             + ("it has no glass head (a depth-only checkpoint); " if "mask" not in available else "")
+                             + f"available: {', '.join(available)}", code="output_unavailable")
         if self.outputs is None:
-            outs = ["mask", "disparity"]
+            outs = list(base)
             if has_depth:
                 outs.append("fused_depth")
                 if self.intrinsics is not None:
@@ -205,6 +213,9 @@ class Service:
         self.pipe = pipeline
         self.metrics = metrics
         self.model_name = getattr(getattr(pipeline, "config", None), "name", "silica")
+        has_mask, kind = getattr(pipeline, "has_mask", True), getattr(pipeline, "depth_kind", "disparity")
+        #: what this model can give, and its default outputs before depth-dependent ones
+        self.outputs = (wire.model_outputs(has_mask, kind), wire.base_outputs(has_mask, kind))
         self.cpu = ThreadPoolExecutor(max_workers=settings.cpu_threads, thread_name_prefix="silica-cpu")
         self.scheduler = BatchScheduler(
             pipeline.forward,
@@ -239,7 +250,7 @@ class Service:
 
     def _decode(self, image: bytes, depth: Optional[bytes], options: FrameOptions) -> Decoded:
         t0 = time.perf_counter()
-        outputs = options.resolve_outputs(depth is not None)
+        outputs = options.resolve_outputs(depth is not None, *self.outputs)
         rgb = decode_image(image, max_pixels=self.settings.max_pixels, formats=self.settings.image_formats)
         H, W = rgb.shape[:2]
         if options.intrinsics is not None:
@@ -270,10 +281,11 @@ class Service:
         t0 = time.perf_counter()
         pred = self.pipe.finish(decoded.prepared, raw)
         want_points = "points" in decoded.outputs
-        res = process_frame(pred.disparity, pred.mask, decoded.sensor, decoded.options.intrinsics,
-                            want_points=want_points, point_stride=self.settings.point_stride)
+        res = process_frame(pred.depth_map, pred.mask, decoded.sensor, decoded.options.intrinsics,
+                            want_points=want_points, point_stride=self.settings.point_stride, space=pred.depth_kind)
         t1 = time.perf_counter()
         arrays = {"mask": pred.mask, "glass_prob": pred.glass_prob, "disparity": pred.disparity,
+                  "depth_map": pred.depth_map,
                   "aligned_depth": res.aligned_depth, "fused_depth": res.fused_depth, "points": res.points}
         metas, blobs = {}, {}
         for name in decoded.outputs:
@@ -296,7 +308,8 @@ class Service:
             "image": {"height": decoded.height, "width": decoded.width},
             "outputs": outputs,
             "alignment": res.alignment.to_dict() if res.alignment is not None else None,
-            "glass_fraction": float(np.mean(pred.mask)),
+            "glass_fraction": float(np.mean(pred.mask)) if pred.mask is not None else None,
+            "depth_kind": pred.depth_kind,
             "batch_size": job.batch_size,
             "timings_ms": {k: round(v, 3) for k, v in timings.items()},
         }

@@ -38,6 +38,9 @@ class Settings(BaseSettings):
     model: Optional[str] = Field(None, description="checkpoint directory or hub id `owner/name`; unset = embedded default")
     device: Optional[str] = Field(None, description="`cuda`, `cuda:1`, `cpu`; unset = cuda if available")
     dtype: Optional[str] = Field(None, description="`fp32`, `fp16`, `bf16`; unset = bf16/fp16 on GPU, fp32 on CPU")
+    model_family: Optional[str] = Field(None, description="`silica`, `lotus-d`, `marigold`; unset = read from the checkpoint (`silica inspect`)")
+    model_variant: Optional[str] = Field(None, description="weight variant, e.g. `fp16`; unset = plain weights, or the only variant present")
+    processing_resolution: Optional[int] = Field(None, ge=0, le=4096, description="long edge the model sees (0 = native); unset = the checkpoint's")
     warmup: bool = Field(True, description="run 640x480 frames (one, then a full batch) through the model before /readyz turns 200")
     log_level: str = Field("info", description="uvicorn / service log level")
     access_log: bool = Field(True, description="uvicorn access log")
@@ -92,7 +95,7 @@ class Settings(BaseSettings):
             raise ValueError(f"image_formats must be a non-empty subset of {', '.join(_IMAGE_FORMATS)}; got {value}")
         return list(dict.fromkeys(out))
 
-    @field_validator("model", "device", "dtype", mode="before")
+    @field_validator("model", "device", "dtype", "model_family", "model_variant", mode="before")
     @classmethod
     def _empty_is_none(cls, value):
         return None if value is None or str(value).strip() in ("", "auto") else value

@@ -38,8 +38,9 @@ CONFIG_KEYS = {"type", "outputs", "formats", "intrinsics", "depth_scale", "deadl
 CLOSE_NORMAL, CLOSE_POLICY, CLOSE_RESTART, CLOSE_TRY_LATER = 1000, 1008, 1012, 1013
 
 
-def parse_config(msg: Any, settings) -> FrameOptions:
-    """The session's first message -> :class:`FrameOptions` (raises InputError ``bad_config``...)."""
+def parse_config(msg: Any, settings, available: Optional[tuple[str, ...]] = None) -> FrameOptions:
+    """The session's first message -> :class:`FrameOptions` (raises InputError ``bad_config``...);
+    ``available``: the outputs the model has (others are ``output_unavailable``)."""
     if not isinstance(msg, dict):
         raise InputError("the first message must be a JSON object (the session config)", code="bad_config")
     if msg.get("type", "config") != "config":
@@ -50,6 +51,10 @@ def parse_config(msg: Any, settings) -> FrameOptions:
                          code="bad_config")
     outputs = parse_outputs(msg.get("outputs"))
     intrinsics = parse_intrinsics(msg.get("intrinsics"))
+    missing = [o for o in (outputs or ()) if available is not None and o not in available]
+    if missing:
+        raise InputError(f"this model cannot give {', '.join(missing)}; available: {', '.join(available)}",
+                         code="output_unavailable")
     if outputs is not None and "points" in outputs and intrinsics is None:
         raise InputError("points need intrinsics [fx, fy, cx, cy] in the config", code="intrinsics_required")
     return FrameOptions(

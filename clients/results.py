@@ -16,32 +16,11 @@ import numpy as np
 import orjson
 
 from silica_core import wire
+from silica_core.geometry import Alignment
 
 
 def _f(v: Any) -> float:
     return float("nan") if v is None else float(v)
-
-
-@dataclass(frozen=True)
-class Alignment:
-    """The scale/shift fit of the prediction to the sensor depth (background pixels only).
-
-    ``ok`` False means the fit was refused and ``reason`` says why; metric outputs are then NaN.
-    ``residual_rms`` is in 1/m (disparity units)."""
-
-    scale: float
-    shift: float
-    points_used: int
-    residual_rms: float
-    ok: bool
-    reason: Optional[str] = None
-
-    @classmethod
-    def from_dict(cls, d: Optional[dict]) -> Optional["Alignment"]:
-        if not d:
-            return None
-        return cls(_f(d.get("scale")), _f(d.get("shift")), int(d.get("points_used") or 0), _f(d.get("residual_rms")),
-                   bool(d.get("ok")), d.get("reason"))
 
 
 @dataclass(frozen=True)
@@ -116,6 +95,10 @@ class PredictResult:
     mask = property(lambda self: self._get("mask"), doc="bool [H, W]")
     glass_prob = property(lambda self: self._get("glass_prob"), doc="float32 [H, W] in [0, 1]")
     disparity = property(lambda self: self._get("disparity"), doc="float32 [H, W] in [0, 1], affine-invariant")
+    depth_map = property(lambda self: self._get("depth_map"),
+                         doc="float32 [H, W] in [0, 1], the depth head's map as predicted (see depth_kind)")
+    depth_kind = property(lambda self: self.header.get("depth_kind", "disparity"),
+                          doc="'disparity' or 'depth': what the model's depth map holds")
     aligned_depth = property(lambda self: self._get("aligned_depth"), doc="float32 [H, W] m, NaN invalid")
     fused_depth = property(lambda self: self._get("fused_depth"), doc="float32 [H, W] m, NaN invalid")
     points = property(lambda self: self._get("points"), doc="float32 [N, 3] m, camera optical frame")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util  # not imported by `import importlib` alone (a plain `pip install .` crashed)
 import logging
 import sys
 
@@ -16,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("silica_core.train_cli", "train a SILICA checkpoint with the paper's joint loss"),
     "eval": ("silica_core.evaluate_cli", "evaluate a checkpoint on a folder dataset (paper protocol)"),
     "build-model": ("silica_core.build_cli", "write a randomly initialised checkpoint (tiny or sd2 configs)"),
+    "inspect": ("silica_core.inspect_cli", "show the profile a checkpoint would be run with, and its weights"),
 }
 
 

@@ -27,7 +27,7 @@ from typing import Optional
 
 import numpy as np
 
-from .geometry import aligned_depth, fit_scale_shift, fuse_depth
+from .geometry import DEFAULT_MIN_POINTS, aligned_depth, fit_scale_shift, fuse_depth
 from .metrics import DepthAccumulator, SegmentationAccumulator, depth_scores, evaluate_affine_depth
 
 
@@ -35,22 +35,24 @@ from .metrics import DepthAccumulator, SegmentationAccumulator, depth_scores, ev
 class EvalOptions:
     min_depth: float = 1e-3
     max_depth: float = 30.0
-    min_points: int = 100
+    min_points: int = DEFAULT_MIN_POINTS
     grid_images: int = 6
 
 
 def glass_region_scores(disparity: np.ndarray, pred_mask: np.ndarray, sensor: np.ndarray, gt_depth: np.ndarray,
-                        gt_mask: np.ndarray, *, use_mask_filter: bool, min_points: int = 100):
+                        gt_mask: np.ndarray, *, use_mask_filter: bool, min_points: int = DEFAULT_MIN_POINTS,
+                        space: str = "disparity"):
     """Table III for one image: ``(scores, coverage, fused)``; scores inside ``gt_mask``.
 
     Args:
-        disparity: ``[H, W]`` predicted affine-invariant disparity.
+        disparity: ``[H, W]`` the model's affine-invariant map (disparity, or depth with ``space="depth"``).
         pred_mask: ``[H, W]`` bool predicted glass (excluded from the fit if ``use_mask_filter``;
             always where model depth replaces sensor depth in the fusion).
         sensor: ``[H, W]`` raw sensor depth (m, NaN invalid). gt_depth: glass-aware ground truth (m).
         gt_mask: ``[H, W]`` bool ground-truth glass (the scored region).
     """
-    al = fit_scale_shift(disparity, sensor, pred_mask if use_mask_filter else None, min_points=min_points)
+    al = fit_scale_shift(disparity, sensor, pred_mask if use_mask_filter else None, min_points=min_points,
+                         space=space)
     fused = fuse_depth(sensor, aligned_depth(disparity, al), pred_mask)
     region = gt_mask & np.isfinite(gt_depth) & (gt_depth > 0)
     cov = float(np.isfinite(fused[region]).mean()) if region.any() else float("nan")
@@ -131,7 +133,7 @@ def evaluate_records(pipe, records, *, options: EvalOptions | None = None, progr
         it = load_item(r)
         p = pipe(it.rgb)[0]
         row: dict = {"name": it.name}
-        if it.mask is not None:
+        if it.mask is not None and p.mask is not None:  # depth-only checkpoints have no glass head
             seg.update(p.mask, it.mask)
             n_seg += 1
             row["glass_iou"] = seg.glass[-1]
@@ -140,7 +142,7 @@ def evaluate_records(pipe, records, *, options: EvalOptions | None = None, progr
             gt = it.depth
             valid = np.isfinite(gt) & (gt > opt.min_depth) & (gt < opt.max_depth)
             if valid.sum() >= 2:
-                sc = evaluate_affine_depth(p.disparity, gt, valid, space="disparity",
+                sc = evaluate_affine_depth(p.depth_map, gt, valid, space=p.depth_kind,
                                            min_depth=opt.min_depth, max_depth=opt.max_depth)
                 dep.update(sc)
                 n_dep += 1
@@ -153,14 +155,15 @@ def evaluate_records(pipe, records, *, options: EvalOptions | None = None, progr
                 cov["sensor"].append(float(np.isfinite(sens[region]).mean()) if region.any() else float("nan"))
                 # the predicted mask without / with the filter (tables III), and the ground-truth mask in its
                 # place (an oracle: what the model's depth alone would give with a perfect segmentation)
-                for key, mask, filt in (("no_filter", p.mask, False), ("mask_filter", p.mask, True),
-                                        ("gt_mask_filter", it.mask, True)):
-                    s, c, fu = glass_region_scores(p.disparity, mask, it.sensor_depth, np.where(valid, gt, np.nan),
-                                                   it.mask, use_mask_filter=filt, min_points=opt.min_points)
+                rows_ = [("no_filter", p.mask, False), ("mask_filter", p.mask, True)] if p.mask is not None else []
+                for key, mask, filt in rows_ + [("gt_mask_filter", it.mask, True)]:
+                    s, c, fu = glass_region_scores(p.depth_map, mask, it.sensor_depth, np.where(valid, gt, np.nan),
+                                                   it.mask, use_mask_filter=filt, min_points=opt.min_points,
+                                                   space=p.depth_kind)
                     gl[key].update(s)
                     cov[key].append(c)
                     row[f"glass_abs_rel_{key}"] = s.abs_rel
-                    if key == "mask_filter":
+                    if key == ("mask_filter" if p.mask is not None else "gt_mask_filter"):
                         fused = fu
         per_image.append(row)
         if grid_path is not None and len(rows) < opt.grid_images:
@@ -187,9 +190,10 @@ def _grid_row(it, p, fused) -> list:
     from .visualize import colorize_depth, colorize_disparity, overlay_mask
 
     blank = np.zeros_like(it.rgb)
-    row = [it.rgb, it.mask if it.mask is not None else blank, overlay_mask(it.rgb, p.mask)]
+    row = [it.rgb, it.mask if it.mask is not None else blank, overlay_mask(it.rgb, p.mask) if p.mask is not None
+           else blank]
     row.append(colorize_depth(it.depth) if it.depth is not None else blank)
-    row.append(colorize_disparity(p.disparity))
+    row.append(colorize_disparity(p.depth_map if p.depth_kind == "disparity" else 1.0 - p.depth_map))
     row.append(colorize_depth(fused) if fused is not None else blank)
     return row
 

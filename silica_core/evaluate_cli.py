@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
+from .model_args import add_model_arguments, load_pipeline
+
 
 def configure(p):
     p.add_argument("data", nargs="+",
                    help="folder dataset(s) (images/, masks/, depth/, sensor_depth/, intrinsics/), the shared "
                         "data directory or its glass_gt/ folder, or 'cleargrasp'")
-    p.add_argument("--model", default=None, help="checkpoint directory or hub id (default: embedded model)")
     p.add_argument("--out", help="directory for results.json and grid.png (one sub-folder per dataset)")
-    p.add_argument("--device", default=None)
-    p.add_argument("--dtype", default=None)
+    add_model_arguments(p)
     p.add_argument("--limit", type=int, default=0, help="evaluate only the first N images")
     p.add_argument("--max-depth", type=float, default=30.0, help="ground-truth depth range, metres")
     p.add_argument("--min-depth", type=float, default=1e-3)
@@ -22,9 +22,7 @@ def run(args) -> int:
 
     from .datasets import open_records
     from .evaluate import EvalOptions, evaluate_records, write_result
-    from .pipeline import SilicaPipeline
-
-    pipe = SilicaPipeline.from_pretrained(args.model, device=args.device, dtype=args.dtype)
+    pipe = load_pipeline(args)
     opts = EvalOptions(min_depth=args.min_depth, max_depth=args.max_depth, grid_images=args.grid_images)
     for data in args.data:
         recs = open_records(data)[: args.limit or None]

@@ -9,7 +9,7 @@ from typing import Optional
 import numpy as np
 
 from .errors import InputError, depth_size_mismatch
-from .geometry import Alignment, Intrinsics, backproject, recover_glass_depth
+from .geometry import DEFAULT_MIN_POINTS, Alignment, Intrinsics, backproject, recover_glass_depth
 
 #: Sensor depths beyond this many metres are refused as absurd (no RGB-D camera reaches it).
 MAX_SENSOR_DEPTH_M = 100.0
@@ -45,23 +45,26 @@ def check_sensor_depth(depth: np.ndarray, image_hw: tuple[int, int]) -> np.ndarr
 
 def process_frame(
     disparity: np.ndarray,
-    mask: np.ndarray,
+    mask: Optional[np.ndarray],
     sensor_depth: Optional[np.ndarray] = None,
     intrinsics: Optional[Intrinsics] = None,
     *,
     use_mask_filter: bool = True,
     want_points: bool = True,
     point_stride: int = 1,
-    min_points: int = 100,
+    min_points: int = DEFAULT_MIN_POINTS,
+    space: str = "disparity",
 ) -> FrameResult:
     """Align the prediction to the sensor (background only), fuse, and back-project.
 
-    Without sensor depth there is no metric scale: all metric outputs are None.
+    ``disparity`` is the model's map in ``space`` (``"disparity"`` or ``"depth"``); ``mask`` is None for
+    a depth-only model. Without sensor depth there is no metric scale: all metric outputs are None.
     """
     if sensor_depth is None:
         return FrameResult(None, None, None, None)
     if intrinsics is not None:
         intrinsics.check_image(*disparity.shape)
-    gd = recover_glass_depth(disparity, mask, sensor_depth, use_mask_filter=use_mask_filter, min_points=min_points)
+    gd = recover_glass_depth(disparity, mask, sensor_depth, use_mask_filter=use_mask_filter, min_points=min_points,
+                             space=space)
     pts = backproject(gd.fused_depth, intrinsics, stride=point_stride) if (intrinsics and want_points) else None
     return FrameResult(gd.alignment, gd.aligned_depth, gd.fused_depth, pts)

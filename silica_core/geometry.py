@@ -5,6 +5,8 @@ Pure numpy functions. Conventions:
 - depth maps are float32 metres ``[H, W]`` with NaN = invalid (REP 118); 0 and negatives are
   treated as invalid on input;
 - disparity is ``1 / depth`` in 1/m (sensor) or affine-invariant in [0, 1] (model);
+- a model's map lives in its own ``space``: ``"disparity"`` (the fit targets ``1 / D``, as Lotus v2 and
+  this project) or ``"depth"`` (the fit targets ``D``, as Marigold's protocol);
 - masks are boolean ``[H, W]``; ``True`` = glass;
 - the camera frame is the optical frame: +x right, +y down, +z forward.
 """
@@ -62,10 +64,11 @@ class Intrinsics:
 
 @dataclass(frozen=True)
 class Alignment:
-    """Result of fitting ``s * d_hat + t = 1 / D_raw`` over valid background pixels.
+    """Result of fitting ``s * d_hat + t = 1 / D_raw`` (``space="disparity"``) or ``= D_raw``
+    (``space="depth"``) over valid background pixels.
 
     ``ok`` is False when the fit was refused; ``reason`` then says why and ``scale``/``shift``
-    are NaN. ``residual_rms`` is in disparity units (1/m) over the pixels used.
+    are NaN. ``residual_rms`` is in the fit's units (1/m for disparity, m for depth) over the pixels used.
     """
 
     scale: float
@@ -74,13 +77,27 @@ class Alignment:
     residual_rms: float
     ok: bool
     reason: Optional[str] = None
+    space: str = "disparity"
 
     def to_dict(self) -> dict:
+        """The response document's ``alignment`` (NaN as null)."""
         d = asdict(self)
         for k in ("scale", "shift", "residual_rms"):
             if not np.isfinite(d[k]):
                 d[k] = None
         return d
+
+    @classmethod
+    def from_dict(cls, d: Optional[dict]) -> Optional["Alignment"]:
+        """Inverse of :meth:`to_dict` (null as NaN); None for a missing alignment."""
+        if not d:
+            return None
+
+        def f(v) -> float:
+            return float("nan") if v is None else float(v)
+
+        return cls(f(d.get("scale")), f(d.get("shift")), int(d.get("points_used") or 0), f(d.get("residual_rms")),
+                   bool(d.get("ok")), d.get("reason"), d.get("space") or "disparity")
 
 
 def valid_depth(depth: np.ndarray) -> np.ndarray:
@@ -120,35 +137,51 @@ def _check_same_shape(**arrays: np.ndarray) -> tuple[int, int]:
     return first  # type: ignore[return-value]
 
 
+_SPACES = ("disparity", "depth")
+
+
+def _check_space(space: str) -> None:
+    if space not in _SPACES:
+        raise InputError(f"space must be 'disparity' or 'depth', got {space!r}")
+
+
 def fit_scale_shift(
     pred_disparity: np.ndarray,
     sensor_depth: np.ndarray,
     exclude: Optional[np.ndarray] = None,
     *,
     min_points: int = DEFAULT_MIN_POINTS,
+    space: str = "disparity",
 ) -> Alignment:
-    """Least-squares ``argmin_{s,t} sum (s * d_hat + t - 1/D_raw)^2`` over valid, non-excluded pixels.
+    """Least-squares ``argmin_{s,t} sum (s * d_hat + t - target)^2`` over valid, non-excluded pixels,
+    with ``target = 1 / D_raw`` (``space="disparity"``) or ``D_raw`` (``space="depth"``).
 
     Args:
-        pred_disparity: ``[H, W]`` affine-invariant disparity from the model.
+        pred_disparity: ``[H, W]`` the model's affine-invariant map (disparity or depth, see ``space``).
         sensor_depth: ``[H, W]`` raw sensor depth in metres (NaN/0 = invalid).
         exclude: optional ``[H, W]`` bool; ``True`` pixels (predicted glass) are left out of the fit.
         min_points: refuse the fit with fewer usable pixels.
+        space: what the model's map is: ``"disparity"`` or ``"depth"``.
 
     Returns:
         :class:`Alignment`; refused (``ok=False``) when too few points, when the prediction is
         constant over them, or when the fitted scale is not positive.
     """
     _check_same_shape(pred_disparity=pred_disparity, sensor_depth=sensor_depth, exclude=exclude)
+    _check_space(space)
     d_hat = np.asarray(pred_disparity, dtype=np.float64)
-    target = depth_to_disparity(sensor_depth).astype(np.float64)
+    if space == "disparity":
+        target = depth_to_disparity(sensor_depth).astype(np.float64)
+    else:
+        raw = np.asarray(sensor_depth, dtype=np.float64)
+        target = np.where(valid_depth(raw), raw, np.nan)
     use = np.isfinite(target) & np.isfinite(d_hat)
     if exclude is not None:
         use &= ~np.asarray(exclude, dtype=bool)
     n = int(use.sum())
     nan = float("nan")
     if n < max(int(min_points), 2):
-        return Alignment(nan, nan, n, nan, False, f"too few valid background points ({n} < {min_points})")
+        return Alignment(nan, nan, n, nan, False, f"too few valid background points ({n} < {min_points})", space)
     x = d_hat[use]
     y = target[use]
     # closed-form normal equations for [x 1] @ [s t]^T = y, centred for stability
@@ -156,33 +189,41 @@ def fit_scale_shift(
     xc = x - xm
     var = float(xc @ xc)
     if var <= 1e-12 * n:
-        return Alignment(nan, nan, n, nan, False, "degenerate fit: prediction is constant over the valid points")
+        return Alignment(nan, nan, n, nan, False, "degenerate fit: prediction is constant over the valid points",
+                         space)
     s = float(xc @ (y - ym)) / var
     t = float(ym - s * xm)
     resid = float(np.sqrt(np.mean((s * x + t - y) ** 2)))
     if not s > 0:
-        return Alignment(s, t, n, resid, False, f"degenerate fit: non-positive scale ({s:.4g})")
-    return Alignment(s, t, n, resid, True, None)
+        return Alignment(s, t, n, resid, False, f"degenerate fit: non-positive scale ({s:.4g})", space)
+    return Alignment(s, t, n, resid, True, None, space)
 
 
 def aligned_depth(pred_disparity: np.ndarray, alignment: Alignment) -> np.ndarray:
-    """``1 / (s * d_hat + t)`` in metres; NaN where that disparity is <= 0 or the fit was refused."""
+    """Metres from the model's map and a fit: ``1 / (s * d_hat + t)`` in disparity space, ``s * d_hat + t``
+    in depth space; NaN where that is <= 0 or the fit was refused."""
     d_hat = np.asarray(pred_disparity, dtype=np.float32)
     if not alignment.ok:
         return np.full(d_hat.shape, np.nan, dtype=np.float32)
-    return disparity_to_depth(alignment.scale * d_hat + alignment.shift)
+    fitted = alignment.scale * d_hat + alignment.shift
+    if alignment.space == "depth":
+        return np.where(np.isfinite(fitted) & (fitted > 0), fitted, np.nan).astype(np.float32)
+    return disparity_to_depth(fitted)
 
 
-def fuse_depth(sensor_depth: np.ndarray, aligned: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def fuse_depth(sensor_depth: np.ndarray, aligned: np.ndarray, mask: Optional[np.ndarray]) -> np.ndarray:
     """Sensor depth where valid and not glass; aligned model depth inside the glass mask.
 
     Outside the mask, pixels where the sensor is invalid stay NaN (no model depth is invented
-    where the sensor is simply blind). Returns float32 metres, NaN invalid.
+    where the sensor is simply blind). Without a mask (a depth-only model: nothing says where the
+    glass is, so no reading is replaced) the aligned depth fills only the pixels the sensor has no
+    reading for. Returns float32 metres, NaN invalid.
     """
     _check_same_shape(sensor_depth=sensor_depth, aligned=aligned, mask=mask)
     sensor = np.asarray(sensor_depth, dtype=np.float32)
-    m = np.asarray(mask, dtype=bool)
-    out = np.where(valid_depth(sensor), sensor, np.nan).astype(np.float32)
+    valid = valid_depth(sensor)
+    out = np.where(valid, sensor, np.nan).astype(np.float32)
+    m = ~valid if mask is None else np.asarray(mask, dtype=bool)
     out[m] = np.asarray(aligned, dtype=np.float32)[m]
     return out
 
@@ -262,14 +303,19 @@ class GlassDepth:
 
 def recover_glass_depth(
     pred_disparity: np.ndarray,
-    mask: np.ndarray,
+    mask: Optional[np.ndarray],
     sensor_depth: np.ndarray,
     *,
     use_mask_filter: bool = True,
     min_points: int = DEFAULT_MIN_POINTS,
+    space: str = "disparity",
 ) -> GlassDepth:
-    """The paper's III-C in one call: fit over background (mask excluded), align, fuse."""
-    al = fit_scale_shift(pred_disparity, sensor_depth, mask if use_mask_filter else None, min_points=min_points)
+    """The paper's III-C in one call: fit over background (mask excluded), align, fuse.
+
+    ``mask=None`` (a depth-only model): the fit uses every valid pixel and fusion only fills holes.
+    """
+    exclude = mask if (use_mask_filter and mask is not None) else None
+    al = fit_scale_shift(pred_disparity, sensor_depth, exclude, min_points=min_points, space=space)
     a = aligned_depth(pred_disparity, al)
     # a refused fit leaves `a` all NaN: glass pixels then stay invalid rather than keep the
     # sensor's wrong readings

@@ -405,7 +405,7 @@ class SilicaPipeline:
             t = torch.from_numpy(np.require(rgb, requirements=["C", "W"])).permute(2, 0, 1).float()
             return PreparedImage(t.div_(127.5).sub_(1.0), (H, W), (h, w))
         # float resizing, as diffusers' Marigold image processor and Lotus do it
-        t = torch.from_numpy(rgb).permute(2, 0, 1)[None].float()  # [1, 3, H, W]
+        t = torch.from_numpy(np.require(rgb, requirements=["C", "W"])).permute(2, 0, 1)[None].float()  # [1, 3, H, W]
         t = t / 127.5 - 1.0 if p.normalize == "div127.5" else (t / 255.0) * 2.0 - 1.0
         if p.processing_resolution if processing_resolution is None else processing_resolution:
             t = F.interpolate(t, (h, w), mode="bilinear", antialias=True)

@@ -6,6 +6,8 @@ import json
 import time
 from pathlib import Path
 
+from .model_args import add_model_arguments, load_pipeline
+
 
 def configure(p):
     p.add_argument("images", nargs="+", help="image files (JPEG, PNG, WebP, PPM, ...)")
@@ -14,9 +16,7 @@ def configure(p):
     p.add_argument("--depth-scale", type=float, default=1000.0, help="16-bit PNG units per metre (default 1000 = mm)")
     p.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels of the image (enables the PLY point cloud)")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--model", default=None, help="checkpoint directory or hub id (default: embedded model)")
-    p.add_argument("--device", default=None)
-    p.add_argument("--dtype", default=None)
+    add_model_arguments(p)
     p.add_argument("--no-mask-filter", action="store_true",
                    help="align over all valid sensor pixels, glass included (the paper's ablation)")
 
@@ -29,7 +29,6 @@ def run(args) -> int:
     from .frame import check_sensor_depth, process_frame
     from .geometry import Intrinsics, points_colors, write_ply
     from .io import read_depth, read_image
-    from .pipeline import SilicaPipeline
     from .visualize import colorize_depth, colorize_disparity, overlay_mask
 
     depths = args.depth or []
@@ -39,7 +38,7 @@ def run(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    pipe = SilicaPipeline.from_pretrained(args.model, device=args.device, dtype=args.dtype)
+    pipe = load_pipeline(args)
     load_s = time.perf_counter() - t0
     for i, path in enumerate(args.images):
         stem = Path(path).stem
@@ -48,16 +47,17 @@ def run(args) -> int:
         pred = pipe(rgb)[0]
         t2 = time.perf_counter()
         sensor = check_sensor_depth(read_depth(depths[i], args.depth_scale), rgb.shape[:2]) if depths else None
-        res = process_frame(pred.disparity, pred.mask, sensor, intr, use_mask_filter=not args.no_mask_filter)
+        res = process_frame(pred.depth_map, pred.mask, sensor, intr, use_mask_filter=not args.no_mask_filter,
+                            space=pred.depth_kind)
         t3 = time.perf_counter()
-        files = {
-            "mask": f"{stem}_mask.png", "glass_prob": f"{stem}_glass_prob.png",
-            "disparity": f"{stem}_disparity.png", "overlay": f"{stem}_overlay.png",
-        }
-        (out / files["mask"]).write_bytes(encode_mask_png1(pred.mask))
-        (out / files["glass_prob"]).write_bytes(encode_prob_png8(pred.glass_prob))
-        (out / files["disparity"]).write_bytes(encode_png_rgb(colorize_disparity(pred.disparity)))
-        (out / files["overlay"]).write_bytes(encode_png_rgb(overlay_mask(rgb, pred.mask)))
+        near = pred.depth_map if pred.depth_kind == "disparity" else 1.0 - pred.depth_map  # colour: near is warm
+        files = {pred.depth_kind: f"{stem}_{pred.depth_kind}.png"}
+        (out / files[pred.depth_kind]).write_bytes(encode_png_rgb(colorize_disparity(near)))
+        if pred.mask is not None:  # depth-only checkpoints have no glass head
+            files.update(mask=f"{stem}_mask.png", glass_prob=f"{stem}_glass_prob.png", overlay=f"{stem}_overlay.png")
+            (out / files["mask"]).write_bytes(encode_mask_png1(pred.mask))
+            (out / files["glass_prob"]).write_bytes(encode_prob_png8(pred.glass_prob))
+            (out / files["overlay"]).write_bytes(encode_png_rgb(overlay_mask(rgb, pred.mask)))
         if res.fused_depth is not None:
             files.update(aligned_depth=f"{stem}_aligned_depth_mm.png", fused_depth=f"{stem}_fused_depth_mm.png",
                          fused_depth_color=f"{stem}_fused_depth.png")
@@ -69,7 +69,8 @@ def run(args) -> int:
             write_ply(out / files["points"], res.points, points_colors(rgb, res.fused_depth))
         summary = {
             "image": str(path), "size": {"height": rgb.shape[0], "width": rgb.shape[1]},
-            "model": pipe.info(), "glass_fraction": float(np.mean(pred.mask)),
+            "model": pipe.info(), "glass_fraction": float(np.mean(pred.mask)) if pred.mask is not None else None,
+            "depth_kind": pred.depth_kind,
             "alignment": res.alignment.to_dict() if res.alignment else None,
             "points": int(len(res.points)) if res.points is not None else None,
             "timings_ms": {"load": load_s * 1e3 if i == 0 else 0.0, "model": (t2 - t1) * 1e3, "geometry": (t3 - t2) * 1e3},
@@ -78,5 +79,6 @@ def run(args) -> int:
         (out / f"{stem}.json").write_text(json.dumps(summary, indent=2) + "\n")
         al = summary["alignment"]
         extra = f", alignment {'ok' if al and al['ok'] else (al or {}).get('reason', 'none')}" if al else ""
-        print(f"{path}: glass {summary['glass_fraction']:.1%}, {summary['timings_ms']['model']:.0f} ms{extra} -> {out}")
+        glass = f"glass {summary['glass_fraction']:.1%}" if pred.mask is not None else "no glass head"
+        print(f"{path}: {glass}, {summary['timings_ms']['model']:.0f} ms{extra} -> {out}")
     return 0

@@ -11,6 +11,8 @@ Two pieces:
    mask           png1, rle, u8.zst            bool [H, W]
    glass_prob     png8, f16.zst, f32.zst       float32 [H, W] in [0, 1]
    disparity      f16.zst, f32.zst, png8       float32 [H, W] in [0, 1] (affine-invariant)
+   depth_map      f16.zst, f32.zst, png8       float32 [H, W] in [0, 1]: the depth head's map as predicted
+                                               (``depth_kind`` in the document says disparity or depth)
    aligned_depth  png16, f32.zst, f16.zst      float32 [H, W] metres, NaN invalid
    fused_depth    png16, f32.zst, f16.zst      float32 [H, W] metres, NaN invalid
    points         f32.zst, ply                 float32 [N, 3] metres, camera optical frame
@@ -52,16 +54,30 @@ OUTPUTS: dict[str, tuple[str, ...]] = {
     "mask": ("png1", "rle", "u8.zst"),
     "glass_prob": ("png8", "f16.zst", "f32.zst"),
     "disparity": ("f16.zst", "f32.zst", "png8"),
+    "depth_map": ("f16.zst", "f32.zst", "png8"),
     "aligned_depth": ("png16", "f32.zst", "f16.zst"),
     "fused_depth": ("png16", "f32.zst", "f16.zst"),
     "points": ("f32.zst", "ply"),
 }
 #: Outputs that need sensor depth (metric scale).
 METRIC_OUTPUTS = ("aligned_depth", "fused_depth", "points")
-DEFAULT_OUTPUTS = ("mask", "disparity", "fused_depth")
+#: Outputs that need the model's glass head (checkpoints of the depth-only families have none).
+MASK_OUTPUTS = ("mask", "glass_prob")
 
-_UNITS = {"mask": None, "glass_prob": "probability", "disparity": "relative", "aligned_depth": "m",
-          "fused_depth": "m", "points": "m"}
+_UNITS = {"mask": None, "glass_prob": "probability", "disparity": "relative", "depth_map": "relative",
+          "aligned_depth": "m", "fused_depth": "m", "points": "m"}
+
+
+def model_outputs(has_mask: bool, depth_kind: str) -> tuple[str, ...]:
+    """The outputs a model can give: no mask outputs without a glass head, no ``disparity`` from a
+    model that predicts depth (its map is ``depth_map``)."""
+    return tuple(o for o in OUTPUTS if (has_mask or o not in MASK_OUTPUTS)
+                 and (depth_kind == "disparity" or o != "disparity"))
+
+
+def base_outputs(has_mask: bool, depth_kind: str) -> tuple[str, ...]:
+    """The default outputs of a frame without sensor depth: the mask (if any) and the model's depth map."""
+    return (("mask",) if has_mask else ()) + (("disparity",) if depth_kind == "disparity" else ("depth_map",))
 
 
 def default_format(output: str) -> str:

@@ -14,7 +14,7 @@ from ..service import MEDIA_TYPES
 
 router = APIRouter(tags=["info"])
 
-_NEEDS = {"aligned_depth": "depth", "fused_depth": "depth", "points": "depth+intrinsics"}
+_NEEDS = {name: "depth" for name in wire.METRIC_OUTPUTS} | {"points": "depth+intrinsics"}
 
 
 @router.get("/v1/info", operation_id="info", summary="Model, device, batch settings, formats and limits",
@@ -23,6 +23,7 @@ async def info(request: Request) -> dict:
     rt = request.app.state.runtime
     s = request.app.state.settings
     m = rt.model_info or {}
+    available, base = rt.service.outputs if rt.service is not None else (tuple(wire.OUTPUTS), ("mask", "disparity"))
     return {
         "service": {"version": silica_core.__version__, "phase": rt.phase, "ready": rt.ready,
                     "uptime_s": round(time.time() - rt.started_at, 3), "warmup_s": rt.warmup_s},
@@ -33,8 +34,8 @@ async def info(request: Request) -> dict:
         "batch": {"max_batch_size": s.max_batch_size, "max_batch_delay_ms": s.max_batch_delay_ms,
                   "max_queue": s.max_queue, "isolate_failures": s.isolate_failures},
         "outputs": {name: {"encodings": list(encs), "default": encs[0], "needs": _NEEDS.get(name)}
-                    for name, encs in wire.OUTPUTS.items()},
-        "default_outputs": "mask,disparity (+ fused_depth with depth, + points with depth and intrinsics)",
+                    for name, encs in wire.OUTPUTS.items() if name in available},
+        "default_outputs": f"{','.join(base)} (+ fused_depth with depth, + points with depth and intrinsics)",
         "response_types": list(MEDIA_TYPES.values()),
         "limits": {"max_upload_bytes": s.max_upload_bytes, "max_pixels": s.max_pixels,
                    "image_formats": s.image_formats, "depth_formats": ["png16", "npy"],

@@ -35,7 +35,8 @@ _FORM_SCHEMA = {
         "depth_scale": {"type": "number", "default": 1000, "description": "16-bit PNG units per metre"},
         "intrinsics": {"type": "string", "example": "921,921,642,359", "description": "fx,fy,cx,cy in pixels"},
         "outputs": {"type": "string", "example": "mask,fused_depth",
-                    "description": "comma list of mask, glass_prob, disparity, aligned_depth, fused_depth, points"},
+                    "description": "comma list of mask, glass_prob, disparity, depth_map, aligned_depth, fused_depth, points "
+                                   "(those the model has: see /v1/info)"},
         "formats": {"type": "string", "example": "mask:rle,fused_depth:f32.zst",
                     "description": "comma list output:encoding"},
         "timeout_ms": {"type": "integer", "description": "deadline; still queued past it -> 504"},
@@ -163,7 +164,7 @@ async def predict(
             depth_scale=parse_depth_scale(f.get("depth_scale")),
             timeout_s=parse_timeout_ms(f.get("timeout_ms"), settings.default_timeout_ms, settings.max_timeout_ms),
         )
-        options.resolve_outputs(depth is not None)  # refuse depth_required / intrinsics_required before queueing
+        options.resolve_outputs(depth is not None, *service.outputs)  # refuse these before queueing
         head = {"request_id": rid, "frame": {"frame_id": f.get("frame_id"), "seq": _parse_int("seq", f.get("seq")),
                                              "stamp": _parse_float("stamp", f.get("stamp"))}}
         lane = f"http:{client_identity(request)}" if settings.http_fairness == "client" else "http"

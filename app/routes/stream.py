@@ -56,7 +56,8 @@ async def stream(ws: WebSocket) -> None:
         await _refuse(ws, "bad_config", "the first message must be the JSON config (a text message)", CLOSE_POLICY)
         return
     try:
-        options = parse_config(orjson.loads(first["text"]), settings)
+        available = rt.service.outputs[0] if rt.service is not None else None
+        options = parse_config(orjson.loads(first["text"]), settings, available)
     except orjson.JSONDecodeError:
         await _refuse(ws, "bad_config", "the config is not valid JSON", CLOSE_POLICY)
         return

@@ -4,7 +4,7 @@
 "use strict";
 
 const $ = (id) => document.getElementById(id);
-const state = { image: null, depth: null, urls: [] };
+const state = { image: null, depth: null, urls: [], hasMask: true, depthKind: "disparity" };
 
 // ---------------------------------------------------------------------------------------------
 // colour map: Google's Turbo, polynomial approximation (0 = blue/far ... 1 = red/near)
@@ -191,7 +191,9 @@ async function run() {
   state.urls = [];
   $("downloads").replaceChildren();
   const hasDepth = !!state.depth;
-  const outputs = ["mask", "glass_prob", "disparity"].concat(hasDepth ? ["fused_depth"] : []);
+  // what the model has (from /v1/info): a depth-only checkpoint has no mask, and a depth model's map is depth_map
+  const mapName = state.depthKind === "depth" ? "depth_map" : "disparity";
+  const outputs = (state.hasMask ? ["mask", "glass_prob"] : []).concat([mapName], hasDepth ? ["fused_depth"] : []);
   const form = new FormData();
   form.append("image", state.image, state.image.name || "image");
   if (hasDepth) {
@@ -201,7 +203,8 @@ async function run() {
   const intr = $("intrinsics").value.trim();
   if (intr) form.append("intrinsics", intr);
   form.append("outputs", outputs.join(","));
-  form.append("formats", "mask:png1,glass_prob:png8,disparity:png8,fused_depth:png16");
+  const formats = { mask: "png1", glass_prob: "png8", [mapName]: "png8", fused_depth: "png16" };
+  form.append("formats", outputs.map((o) => `${o}:${formats[o]}`).join(","));
   const t0 = performance.now();
   try {
     const resp = await fetch("/v1/predict", { method: "POST", body: form, headers: headers() });
@@ -228,13 +231,15 @@ async function render(doc, hasDepth, roundTripMs) {
   $("details").hidden = false;
   const inputBmp = await createImageBitmap(state.image, { imageOrientation: "from-image" });
   const inputPixels = drawInput(inputBmp);
-  const maskBytes = b64ToBytes(out.mask.data);
-  const mask = greyFromBitmap(await bitmapFromBytes(maskBytes, "image/png"));
   if (inputPixels.width !== w || inputPixels.height !== h) throw new Error("the output size differs from the input");
+  const maskBytes = out.mask ? b64ToBytes(out.mask.data) : null;
+  const mask = maskBytes ? greyFromBitmap(await bitmapFromBytes(maskBytes, "image/png")) : new Uint8Array(w * h);
   drawOverlay(inputPixels, mask, w, h);
-  const dispBytes = b64ToBytes(out.disparity.data);
+  const mapName = out.disparity ? "disparity" : "depth_map";
+  const dispBytes = b64ToBytes(out[mapName].data);
   const disp = greyFromBitmap(await bitmapFromBytes(dispBytes, "image/png"));
-  drawColourMap($("c-disparity"), disp, w, h, { lo: 0, hi: 255 });
+  // near is warm: disparity is larger when near, a depth map smaller
+  drawColourMap($("c-disparity"), disp, w, h, { lo: 0, hi: 255, invert: mapName === "depth_map" });
   $("fig-depth").hidden = !hasDepth;
   let depthFacts = [];
   if (hasDepth) {
@@ -255,11 +260,14 @@ async function render(doc, hasDepth, roundTripMs) {
   fillTable($("timings"), [["decode", t.decode], ["queue", t.queue], ["compute", t.compute],
     ["postprocess", t.postprocess], ["encode", t.encode], ["total (server)", t.total],
     ["round trip (browser)", roundTripMs]].map(([k, v]) => [k, Number(v).toFixed(1)]));
-  fillTable($("facts"), [["image", `${w} × ${h}`], ["glass", `${(100 * doc.glass_fraction).toFixed(1)} %`],
+  const glass = doc.glass_fraction === null ? "no glass head (depth-only model)" : `${(100 * doc.glass_fraction).toFixed(1)} %`;
+  fillTable($("facts"), [["image", `${w} × ${h}`], ["glass", glass],
     ["batch size", doc.batch_size], ["model", doc.model], ...depthFacts]);
-  addDownload("mask.png", maskBytes, "image/png");
-  addDownload("glass_prob.png", b64ToBytes(out.glass_prob.data), "image/png");
-  addDownload("disparity.png", dispBytes, "image/png");
+  if (maskBytes) {
+    addDownload("mask.png", maskBytes, "image/png");
+    addDownload("glass_prob.png", b64ToBytes(out.glass_prob.data), "image/png");
+  }
+  addDownload(`${mapName}.png`, dispBytes, "image/png");
   addDownload("response.json", JSON.stringify(doc), "application/json");
 }
 
@@ -281,7 +289,10 @@ async function loadInfo() {
     const info = await resp.json();
     const m = info.model;
     if (!m) { $("model").textContent = `model: not ready (${info.service.phase})`; return; }
-    $("model").textContent = `model: ${m.name} on ${m.device} (${m.dtype}), processing at ${m.processing_resolution} px`;
+    state.hasMask = "mask" in info.outputs;
+    state.depthKind = m.depth_kind || "disparity";
+    const kind = state.hasMask ? "" : `, depth only (${m.family}: no glass mask)`;
+    $("model").textContent = `model: ${m.name} on ${m.device} (${m.dtype}), processing at ${m.processing_resolution} px${kind}`;
     $("model-warning").hidden = !(m.source === "default" || /random/i.test(m.name));
   } catch (err) {
     $("model").textContent = `model: unknown (${err})`;

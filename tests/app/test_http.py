@@ -91,7 +91,7 @@ def test_predict_cleargrasp_multipart_json(client, cleargrasp):
     np.testing.assert_allclose(fused[outside], sensor[outside], atol=1e-3)  # sensor kept outside glass
     assert arrays["points"].shape[1] == 3 and len(arrays["points"]) == np.isfinite(fused).sum()
     al = doc["alignment"]
-    assert set(al) == {"scale", "shift", "points_used", "residual_rms", "ok", "reason"} and al["points_used"] > 1000
+    assert set(al) == {"scale", "shift", "points_used", "residual_rms", "ok", "reason", "space"} and al["space"] == "disparity" and al["points_used"] > 1000
     # random weights: the fit may be refused (non-positive scale), but then it says why
     assert (al["ok"] and al["scale"] > 0 and al["reason"] is None) or (not al["ok"] and al["reason"])
     assert set(doc["timings_ms"]) == {"decode", "queue", "compute", "postprocess", "encode", "total"}

@@ -75,3 +75,38 @@ def test_web_demo_renders_a_real_photo(pipeline, loopback, data, tmp_path):
         finally:
             browser.close()
     assert not errors, errors
+
+
+@pytest.mark.browser
+def test_web_demo_with_a_depth_only_checkpoint(loopback, data, tmp_path):
+    """A Marigold-layout checkpoint: the page asks only for what the model has and says it has no mask."""
+    from foreign_checkpoints import build_marigold
+    from playwright.sync_api import sync_playwright
+
+    from silica_core.pipeline import SilicaPipeline
+
+    pipe = SilicaPipeline.from_pretrained(build_marigold(tmp_path / "m", prediction_type="depth"), device="cpu",
+                                          processing_resolution=64)
+    srv = loopback(create_app(make_settings(), pipeline=pipe))
+    errors: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 1100})
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(srv.url + "/")
+            page.wait_for_function("document.getElementById('model').textContent.includes('depth only')")
+            page.set_input_files("#image", str(data / "glass_gt" / "cleargrasp_130_rgb.jpg"))
+            page.set_input_files("#depth", str(data / "glass_gt" / "cleargrasp_130_depth_sensor_mm.png"))
+            page.click("#run")
+            page.wait_for_function("['done', 'error'].includes(document.body.dataset.state)", timeout=60_000)
+            assert page.evaluate("document.body.dataset.state") == "done", page.inner_text("#status")
+            assert "no glass head" in page.inner_text("#facts")
+            for cid in ("c-disparity", "c-depth"):
+                st = page.evaluate(_CANVAS_STATS, cid)
+                assert (st["w"], st["h"]) == (1280, 720) and st["std"] > 10, (cid, st)
+            links = set(page.eval_on_selector_all("#downloads a", "as => as.map(a => a.download)"))
+            assert {"depth_map.png", "fused_depth_mm.png"} <= links and "mask.png" not in links
+        finally:
+            browser.close()
+    assert not errors, errors

@@ -130,3 +130,49 @@ def test_cleargrasp_fusion_beats_raw_sensor_inside_glass(shared_data, manifest):
         assert fused_err < raw_err, (fid, fused_err, raw_err)
         valid_raw = region & np.isfinite(sensor)
         assert np.mean(np.abs(res.fused_depth[valid_raw] - gt[valid_raw])) < np.mean(np.abs(sensor[valid_raw] - gt[valid_raw]))
+
+
+def test_depth_space_fit_targets_metres_and_inverts_nothing():
+    """A depth model (Marigold, Lotus-D v1): fit s * d + t = D, aligned depth = s * d + t."""
+    from silica_core.geometry import aligned_depth, fit_scale_shift
+
+    rng = np.random.default_rng(3)
+    d_hat = rng.uniform(0.1, 0.9, (40, 50)).astype(np.float32)
+    sensor = (2.5 * d_hat + 0.4).astype(np.float32)
+    sensor[:3] = np.nan
+    sensor[3, :7] = 0.0
+    al = fit_scale_shift(d_hat, sensor, space="depth")
+    assert al.ok and al.space == "depth" and al.points_used == 40 * 50 - 3 * 50 - 7
+    assert al.scale == pytest.approx(2.5, rel=1e-6) and al.shift == pytest.approx(0.4, abs=1e-6)
+    np.testing.assert_allclose(aligned_depth(d_hat, al), 2.5 * d_hat + 0.4, rtol=1e-6)
+    # the same maps read as disparity give a different (worse) fit: the space matters
+    assert fit_scale_shift(d_hat, sensor).residual_rms > 10 * al.residual_rms
+    with pytest.raises(Exception, match="space"):
+        fit_scale_shift(d_hat, sensor, space="log")
+
+
+def test_fusion_without_a_mask_keeps_every_reading_and_fills_holes():
+    from silica_core.geometry import fuse_depth, recover_glass_depth
+
+    sensor = np.full((20, 20), 2.0, np.float32)
+    sensor[5:8, 5:8] = np.nan
+    aligned = np.full((20, 20), 3.0, np.float32)
+    fused = fuse_depth(sensor, aligned, None)
+    assert (fused[5:8, 5:8] == 3.0).all() and (fused[np.isfinite(sensor)] == 2.0).all()
+    d_hat = np.linspace(0.1, 0.9, 400, dtype=np.float32).reshape(20, 20)
+    sensor2 = (1.0 + d_hat).astype(np.float32)
+    sensor2[:2] = np.nan
+    gd = recover_glass_depth(d_hat, None, sensor2, space="depth")
+    assert gd.alignment.ok and gd.alignment.points_used == 360
+    np.testing.assert_allclose(gd.fused_depth[:2], 1.0 + d_hat[:2], rtol=1e-5)  # holes filled with the model
+    np.testing.assert_array_equal(gd.fused_depth[2:], sensor2[2:])  # readings kept as they are
+
+
+def test_alignment_round_trips_through_its_document():
+    from silica_core.geometry import Alignment
+
+    for al in (Alignment(2.0, 0.5, 123, 0.01, True, None, "depth"),
+               Alignment(float("nan"), float("nan"), 3, float("nan"), False, "too few", "disparity")):
+        back = Alignment.from_dict(al.to_dict())
+        assert back.to_dict() == al.to_dict() and back.space == al.space
+    assert Alignment.from_dict(None) is None

@@ -10,7 +10,7 @@ from silica_core.errors import CodecError, InputError
 def _sample(output, rng):
     if output == "mask":
         return rng.random((24, 32)) > 0.5
-    if output in ("glass_prob", "disparity"):
+    if output in ("glass_prob", "disparity", "depth_map"):
         return rng.random((24, 32)).astype(np.float32)
     if output == "points":
         return rng.normal(size=(50, 3)).astype(np.float32)
