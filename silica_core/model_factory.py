@@ -8,6 +8,9 @@ Two families of configs:
 - ``sd2``: the full-size Stable Diffusion 2 configs (U-Net 866 M, VAE 84 M), with random weights,
   for GPU benchmarks when no real checkpoint is at hand.
 
+``build_marigold_checkpoint`` / ``build_lotus_d_checkpoint`` write tiny random checkpoints in those
+projects' own layouts (Marigold's saved by diffusers' ``MarigoldDepthPipeline`` itself).
+
 ``build_checkpoint(out_dir, ...)`` writes a diffusers-layout directory (``vae/``, ``unet/``,
 ``text_encoder/``, ``tokenizer/``) plus ``silica.json`` that ``SilicaPipeline.from_pretrained``
 loads.
@@ -219,3 +222,60 @@ def build_checkpoint(
         processing_resolution=256 if family == "tiny" else 768,
     )
     return save_checkpoint(out_dir, unet, vae, text, tok, cfg)
+
+
+# ----------------------------------------------------------------------------------------------
+# other projects' layouts (tiny, random): what users bring, for the loader and its conformance tests
+
+#: Marigold's real DDIM settings (v1-1: trailing spacing); tests vary prediction type and spacing.
+MARIGOLD_SCHEDULER = dict(beta_schedule="scaled_linear", beta_start=0.00085, beta_end=0.012, clip_sample=False,
+                          num_train_timesteps=1000, set_alpha_to_one=False, steps_offset=1)
+
+
+def build_marigold_checkpoint(out, *, prediction_type: str = "depth", scheduler_prediction: str = "v_prediction",
+                   spacing: str = "trailing", processing_resolution: int = 64, steps: int = 1,
+                   seed: int = 0) -> Path:
+    """A tiny random Marigold depth checkpoint saved by ``diffusers.MarigoldDepthPipeline.save_pretrained``
+    (model_index.json, scheduler/, an 8-channel U-Net, vae/, text_encoder/, tokenizer/): what a hub
+    download of a Marigold-family checkpoint holds, for trying the loader and the conformance tests."""
+    from diffusers import DDIMScheduler, MarigoldDepthPipeline
+
+    out = Path(out)
+    tok = build_tokenizer()
+    cfgs = tiny_configs(vocab_size=len(tok))
+    cfgs["unet"]["in_channels"] = 8
+    unet, vae, text = build_modules(cfgs, seed=seed)
+    scheduler = DDIMScheduler(prediction_type=scheduler_prediction, timestep_spacing=spacing, **MARIGOLD_SCHEDULER)
+    pipe = MarigoldDepthPipeline(unet=unet, vae=vae, scheduler=scheduler, text_encoder=text, tokenizer=tok,
+                                 prediction_type=prediction_type, default_denoising_steps=steps,
+                                 default_processing_resolution=processing_resolution)
+    pipe.save_pretrained(out)
+    return out
+
+
+def build_lotus_d_checkpoint(out, *, model_index: bool = True, seed: int = 0, generative: bool = False) -> Path:
+    """A tiny random checkpoint in Lotus-D's layout (an SD2 folder whose U-Net has a 4-d projection class
+    embedding and 4 input channels; SD2's v-prediction scheduler left in place), module by module;
+    ``model_index.json`` names ``LotusDPipeline`` when asked; ``generative=True`` gives Lotus-G's layout."""
+    from diffusers import DDIMScheduler
+
+    out = Path(out)
+    tok = build_tokenizer()
+    cfgs = tiny_configs(positional_switcher=True, vocab_size=len(tok))
+    if generative:  # Lotus-G: image latent + noise latent
+        cfgs["unet"]["in_channels"] = 8
+    unet, vae, text = build_modules(cfgs, seed=seed)
+    out.mkdir(parents=True, exist_ok=True)
+    unet.save_pretrained(out / "unet")
+    vae.save_pretrained(out / "vae")
+    text.save_pretrained(out / "text_encoder")
+    tok.save_pretrained(out / "tokenizer")
+    # what SD2 left behind: a v-prediction scheduler that Lotus' x0 method does not use
+    DDIMScheduler(prediction_type="v_prediction", **MARIGOLD_SCHEDULER).save_pretrained(out / "scheduler")
+    if model_index:
+        (out / "model_index.json").write_text(json.dumps({
+            "_class_name": "LotusGPipeline" if generative else "LotusDPipeline", "_diffusers_version": "0.28.0",
+            "scheduler": ["diffusers", "DDIMScheduler"], "text_encoder": ["transformers", "CLIPTextModel"],
+            "tokenizer": ["transformers", "CLIPTokenizer"], "unet": ["diffusers", "UNet2DConditionModel"],
+            "vae": ["diffusers", "AutoencoderKL"]}))
+    return out

@@ -441,7 +441,7 @@ def resolve_profile(root: str | Path, *, family: Optional[str] = None, label: st
         for key, (value, src) in layer.items():
             values[key], sources[key] = value, src
     if "name" not in values:
-        values["name"], sources["name"] = (label or Path(root).name or fam), "checkpoint folder"
+        values["name"], sources["name"] = (Path(label).name if label else Path(root).name) or fam, "checkpoint folder"
     if fam != "silica" and values.get("conditioning") == "switcher" and "switcher" not in values:
         raise ModelLoadError(f"the {fam} family has no positional switcher")
     if fam == "silica" and values.get("conditioning") == "switcher":  # eq. 3: the switcher carries the task
@@ -471,7 +471,7 @@ def describe(profile: CheckpointProfile) -> list[tuple[str, str, str]]:
         if f.name == "sources":
             continue
         value = getattr(profile, f.name)
-        if value is None:
+        if value is None or (f.name == "mask_threshold" and not profile.has_mask):
             continue
         rows.append((f.name, json.dumps(list(value) if isinstance(value, tuple) else value),
                      profile.sources.get(f.name, "default")))

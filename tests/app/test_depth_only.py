@@ -7,7 +7,7 @@ import numpy as np
 import orjson
 import pytest
 from fastapi.testclient import TestClient
-from foreign_checkpoints import build_marigold
+from silica_core.model_factory import build_marigold_checkpoint
 
 from app.main import create_app
 from silica_core import codecs, wire
@@ -18,7 +18,7 @@ from service_helpers import make_settings, wait_ready
 
 @pytest.fixture(scope="module")
 def depth_client(tmp_path_factory):
-    path = build_marigold(tmp_path_factory.mktemp("marigold") / "m", prediction_type="depth")
+    path = build_marigold_checkpoint(tmp_path_factory.mktemp("marigold") / "m", prediction_type="depth")
     pipe = SilicaPipeline.from_pretrained(path, device="cpu", processing_resolution=64)
     with TestClient(create_app(make_settings(), pipeline=pipe)) as c:
         wait_ready(c)

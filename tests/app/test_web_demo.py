@@ -80,12 +80,12 @@ def test_web_demo_renders_a_real_photo(pipeline, loopback, data, tmp_path):
 @pytest.mark.browser
 def test_web_demo_with_a_depth_only_checkpoint(loopback, data, tmp_path):
     """A Marigold-layout checkpoint: the page asks only for what the model has and says it has no mask."""
-    from foreign_checkpoints import build_marigold
+    from silica_core.model_factory import build_marigold_checkpoint
     from playwright.sync_api import sync_playwright
 
     from silica_core.pipeline import SilicaPipeline
 
-    pipe = SilicaPipeline.from_pretrained(build_marigold(tmp_path / "m", prediction_type="depth"), device="cpu",
+    pipe = SilicaPipeline.from_pretrained(build_marigold_checkpoint(tmp_path / "m", prediction_type="depth"), device="cpu",
                                           processing_resolution=64)
     srv = loopback(create_app(make_settings(), pipeline=pipe))
     errors: list[str] = []

@@ -10,11 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from foreign_checkpoints import build_lotus_d, build_marigold
 
 from silica_core import checkpoint
 from silica_core.errors import ModelLoadError
-from silica_core.model_factory import build_checkpoint
+from silica_core.model_factory import build_checkpoint, build_lotus_d_checkpoint, build_marigold_checkpoint
 from silica_core.pipeline import SilicaPipeline, encode_prompts
 from silica_core.profile import resolve_profile
 
@@ -97,7 +96,7 @@ def test_no_silica_json_and_no_model_index_is_refused_not_guessed(tmp_path, tiny
 
 
 def test_a_marigold_folder_is_served_as_marigold_depth(tmp_path):
-    path = build_marigold(tmp_path / "m", prediction_type="depth")
+    path = build_marigold_checkpoint(tmp_path / "m", prediction_type="depth")
     p = resolve_profile(path)
     assert (p.family, p.depth_output, p.prompt_padding, p.conditioning) == ("marigold", "depth", "none", "prompt")
     assert p.sources["depth_output"] == "model_index.json prediction_type"
@@ -109,7 +108,7 @@ def test_switcher_setting_against_the_unet_is_an_error(tmp_path, tiny):
     _edit_json(out / "silica.json", task_switcher="positional")
     with pytest.raises(ModelLoadError, match="positional switcher.*class_embed_type=None"):
         SilicaPipeline.from_pretrained(out, device="cpu")
-    lotus = build_lotus_d(tmp_path / "lotus")
+    lotus = build_lotus_d_checkpoint(tmp_path / "lotus")
     (lotus / "silica.json").write_text(json.dumps({"family": "silica", "task_switcher": "clip"}))
     with pytest.raises(ModelLoadError, match="class_embed_type='projection'.*prompt conditioning"):
         SilicaPipeline.from_pretrained(lotus, device="cpu")
@@ -123,7 +122,7 @@ def test_pad_multiple_that_misaligns_the_decoder_is_an_error(tmp_path, tiny):
 
 
 def test_lcm_and_thresholding_schedulers_are_refused(tmp_path):
-    path = build_marigold(tmp_path / "m")
+    path = build_marigold_checkpoint(tmp_path / "m")
     cfg = path / "scheduler" / "scheduler_config.json"
     _edit_json(cfg, _class_name="LCMScheduler")
     with pytest.raises(ModelLoadError, match="LCMScheduler is not supported"):
@@ -137,7 +136,7 @@ def test_lcm_and_thresholding_schedulers_are_refused(tmp_path):
 
 
 def test_marigold_normals_are_refused(tmp_path):
-    path = build_marigold(tmp_path / "m")
+    path = build_marigold_checkpoint(tmp_path / "m")
     _edit_json(path / "model_index.json", _class_name="MarigoldNormalsPipeline")
     with pytest.raises(ModelLoadError, match="surface normals, not depth"):
         resolve_profile(path)

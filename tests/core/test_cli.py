@@ -47,14 +47,14 @@ def test_predict_errors_are_reported_not_raised(tmp_path, shared_data, capsys):
 
 
 def test_inspect_prints_the_profile_with_sources_and_refuses_what_it_would_refuse(tmp_path, capsys):
-    from foreign_checkpoints import build_lotus_d, build_marigold
+    from silica_core.model_factory import build_lotus_d_checkpoint, build_marigold_checkpoint
 
     assert main(["inspect"]) == 0
     out = capsys.readouterr().out
     assert "family silica, tasks segmentation, depth" in out
     assert "processing_resolution  256" in out and "silica.json" in out
     assert "UNet2DConditionModel" in out and "2.89 M parameters" in out
-    path = build_marigold(tmp_path / "m", prediction_type="disparity", scheduler_prediction="v_prediction")
+    path = build_marigold_checkpoint(tmp_path / "m", prediction_type="disparity", scheduler_prediction="v_prediction")
     assert main(["inspect", str(path), "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     rows = {r["field"]: r for r in doc["fields"]}
@@ -63,14 +63,14 @@ def test_inspect_prints_the_profile_with_sources_and_refuses_what_it_would_refus
     assert rows["depth_output"]["value"] == '"disparity"' and doc["outputs"][0] == "depth_map"
     assert doc["modules"]["unet"]["parameters"] > 0 and doc["modules"]["unet"]["dtypes"] == {
         "F32": doc["modules"]["unet"]["parameters"]}
-    assert main(["inspect", str(build_lotus_d(tmp_path / "g", generative=True))]) == 1
+    assert main(["inspect", str(build_lotus_d_checkpoint(tmp_path / "g", generative=True))]) == 1
     assert "Lotus-G" in capsys.readouterr().err
 
 
 def test_predict_with_a_depth_only_checkpoint(tmp_path, shared_data):
-    from foreign_checkpoints import build_marigold
+    from silica_core.model_factory import build_marigold_checkpoint
 
-    path = build_marigold(tmp_path / "m", prediction_type="depth")
+    path = build_marigold_checkpoint(tmp_path / "m", prediction_type="depth")
     g = shared_data / "glass_gt"
     assert main(["predict", str(g / "cleargrasp_080_rgb.jpg"), "--depth", str(g / "cleargrasp_080_depth_sensor_mm.png"),
                  "--model", str(path), "--processing-resolution", "64", "--out", str(tmp_path / "o")]) == 0

@@ -23,17 +23,36 @@ Lotus-D: against Lotus' published pipeline (``pipeline.py`` ``LotusDPipeline.__c
 
 from __future__ import annotations
 
+import json
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from foreign_checkpoints import build_lotus_d, build_marigold
+from silica_core.model_factory import build_lotus_d_checkpoint, build_marigold_checkpoint
 
 from silica_core.errors import ModelLoadError
 from silica_core.pipeline import SilicaPipeline
 
 SIZES = [(131, 200), (97, 64), (48, 80), (61, 61)]
 TOL = 1e-4
+#: worst error per case, written to $SILICA_CONFORMANCE_OUT when set (``python bench/conformance.py``)
+MEASURED: dict[str, dict] = {}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _record():
+    yield
+    out = os.environ.get("SILICA_CONFORMANCE_OUT")
+    if out and MEASURED:
+        Path(out).write_text(json.dumps(MEASURED, indent=2, sort_keys=True) + "\n")
+
+
+def _measure(case: str, err: float, n: int = 1) -> None:
+    m = MEASURED.setdefault(case, {"max_abs": 0.0, "maps": 0, "tolerance": TOL})
+    m["max_abs"], m["maps"] = max(m["max_abs"], err), m["maps"] + n
 
 
 def _images(seed: int = 5):
@@ -66,7 +85,7 @@ def marigold_reference(path, image: np.ndarray, resolution: int) -> np.ndarray:
     ("depth", "v_prediction", "leading"),
 ])
 def test_marigold_matches_diffusers(tmp_path, prediction_type, scheduler_prediction, spacing):
-    path = build_marigold(tmp_path / "m", prediction_type=prediction_type, scheduler_prediction=scheduler_prediction,
+    path = build_marigold_checkpoint(tmp_path / "m", prediction_type=prediction_type, scheduler_prediction=scheduler_prediction,
                           spacing=spacing)
     ours = SilicaPipeline.from_pretrained(path, device="cpu")
     p = ours.profile
@@ -81,6 +100,7 @@ def test_marigold_matches_diffusers(tmp_path, prediction_type, scheduler_predict
             ref = marigold_reference(path, img, res)
             assert got.shape == img.shape[:2] == ref.shape
             err = float(np.abs(got - ref).max())
+            _measure(f"marigold {prediction_type}, {scheduler_prediction}, {spacing}", err)
             assert err <= TOL, (res, img.shape, err)
         if prediction_type == "disparity":
             assert all(np.array_equal(a, b) for a, b in zip(out.disparity, out.depth_map))
@@ -89,7 +109,7 @@ def test_marigold_matches_diffusers(tmp_path, prediction_type, scheduler_predict
 
 
 def test_marigold_default_resolution_comes_from_model_index(tmp_path):
-    path = build_marigold(tmp_path / "m", processing_resolution=96)
+    path = build_marigold_checkpoint(tmp_path / "m", processing_resolution=96)
     pipe = SilicaPipeline.from_pretrained(path, device="cpu")
     assert pipe.profile.processing_resolution == 96
     assert pipe.profile.sources["processing_resolution"] == "model_index.json default_processing_resolution"
@@ -99,7 +119,7 @@ def test_marigold_default_resolution_comes_from_model_index(tmp_path):
 
 def test_marigold_v_prediction_is_not_decoded_as_x0(tmp_path):
     """The bug this profile exists for: decoding a v-prediction U-Net's output directly."""
-    path = build_marigold(tmp_path / "m", scheduler_prediction="v_prediction")
+    path = build_marigold_checkpoint(tmp_path / "m", scheduler_prediction="v_prediction")
     pipe = SilicaPipeline.from_pretrained(path, device="cpu")
     img = _images()[0]
     right = pipe([img]).depth_map[0]
@@ -142,7 +162,7 @@ def lotus_d_reference(path, image: np.ndarray, resolution: int = 768) -> np.ndar
 
 @pytest.mark.parametrize("model_index", [True, False])
 def test_lotus_d_matches_its_published_pipeline(tmp_path, model_index):
-    path = build_lotus_d(tmp_path / "lotus", model_index=model_index)
+    path = build_lotus_d_checkpoint(tmp_path / "lotus", model_index=model_index)
     pipe = SilicaPipeline.from_pretrained(path, device="cpu")
     p = pipe.profile
     assert (p.family, p.tasks, p.prediction_type, p.conditioning) == ("lotus-d", ("depth",), "sample", "switcher")
@@ -154,23 +174,24 @@ def test_lotus_d_matches_its_published_pipeline(tmp_path, model_index):
         for img, got in zip(_images(), out.depth_map):
             ref = lotus_d_reference(path, img, res)
             err = float(np.abs(got - ref).max())
+            _measure(f"lotus-d ({'model_index.json' if model_index else 'unet config only'})", err)
             assert got.shape == ref.shape and err <= TOL, (res, img.shape, err)
 
 
 def test_lotus_disparity_checkpoints_are_named_so(tmp_path):
-    path = build_lotus_d(tmp_path / "lotus-depth-d-v2-0-disparity")
+    path = build_lotus_d_checkpoint(tmp_path / "lotus-depth-d-v2-0-disparity")
     assert SilicaPipeline.from_pretrained(path, device="cpu").depth_kind == "disparity"
-    path = build_lotus_d(tmp_path / "lotus-depth-d-v1-0")
+    path = build_lotus_d_checkpoint(tmp_path / "lotus-depth-d-v1-0")
     assert SilicaPipeline.from_pretrained(path, device="cpu").depth_kind == "depth"
 
 
 def test_lotus_g_and_multistep_marigold_are_refused(tmp_path):
     with pytest.raises(ModelLoadError, match="Lotus-G .*starts from noise"):
-        SilicaPipeline.from_pretrained(build_lotus_d(tmp_path / "g", generative=True), device="cpu")
+        SilicaPipeline.from_pretrained(build_lotus_d_checkpoint(tmp_path / "g", generative=True), device="cpu")
     with pytest.raises(ModelLoadError, match="Lotus-G"):
-        SilicaPipeline.from_pretrained(build_lotus_d(tmp_path / "g2", generative=True, model_index=False),
+        SilicaPipeline.from_pretrained(build_lotus_d_checkpoint(tmp_path / "g2", generative=True, model_index=False),
                                        device="cpu")
-    multi = build_marigold(tmp_path / "m10", steps=10)
+    multi = build_marigold_checkpoint(tmp_path / "m10", steps=10)
     with pytest.raises(ModelLoadError, match="multi-step Marigold.*--family marigold"):
         SilicaPipeline.from_pretrained(multi, device="cpu")
     pipe = SilicaPipeline.from_pretrained(multi, device="cpu", family="marigold")  # the user's explicit choice
