@@ -3,6 +3,7 @@ against a real uvicorn on loopback: upload a real photo and its depth, wait, che
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 
 import pytest
@@ -26,87 +27,83 @@ _CANVAS_STATS = """(id) => {
 }"""
 
 
-@pytest.mark.browser
-def test_web_demo_renders_a_real_photo(pipeline, loopback, data, tmp_path):
+@contextlib.contextmanager
+def demo_page(url: str):
+    """A headless Chromium page on the demo; fails the test if the page raised a JavaScript error."""
     from playwright.sync_api import sync_playwright
 
-    srv = loopback(create_app(make_settings(), pipeline=pipeline))  # the shipped 256 px setting: a real picture
-    photo = data / "glass_gt" / "cleargrasp_130_rgb.jpg"
-    depth = data / "glass_gt" / "cleargrasp_130_depth_sensor_mm.png"
     errors: list[str] = []
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
             page = browser.new_page(viewport={"width": 1280, "height": 1100})
             page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(srv.url + "/")
-            name = pipeline.info()["name"]
-            page.wait_for_function(f"document.getElementById('model').textContent.includes({name!r})")
-            assert page.is_visible("#model-warning")  # the toy default is said so on the page
-            page.set_input_files("#image", str(photo))
-            page.set_input_files("#depth", str(depth))
-            page.fill("#intrinsics", "921,921,642,359")
-            page.click("#run")
-            page.wait_for_function("['done', 'error'].includes(document.body.dataset.state)", timeout=60_000)
-            status = page.inner_text("#status")
-            assert page.evaluate("document.body.dataset.state") == "done", status
-            stats = {cid: page.evaluate(_CANVAS_STATS, cid) for cid in ("c-input", "c-overlay", "c-disparity", "c-depth")}
-            for cid, st in stats.items():
-                assert (st["w"], st["h"]) == (1280, 720), (cid, st)
-                assert st["std"] > 10, (cid, st)  # a picture, not a blank canvas
-            glass_pct = float(page.inner_text("#facts").split("glass")[1].split("%")[0])
-            assert glass_pct > 1.0  # this frame gets glass from the shipped model, so the overlay must differ
-            assert abs(stats["c-overlay"]["mean"] - stats["c-input"]["mean"]) > 0.5  # the mask is drawn over it
-            timings = page.inner_text("#timings")
-            for key in ("queue", "compute", "encode"):
-                assert key in timings
-            links = page.eval_on_selector_all("#downloads a", "as => as.map(a => a.download)")
-            assert {"mask.png", "fused_depth_mm.png", "disparity.png", "response.json"} <= set(links)
-            with page.expect_download() as dl:
-                page.click("#downloads a[download='fused_depth_mm.png']")
-            saved = tmp_path / "fused_depth_mm.png"
-            dl.value.save_as(saved)
-            from silica_core.codecs import decode_depth_png16
-
-            assert decode_depth_png16(saved.read_bytes()).shape == (720, 1280)
-            shot = tmp_path / "web_demo.png"
-            page.screenshot(path=str(shot), full_page=True)
-            assert shot.stat().st_size > 20_000
+            page.goto(url + "/")
+            yield page
         finally:
             browser.close()
     assert not errors, errors
+
+
+@pytest.mark.browser
+def test_web_demo_renders_a_real_photo(pipeline, loopback, data, tmp_path):
+    srv = loopback(create_app(make_settings(), pipeline=pipeline))  # the shipped 256 px setting: a real picture
+    photo = data / "glass_gt" / "cleargrasp_130_rgb.jpg"
+    depth = data / "glass_gt" / "cleargrasp_130_depth_sensor_mm.png"
+    with demo_page(srv.url) as page:
+        name = pipeline.info()["name"]
+        page.wait_for_function(f"document.getElementById('model').textContent.includes({name!r})")
+        assert page.is_visible("#model-warning")  # the toy default is said so on the page
+        page.set_input_files("#image", str(photo))
+        page.set_input_files("#depth", str(depth))
+        page.fill("#intrinsics", "921,921,642,359")
+        page.click("#run")
+        page.wait_for_function("['done', 'error'].includes(document.body.dataset.state)", timeout=60_000)
+        status = page.inner_text("#status")
+        assert page.evaluate("document.body.dataset.state") == "done", status
+        stats = {cid: page.evaluate(_CANVAS_STATS, cid) for cid in ("c-input", "c-overlay", "c-disparity", "c-depth")}
+        for cid, st in stats.items():
+            assert (st["w"], st["h"]) == (1280, 720), (cid, st)
+            assert st["std"] > 10, (cid, st)  # a picture, not a blank canvas
+        glass_pct = float(page.inner_text("#facts").split("glass")[1].split("%")[0])
+        assert glass_pct > 1.0  # this frame gets glass from the shipped model, so the overlay must differ
+        assert abs(stats["c-overlay"]["mean"] - stats["c-input"]["mean"]) > 0.5  # the mask is drawn over it
+        timings = page.inner_text("#timings")
+        for key in ("queue", "compute", "encode"):
+            assert key in timings
+        links = page.eval_on_selector_all("#downloads a", "as => as.map(a => a.download)")
+        assert {"mask.png", "fused_depth_mm.png", "disparity.png", "response.json"} <= set(links)
+        with page.expect_download() as dl:
+            page.click("#downloads a[download='fused_depth_mm.png']")
+        saved = tmp_path / "fused_depth_mm.png"
+        dl.value.save_as(saved)
+        from silica_core.codecs import decode_depth_png16
+
+        assert decode_depth_png16(saved.read_bytes()).shape == (720, 1280)
+        shot = tmp_path / "web_demo.png"
+        page.screenshot(path=str(shot), full_page=True)
+        assert shot.stat().st_size > 20_000
 
 
 @pytest.mark.browser
 def test_web_demo_with_a_depth_only_checkpoint(loopback, data, tmp_path):
     """A Marigold-layout checkpoint: the page asks only for what the model has and says it has no mask."""
     from silica_core.model_factory import build_marigold_checkpoint
-    from playwright.sync_api import sync_playwright
-
     from silica_core.pipeline import SilicaPipeline
 
     pipe = SilicaPipeline.from_pretrained(build_marigold_checkpoint(tmp_path / "m", prediction_type="depth"), device="cpu",
                                           processing_resolution=64)
     srv = loopback(create_app(make_settings(), pipeline=pipe))
-    errors: list[str] = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 1100})
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(srv.url + "/")
-            page.wait_for_function("document.getElementById('model').textContent.includes('depth only')")
-            page.set_input_files("#image", str(data / "glass_gt" / "cleargrasp_130_rgb.jpg"))
-            page.set_input_files("#depth", str(data / "glass_gt" / "cleargrasp_130_depth_sensor_mm.png"))
-            page.click("#run")
-            page.wait_for_function("['done', 'error'].includes(document.body.dataset.state)", timeout=60_000)
-            assert page.evaluate("document.body.dataset.state") == "done", page.inner_text("#status")
-            assert "no glass head" in page.inner_text("#facts")
-            for cid in ("c-disparity", "c-depth"):
-                st = page.evaluate(_CANVAS_STATS, cid)
-                assert (st["w"], st["h"]) == (1280, 720) and st["std"] > 10, (cid, st)
-            links = set(page.eval_on_selector_all("#downloads a", "as => as.map(a => a.download)"))
-            assert {"depth_map.png", "fused_depth_mm.png"} <= links and "mask.png" not in links
-        finally:
-            browser.close()
-    assert not errors, errors
+    with demo_page(srv.url) as page:
+        page.wait_for_function("document.getElementById('model').textContent.includes('depth only')")
+        page.set_input_files("#image", str(data / "glass_gt" / "cleargrasp_130_rgb.jpg"))
+        page.set_input_files("#depth", str(data / "glass_gt" / "cleargrasp_130_depth_sensor_mm.png"))
+        page.click("#run")
+        page.wait_for_function("['done', 'error'].includes(document.body.dataset.state)", timeout=60_000)
+        assert page.evaluate("document.body.dataset.state") == "done", page.inner_text("#status")
+        assert "no glass head" in page.inner_text("#facts")
+        for cid in ("c-disparity", "c-depth"):
+            st = page.evaluate(_CANVAS_STATS, cid)
+            assert (st["w"], st["h"]) == (1280, 720) and st["std"] > 10, (cid, st)
+        links = set(page.eval_on_selector_all("#downloads a", "as => as.map(a => a.download)"))
+        assert {"depth_map.png", "fused_depth_mm.png"} <= links and "mask.png" not in links
