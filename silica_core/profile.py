@@ -216,7 +216,11 @@ class CheckpointProfile:
 
 
 def _where(profile: CheckpointProfile, name: str) -> str:
-    return profile.sources.get(name, "profile")
+    return _src(profile.sources, name)
+
+
+def _src(sources: dict, name: str) -> str:
+    return sources.get(name, "profile")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -442,6 +446,9 @@ def resolve_profile(root: str | Path, *, family: Optional[str] = None, label: st
             values[key], sources[key] = value, src
     if "name" not in values:
         values["name"], sources["name"] = (Path(label).name if label else Path(root).name) or fam, "checkpoint folder"
+    if fam != "silica" and "segmentation" in values.get("tasks", ()):
+        raise ModelLoadError(f"{_src(sources, 'tasks')} asks a {fam} checkpoint for glass segmentation, but {fam} "
+                             "checkpoints are depth-only: they have no glass head")
     if fam != "silica" and values.get("conditioning") == "switcher" and "switcher" not in values:
         raise ModelLoadError(f"the {fam} family has no positional switcher")
     if fam == "silica" and values.get("conditioning") == "switcher":  # eq. 3: the switcher carries the task

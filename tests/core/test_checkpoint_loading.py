@@ -167,3 +167,10 @@ def test_hub_repos_with_only_bin_weights_fetch_the_bin_files(tmp_path, monkeypat
     assert calls[0][0] is True and "*.safetensors" in calls[1][1] and "*.bin" not in calls[1][1]
     assert calls[2][1] == ("vae/*.bin", "text_encoder/*.bin")
     assert (path / "vae" / "diffusion_pytorch_model.bin").exists()
+
+
+def test_a_depth_only_family_asked_for_a_mask_is_an_error(tmp_path):
+    path = build_marigold_checkpoint(tmp_path / "m")
+    (path / "silica.json").write_text(json.dumps({"family": "marigold", "tasks": ["segmentation", "depth"]}))
+    with pytest.raises(ModelLoadError, match="silica.json asks a marigold checkpoint for glass segmentation.*depth-only"):
+        resolve_profile(path)
