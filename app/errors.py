@@ -85,10 +85,7 @@ def to_service_error(exc: BaseException, request_id: str = "", *, retry_after_s:
     if isinstance(exc, ServiceError):
         err = exc
     elif isinstance(exc, StarletteHTTPException) and exc.status_code < 500:  # e.g. request.form() on bad multipart
-        message = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
-        code = "bad_multipart" if exc.status_code == 400 and "multipart" in message.lower() else \
-            _HTTP_CODES.get(exc.status_code, "bad_request")
-        err = ServiceError(code, message, status=exc.status_code)
+        err = _from_http_exception(exc)
     elif isinstance(exc, SilicaError) and (status_for(exc) < 500 or exc.code in STATUS_BY_CODE):
         err = ServiceError(exc.code, str(exc), status=status_for(exc))
     else:
@@ -133,6 +130,15 @@ _HTTP_CODES = {400: "bad_request", 401: "unauthorized", 404: "not_found", 405: "
                406: "not_acceptable", 413: "too_large", 415: "unsupported_media_type", 422: "bad_parameter"}
 
 
+def _from_http_exception(exc: StarletteHTTPException) -> ServiceError:
+    """Starlette's own errors (routing, request.form() on bad multipart, ...) in the contract's codes."""
+    message = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+    code = _HTTP_CODES.get(exc.status_code, "bad_request" if exc.status_code < 500 else "internal_error")
+    if exc.status_code == 400 and "multipart" in message.lower():
+        code = "bad_multipart"
+    return ServiceError(code, message, status=exc.status_code, headers=getattr(exc, "headers", None))
+
+
 def install_handlers(app: FastAPI) -> None:
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):
@@ -154,12 +160,7 @@ def install_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException):
-        code = _HTTP_CODES.get(exc.status_code, "bad_request" if exc.status_code < 500 else "internal_error")
-        message = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
-        if exc.status_code == 400 and "multipart" in message.lower():
-            code = "bad_multipart"
-        err = ServiceError(code, message, status=exc.status_code, headers=getattr(exc, "headers", None))
-        return error_response(err, request_id_of(request))
+        return error_response(_from_http_exception(exc), request_id_of(request))
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception):  # last resort: the routes catch their own

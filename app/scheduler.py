@@ -8,7 +8,8 @@ What it guarantees (each has a unit test in ``tests/app/test_scheduler.py``):
   shape, ``PreparedImage.batch_key``) matches, waiting at most ``max_batch_delay_s`` after the oldest
   one arrived for batch mates. The model's ``run_batch(items) -> results`` runs in one dedicated
   thread, so the event loop never blocks on it.
-- **Lanes and fairness.** Every job belongs to a lane (a stream session, or ``"http"``). Batch slots
+- **Lanes and fairness.** Every job belongs to a lane (a stream session's id, or ``"http:<client>"``: one
+  lane per API key or address, ``"http"`` for all with ``SILICA_HTTP_FAIRNESS=shared``). Batch slots
   are dealt round-robin, one job per lane per pass, and lanes that got a slot move to the back, so
   no lane can starve another, and a rarely seen key still heads a batch on its lane's turn.
 - **Latest wins.** ``submit(..., latest_wins=True)`` replaces the lane's queued job, which is

@@ -27,7 +27,7 @@ from silica_core import wire
 from silica_core.errors import CodecError, InputError, SilicaError
 
 from .errors import ServiceError, error_doc, to_service_error
-from .scheduler import Cancelled, DeadlineExceeded, Job, ShuttingDown, Superseded
+from .scheduler import Cancelled, DeadlineExceeded, Job, Superseded
 from .service import FrameOptions, parse_depth_scale, parse_formats, parse_intrinsics, parse_outputs, \
     parse_timeout_ms
 
@@ -254,10 +254,7 @@ class StreamSession:
         except Cancelled:
             self._settle(frame)
             return
-        except ShuttingDown as exc:
-            await self._error(frame, exc)
-            return
-        except Exception as exc:
+        except Exception as exc:  # ShuttingDown, a failed batch, ...: the frame gets its error
             await self._error(frame, exc)
             return
         try:

@@ -28,7 +28,7 @@ from typing import Optional
 import numpy as np
 
 from .geometry import DEFAULT_MIN_POINTS, aligned_depth, fit_scale_shift, fuse_depth
-from .metrics import DepthAccumulator, SegmentationAccumulator, depth_scores, evaluate_affine_depth
+from .metrics import DepthAccumulator, SegmentationAccumulator, depth_scores, eigen_crop_mask, evaluate_affine_depth
 
 
 @dataclass
@@ -37,6 +37,7 @@ class EvalOptions:
     max_depth: float = 30.0
     min_points: int = DEFAULT_MIN_POINTS
     grid_images: int = 6
+    eigen_crop: bool = False  # NYUv2 protocol: score depth only inside the Eigen crop (480x640 frames)
 
 
 def glass_region_scores(disparity: np.ndarray, pred_mask: np.ndarray, sensor: np.ndarray, gt_depth: np.ndarray,
@@ -141,6 +142,8 @@ def evaluate_records(pipe, records, *, options: EvalOptions | None = None, progr
         if it.depth is not None:
             gt = it.depth
             valid = np.isfinite(gt) & (gt > opt.min_depth) & (gt < opt.max_depth)
+            if opt.eigen_crop:
+                valid &= eigen_crop_mask(gt.shape)
             if valid.sum() >= 2:
                 sc = evaluate_affine_depth(p.depth_map, gt, valid, space=p.depth_kind,
                                            min_depth=opt.min_depth, max_depth=opt.max_depth)

@@ -15,6 +15,8 @@ def configure(p):
     p.add_argument("--max-depth", type=float, default=30.0, help="ground-truth depth range, metres")
     p.add_argument("--min-depth", type=float, default=1e-3)
     p.add_argument("--grid-images", type=int, default=6)
+    p.add_argument("--eigen-crop", action="store_true",
+                   help="NYUv2 protocol: score depth inside the Eigen crop only (rows 45:471, cols 41:601 of 480x640)")
 
 
 def run(args) -> int:
@@ -23,7 +25,8 @@ def run(args) -> int:
     from .datasets import open_records
     from .evaluate import EvalOptions, evaluate_records, write_result
     pipe = load_pipeline(args)
-    opts = EvalOptions(min_depth=args.min_depth, max_depth=args.max_depth, grid_images=args.grid_images)
+    opts = EvalOptions(min_depth=args.min_depth, max_depth=args.max_depth, grid_images=args.grid_images,
+                       eigen_crop=args.eigen_crop)
     for data in args.data:
         recs = open_records(data)[: args.limit or None]
         out = None

@@ -24,6 +24,16 @@ Space = Literal["depth", "disparity"]
 EIGEN_CROP = (slice(45, 471), slice(41, 601))
 
 
+def eigen_crop_mask(shape: tuple[int, ...]) -> np.ndarray:
+    """Boolean ``[480, 640]``: True inside the Eigen crop (NYUv2's evaluation region, as Marigold and Lotus
+    score NYUv2). Raises :class:`InputError` for other sizes: the crop is defined on the 480x640 frame."""
+    if tuple(shape[:2]) != (480, 640):
+        raise InputError(f"the Eigen crop is defined for 480x640 NYUv2 frames, got {tuple(shape[:2])}")
+    m = np.zeros((480, 640), dtype=bool)
+    m[EIGEN_CROP] = True
+    return m
+
+
 def lstsq_scale_shift(pred: np.ndarray, target: np.ndarray, valid: np.ndarray) -> tuple[float, float]:
     """``argmin_{s,t} || s * pred + t - target ||^2`` over ``valid``. Raises on < 2 points."""
     x = np.asarray(pred, dtype=np.float64)[valid]

@@ -143,3 +143,46 @@ def test_cleargrasp_adapter_reads_the_shared_frames():
 def test_unknown_dataset_is_refused(tmp_path):
     with pytest.raises(InputError):
         open_records(tmp_path)
+
+
+def test_eigen_crop_scores_only_inside_the_crop(tmp_path):
+    from silica_core.evaluate import EvalOptions
+    from silica_core.metrics import EIGEN_CROP, eigen_crop_mask
+
+    gt = np.full((480, 640), 3.0, np.float32)
+    gt[:, 320:] = 5.0
+    (tmp_path / "images").mkdir()
+    (tmp_path / "depth").mkdir()
+    (tmp_path / "images" / "a.png").write_bytes(encode_png_rgb(np.zeros((480, 640, 3), np.uint8)))
+    (tmp_path / "depth" / "a.png").write_bytes(encode_depth_png16(gt))
+    disp = (1.0 / gt).astype(np.float32)
+    bad = disp.copy()
+    bad[:45] = 0.9  # wrong only outside the crop: the top 45 rows
+    bad[:, 601:] = 0.05  # and the right border
+    preds = lambda: TablePredictor([Prediction(None, np.zeros((480, 640), bool), bad)])  # noqa: E731
+    cropped = evaluate_records(preds(), folder_records(tmp_path), options=EvalOptions(eigen_crop=True), progress=False)
+    full = evaluate_records(preds(), folder_records(tmp_path), progress=False)
+    assert cropped.depth["abs_rel"] == pytest.approx(0.0, abs=1e-5) and full.depth["abs_rel"] > 0.05
+    m = eigen_crop_mask((480, 640))
+    assert m.sum() == (471 - 45) * (601 - 41) and m[EIGEN_CROP].all() and not m[44, 100] and m[45, 41]
+    assert not m[470, 601] and m[470, 600]
+    with pytest.raises(InputError, match="480x640"):
+        eigen_crop_mask((240, 320))
+
+
+def test_a_depth_only_prediction_is_scored_in_depth_space(tmp_path):
+    gt, glass, sensor = scene()
+    write_ds(tmp_path, {"a": (gt, glass, sensor)})
+    depth_map = (0.2 * gt + 0.1).astype(np.float32)  # an affine map of the true depth, not of disparity
+
+    class DepthOnly(TablePredictor):
+        def __call__(self, rgb):
+            return SilicaOutput([None], [None], [depth_map], "depth")
+
+    res = evaluate_records(DepthOnly([]), folder_records(tmp_path), progress=False)
+    assert res.segmentation["n_images"] == 0
+    assert res.depth["abs_rel"] == pytest.approx(0.0, abs=1e-5) and res.depth["delta1"] == 1.0
+    g = res.glass_depth
+    # no predicted mask: the predicted-mask rows score nothing; the oracle row repairs the glass exactly
+    assert g["no_filter"]["n_pixels"] == 0 and g["mask_filter"]["n_pixels"] == 0
+    assert g["gt_mask_filter"]["abs_rel"] == pytest.approx(0.0, abs=1e-5) and g["gt_mask_filter"]["coverage"] == 1.0
