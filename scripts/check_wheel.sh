@@ -1,0 +1,92 @@
+#!/usr/bin/env bash
+# The Docker image's steps without Docker: build the wheel, install it (not editable) into a fresh venv
+# outside the checkout, start `silica serve` from another directory, and check that it answers one RGB-D
+# request and the demo page. An editable install can hide what a plain `pip install .` lacks (packaged
+# weights, static files, imports that only work next to the source tree); this does not.
+#
+#   bash scripts/check_wheel.sh            (run by .ci/run; about a minute with a warm pip cache)
+set -euo pipefail
+ROOT="$(cd "$(dirname "$0")/.." && pwd)"
+PYTHON="${PYTHON:-python3}"
+TORCH_SPEC="${TORCH_SPEC:-torch==2.13.0}"
+PORT="${PORT:-18731}"
+WORK="$(mktemp -d /tmp/silica-wheel.XXXXXX)"
+SERVER_PID=""
+cleanup() {
+  if [ -n "$SERVER_PID" ]; then kill "$SERVER_PID" 2>/dev/null || true; wait "$SERVER_PID" 2>/dev/null || true; fi
+  rm -rf "$WORK"
+}
+trap cleanup EXIT
+
+echo "check_wheel: building the wheel"
+"$PYTHON" -m pip wheel -q --no-deps --no-build-isolation -w "$WORK/dist" "$ROOT" 2>/dev/null \
+  || "$PYTHON" -m pip wheel -q --no-deps -w "$WORK/dist" "$ROOT"
+WHEEL="$(ls "$WORK"/dist/silica-*.whl)"
+
+echo "check_wheel: installing $(basename "$WHEEL") into a fresh venv"
+"$PYTHON" -m venv "$WORK/venv"
+"$WORK/venv/bin/pip" install -q --upgrade pip
+"$WORK/venv/bin/pip" install -q $TORCH_SPEC
+"$WORK/venv/bin/pip" install -q -c "$ROOT/constraints.txt" "${WHEEL}[server,client]"
+
+mkdir -p "$WORK/elsewhere"
+cd "$WORK/elsewhere"  # nothing of the checkout is importable from here
+if "$WORK/venv/bin/python" -c "import silica_core, sys; sys.exit(0 if '$ROOT' in silica_core.__file__ else 1)"; then
+  echo "check_wheel: silica_core was imported from the checkout, not the wheel" >&2
+  exit 1
+fi
+
+echo "check_wheel: starting silica serve on port $PORT"
+SILICA_PORT="$PORT" SILICA_ACCESS_LOG=false "$WORK/venv/bin/silica" serve > "$WORK/serve.log" 2>&1 &
+SERVER_PID=$!
+
+"$WORK/venv/bin/python" - "$PORT" "$SERVER_PID" <<'EOF'
+import io
+import os
+import sys
+import time
+
+import httpx
+import numpy as np
+from PIL import Image
+
+port, pid = int(sys.argv[1]), int(sys.argv[2])
+base = f"http://127.0.0.1:{port}"
+deadline = time.monotonic() + 240
+while True:
+    try:
+        if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
+            break
+    except httpx.HTTPError:
+        pass
+    try:
+        os.kill(pid, 0)
+    except OSError:
+        sys.exit("check_wheel: silica serve exited before it was ready")
+    if time.monotonic() > deadline:
+        sys.exit("check_wheel: not ready after 240 s")
+    time.sleep(0.5)
+
+# one RGB-D frame: a gradient image and a plane 1.5-2.5 m away, 16-bit PNG millimetres
+h, w = 120, 160
+rgb = np.dstack([np.tile(np.linspace(0, 255, w, dtype=np.uint8), (h, 1))] * 3)
+depth_mm = np.tile(np.linspace(1500, 2500, w).astype(np.uint16), (h, 1))
+bufs = []
+for arr, fmt in ((rgb, "JPEG"), (depth_mm, "PNG")):
+    b = io.BytesIO()
+    Image.fromarray(arr).save(b, format=fmt)
+    bufs.append(b.getvalue())
+r = httpx.post(f"{base}/v1/predict", files={"image": ("rgb.jpg", bufs[0], "image/jpeg"),
+                                              "depth": ("depth.png", bufs[1], "image/png")},
+               data={"outputs": "mask,fused_depth", "formats": "fused_depth:f32.zst", "intrinsics": "100,100,80,60"},
+               timeout=60)
+assert r.status_code == 200, (r.status_code, r.text[:500])
+doc = r.json()
+assert doc["image"] == {"height": h, "width": w}, doc["image"]
+assert set(doc["outputs"]) == {"mask", "fused_depth"} and doc["alignment"] is not None, doc
+page = httpx.get(f"{base}/", timeout=10)
+assert page.status_code == 200 and "SILICA" in page.text, page.status_code
+js = httpx.get(f"{base}/static/app.js", timeout=10)
+assert js.status_code == 200 and "v1/predict" in js.text, js.status_code
+print(f"check_wheel: ok: RGB-D request answered ({doc['model']}, alignment ok={doc['alignment']['ok']}), demo page served")
+EOF
