@@ -21,7 +21,7 @@ from .settings import Settings
 
 DESCRIPTION = """SILICA: glass segmentation and glass-aware metric depth from one RGB image (+ sensor depth).
 
-See `docs/api.md` (the contract) and the README's service section (running, configuration, the binary layout,
+See `docs/api.md` (the contract) and `docs/service.md` (running, configuration, the binary layout,
 the stream protocol, the scheduler). WebSocket: `WS /v1/stream` (not listed below)."""
 
 

@@ -1,4 +1,4 @@
-"""``WS /v1/stream``: one robot session. Protocol in docs/api.md and README.md ("The service").
+"""``WS /v1/stream``: one robot session. Protocol in docs/api.md and docs/service.md.
 
 Per session, frames move through three places, and only the first two are "waiting":
 

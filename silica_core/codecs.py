@@ -1,6 +1,6 @@
 """Arrays <-> bytes: the wire and file formats of SILICA.
 
-Formats (see README "Wire formats"):
+Formats (see docs/pipeline.md, "Wire formats"):
 
 - ``png16``: depth as a 16-bit greyscale PNG of integer units (millimetres by default), 0 = invalid.
 - ``png1``: a boolean mask as a 1-bit PNG (browsers display it).

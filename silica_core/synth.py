@@ -570,7 +570,7 @@ def render(seed: int, *, height: int = 192, width: int = 256, glass: bool | None
 
 
 # ----------------------------------------------------------------------------------------------
-# datasets on disk (the folder format `silica eval` reads; see README.md ("Synthetic glass scenes, training and evaluation"))
+# datasets on disk (the folder format `silica eval` reads; see docs/training.md)
 
 
 def write_sample(root: str | Path, name: str, s: SynthSample) -> None:

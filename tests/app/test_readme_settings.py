@@ -1,4 +1,4 @@
-"""The README's configuration table lists every setting, with the default the code has."""
+"""The settings table in docs/service.md ("Configuration") lists every setting, with the default the code has."""
 
 from __future__ import annotations
 
@@ -7,16 +7,19 @@ from pathlib import Path
 
 from app.settings import Settings
 
-README = Path(__file__).resolve().parents[2] / "README.md"
+DOC = Path(__file__).resolve().parents[2] / "docs" / "service.md"
 
 
-def test_every_setting_is_in_the_readme_table_with_its_default():
-    text = README.read_text()
-    section = text[text.index("### Configuration"):]
-    section = section[:section.index("\n### ", 5)]
+def test_every_setting_is_in_the_docs_table_with_its_default():
+    text = DOC.read_text()
+    start = re.search(r"^#+ Configuration\s*$", text, flags=re.M)
+    assert start, "docs/service.md has no Configuration section"
+    section = text[start.end():]
+    end = re.search(r"^#+ ", section, flags=re.M)
+    section = section[:end.start()] if end else section
     rows = dict(re.findall(r"^\| `SILICA_([A-Z0-9_]+)` \| ([^|]+) \|", section, flags=re.M))
     fields = Settings.model_fields
-    assert sorted(rows) == sorted(name.upper() for name in fields), "README settings table is out of date"
+    assert sorted(rows) == sorted(name.upper() for name in fields), "docs/service.md settings table is out of date"
     for name, f in fields.items():
         default = f.default_factory() if f.default_factory else f.default
         shown = rows[name.upper()].strip()
