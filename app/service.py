@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -24,6 +23,7 @@ from silica_core.codecs import NPY_MAGIC, PNG_MAGIC, ZSTD_MAGIC, decode_depth_np
 from silica_core.errors import CodecError, InputError, UnsupportedFormatError
 from silica_core.frame import check_sensor_depth, process_frame
 from silica_core.geometry import Intrinsics
+from silica_core.options import FrameFields
 
 from .errors import ServiceError
 from .metrics import Metrics
@@ -44,7 +44,8 @@ _ACCEPT_ALIASES = {"application/json": "json", wire.BINARY_MEDIA_TYPE: "binary",
 
 @dataclass(frozen=True)
 class FrameOptions:
-    """What the client asked for, validated. ``outputs=None`` means the default for each frame."""
+    """What the client asked for, validated (from :mod:`silica_core.options`, where the request fields
+    are declared). ``outputs=None`` means the default for each frame."""
 
     outputs: Optional[tuple[str, ...]] = None
     formats: dict = field(default_factory=dict)
@@ -52,16 +53,27 @@ class FrameOptions:
     depth_scale: float = 1000.0
     timeout_s: float = 30.0
 
-    def resolve_outputs(self, has_depth: bool, available: tuple[str, ...] = tuple(wire.OUTPUTS),
-                        base: tuple[str, ...] = ("mask", "disparity")) -> tuple[str, ...]:
-        """The outputs for one frame; refuses outputs the model does not have (``output_unavailable``),
-        metric outputs without depth, points without intrinsics. ``available`` and ``base`` (the
-        default without depth) are the model's (:attr:`Service.outputs`)."""
+    @classmethod
+    def from_fields(cls, fields: FrameFields, default_ms: float, max_ms: float) -> "FrameOptions":
+        return cls(outputs=fields.outputs, formats=dict(fields.formats), intrinsics=fields.intrinsics_obj(),
+                   depth_scale=fields.depth_scale, timeout_s=fields.deadline_s(default_ms, max_ms))
+
+    def check(self, available: tuple[str, ...] = tuple(wire.OUTPUTS)) -> None:
+        """What holds for every frame: the outputs are the model's (else ``output_unavailable``) and
+        points come with intrinsics (``intrinsics_required``)."""
         missing = [o for o in (self.outputs or ()) if o not in available]
         if missing:
             raise InputError(f"this model cannot give {', '.join(missing)}: "
                              + ("it has no glass head (a depth-only checkpoint); " if "mask" not in available else "")
                              + f"available: {', '.join(available)}", code="output_unavailable")
+        if self.outputs is not None and "points" in self.outputs and self.intrinsics is None:
+            raise InputError("points need intrinsics 'fx,fy,cx,cy'", code="intrinsics_required")
+
+    def resolve_outputs(self, has_depth: bool, available: tuple[str, ...] = tuple(wire.OUTPUTS),
+                        base: tuple[str, ...] = ("mask", "disparity")) -> tuple[str, ...]:
+        """The outputs for one frame: :meth:`check`, then metric outputs need depth (``depth_required``).
+        ``available`` and ``base`` (the default without depth) are the model's (:attr:`Service.outputs`)."""
+        self.check(available)
         if self.outputs is None:
             outs = list(base)
             if has_depth:
@@ -73,8 +85,6 @@ class FrameOptions:
         if missing_depth and not has_depth:
             raise InputError(f"{', '.join(missing_depth)} need sensor depth: send `depth` with the image",
                              code="depth_required")
-        if "points" in self.outputs and self.intrinsics is None:
-            raise InputError("points need intrinsics 'fx,fy,cx,cy'", code="intrinsics_required")
         return self.outputs
 
     def public(self) -> dict:
@@ -82,84 +92,6 @@ class FrameOptions:
         return {"outputs": list(self.outputs) if self.outputs is not None else None, "formats": dict(self.formats),
                 "intrinsics": [i.fx, i.fy, i.cx, i.cy] if i else None, "depth_scale": self.depth_scale,
                 "deadline_ms": round(self.timeout_s * 1000.0, 3)}
-
-
-def parse_outputs(value: Any) -> Optional[tuple[str, ...]]:
-    """``"mask,disparity"`` or a list -> validated tuple; empty / None -> None (the default)."""
-    if value is None:
-        return None
-    items = value.split(",") if isinstance(value, str) else value
-    if not isinstance(items, (list, tuple)):
-        raise InputError("outputs must be a comma list or a list of names", code="bad_outputs")
-    names = [str(v).strip() for v in items if str(v).strip()]
-    if not names:
-        return None
-    for n in names:
-        if n not in wire.OUTPUTS:
-            raise InputError(f"unknown output {n!r}; choose from {', '.join(wire.OUTPUTS)}", code="bad_outputs")
-    return tuple(dict.fromkeys(names))
-
-
-def parse_formats(value: Any) -> dict[str, str]:
-    """``"mask:rle,fused_depth:f32.zst"`` or ``{"mask": "rle"}`` -> validated dict."""
-    if value is None or value == "":
-        return {}
-    if isinstance(value, str):
-        pairs = {}
-        for part in value.split(","):
-            part = part.strip()
-            if not part:
-                continue
-            if ":" not in part:
-                raise InputError(f"formats entries are 'output:encoding', got {part!r}", code="bad_format")
-            k, v = part.split(":", 1)
-            pairs[k.strip()] = v.strip()
-        value = pairs
-    if not isinstance(value, dict):
-        raise InputError("formats must be 'output:encoding,...' or an object", code="bad_format")
-    out = {}
-    for k, v in value.items():
-        wire.check_format(str(k), str(v))
-        out[str(k)] = str(v)
-    return out
-
-
-def parse_intrinsics(value: Any) -> Optional[Intrinsics]:
-    if value is None or value == "":
-        return None
-    if isinstance(value, (list, tuple)):
-        if len(value) != 4:
-            raise InputError("intrinsics must be four numbers [fx, fy, cx, cy]", code="bad_intrinsics")
-        try:
-            return Intrinsics(*(float(v) for v in value))
-        except (TypeError, ValueError) as exc:
-            raise InputError(f"intrinsics are not numbers: {value!r}", code="bad_intrinsics") from exc
-    return Intrinsics.parse(str(value))
-
-
-def parse_depth_scale(value: Any) -> float:
-    if value is None or value == "":
-        return 1000.0
-    try:
-        scale = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"depth_scale must be a number (units per metre), got {value!r}", code="bad_depth_scale")
-    if not (math.isfinite(scale) and scale > 0):
-        raise InputError(f"depth_scale must be a positive number, got {value!r}", code="bad_depth_scale")
-    return scale
-
-
-def parse_timeout_ms(value: Any, default_ms: int, max_ms: int, name: str = "timeout_ms") -> float:
-    """Milliseconds -> seconds, within (0, max_ms]."""
-    if value is None or value == "":
-        return default_ms / 1000.0
-    try:
-        ms = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{name} must be a number of milliseconds, got {value!r}", code="bad_timeout")
-    if not (math.isfinite(ms) and 0 < ms <= max_ms):
-        raise InputError(f"{name} must lie in (0, {max_ms}], got {value!r}", code="bad_timeout")
-    return ms / 1000.0
 
 
 def choose_kind(accept: Optional[str]) -> str:

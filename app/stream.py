@@ -25,51 +25,29 @@ from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
 from silica_core import wire
 from silica_core.errors import CodecError, InputError, SilicaError
+from silica_core.options import FrameMeta, StreamConfig
 
 from .errors import ServiceError, error_doc, to_service_error
 from .scheduler import Cancelled, DeadlineExceeded, Job, Superseded
-from .service import FrameOptions, parse_depth_scale, parse_formats, parse_intrinsics, parse_outputs, \
-    parse_timeout_ms
+from .service import FrameOptions
 
 log = logging.getLogger("app.stream")
 
-CONFIG_KEYS = {"type", "outputs", "formats", "intrinsics", "depth_scale", "deadline_ms"}
 #: WebSocket close codes
 CLOSE_NORMAL, CLOSE_POLICY, CLOSE_RESTART, CLOSE_TRY_LATER = 1000, 1008, 1012, 1013
 
 
 def parse_config(msg: Any, settings, available: Optional[tuple[str, ...]] = None) -> FrameOptions:
-    """The session's first message -> :class:`FrameOptions` (raises InputError ``bad_config``...);
-    ``available``: the outputs the model has (others are ``output_unavailable``)."""
-    if not isinstance(msg, dict):
-        raise InputError("the first message must be a JSON object (the session config)", code="bad_config")
-    if msg.get("type", "config") != "config":
-        raise InputError("the first message must be the session config", code="bad_config")
-    unknown = sorted(set(msg) - CONFIG_KEYS)
-    if unknown:
-        raise InputError(f"unknown config keys {unknown}; allowed: {sorted(CONFIG_KEYS - {'type'})}",
-                         code="bad_config")
-    outputs = parse_outputs(msg.get("outputs"))
-    intrinsics = parse_intrinsics(msg.get("intrinsics"))
-    missing = [o for o in (outputs or ()) if available is not None and o not in available]
-    if missing:
-        raise InputError(f"this model cannot give {', '.join(missing)}; available: {', '.join(available)}",
-                         code="output_unavailable")
-    if outputs is not None and "points" in outputs and intrinsics is None:
-        raise InputError("points need intrinsics [fx, fy, cx, cy] in the config", code="intrinsics_required")
-    return FrameOptions(
-        outputs=outputs,
-        formats=parse_formats(msg.get("formats")),
-        intrinsics=intrinsics,
-        depth_scale=parse_depth_scale(msg.get("depth_scale")),
-        timeout_s=parse_timeout_ms(msg.get("deadline_ms"), settings.stream_deadline_ms, settings.max_timeout_ms,
-                                   "deadline_ms"),
-    )
+    """The session's first message (:class:`silica_core.options.StreamConfig`) -> :class:`FrameOptions`
+    (raises InputError ``bad_config``, ``output_unavailable``, ...); ``available``: the model's outputs."""
+    options = FrameOptions.from_fields(StreamConfig.parse(msg), settings.stream_deadline_ms, settings.max_timeout_ms)
+    options.check(available if available is not None else tuple(wire.OUTPUTS))
+    return options
 
 
 @dataclass(eq=False)
 class Frame:
-    meta: dict  # seq, frame_id, stamp: echoed untouched
+    meta: dict  # seq, frame_id, stamp: validated (FrameMeta), echoed as sent
     image: bytes
     depth: Optional[bytes]
     arrival: float
@@ -79,7 +57,10 @@ class Frame:
 
 
 def _frame_meta(header: dict) -> dict:
-    return {"seq": header.get("seq"), "frame_id": header.get("frame_id"), "stamp": header.get("stamp")}
+    """The frame's seq / frame_id / stamp, validated as HTTP's are (:class:`FrameMeta`): only values that
+    survive the echo (int64, finite, short strings) are accepted."""
+    m = FrameMeta.parse({k: header.get(k) for k in FrameMeta.model_fields})
+    return {"seq": m.seq, "frame_id": m.frame_id, "stamp": m.stamp}
 
 
 class StreamSession:
@@ -186,11 +167,16 @@ class StreamSession:
         arrival = self._loop.time()
         try:
             header, blobs = wire.unpack(data, magic=wire.FRAME_MAGIC)
+            meta = _frame_meta(header)
         except CodecError as exc:
             await self._send_text({"type": "error", "seq": None, "frame_id": None, "stamp": None,
                                    "error": error_doc(exc.code, str(exc), self.id)})
             return
-        frame = Frame(_frame_meta(header), blobs.get("image", b""), blobs.get("depth"), arrival,
+        except InputError as exc:  # a seq / frame_id / stamp that cannot be echoed: nothing to tag the error with
+            await self._send_text({"type": "error", "seq": None, "frame_id": None, "stamp": None,
+                                   "error": error_doc("bad_frame", str(exc), self.id)})
+            return
+        frame = Frame(meta, blobs.get("image", b""), blobs.get("depth"), arrival,
                       arrival + self.options.timeout_s)
         self._pending.add(frame)
         if self._draining:

@@ -17,6 +17,8 @@ import httpx
 import orjson
 
 from silica_core import wire
+from silica_core.errors import InputError
+from silica_core.options import PredictFields
 
 from . import inputs as _in
 from .errors import ConnectionFailed, SilicaClientError, error_for
@@ -54,32 +56,26 @@ def build_predict_request(
         raise ValueError(f"response_format must be one of {', '.join(RESPONSE_MEDIA_TYPES)}, not {response_format!r}")
     img, media, ext = _in.encode_image(image, image_encoding=image_encoding)
     files: dict[str, Any] = {"image": (f"image.{ext}", img, media)}
-    data: dict[str, str] = {}
+    fields: dict[str, Any] = {"outputs": outputs, "formats": formats, "frame_id": frame_id, "seq": seq, "stamp": stamp}
     if depth is not None:
         dbytes, scale, dext = _in.encode_depth(depth, depth_units=depth_units, depth_scale=depth_scale,
                                                depth_encoding=depth_encoding)
         files["depth"] = (f"depth.{dext}", dbytes, "image/png" if dext == "png" else "application/octet-stream")
-        data["depth_scale"] = repr(float(scale))
+        fields["depth_scale"] = float(scale)
     elif depth_units is not None or depth_scale is not None:
         raise ValueError("depth_units / depth_scale given without depth")
     if intrinsics is not None:
-        data["intrinsics"] = _in.format_intrinsics(intrinsics)
-    if (o := _in.join_list(outputs)) is not None:
-        data["outputs"] = o
-    if (f := _in.join_formats(formats)) is not None:
-        data["formats"] = f
+        fields["intrinsics"] = _in.format_intrinsics(intrinsics)
     deadline = None
     if timeout is not None:
         if not timeout > 0:
             raise ValueError(f"timeout must be positive seconds, got {timeout}")
-        data["timeout_ms"] = str(max(1, int(timeout * 1000)))
+        fields["timeout_ms"] = max(1, int(timeout * 1000))
         deadline = time.monotonic() + timeout
-    if frame_id is not None:
-        data["frame_id"] = str(frame_id)
-    if seq is not None:
-        data["seq"] = str(int(seq))
-    if stamp is not None:
-        data["stamp"] = repr(float(stamp))
+    try:  # the service's own field declarations: a bad value fails here, before any I/O
+        data = PredictFields.parse(fields).to_fields()
+    except InputError as exc:
+        raise ValueError(f"{exc} [{exc.code}]") from exc
     return PreparedRequest(files, data, {"Accept": RESPONSE_MEDIA_TYPES[response_format]}, deadline, response_format)
 
 

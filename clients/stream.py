@@ -37,6 +37,8 @@ import numpy as np
 import orjson
 
 from silica_core import codecs, wire
+from silica_core.errors import InputError
+from silica_core.options import StreamConfig
 
 from . import inputs as _in
 from .errors import SilicaClientError
@@ -101,21 +103,17 @@ class AsyncStream:
                  reconnect: bool = True, max_backoff: float = 2.0, connect_timeout: float = 10.0,
                  extra_config: Optional[dict] = None):
         self.url = ws_url(base_url)
-        self.config: dict[str, Any] = {}
-        if outputs is not None:
-            self.config["outputs"] = list(outputs) if not isinstance(outputs, str) else outputs.split(",")
-        if formats is not None:
-            self.config["formats"] = dict(formats) if isinstance(formats, dict) else \
-                dict(p.split(":", 1) for p in formats.split(","))
-        if intrinsics is not None:
-            self.config["intrinsics"] = _in.intrinsics_list(intrinsics)
-        if deadline_ms is not None:
-            self.config["deadline_ms"] = int(deadline_ms)
+        config: dict[str, Any] = {"outputs": outputs, "formats": formats, "deadline_ms": deadline_ms,
+                                  "intrinsics": _in.intrinsics_list(intrinsics) if intrinsics is not None else None}
         # units of depth *arrays* given to send(); PNG bytes are sent untouched, in the session's
         # depth_scale (depth_scale if given, else 1000 = mm), and arrays are written in that scale too
         self._depth_scale = _in.resolve_depth_scale(depth_units, depth_scale)
         if self._depth_scale is not None:
-            self.config["depth_scale"] = 1000.0 if depth_units is not None else self._depth_scale
+            config["depth_scale"] = 1000.0 if depth_units is not None else self._depth_scale
+        try:  # the service's own declaration of the config (silica_core.options): bad values fail here
+            self.config: dict[str, Any] = StreamConfig.parse(config).to_message()
+        except InputError as exc:
+            raise ValueError(f"{exc} [{exc.code}]") from exc
         self.config.update(extra_config or {})
         self._depth_units, self._depth_encoding = depth_units, depth_encoding
         self._image_encoding, self._jpeg_quality = image_encoding, jpeg_quality

@@ -18,9 +18,12 @@ cleanup() {
 }
 trap cleanup EXIT
 
-echo "check_wheel: building the wheel"
-"$PYTHON" -m pip wheel -q --no-deps --no-build-isolation -w "$WORK/dist" "$ROOT" 2>/dev/null \
-  || "$PYTHON" -m pip wheel -q --no-deps -w "$WORK/dist" "$ROOT"
+echo "check_wheel: building the wheel from what the Dockerfile copies"
+mkdir -p "$WORK/src"
+cp -r "$ROOT/pyproject.toml" "$ROOT/constraints.txt" "$ROOT/README.md" "$ROOT/silica_core" "$ROOT/app" "$ROOT/clients" \
+  "$WORK/src/"
+find "$WORK/src" -name __pycache__ -prune -exec rm -rf {} +
+"$PYTHON" -m pip wheel -q --no-deps -w "$WORK/dist" "$WORK/src"
 WHEEL="$(ls "$WORK"/dist/silica-*.whl)"
 
 echo "check_wheel: installing $(basename "$WHEEL") into a fresh venv"

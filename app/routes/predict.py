@@ -6,44 +6,35 @@ from __future__ import annotations
 import asyncio
 from typing import Optional
 
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
 from starlette.datastructures import UploadFile
 from starlette.requests import ClientDisconnect
 
-from silica_core.errors import InputError
+from silica_core.options import PredictFields, text_field_schema
 
 from ..auth import client_identity, require_api_key
 from ..errors import ServiceError, error_response, request_id_of, to_service_error
-from ..service import MEDIA_TYPES, FrameOptions, choose_kind, parse_depth_scale, parse_formats, \
-    parse_intrinsics, parse_outputs, parse_timeout_ms
+from ..service import MEDIA_TYPES, FrameOptions, choose_kind
 
 router = APIRouter(tags=["predict"])
 
 RAW_IMAGE_TYPES = ("image/jpeg", "image/png", "image/webp")
 FILE_FIELDS = ("image", "depth")
-TEXT_FIELDS = ("depth_scale", "intrinsics", "outputs", "formats", "timeout_ms", "frame_id", "seq", "stamp")
+TEXT_FIELDS = tuple(PredictFields.model_fields)  # declared once, in silica_core.options
 
-_FORM_SCHEMA = {
-    "type": "object",
-    "required": ["image"],
-    "properties": {
-        "image": {"type": "string", "format": "binary", "description": "JPEG, PNG or WebP"},
-        "depth": {"type": "string", "format": "binary",
-                  "description": "raw sensor depth registered to the image, same size: 16-bit PNG in depth_scale "
-                                 "units per metre (0 = invalid) or .npy float32 metres (NaN/0 = invalid)"},
-        "depth_scale": {"type": "number", "default": 1000, "description": "16-bit PNG units per metre"},
-        "intrinsics": {"type": "string", "example": "921,921,642,359", "description": "fx,fy,cx,cy in pixels"},
-        "outputs": {"type": "string", "example": "mask,fused_depth",
-                    "description": "comma list of mask, glass_prob, disparity, depth_map, aligned_depth, fused_depth, points "
-                                   "(those the model has: see /v1/info)"},
-        "formats": {"type": "string", "example": "mask:rle,fused_depth:f32.zst",
-                    "description": "comma list output:encoding"},
-        "timeout_ms": {"type": "integer", "description": "deadline; still queued past it -> 504"},
-        "frame_id": {"type": "string"}, "seq": {"type": "integer"}, "stamp": {"type": "number"},
-    },
+_FILE_SCHEMA = {
+    "image": {"type": "string", "format": "binary", "description": "JPEG, PNG or WebP"},
+    "depth": {"type": "string", "format": "binary",
+              "description": "raw sensor depth registered to the image, same size: 16-bit PNG in depth_scale "
+                             "units per metre (0 = invalid) or .npy float32 metres (NaN/0 = invalid)"},
 }
+_TEXT_SCHEMA = text_field_schema(PredictFields)
+_FORM_SCHEMA = {"type": "object", "required": ["image"], "additionalProperties": False,
+                "properties": {**_FILE_SCHEMA, **_TEXT_SCHEMA}}
 _OPENAPI = {
+    # the raw-body form takes the same text fields as query parameters
+    "parameters": [{"name": k, "in": "query", "required": False, "schema": v} for k, v in _TEXT_SCHEMA.items()],
     "requestBody": {
         "required": True,
         "content": {
@@ -71,24 +62,6 @@ async def _until_disconnect(receive) -> None:
         message = await receive()
         if message["type"] == "http.disconnect":
             return
-
-
-def _parse_int(name: str, value) -> Optional[int]:
-    if value is None or value == "":
-        return None
-    try:
-        return int(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{name} must be an integer, got {value!r}", code="bad_parameter")
-
-
-def _parse_float(name: str, value) -> Optional[float]:
-    if value is None or value == "":
-        return None
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{name} must be a number, got {value!r}", code="bad_parameter")
 
 
 async def _read_request(request: Request) -> tuple[bytes, Optional[bytes], dict]:
@@ -138,14 +111,7 @@ async def _read_request(request: Request) -> tuple[bytes, Optional[bytes], dict]
 @router.post("/v1/predict", operation_id="predict", summary="Glass mask, disparity and metric depth for one frame",
              dependencies=[Depends(require_api_key)], openapi_extra=_OPENAPI, responses=_RESPONSES,
              response_class=Response)
-async def predict(
-    request: Request,
-    outputs: Optional[str] = Query(None, description="raw-body form: comma list of outputs"),
-    formats: Optional[str] = Query(None, description="raw-body form: comma list output:encoding"),
-    intrinsics: Optional[str] = Query(None, description="raw-body form: fx,fy,cx,cy"),
-    timeout_ms: Optional[str] = Query(None, description="raw-body form: deadline in ms"),
-    frame_id: Optional[str] = Query(None), seq: Optional[str] = Query(None), stamp: Optional[str] = Query(None),
-) -> Response:
+async def predict(request: Request) -> Response:
     rt = request.app.state.runtime
     settings = request.app.state.settings
     rid = request_id_of(request)
@@ -157,16 +123,9 @@ async def predict(
         service = rt.require_ready()
         kind = choose_kind(request.headers.get("accept"))
         image, depth, f = await _read_request(request)
-        options = FrameOptions(
-            outputs=parse_outputs(f.get("outputs")),
-            formats=parse_formats(f.get("formats")),
-            intrinsics=parse_intrinsics(f.get("intrinsics")),
-            depth_scale=parse_depth_scale(f.get("depth_scale")),
-            timeout_s=parse_timeout_ms(f.get("timeout_ms"), settings.default_timeout_ms, settings.max_timeout_ms),
-        )
-        options.resolve_outputs(depth is not None, *service.outputs)  # refuse these before queueing
-        head = {"request_id": rid, "frame": {"frame_id": f.get("frame_id"), "seq": _parse_int("seq", f.get("seq")),
-                                             "stamp": _parse_float("stamp", f.get("stamp"))}}
+        fields = PredictFields.parse(f)
+        options = FrameOptions.from_fields(fields, settings.default_timeout_ms, settings.max_timeout_ms)
+        head = {"request_id": rid, "frame": {"frame_id": fields.frame_id, "seq": fields.seq, "stamp": fields.stamp}}
         lane = f"http:{client_identity(request)}" if settings.http_fairness == "client" else "http"
         work = asyncio.create_task(service.predict(image, depth, options, kind=kind, head=head, arrival=arrival,
                                                    lane=lane))

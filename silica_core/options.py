@@ -1,0 +1,274 @@
+"""Request options, declared once.
+
+``POST /v1/predict`` (form fields or query parameters) and the stream's session config share the frame
+options below; the service parses and validates requests with these models, the OpenAPI schema of the
+predict form is generated from them, and the SDK builds its requests with them. Adding an option is one
+field here (with its description) plus its line in ``docs/api.md``.
+
+Every field is parsed from text as a form sends it or from JSON as the stream config sends it; a bad
+value raises :class:`~silica_core.errors.InputError` with the field's stable error code
+(:data:`ERROR_CODES`), never a generic validation error.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, ClassVar, Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from . import wire
+from .errors import InputError
+from .geometry import Intrinsics
+
+#: field -> the error code a bad value of it gets
+ERROR_CODES = {"outputs": "bad_outputs", "formats": "bad_format", "intrinsics": "bad_intrinsics",
+               "depth_scale": "bad_depth_scale", "timeout_ms": "bad_timeout", "deadline_ms": "bad_timeout",
+               "frame_id": "bad_parameter", "seq": "bad_parameter", "stamp": "bad_parameter"}
+
+
+def _split(value: Any, what: str, code: str) -> Optional[list]:
+    if value is None or value == "":
+        return None
+    if isinstance(value, str):
+        return [v.strip() for v in value.split(",") if v.strip()]
+    if isinstance(value, (list, tuple)):
+        return list(value)
+    raise InputError(f"{what} must be a comma list or a list", code=code)
+
+
+class _Fields(BaseModel):
+    """Parsing from text / JSON with stable error codes, and back to form fields."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    unknown_code: ClassVar[str] = "unknown_field"
+
+    @classmethod
+    def parse(cls, data: dict):
+        """Validate text / JSON fields; a bad one raises :class:`InputError` with its stable code."""
+        unknown = sorted(set(data) - set(cls.model_fields))
+        if unknown:
+            raise InputError(f"unknown fields {unknown}; accepted: {', '.join(cls.model_fields)}",
+                             code=cls.unknown_code)
+        try:
+            return cls.model_validate({k: v for k, v in data.items() if v is not None})
+        except ValidationError as exc:
+            e = exc.errors()[0]
+            name = str(e["loc"][0]) if e.get("loc") else ""
+            raise InputError(f"{name}: {e['msg']} (got {e.get('input')!r})", code=ERROR_CODES.get(name, "bad_parameter"))
+
+    def to_fields(self) -> dict[str, str]:
+        """The form fields of these options, as text (fields left at their default are left out)."""
+        out: dict[str, str] = {}
+        for name in self.model_fields_set:
+            value = getattr(self, name)
+            if value is None or name == "type":
+                continue
+            if name == "outputs":
+                out[name] = ",".join(value)
+            elif name == "formats":
+                if value:
+                    out[name] = ",".join(f"{k}:{v}" for k, v in value.items())
+            elif name == "intrinsics":
+                out[name] = ",".join(repr(float(v)) for v in value)
+            elif isinstance(value, float):
+                out[name] = str(int(value)) if value.is_integer() and abs(value) < 1e15 else repr(value)
+            else:
+                out[name] = str(value)
+        return out
+
+
+class FrameMeta(_Fields):
+    """What a client tags a frame with, echoed in its answer (HTTP: under ``frame``; stream: flat)."""
+
+    frame_id: Optional[str] = Field(None, max_length=256, description="echoed with the answer (at most 256 chars)")
+    seq: Optional[int] = Field(None, ge=-(2 ** 63), le=2 ** 63 - 1, description="echoed with the answer (int64)")
+    stamp: Optional[float] = Field(None, allow_inf_nan=False, description="echoed with the answer (finite)")
+
+
+class FrameFields(_Fields):
+    """The options of one frame, shared by HTTP predict requests and stream sessions."""
+
+    outputs: Optional[tuple[str, ...]] = Field(
+        None, description="comma list of " + ", ".join(wire.OUTPUTS) + " (those the model has: see /v1/info); "
+        "default mask,disparity (depth-only models: depth_map), + fused_depth with depth, + points with intrinsics",
+        examples=["mask,fused_depth"])
+    formats: dict[str, str] = Field(
+        default_factory=dict, description="comma list output:encoding (defaults: the first encoding of each output)",
+        examples=["mask:rle,fused_depth:f32.zst"])
+    intrinsics: Optional[tuple[float, float, float, float]] = Field(
+        None, description="fx,fy,cx,cy in pixels of the image as sent (needed for points)", examples=["921,921,642,359"])
+    depth_scale: float = Field(1000.0, description="16-bit PNG depth units per metre (1000 = millimetres)")
+
+    @field_validator("outputs", mode="before")
+    @classmethod
+    def _outputs(cls, value):
+        names = _split(value, "outputs", "bad_outputs")
+        if not names:
+            return None
+        names = [str(n).strip() for n in names]
+        for n in names:
+            if n not in wire.OUTPUTS:
+                raise InputError(f"unknown output {n!r}; choose from {', '.join(wire.OUTPUTS)}", code="bad_outputs")
+        return tuple(dict.fromkeys(names))
+
+    @field_validator("formats", mode="before")
+    @classmethod
+    def _formats(cls, value):
+        if value is None or value == "":
+            return {}
+        if isinstance(value, str):
+            pairs = {}
+            for part in _split(value, "formats", "bad_format") or ():
+                if ":" not in part:
+                    raise InputError(f"formats entries are 'output:encoding', got {part!r}", code="bad_format")
+                k, v = part.split(":", 1)
+                pairs[k.strip()] = v.strip()
+            value = pairs
+        if not isinstance(value, dict):
+            raise InputError("formats must be 'output:encoding,...' or an object", code="bad_format")
+        for k, v in value.items():
+            wire.check_format(str(k), str(v))
+        return {str(k): str(v) for k, v in value.items()}
+
+    @field_validator("intrinsics", mode="before")
+    @classmethod
+    def _intrinsics(cls, value):
+        if value is None or value == "":
+            return None
+        if isinstance(value, Intrinsics):
+            value = (value.fx, value.fy, value.cx, value.cy)
+        if isinstance(value, str):
+            i = Intrinsics.parse(value)
+            return i.fx, i.fy, i.cx, i.cy
+        if not isinstance(value, (list, tuple)) or len(value) != 4:
+            raise InputError("intrinsics must be four numbers [fx, fy, cx, cy]", code="bad_intrinsics")
+        try:
+            i = Intrinsics(*(float(v) for v in value))
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"intrinsics are not numbers: {value!r}", code="bad_intrinsics") from exc
+        return i.fx, i.fy, i.cx, i.cy
+
+    @field_validator("depth_scale", mode="before")
+    @classmethod
+    def _depth_scale(cls, value):
+        if value is None or value == "":
+            return 1000.0
+        try:
+            scale = float(value)
+        except (TypeError, ValueError):
+            raise InputError(f"depth_scale must be a number (units per metre), got {value!r}", code="bad_depth_scale")
+        if not (math.isfinite(scale) and scale > 0):
+            raise InputError(f"depth_scale must be a positive number, got {value!r}", code="bad_depth_scale")
+        return scale
+
+    # --- parsing and building
+
+    #: the field holding the deadline in milliseconds (``timeout_ms`` over HTTP, ``deadline_ms`` in a stream)
+    timeout_field: ClassVar[str] = "timeout_ms"
+
+    def deadline_s(self, default_ms: float, max_ms: float) -> float:
+        """The deadline in seconds: the timeout field, or ``default_ms``; must lie in (0, ``max_ms``]."""
+        ms = getattr(self, self.timeout_field)
+        if ms is None:
+            return default_ms / 1000.0
+        if not 0 < ms <= max_ms:
+            raise InputError(f"{self.timeout_field} must lie in (0, {max_ms:g}], got {ms:g}", code="bad_timeout")
+        return ms / 1000.0
+
+    def intrinsics_obj(self) -> Optional[Intrinsics]:
+        return Intrinsics(*self.intrinsics) if self.intrinsics is not None else None
+
+
+def _finite_ms(value, name: str):
+    if value is None or value == "":
+        return None
+    try:
+        ms = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a number of milliseconds, got {value!r}", code="bad_timeout")
+    if not (math.isfinite(ms) and ms > 0):
+        raise InputError(f"{name} must be a positive number of milliseconds, got {value!r}", code="bad_timeout")
+    return ms
+
+
+class PredictFields(FrameFields, FrameMeta):
+    """``POST /v1/predict``'s text fields (multipart form fields, or query parameters with a raw body)."""
+
+    timeout_ms: Optional[float] = Field(
+        None, gt=0, description="deadline in ms from arrival, at most SILICA_MAX_TIMEOUT_MS (default "
+        "SILICA_DEFAULT_TIMEOUT_MS); still queued past it -> 504, never computed")
+
+    @field_validator("timeout_ms", mode="before")
+    @classmethod
+    def _timeout(cls, value):
+        return _finite_ms(value, "timeout_ms")
+
+
+class StreamConfig(FrameFields):
+    """``WS /v1/stream``'s first message: the session's options (every frame shares them)."""
+
+    timeout_field: ClassVar[str] = "deadline_ms"
+    unknown_code: ClassVar[str] = "bad_config"
+
+    type: Literal["config"] = Field("config", description="always `config`")
+    deadline_ms: Optional[float] = Field(
+        None, gt=0, description="per-frame deadline in ms from arrival (default SILICA_STREAM_DEADLINE_MS)")
+
+    @field_validator("deadline_ms", mode="before")
+    @classmethod
+    def _deadline(cls, value):
+        return _finite_ms(value, "deadline_ms")
+
+    @classmethod
+    def parse(cls, data: Any) -> "StreamConfig":
+        if not isinstance(data, dict):
+            raise InputError("the first message must be a JSON object (the session config)", code="bad_config")
+        if data.get("type", "config") != "config":
+            raise InputError("the first message must be the session config", code="bad_config")
+        return super().parse(data)  # type: ignore[return-value]
+
+    def to_message(self) -> dict:
+        """The config message, as JSON-ready values (what the SDK's stream sends)."""
+        msg: dict[str, Any] = {"type": "config"}
+        for name in self.model_fields_set - {"type"}:
+            value = getattr(self, name)
+            if value is not None:
+                msg[name] = list(value) if isinstance(value, tuple) else value
+        return msg
+
+
+def text_field_schema(model: type[_Fields]) -> dict[str, dict]:
+    """OpenAPI schemas of a model's fields as they travel in a form or a query string (text): comma lists
+    are strings, numbers keep their bounds; descriptions and examples are the fields' own."""
+    import typing
+
+    out: dict[str, dict] = {}
+    for name, f in model.model_fields.items():
+        if name == "type":
+            continue
+        args = [a for a in typing.get_args(f.annotation) if a is not type(None)] or [f.annotation]
+        kind = args[0]
+        if kind is float:
+            schema: dict[str, Any] = {"type": "number"}
+        elif kind is int:
+            schema = {"type": "integer"}
+        else:
+            schema = {"type": "string"}
+        for meta in f.metadata:
+            if getattr(meta, "gt", None) is not None:
+                schema["exclusiveMinimum"] = meta.gt
+            if getattr(meta, "ge", None) is not None:
+                schema["minimum"] = meta.ge
+            if getattr(meta, "le", None) is not None:
+                schema["maximum"] = meta.le
+            if getattr(meta, "max_length", None) is not None:
+                schema["maxLength"] = meta.max_length
+        if isinstance(f.default, (int, float, str)) and not isinstance(f.default, bool):
+            schema["default"] = f.default
+        if f.description:
+            schema["description"] = f.description
+        if f.examples:
+            schema["example"] = f.examples[0]
+        out[name] = schema
+    return out

@@ -1,0 +1,95 @@
+"""Request options are declared once (silica_core.options): parsing, stable error codes, the form
+fields the SDK sends, the OpenAPI schema the service publishes and the docs all come from it."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from silica_core.errors import InputError
+from silica_core.options import FrameFields, PredictFields, StreamConfig, text_field_schema
+
+DOCS = Path(__file__).resolve().parents[2] / "docs" / "api.md"
+
+
+def test_text_fields_parse_to_typed_values_and_back():
+    f = PredictFields.parse({"outputs": "mask, fused_depth,mask", "formats": "mask:rle", "intrinsics": "921,921,642,359",
+                             "depth_scale": "5000", "timeout_ms": "2500", "frame_id": "f7", "seq": "7", "stamp": "1.5"})
+    assert f.outputs == ("mask", "fused_depth")  # duplicates dropped, order kept
+    assert f.formats == {"mask": "rle"} and f.intrinsics == (921.0, 921.0, 642.0, 359.0)
+    assert (f.depth_scale, f.timeout_ms, f.frame_id, f.seq, f.stamp) == (5000.0, 2500.0, "f7", 7, 1.5)
+    assert PredictFields.parse(f.to_fields()) == f
+    assert PredictFields.parse({}).to_fields() == {}
+    assert f.deadline_s(30000, 60000) == 2.5 and PredictFields.parse({}).deadline_s(30000, 60000) == 30.0
+
+
+@pytest.mark.parametrize("fields,code", [
+    ({"outputs": "normals"}, "bad_outputs"),
+    ({"formats": "mask:jpeg"}, "bad_format"),
+    ({"formats": "mask"}, "bad_format"),
+    ({"intrinsics": "1,2,3"}, "bad_intrinsics"),
+    ({"depth_scale": "0"}, "bad_depth_scale"),
+    ({"depth_scale": "nan"}, "bad_depth_scale"),
+    ({"timeout_ms": "-5"}, "bad_timeout"),
+    ({"timeout_ms": "inf"}, "bad_timeout"),
+    ({"seq": "x"}, "bad_parameter"),
+    ({"seq": str(2 ** 63)}, "bad_parameter"),  # outside int64: refused before any compute
+    ({"stamp": "nan"}, "bad_parameter"),
+    ({"frame_id": "x" * 257}, "bad_parameter"),
+    ({"surprise": "1"}, "unknown_field"),
+])
+def test_a_bad_field_gets_its_stable_code(fields, code):
+    with pytest.raises(InputError) as ei:
+        PredictFields.parse(fields)
+    assert ei.value.code == code
+
+
+def test_the_deadline_bound_comes_from_the_settings():
+    with pytest.raises(InputError, match=r"timeout_ms must lie in \(0, 60000\]") as ei:
+        PredictFields.parse({"timeout_ms": "60001"}).deadline_s(30000, 60000)
+    assert ei.value.code == "bad_timeout"
+
+
+def test_the_stream_config_shares_the_frame_fields():
+    shared = set(FrameFields.model_fields)
+    assert shared <= set(PredictFields.model_fields) and shared <= set(StreamConfig.model_fields)
+    c = StreamConfig.parse({"type": "config", "outputs": ["mask"], "intrinsics": [1, 2, 3, 4], "deadline_ms": 500})
+    assert c.to_message() == {"type": "config", "outputs": ["mask"], "intrinsics": [1.0, 2.0, 3.0, 4.0],
+                              "deadline_ms": 500.0}
+    for bad, code in (([1], "bad_config"), ({"type": "frame"}, "bad_config"), ({"timeout_ms": 5}, "bad_config"),
+                      ({"deadline_ms": 0}, "bad_timeout")):
+        with pytest.raises(InputError) as ei:
+            StreamConfig.parse(bad)
+        assert ei.value.code == code
+
+
+def test_the_schema_is_what_the_parser_accepts():
+    schema = text_field_schema(PredictFields)
+    assert list(schema) == list(PredictFields.model_fields)
+    assert schema["seq"] == {"type": "integer", "minimum": -(2 ** 63), "maximum": 2 ** 63 - 1,
+                             "description": schema["seq"]["description"]}
+    assert schema["timeout_ms"]["exclusiveMinimum"] == 0 and schema["depth_scale"]["default"] == 1000.0
+    assert all(s["description"] for s in schema.values())
+
+
+def test_every_option_is_documented():
+    text = DOCS.read_text()
+    for name in set(PredictFields.model_fields) | set(StreamConfig.model_fields) - {"type"}:
+        assert re.search(rf"`{name}`", text), f"docs/api.md does not document `{name}`"
+
+
+def test_the_route_publishes_the_declared_schema(small_pipeline):
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+    from app.settings import Settings
+
+    with TestClient(create_app(Settings(warmup=False), pipeline=small_pipeline)) as c:
+        op = c.get("/openapi.json").json()["paths"]["/v1/predict"]["post"]
+    form = op["requestBody"]["content"]["multipart/form-data"]["schema"]
+    assert form["additionalProperties"] is False and form["required"] == ["image"]
+    assert {k: v for k, v in form["properties"].items() if k not in ("image", "depth")} == \
+        text_field_schema(PredictFields)
+    assert {p["name"] for p in op["parameters"]} == set(PredictFields.model_fields)
