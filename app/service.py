@@ -14,9 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
-import msgpack
 import numpy as np
-import orjson
 
 from silica_core import wire
 from silica_core.codecs import NPY_MAGIC, PNG_MAGIC, ZSTD_MAGIC, decode_depth_npy, decode_depth_png16, decode_image
@@ -33,7 +31,7 @@ from .settings import Settings
 log = logging.getLogger("app.service")
 
 #: response kinds and their media types
-MEDIA_TYPES = {"json": "application/json", "binary": wire.BINARY_MEDIA_TYPE, "msgpack": "application/msgpack"}
+MEDIA_TYPES = wire.RESULT_MEDIA_TYPES
 _ACCEPT_ALIASES = {"application/json": "json", wire.BINARY_MEDIA_TYPE: "binary", "application/msgpack": "msgpack",
                    "application/x-msgpack": "msgpack", "application/vnd.msgpack": "msgpack"}
 
@@ -222,12 +220,6 @@ class Service:
         metas, blobs = {}, {}
         for name in decoded.outputs:
             metas[name], blobs[name] = wire.encode_output(name, arrays[name], decoded.options.formats.get(name))
-        if kind == "json":
-            outputs: dict = {n: wire.output_to_json(metas[n], blobs[n]) for n in decoded.outputs}
-        elif kind == "msgpack":
-            outputs = {n: {**metas[n], "data": blobs[n]} for n in decoded.outputs}
-        else:
-            outputs = metas
         t2 = time.perf_counter()
         self.metrics.observe_stage("postprocess", t1 - t0)
         self.metrics.observe_stage("encode", t2 - t1)
@@ -238,18 +230,13 @@ class Service:
             **head,
             "model": self.model_name,
             "image": {"height": decoded.height, "width": decoded.width},
-            "outputs": outputs,
             "alignment": res.alignment.to_dict() if res.alignment is not None else None,
             "glass_fraction": float(np.mean(pred.mask)) if pred.mask is not None else None,
             "depth_kind": pred.depth_kind,
             "batch_size": job.batch_size,
             "timings_ms": {k: round(v, 3) for k, v in timings.items()},
         }
-        if kind == "json":
-            return orjson.dumps(doc, option=orjson.OPT_SERIALIZE_NUMPY)
-        if kind == "msgpack":
-            return msgpack.packb(doc, use_bin_type=True)
-        return wire.pack(doc, blobs)
+        return wire.encode_result(doc, metas, blobs, kind)
 
     async def finish(self, decoded: Decoded, raw, job: Job, *, kind: str, head: dict, arrival: float) -> bytes:
         loop = asyncio.get_running_loop()

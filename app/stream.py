@@ -56,6 +56,15 @@ class Frame:
     answered: bool = False
 
 
+_NO_FRAME = {"seq": None, "frame_id": None, "stamp": None}
+
+
+def _tagged(kind: str, meta: dict) -> dict:
+    """A stream message's head: the frame's tags under ``frame`` (the HTTP layout) and, for v1 clients,
+    flat as well (deprecated: read ``frame``)."""
+    return {"type": kind, "frame": dict(meta), **meta}
+
+
 def _frame_meta(header: dict) -> dict:
     """The frame's seq / frame_id / stamp, validated as HTTP's are (:class:`FrameMeta`): only values that
     survive the echo (int64, finite, short strings) are accepted."""
@@ -113,7 +122,7 @@ class StreamSession:
         if not self._settle(frame):
             return
         self.metrics.stream_frames.labels(kind).inc()
-        doc = {"type": kind, **frame.meta}
+        doc = _tagged(kind, frame.meta)
         if err is not None:
             doc["error"] = error_doc(err.code, err.message, self.id, status=err.status)
         await self._send_text(doc)
@@ -169,12 +178,10 @@ class StreamSession:
             header, blobs = wire.unpack(data, magic=wire.FRAME_MAGIC)
             meta = _frame_meta(header)
         except CodecError as exc:
-            await self._send_text({"type": "error", "seq": None, "frame_id": None, "stamp": None,
-                                   "error": error_doc(exc.code, str(exc), self.id)})
+            await self._send_text({**_tagged("error", _NO_FRAME), "error": error_doc(exc.code, str(exc), self.id)})
             return
         except InputError as exc:  # a seq / frame_id / stamp that cannot be echoed: nothing to tag the error with
-            await self._send_text({"type": "error", "seq": None, "frame_id": None, "stamp": None,
-                                   "error": error_doc("bad_frame", str(exc), self.id)})
+            await self._send_text({**_tagged("error", _NO_FRAME), "error": error_doc("bad_frame", str(exc), self.id)})
             return
         frame = Frame(meta, blobs.get("image", b""), blobs.get("depth"), arrival,
                       arrival + self.options.timeout_s)
@@ -244,7 +251,7 @@ class StreamSession:
             await self._error(frame, exc)
             return
         try:
-            head = {"type": "result", **frame.meta}
+            head = _tagged("result", frame.meta)
             body = await self.service.finish(decoded, raw, job, kind="binary", head=head, arrival=frame.arrival)
         except Exception as exc:
             await self._error(frame, exc)
@@ -264,7 +271,7 @@ class StreamSession:
     async def _drain(self) -> None:
         while self._pending and not self._closed:
             await asyncio.sleep(0.01)
-        await self._send_text({"type": "error", "seq": None, "frame_id": None, "stamp": None,
+        await self._send_text({**_tagged("error", _NO_FRAME),
                                "error": error_doc("shutting_down", "the service is shutting down", self.id)})
         await self.close(CLOSE_RESTART, "service restart")
         await self.abort()  # do not wait for the client's side of the closing handshake

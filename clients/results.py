@@ -125,33 +125,22 @@ class PredictResult:
             nbytes=nbytes, attempts=attempts)
 
     @classmethod
+    def from_body(cls, body: bytes, fmt: str = "binary", **kw) -> "PredictResult":
+        """A response body in one of the service's formats (``wire.decode_result``: one layout for all)."""
+        header, blobs = wire.decode_result(body, fmt)
+        return cls.from_document(header, blobs, fmt=fmt, nbytes=len(body), **kw)
+
+    @classmethod
     def from_binary(cls, body: bytes, **kw) -> "PredictResult":
-        header, blobs = wire.unpack(body, magic=wire.RESULT_MAGIC)
-        return cls.from_document(header, blobs, fmt="binary", nbytes=len(body), **kw)
+        return cls.from_body(body, "binary", **kw)
 
     @classmethod
     def from_msgpack(cls, body: bytes, **kw) -> "PredictResult":
-        import msgpack
-
-        doc = msgpack.unpackb(body, raw=False)
-        blobs = {}
-        outs = {}
-        for name, item in (doc.get("outputs") or {}).items():
-            outs[name] = {k: v for k, v in item.items() if k != "data"}
-            blobs[name] = bytes(item.get("data") or b"")
-        doc["outputs"] = outs
-        return cls.from_document(doc, blobs, fmt="msgpack", nbytes=len(body), **kw)
+        return cls.from_body(body, "msgpack", **kw)
 
     @classmethod
     def from_json(cls, body: bytes, **kw) -> "PredictResult":
-        doc = orjson.loads(body)
-        blobs = {}
-        outs = {}
-        for name, item in (doc.get("outputs") or {}).items():
-            m, blob = wire.output_from_json(item)
-            outs[name], blobs[name] = m, blob
-        doc["outputs"] = outs
-        return cls.from_document(doc, blobs, fmt="json", nbytes=len(body), **kw)
+        return cls.from_body(body, "json", **kw)
 
 
 def _as_documented(name: str, arr: np.ndarray) -> np.ndarray:

@@ -62,6 +62,12 @@ class _Transient(Exception):
     """The service refused the session for now; reconnect with backoff."""
 
 
+def _tags(doc: dict) -> dict:
+    """A message's frame tags: under ``frame`` (the layout HTTP results share), else flat (older servers)."""
+    f = doc.get("frame") if isinstance(doc.get("frame"), dict) else doc
+    return {"seq": f.get("seq"), "frame_id": f.get("frame_id"), "stamp": f.get("stamp")}
+
+
 class StreamConfigError(SilicaClientError):
     """The service refused the session config (it will not be retried)."""
 
@@ -346,15 +352,15 @@ class AsyncStream:
     async def _receiver(self, ws) -> None:
         async for msg in ws:
             if isinstance(msg, (bytes, bytearray, memoryview)):
-                header, blobs = wire.unpack(bytes(msg), magic=wire.RESULT_MAGIC)
+                header, blobs = wire.decode_result(bytes(msg), "binary")
                 res = await asyncio.to_thread(PredictResult.from_document, header, blobs, fmt="binary",
                                               nbytes=len(msg))
-                p = self._inflight.pop(header.get("seq"), None)
+                tags = _tags(header)
+                p = self._inflight.pop(tags["seq"], None)
                 if p is not None:
                     self._emit("result", p, result=res)
                 else:
-                    self._emit("result", seq=header.get("seq"), frame_id=header.get("frame_id"),
-                               stamp=header.get("stamp"), result=res)
+                    self._emit("result", **tags, result=res)
                 continue
             doc = orjson.loads(msg)
             kind = doc.get("type")
@@ -363,12 +369,12 @@ class AsyncStream:
                 if fut is not None and not fut.done():
                     fut.set_result(doc.get("t"))
             elif kind in _STATUS_KINDS:
-                p = self._inflight.pop(doc.get("seq"), None)
+                tags = _tags(doc)
+                p = self._inflight.pop(tags["seq"], None)
                 if p is not None:
                     self._emit(kind, p, error=doc.get("error"))
                 else:
-                    self._emit(kind, seq=doc.get("seq"), frame_id=doc.get("frame_id"), stamp=doc.get("stamp"),
-                               error=doc.get("error"))
+                    self._emit(kind, **tags, error=doc.get("error"))
             else:
                 log.debug("ignoring stream message %r", doc)
 

@@ -56,3 +56,23 @@ def test_stream_refuses_a_frame_whose_tags_cannot_be_echoed_and_keeps_the_sessio
         msg = ws.receive()
         head, _ = wire.unpack(msg["bytes"], magic=wire.RESULT_MAGIC)
         assert head["type"] == "result" and (head["seq"], head["frame_id"], head["stamp"]) == (5, "ok", 2.5)
+
+
+def test_stream_messages_carry_the_frame_as_http_does(client, small_jpeg):
+    r = client.post("/v1/predict", files={"image": ("a.jpg", small_jpeg, "image/jpeg")},
+                    data={"seq": "3", "frame_id": "f3", "stamp": "3.5"})
+    http_frame = r.json()["frame"]
+    with client.websocket_connect("/v1/stream") as ws:
+        ws.send_text(orjson.dumps({"outputs": ["fused_depth"]}).decode())  # no depth sent: an error status
+        assert orjson.loads(ws.receive_text())["type"] == "ready"
+        ws.send_bytes(_raw_frame(b'{"seq": 3, "frame_id": "f3", "stamp": 3.5}', small_jpeg))
+        status = orjson.loads(ws.receive_text())
+        assert status["type"] == "error" and status["frame"] == http_frame
+        assert (status["seq"], status["frame_id"], status["stamp"]) == (3, "f3", 3.5)  # v1 flat tags, deprecated
+    with client.websocket_connect("/v1/stream") as ws:
+        ws.send_text(orjson.dumps({"outputs": ["mask"]}).decode())
+        orjson.loads(ws.receive_text())
+        ws.send_bytes(_raw_frame(b'{"seq": 3, "frame_id": "f3", "stamp": 3.5}', small_jpeg))
+        head, _ = wire.decode_result(ws.receive()["bytes"])
+        assert head["type"] == "result" and head["frame"] == http_frame
+        assert set(head) - {"type", "seq", "frame_id", "stamp"} == set(r.json()) - {"request_id"}

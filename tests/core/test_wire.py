@@ -92,3 +92,24 @@ def test_frame_magic_and_full_result_roundtrip(rng):
 def test_malformed_containers_raise_codec_errors(bad):
     with pytest.raises(CodecError):
         wire.unpack(bad)
+
+
+@pytest.mark.parametrize("kind", ["json", "msgpack", "binary"])
+def test_result_document_round_trips_in_every_kind(rng, kind):
+    mask = rng.random((24, 32)) > 0.5
+    fused = rng.uniform(0.5, 4.0, (24, 32)).astype(np.float32)
+    metas, blobs = {}, {}
+    for name, arr, fmt in (("mask", mask, "rle"), ("fused_depth", fused, "f32.zst")):
+        metas[name], blobs[name] = wire.encode_output(name, arr, fmt)
+    doc = {"request_id": "r1", "frame": {"frame_id": "f", "seq": 7, "stamp": 1.5}, "model": "m",
+           "image": {"height": 24, "width": 32}, "alignment": None, "glass_fraction": 0.5}
+    body = wire.encode_result(doc, metas, blobs, kind)
+    if kind == "binary":
+        assert body[:4] == wire.RESULT_MAGIC
+    head, got = wire.decode_result(body, kind)
+    assert {k: v for k, v in head.items() if k != "outputs"} == doc and head["outputs"] == metas and got == blobs
+    arrays = wire.decode_outputs(head, got)
+    np.testing.assert_array_equal(arrays["mask"], mask)
+    np.testing.assert_array_equal(arrays["fused_depth"], fused)
+    with pytest.raises(InputError):
+        wire.encode_result(doc, metas, blobs, "xml")
