@@ -7,9 +7,12 @@ Phases: ``starting`` -> ``loading`` -> ``warming`` -> ``ready`` -> ``draining`` 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
-from typing import Callable, Optional
+from typing import Annotated, Callable, Optional
+
+from fastapi import Depends, Request
 
 
 from .errors import ServiceError
@@ -46,6 +49,37 @@ class Runtime:
         self.on_fatal: Optional[Callable[[BaseException], None]] = None
         self._load_task: Optional[asyncio.Task] = None
         self._drain_task: Optional[asyncio.Task] = None
+
+    # --- what is being answered: HTTP requests and stream sessions
+
+    @contextlib.contextmanager
+    def request(self):
+        """Count an HTTP request as in flight (draining waits for it) while the block runs."""
+        self.inflight += 1
+        self.metrics.inflight.inc()
+        try:
+            yield
+        finally:
+            self.inflight -= 1
+            self.metrics.inflight.dec()
+
+    @contextlib.contextmanager
+    def session(self, session):
+        """Count a stream session as open while the block runs (draining closes it, waits for it)."""
+        self.sessions.add(session)
+        self.metrics.streams.inc()
+        try:
+            yield
+        finally:
+            self.leave(session)
+
+    def leave(self, session) -> bool:
+        """Forget a session (once: False when it had left already)."""
+        if session not in self.sessions:
+            return False
+        self.sessions.discard(session)
+        self.metrics.streams.dec()
+        return True
 
     # --- readiness
 
@@ -140,7 +174,7 @@ class Runtime:
         self.phase = "draining"
         self.metrics.ready.set(0)
         log.info("draining (up to %.1f s): %d queued, %d in flight, %d streams", self.settings.drain_timeout_s,
-                 self.service.scheduler.depth if self.service else 0, self.inflight, len(self.sessions))
+                 self.service.queued if self.service else 0, self.inflight, len(self.sessions))
         if self._load_task is not None and prior in ("starting", "loading", "warming"):
             self._load_task.cancel()
         deadline = time.monotonic() + self.settings.drain_timeout_s
@@ -152,7 +186,7 @@ class Runtime:
 
         async def everything_answered():
             if self.service is not None:
-                await self.service.scheduler.wait_idle()
+                await self.service.wait_idle()
             while self.inflight or self.sessions:
                 await asyncio.sleep(0.02)
 
@@ -163,9 +197,9 @@ class Runtime:
         except TimeoutError:
             clean = False
             log.warning("drain timed out: %d queued, %d in flight, %d streams left",
-                        self.service.scheduler.depth if self.service else 0, self.inflight, len(self.sessions))
+                        self.service.queued if self.service else 0, self.inflight, len(self.sessions))
         if self.service is not None:
-            self.service.scheduler.close()
+            self.service.close_queue()
         log.info("drained (%s)", "clean" if clean else "timed out")
         return clean
 
@@ -184,3 +218,16 @@ class Runtime:
             await self.service.stop()
         self.phase = "stopped"
         self.metrics.ready.set(0)
+
+
+def get_runtime(request: Request) -> Runtime:
+    return request.app.state.runtime
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+#: FastAPI dependencies for the routes: ``async def route(rt: RuntimeDep, settings: SettingsDep)``
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+SettingsDep = Annotated[Settings, Depends(get_settings)]

@@ -157,6 +157,25 @@ class Service:
         )
         metrics.bind_queue(lambda: self.scheduler.depth, lambda: self.scheduler.running)
 
+    # --- the queue, for the runtime and the stream sessions (nobody else reaches into the scheduler)
+
+    @property
+    def queued(self) -> int:
+        """Frames waiting for the model."""
+        return self.scheduler.depth
+
+    def cancel_lane(self, lane: str, reason: str = "cancelled") -> int:
+        """Drop a lane's queued frames (their futures raise); returns how many."""
+        return self.scheduler.cancel_lane(lane, reason)
+
+    async def wait_idle(self) -> None:
+        """Until nothing is queued or in the model."""
+        await self.scheduler.wait_idle()
+
+    def close_queue(self) -> None:
+        """Refuse new frames from now on (draining is over)."""
+        self.scheduler.close()
+
     async def start(self) -> None:
         await self.scheduler.start()
 

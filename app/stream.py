@@ -138,25 +138,24 @@ class StreamSession:
     # --- the session
 
     async def run(self) -> None:
-        self.runtime.sessions.add(self)
-        self.metrics.streams.inc()
-        self._decoder = asyncio.create_task(self._decode_loop(), name=f"{self.id}-decode")
-        try:
-            while True:
-                msg = await self.ws.receive()
-                if msg["type"] == "websocket.disconnect":
-                    break
-                if msg.get("bytes") is not None:
-                    await self._on_frame(msg["bytes"])
-                elif msg.get("text") is not None:
-                    await self._on_text(msg["text"])
-        except WebSocketDisconnect:
-            pass
-        except RuntimeError as exc:  # receive after close
-            log.debug("%s: %s", self.id, exc)
-        finally:
-            self._closed = True
-            await self.abort()
+        with self.runtime.session(self):  # counted as open (draining waits for it) until it ends
+            self._decoder = asyncio.create_task(self._decode_loop(), name=f"{self.id}-decode")
+            try:
+                while True:
+                    msg = await self.ws.receive()
+                    if msg["type"] == "websocket.disconnect":
+                        break
+                    if msg.get("bytes") is not None:
+                        await self._on_frame(msg["bytes"])
+                    elif msg.get("text") is not None:
+                        await self._on_text(msg["text"])
+            except WebSocketDisconnect:
+                pass
+            except RuntimeError as exc:  # receive after close
+                log.debug("%s: %s", self.id, exc)
+            finally:
+                self._closed = True
+                await self.abort()
 
     async def _on_text(self, text: str) -> None:
         try:
@@ -197,7 +196,7 @@ class StreamSession:
         if older is not None:
             self.metrics.on_drop("superseded")
             await self._status(older, "superseded")
-        self.service.scheduler.cancel_lane(self.id, "superseded")
+        self.service.cancel_lane(self.id, "superseded")
         self._wake.set()
 
     async def _decode_loop(self) -> None:
@@ -287,11 +286,9 @@ class StreamSession:
 
     async def abort(self) -> None:
         """The socket is gone: drop queued frames (cancelled), stop the tasks, leave the runtime."""
-        if self not in self.runtime.sessions:
+        if not self.runtime.leave(self):
             return
-        self.runtime.sessions.discard(self)
-        self.metrics.streams.dec()
-        n = self.service.scheduler.cancel_lane(self.id, "cancelled")
+        n = self.service.cancel_lane(self.id, "cancelled")
         if self._waiting is not None:
             self._settle(self._waiting)
             self.metrics.on_drop("cancelled")

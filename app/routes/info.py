@@ -10,6 +10,7 @@ import silica_core
 from silica_core import wire
 
 from ..auth import require_api_key
+from ..runtime import RuntimeDep, SettingsDep
 from ..service import MEDIA_TYPES
 
 router = APIRouter(tags=["info"])
@@ -19,9 +20,7 @@ _NEEDS = {name: "depth" for name in wire.METRIC_OUTPUTS} | {"points": "depth+int
 
 @router.get("/v1/info", operation_id="info", summary="Model, device, batch settings, formats and limits",
             dependencies=[Depends(require_api_key)])
-async def info(request: Request) -> dict:
-    rt = request.app.state.runtime
-    s = request.app.state.settings
+async def info(request: Request, rt: RuntimeDep, s: SettingsDep) -> dict:
     m = rt.model_info or {}
     available, base = rt.service.outputs if rt.service is not None else (tuple(wire.OUTPUTS), ("mask", "disparity"))
     return {

@@ -14,6 +14,7 @@ from starlette.requests import ClientDisconnect
 from silica_core.options import PredictFields, text_field_schema
 
 from ..auth import client_identity, require_api_key
+from ..runtime import RuntimeDep, SettingsDep
 from ..errors import ServiceError, error_response, request_id_of, to_service_error
 from ..service import MEDIA_TYPES, FrameOptions, choose_kind
 
@@ -111,14 +112,14 @@ async def _read_request(request: Request) -> tuple[bytes, Optional[bytes], dict]
 @router.post("/v1/predict", operation_id="predict", summary="Glass mask, disparity and metric depth for one frame",
              dependencies=[Depends(require_api_key)], openapi_extra=_OPENAPI, responses=_RESPONSES,
              response_class=Response)
-async def predict(request: Request) -> Response:
-    rt = request.app.state.runtime
-    settings = request.app.state.settings
+async def predict(request: Request, rt: RuntimeDep, settings: SettingsDep) -> Response:
     rid = request_id_of(request)
-    loop = asyncio.get_running_loop()
-    arrival = loop.time()
-    rt.inflight += 1
-    rt.metrics.inflight.inc()
+    arrival = asyncio.get_running_loop().time()
+    with rt.request():  # in flight until answered: draining waits for it
+        return await _answer(request, rt, settings, rid, arrival)
+
+
+async def _answer(request: Request, rt, settings, rid: str, arrival: float) -> Response:
     try:
         service = rt.require_ready()
         kind = choose_kind(request.headers.get("accept"))
@@ -147,6 +148,3 @@ async def predict(request: Request) -> Response:
         return Response(status_code=499)
     except Exception as exc:
         return error_response(to_service_error(exc, rid, retry_after_s=settings.retry_after_s), rid)
-    finally:
-        rt.inflight -= 1
-        rt.metrics.inflight.dec()
