@@ -27,11 +27,10 @@ from pathlib import Path
 import orjson
 from PIL import Image
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from clients import SilicaClient, SilicaClientError
+from clients.load import LoadConfig, run_once
 
-from clients import SilicaClient, SilicaClientError  # noqa: E402
-from clients.load import LoadConfig, run_once  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 DATA = REPO.parent / "shared" / "data"
 

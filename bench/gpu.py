@@ -55,10 +55,6 @@ T0 = time.perf_counter()
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
-
 from silica_core import accel  # noqa: E402
 from silica_core.config import SilicaConfig  # noqa: E402
 from silica_core.pipeline import PreparedImage, SilicaPipeline, _is_oom  # noqa: E402

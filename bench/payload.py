@@ -16,15 +16,14 @@ import sys
 import time
 from pathlib import Path
 
+import httpx
 import numpy as np
 import orjson
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from clients.asgi import SyncASGITransport
+from clients.results import PredictResult
 
-import httpx  # noqa: E402
-from clients.asgi import SyncASGITransport  # noqa: E402
-from clients.results import PredictResult  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
 DATA = REPO.parent / "shared" / "data"
 MEDIA = {"binary": "application/x-silica", "json": "application/json", "msgpack": "application/msgpack"}

@@ -10,7 +10,6 @@ finish (unpad/resize back), geometry (alignment + fusion + back-projection) and 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import platform
 import statistics
@@ -31,7 +30,8 @@ def _time(fn, repeats):
     return statistics.median(out) * 1e3
 
 
-def bench_one(pipe, h, w, repeats):
+def bench_one(pipe, h, w, repeats, processing_resolution=None):
+    """Stage times for an ``h`` x ``w`` image at ``processing_resolution`` (None = the checkpoint's)."""
     from silica_core import wire
     from silica_core.frame import process_frame
     from silica_core.geometry import Intrinsics
@@ -40,7 +40,7 @@ def bench_one(pipe, h, w, repeats):
     img = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
     sensor = rng.uniform(0.5, 5.0, (h, w)).astype(np.float32)
     k = Intrinsics(0.9 * w, 0.9 * w, w / 2, h / 2)
-    prep = pipe.prepare(img)
+    prep = pipe.prepare(img, processing_resolution=processing_resolution)
     x = prep.tensor[None]
     sf = pipe.scaling_factor
     with torch.inference_mode():
@@ -71,7 +71,7 @@ def bench_one(pipe, h, w, repeats):
         wire.encode_output("fused_depth", res.fused_depth)
 
     stages = {
-        "prepare": _time(lambda: pipe.prepare(img), repeats),
+        "prepare": _time(lambda: pipe.prepare(img, processing_resolution=processing_resolution), repeats),
         "vae_encode": _time(encode, repeats),
         "unet_x2": _time(unet, repeats),
         "vae_decode_x2": _time(decode, repeats),
@@ -95,14 +95,13 @@ def main(argv=None):
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "pipeline.json"))
     args = ap.parse_args(argv)
     pipe = SilicaPipeline.from_pretrained(args.model, device="cpu")
-    base = pipe.config
     rows = []
     for r in args.resolutions.split(","):
-        pipe.config = base if r == "default" else dataclasses.replace(base, processing_resolution=int(r))
+        res = None if r == "default" else int(r)  # per call; None = the checkpoint's own
         for s in args.sizes.split(","):
             h, w = map(int, s.split("x"))
-            row = bench_one(pipe, h, w, args.repeats)
-            row["processing_resolution"] = pipe.config.processing_resolution
+            row = bench_one(pipe, h, w, args.repeats, processing_resolution=res)
+            row["processing_resolution"] = pipe.profile.processing_resolution if res is None else res
             rows.append(row)
             print(json.dumps(row))
     report = {"model": pipe.info(), "torch": torch.__version__, "threads": torch.get_num_threads(),

@@ -81,15 +81,25 @@ def bench_model(pipe, rgb, batch: int, seconds: float, warm_seconds: float, warm
             "padded_size": list(prepared[0].batch_key)}
 
 
+def model_only(args) -> dict:
+    """:func:`bench_model` on the TUM frame with the model of ``args`` (``--model-only`` runs it alone)."""
+    from silica_core.pipeline import SilicaPipeline
+
+    rgb = load_frame()[0]
+    pipe = SilicaPipeline.from_pretrained(args.model, device=args.device)
+    return bench_model(pipe, rgb, args.batch, args.model_seconds, args.warm_seconds)
+
+
 def model_in_subprocess(args) -> dict:
-    """:func:`bench_model` in a fresh process of its own, as the server is one (same footing)."""
-    code = ("import json, sys; sys.path.insert(0, {bench!r}); import serve_overhead as so; "
-            "from silica_core.pipeline import SilicaPipeline; rgb = so.load_frame()[0]; "
-            "pipe = SilicaPipeline.from_pretrained({model!r}, device={device!r}); "
-            "print(json.dumps(so.bench_model(pipe, rgb, {batch}, {secs}, {warm})))").format(
-        bench=str(REPO / "bench"), model=args.model, device=args.device, batch=args.batch,
-        secs=args.model_seconds, warm=args.warm_seconds)
-    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
+    """:func:`bench_model` in a fresh process of its own, as the server is one (same footing): this
+    script again, ``--model-only``, which prints the figures as its last line of JSON."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--model-only", "--batch", str(args.batch),
+           "--model-seconds", str(args.model_seconds), "--warm-seconds", str(args.warm_seconds)]
+    if args.model is not None:
+        cmd += ["--model", str(args.model)]
+    if args.device is not None:
+        cmd += ["--device", str(args.device)]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -229,7 +239,13 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=None)
     ap.add_argument("--device", default=None)
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "serve_overhead.json"))
+    ap.add_argument("--model-only", action="store_true",
+                    help="only part 1 (model only, --batch / --model-seconds / --warm-seconds), in this process; "
+                         "prints its JSON (what a full run starts in a subprocess of its own)")
     args = ap.parse_args(argv)
+    if args.model_only:
+        print(json.dumps(model_only(args)))
+        return 0
 
     import torch
 

@@ -1,7 +1,7 @@
 """Soak (minutes, not in CI): mixed HTTP + WebSocket load through nginx on 2 replicas, with hostile
 requests from the reliability corpus mixed in; reports RSS growth per process and error counts.
 
-    python bench/soak.py --minutes 3            # starts 2 replicas + nginx (scripts/cluster.py)
+    python bench/soak.py --minutes 3            # starts 2 replicas + nginx (app.testing.cluster)
 
 Load: ``--http`` closed-loop SDK clients (binary responses; every ``--hostile-every``-th request of
 each client is a corpus case instead, which must get exactly its contract answer), and ``--streams``
@@ -26,8 +26,6 @@ from collections import Counter
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "scripts"))
-sys.path.insert(0, str(REPO))
 
 
 def rss_mb(pid: int) -> float:
@@ -52,7 +50,7 @@ def http_worker(url: str, k: int, stop: threading.Event, hostile_every: int, out
     import httpx
 
     from clients import SilicaClient
-    from tests.reliability.corpus import check_response, http_cases, jpeg, send_case
+    from app.testing.corpus import check_response, http_cases, jpeg, send_case
 
     cases = [c for c in http_cases() if not c.valid and c.kind != "get"]
     image = jpeg(240, 320)
@@ -87,8 +85,8 @@ async def stream_worker(ws_url: str, k: int, stop: threading.Event, hz: float, o
     import orjson
     from websockets.asyncio.client import connect
 
+    from app.testing.corpus import frame, jpeg
     from silica_core import wire
-    from tests.reliability.corpus import frame, jpeg
 
     image = jpeg(240, 320)
     while not stop.is_set():
@@ -137,8 +135,8 @@ def main(argv=None) -> int:
     ap.add_argument("--processing-resolution", type=int, default=64)
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "soak.json"))
     args = ap.parse_args(argv)
-    from cluster import Cluster
-    from tests.reliability.corpus import CORPUS_MAX_UPLOAD
+    from app.testing.cluster import Cluster
+    from app.testing.corpus import CORPUS_MAX_UPLOAD
 
     out: dict = Counter()
     lat: list[float] = []

@@ -21,11 +21,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
-import json
 import os
 import queue
-import shutil
 import signal
 import statistics
 import subprocess
@@ -38,14 +35,12 @@ from pathlib import Path
 import numpy as np
 import orjson
 
+from clients import SilicaClient
+from clients.stream import AsyncStream
+from silica_core import codecs, wire
+from silica_core.frame import process_frame
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from clients import SilicaClient  # noqa: E402
-from clients.stream import AsyncStream  # noqa: E402
-from silica_core import codecs, wire  # noqa: E402
-from silica_core.frame import process_frame  # noqa: E402
-
 DATA = REPO.parent / "shared" / "data"
 
 
@@ -58,15 +53,16 @@ def stats(ages: list[float]) -> dict:
 
 
 class Work:
-    """The service's per-frame work, in-process."""
+    """The service's per-frame work, in-process, at ``processing_resolution`` (None = the checkpoint's)."""
 
-    def __init__(self, pipe):
+    def __init__(self, pipe, processing_resolution=None):
         self.pipe = pipe
+        self.processing_resolution = processing_resolution
 
     def __call__(self, jpeg: bytes, depth_png: bytes) -> bytes:
         rgb = codecs.decode_image(jpeg)
         depth = codecs.decode_depth_png16(depth_png, 1000.0)
-        prep = self.pipe.prepare(rgb)
+        prep = self.pipe.prepare(rgb, processing_resolution=self.processing_resolution)
         raw = self.pipe.forward([prep])[0]
         pred = self.pipe.finish(prep, raw)
         res = process_frame(pred.disparity, pred.mask, depth, None, want_points=False)
@@ -76,10 +72,9 @@ class Work:
 
 
 def calibrate(pipe, jpeg: bytes, depth: bytes, target_s: float) -> tuple[int, dict]:
-    work = Work(pipe)
     times = {}
     for res in (64, 128, 192, 256, 320):
-        pipe.config = dataclasses.replace(pipe.config, processing_resolution=res)
+        work = Work(pipe, res)
         work(jpeg, depth)
         ts = []
         for _ in range(3):
@@ -90,12 +85,12 @@ def calibrate(pipe, jpeg: bytes, depth: bytes, target_s: float) -> tuple[int, di
         if times[res] > 4 * target_s and len(times) >= 2:
             break
     best = min(times, key=lambda r: abs(times[r] - target_s))
-    pipe.config = dataclasses.replace(pipe.config, processing_resolution=best)
     return best, {str(k): round(v * 1000, 1) for k, v in times.items()}
 
 
-def in_process(pipe, jpeg, depth, *, fps: float, duration: float, latest_wins: bool) -> dict:
-    work = Work(pipe)
+def in_process(pipe, jpeg, depth, *, fps: float, duration: float, latest_wins: bool,
+               processing_resolution=None) -> dict:
+    work = Work(pipe, processing_resolution)
     q: queue.Queue = queue.Queue(maxsize=1 if latest_wins else 0)
     ages, computes, superseded = [], [], 0
     t0 = time.time()
@@ -245,21 +240,18 @@ def main() -> int:
     res, cal = calibrate(pipe, jpeg, depth, a.target_ms / 1000.0)
     print(f"calibration (ms per frame by processing resolution): {cal} -> {res}", flush=True)
 
-    tmp = Path(tempfile.mkdtemp(prefix="silica_age_"))
-    model = tmp / "model"
-    shutil.copytree(REPO / "silica_core" / "weights" / "default", model)
-    cfg = json.loads((model / "silica.json").read_text())
-    cfg["processing_resolution"] = res
-    (model / "silica.json").write_text(json.dumps(cfg, indent=2))
+    tmp = Path(tempfile.mkdtemp(prefix="silica_age_"))  # the server's log
 
+    # the embedded default model (the one calibrated above), processing at the calibrated resolution
+    server_env = {k: v for k, v in os.environ.items() if k != "SILICA_MODEL"}
+    server_env.update(SILICA_ACCESS_LOG="false", SILICA_LOG_LEVEL="warning")
     runs = []
     port = free_port()
     url = f"http://127.0.0.1:{port}"
     log = open(tmp / "serve.log", "wb")
     proc = subprocess.Popen([str(Path(sys.executable).parent / "silica"), "serve", "--host", "127.0.0.1", "--port",
-                             str(port), "--model", str(model)], cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
-                            env={**os.environ, "SILICA_ACCESS_LOG": "false", "SILICA_LOG_LEVEL": "warning"},
-                            start_new_session=True)
+                             str(port), "--processing-resolution", str(res)], cwd=REPO, stdout=log,
+                            stderr=subprocess.STDOUT, env=server_env, start_new_session=True)
     try:
         with SilicaClient(url, timeout=2) as c:
             c.wait_ready(120, 0.3, process=proc)
@@ -271,7 +263,8 @@ def main() -> int:
         os.killpg(proc.pid, signal.SIGTERM)
         proc.wait(30)
     for lw in (False, True):
-        runs.append(in_process(pipe, jpeg, depth, fps=a.fps, duration=a.duration, latest_wins=lw))
+        runs.append(in_process(pipe, jpeg, depth, fps=a.fps, duration=a.duration, latest_wins=lw,
+                               processing_resolution=res))
         print(runs[-1], flush=True)
     doc = {"fps_offered": a.fps, "duration_s": a.duration, "processing_resolution": res,
            "calibration_ms": cal, "frame": "rgbd/tum_color.png as JPEG q90 + depth as 16-bit mm PNG, 640x480",

@@ -201,7 +201,6 @@ def init_checkpoint(cfg: TrainConfig, out: Path) -> Path:
     vae = AutoencoderKL.from_pretrained(src / "vae")
     text = CLIPTextModel.from_pretrained(src / "text_encoder")
     tok = CLIPTokenizer.from_pretrained(src / "tokenizer")
-    scfg.processing_resolution = cfg.processing_resolution
     save_checkpoint(dst, unet, vae, text, tok, scfg)
     return dst
 

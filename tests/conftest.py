@@ -50,10 +50,6 @@ def rng() -> np.random.Generator:
 @pytest.fixture(scope="session")
 def small_pipeline():
     """The default model processing at 64 px: same code path, a fraction of the CPU time."""
-    import dataclasses
-
     from silica_core.pipeline import SilicaPipeline
 
-    pipe = SilicaPipeline.from_pretrained(device="cpu")
-    pipe.config = dataclasses.replace(pipe.config, processing_resolution=64)
-    return pipe
+    return SilicaPipeline.from_pretrained(device="cpu", processing_resolution=64)

@@ -1,7 +1,6 @@
 """The real app under a real uvicorn on 127.0.0.1, in a background thread: real sockets, one process.
 
-Shared by the service, client and reliability tests (``from loopback import LoopbackServer``; the
-``tests/`` folder is on ``sys.path`` through its conftest).
+Shared by the service, client and reliability tests: ``from app.testing.loopback import LoopbackServer``.
 """
 
 from __future__ import annotations
@@ -75,16 +74,3 @@ class LoopbackServer:
                 return v
             time.sleep(0.02)
 
-
-def pickled_npy(obj_array) -> bytes:
-    """A hostile ``.npy`` payload: an object array whose body is a pickle (what ``np.save`` writes for
-    object arrays), built by hand so no test code enables pickling. Decoders must refuse it."""
-    import io
-    import pickle
-
-    import numpy as np
-
-    buf = io.BytesIO()
-    np.lib.format.write_array_header_1_0(buf, {"descr": "|O", "fortran_order": False, "shape": obj_array.shape})
-    pickle.dump(obj_array, buf, protocol=3)
-    return buf.getvalue()

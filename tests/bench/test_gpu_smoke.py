@@ -88,11 +88,11 @@ def test_flops_only_matches_the_recorded_sd2_counts(tmp_path):
 
 
 def test_scheduler_recommendation_rule():
-    sys.path.insert(0, str(REPO / "bench"))
-    try:
-        import gpu
-    finally:
-        sys.path.remove(str(REPO / "bench"))
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gpu_bench", SCRIPT)
+    gpu = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gpu)
     cells = [{"batch": b, "fps": fps, "p50_ms": 1e3 * b / fps}
              for b, fps in ((1, 25.0), (2, 38.0), (4, 44.0), (8, 47.0), (16, 48.0))]
     rec = gpu.recommend_scheduler(cells)

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from app.testing.loopback import LoopbackServer
+
 from client_helpers import ContractServer, make_app
-from loopback import LoopbackServer
 
 
 @pytest.fixture

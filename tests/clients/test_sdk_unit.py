@@ -68,7 +68,7 @@ def test_depth_units_metres_millimetres_npy_and_scale(server):
     metres = RNG.uniform(0.3, 4.0, size=(48, 64)).astype(np.float32)
     metres[0, :5] = np.nan
     r = c.predict(IMG, depth=metres, depth_units="m")
-    assert server.calls[-1]["fields"]["depth_scale"] == "1000.0"
+    assert float(server.calls[-1]["fields"]["depth_scale"]) == 1000.0
     assert np.isnan(r.fused_depth[0, :5]).all()
     np.testing.assert_allclose(r.fused_depth[1:], metres[1:], atol=5.1e-4)  # millimetre PNG
     mm = np.rint(metres[1:] * 1000).astype(np.uint16)
@@ -78,7 +78,7 @@ def test_depth_units_metres_millimetres_npy_and_scale(server):
     np.testing.assert_array_equal(r.fused_depth[1:], metres[1:])  # npy keeps every bit
     tum = np.full((48, 64), 5000, np.uint16)  # TUM: 5000 units per metre
     r = c.predict(IMG, depth=codecs.encode_depth_png16(tum.astype(float), 1.0), depth_scale=5000)
-    assert server.calls[-1]["fields"]["depth_scale"] == "5000.0"
+    assert float(server.calls[-1]["fields"]["depth_scale"]) == 5000.0
     np.testing.assert_allclose(r.fused_depth, 1.0)
     with pytest.raises(ValueError, match="units"):
         c.predict(IMG, depth=metres)  # an array with no stated units is refused, not guessed
@@ -219,7 +219,7 @@ def test_wait_ready_stops_when_the_server_process_exits():
     import sys
 
     from clients import SilicaClient, SilicaClientError
-    from loopback import free_port
+    from app.testing.loopback import free_port
 
     proc = subprocess.Popen([sys.executable, "-c", "import sys; sys.exit(3)"])
     t0 = time.monotonic()

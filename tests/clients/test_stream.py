@@ -8,12 +8,12 @@ import time
 import numpy as np
 import pytest
 
+from app.testing.loopback import LoopbackServer, free_port
 from clients import AsyncSilicaClient, SilicaClient
 from clients.stream import StreamConfigError
 from silica_core.io import read_depth, read_image
 
 from client_helpers import make_app
-from loopback import LoopbackServer, free_port
 
 
 @pytest.fixture(scope="module")
@@ -123,7 +123,7 @@ def _wait(cond, timeout: float = 10.0) -> None:
 def test_a_frame_in_flight_when_the_link_drops_is_reported_lost_then_the_stream_recovers(small_pipeline, frame):
     """Wi-Fi goes under the robot while the server computes its frame: exactly one ``lost`` event for
     it, then the stream reconnects by itself and the next frame gets its result."""
-    from pipeline_proxy import ProxyPipeline
+    from app.testing.pipeline_proxy import ProxyPipeline
 
     rgb, _ = frame
     events = []

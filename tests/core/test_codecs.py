@@ -108,7 +108,7 @@ def test_npy_big_endian_is_written_little_endian():
 
 
 def test_npy_refuses_pickles_and_garbage():
-    from loopback import pickled_npy
+    from app.testing.corpus import pickled_npy
 
     payload = pickled_npy(np.array([{"a": 1}], dtype=object))
     assert b"'descr': '|O'" in payload[:128]  # an object-array header followed by a pickle

@@ -3,17 +3,11 @@ cluster (2 ``silica serve`` replicas + Debian nginx from deploy/nginx/nginx.conf
 
 from __future__ import annotations
 
-import sys
 import time
-from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
-if str(REPO / "scripts") not in sys.path:
-    sys.path.insert(0, str(REPO / "scripts"))
-
-from .corpus import CORPUS_MAX_UPLOAD  # noqa: E402
+from app.testing.corpus import CORPUS_MAX_UPLOAD
 
 
 def make_app(pipeline, **settings):
@@ -46,7 +40,7 @@ def client(small_pipeline):
 @pytest.fixture(scope="session")
 def cluster():
     """2 replicas + nginx, started once for the session; teardown always stops every process."""
-    from cluster import Cluster
+    from app.testing.cluster import Cluster
 
     with Cluster(replicas=2, processing_resolution=64, max_body=f"{CORPUS_MAX_UPLOAD // 1024}k",
                  env={"SILICA_MAX_UPLOAD_BYTES": str(CORPUS_MAX_UPLOAD), "SILICA_DRAIN_TIMEOUT_S": "15"}) as c:

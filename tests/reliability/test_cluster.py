@@ -18,10 +18,10 @@ import httpx
 import orjson
 import pytest
 
+from app.testing.corpus import H, W, check_response, frame, http_cases, jpeg, png, send_case
 from silica_core import wire
 
 from .conftest import five_xx
-from .corpus import H, W, check_response, frame, http_cases, jpeg, png, send_case
 
 pytestmark = pytest.mark.nginx
 

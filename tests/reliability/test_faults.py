@@ -19,12 +19,11 @@ import orjson
 import pytest
 import torch
 
+from app.testing.corpus import H, W, _multipart_bytes, _save, frame, png
+from app.testing.loopback import LoopbackServer as Loopback
 from silica_core import wire
 
-from loopback import LoopbackServer as Loopback
-
 from .conftest import make_app
-from .corpus import H, W, _multipart_bytes, _save, frame, png
 
 from PIL import Image
 

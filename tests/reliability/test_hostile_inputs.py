@@ -8,8 +8,9 @@ import orjson
 import pytest
 from starlette.websockets import WebSocketDisconnect
 
+from app.testing.corpus import H, W, check_response, frame, http_cases, png, send_case, ws_cases
+
 from .conftest import five_xx
-from .corpus import H, W, check_response, frame, http_cases, png, send_case, ws_cases
 
 HTTP_CASES = http_cases()
 WS_CASES = ws_cases()

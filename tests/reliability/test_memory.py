@@ -4,23 +4,17 @@ referenced, e.g. by an exception traceback cycle waiting for the cyclic GC)."""
 
 from __future__ import annotations
 
-import sys
 import time
-from pathlib import Path
 
 import httpx
-
-REPO = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO / "bench"))
 
 BOMBS = ("depth_zstd_bomb", "depth_zstd_bomb_right_shape", "image_decompression_bomb_64mpx", "depth_npy_header_lies", "image_huge_dimensions_header")
 
 
 def test_bombs_leave_no_memory_behind():
-    from cluster import Cluster
-    from overload import rss_mb
-
-    from .corpus import CORPUS_MAX_UPLOAD, check_response, http_cases, png, send_case
+    from app.testing.cluster import Cluster
+    from app.testing.corpus import CORPUS_MAX_UPLOAD, check_response, http_cases, png, send_case
+    from app.testing.overload import rss_mb
 
     cases = [c for c in http_cases() if c.name in BOMBS]
     assert len(cases) == len(BOMBS)

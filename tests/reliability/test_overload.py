@@ -1,23 +1,16 @@
-"""Overload a real ``silica serve`` replica at 4x its measured saturation rate (bench/overload.py,
-short run): excess requests are refused at once with 503 + Retry-After, every accepted one is
+"""Overload a real ``silica serve`` replica at 4x its measured saturation rate (app.testing.overload,
+what bench/overload.py runs; a short run): excess requests are refused at once with 503 + Retry-After, every accepted one is
 answered 200 within its deadline, nothing else comes back, and RSS stays flat."""
 
 from __future__ import annotations
-
-import sys
-from pathlib import Path
-
-REPO = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO / "bench"))
 
 DEADLINE_MS = 5000
 
 
 def test_overload_sheds_at_once_and_keeps_every_deadline():
-    from cluster import Cluster
-    from overload import run
-
-    from .corpus import jpeg
+    from app.testing.cluster import Cluster
+    from app.testing.corpus import jpeg
+    from app.testing.overload import run
 
     with Cluster(replicas=1, with_nginx=False, processing_resolution=128,
                  env={"SILICA_MAX_QUEUE": "4", "SILICA_MAX_BATCH_SIZE": "4"}) as c:

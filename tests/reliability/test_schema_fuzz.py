@@ -11,8 +11,7 @@ from hypothesis import HealthCheck, settings
 
 from app.main import create_app
 from app.settings import Settings
-
-from loopback import LoopbackServer as Loopback
+from app.testing.loopback import LoopbackServer as Loopback
 
 from .conftest import make_app
 

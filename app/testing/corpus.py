@@ -122,9 +122,16 @@ def exif_rotated_jpeg(h: int = H, w: int = W, orientation: int = 6) -> bytes:
     return _save(img, "JPEG", exif=exif.tobytes())
 
 
-def _pickled_npy() -> bytes:
-    from loopback import pickled_npy
+def pickled_npy(obj_array) -> bytes:
+    """A hostile ``.npy`` payload: an object array whose body is a pickle (what ``np.save`` writes for
+    object arrays), built by hand so no test code enables pickling. Decoders must refuse it."""
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": "|O", "fortran_order": False, "shape": obj_array.shape})
+    pickle.dump(obj_array, buf, protocol=3)
+    return buf.getvalue()
 
+
+def _pickled_npy() -> bytes:
     return pickled_npy(np.array([{"evil": "payload"}, None], dtype=object))
 
 
