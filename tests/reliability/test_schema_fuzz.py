@@ -41,7 +41,7 @@ def seen():
     yield SEEN
     if not SEEN:
         return
-    assert not [k for k in SEEN if k[1] >= 500]
+    assert not [k for k in SEEN if k[1] >= 500 and k[1] != 504]  # 504: a deadline the fuzzer set to 1 ms
     n_predict = sum(v for k, v in SEEN.items() if k[0] == "POST /v1/predict")
     assert n_predict == 0 or n_predict >= 10, SEEN
     print("\nschemathesis:", sum(SEEN.values()), "requests;", dict(sorted(SEEN.items())))
@@ -54,6 +54,10 @@ def test_no_5xx_from_fuzzed_requests(case, served, seen):
     response = case.call(base_url=served.url, timeout=60)
     key = (f"{case.method} {case.path}", response.status_code)
     seen[key] = seen.get(key, 0) + 1
+    if response.status_code == 504:  # the contract for a deadline the caller chose too short (timeout_ms=1)
+        assert orjson.loads(response.content)["error"]["code"] == "deadline_exceeded", response.text[:300]
+        assert "timeout_ms" in case.as_curl_command(), case.as_curl_command()
+        return
     assert response.status_code < 500, (response.status_code, response.text[:300], case.as_curl_command())
     if response.status_code >= 400:
         err = orjson.loads(response.content)["error"]
