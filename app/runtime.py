@@ -25,7 +25,7 @@ log = logging.getLogger("app.runtime")
 
 def preflight(settings: Settings) -> None:
     """Checks that fail fast, before any weights are read (model source, device, dtype)."""
-    from silica_core.pipeline import check_load_args
+    from silica_core.model.pipeline import check_load_args
 
     check_load_args(settings.model, settings.device, settings.dtype, settings.model_family)
 
@@ -124,7 +124,7 @@ class Runtime:
             self.phase = "loading"
             pipe = self._given_pipeline
             if pipe is None:
-                from silica_core.pipeline import SilicaPipeline
+                from silica_core.model.pipeline import SilicaPipeline
 
                 t0 = time.perf_counter()
                 s = self.settings

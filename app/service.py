@@ -17,11 +17,11 @@ from typing import Any, Optional
 import numpy as np
 
 from silica_core import wire
-from silica_core.codecs import NPY_MAGIC, PNG_MAGIC, ZSTD_MAGIC, decode_depth_npy, decode_depth_png16, decode_image
+from silica_core.wire.codecs import NPY_MAGIC, PNG_MAGIC, ZSTD_MAGIC, decode_depth_npy, decode_depth_png16, decode_image
 from silica_core.errors import CodecError, InputError, UnsupportedFormatError
-from silica_core.frame import check_sensor_depth, process_frame
-from silica_core.geometry import Intrinsics
-from silica_core.options import FrameFields
+from silica_core.maths.frame import check_sensor_depth, process_frame
+from silica_core.maths.geometry import Intrinsics
+from silica_core.wire.options import FrameFields
 
 from .errors import ServiceError
 from .metrics import Metrics
@@ -42,7 +42,7 @@ _ACCEPT_ALIASES = {"application/json": "json", wire.BINARY_MEDIA_TYPE: "binary",
 
 @dataclass(frozen=True)
 class FrameOptions:
-    """What the client asked for, validated (from :mod:`silica_core.options`, where the request fields
+    """What the client asked for, validated (from :mod:`silica_core.wire.options`, where the request fields
     are declared). ``outputs=None`` means the default for each frame."""
 
     outputs: Optional[tuple[str, ...]] = None
@@ -126,7 +126,7 @@ def choose_kind(accept: Optional[str]) -> str:
 
 @dataclass
 class Decoded:
-    prepared: Any  # silica_core.pipeline.PreparedImage
+    prepared: Any  # silica_core.model.pipeline.PreparedImage
     height: int
     width: int
     sensor: Optional[np.ndarray]
@@ -278,7 +278,7 @@ class Service:
         """Synthetic frames (with depth and intrinsics) through the whole path, alone and then as a full
         batch (the first calls of each batch shape set kernels up and are several times slower); returns
         seconds."""
-        from silica_core.codecs import encode_depth_png16, encode_jpeg
+        from silica_core.wire.codecs import encode_depth_png16, encode_jpeg
 
         t0 = time.perf_counter()
         yy, xx = np.mgrid[0:height, 0:width]

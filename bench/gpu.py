@@ -2,7 +2,7 @@
 """One prepared GPU benchmark of SILICA's single step (issue 7).
 
 It builds the full-size architecture (``--model DIR``: a real checkpoint; default: the Stable
-Diffusion 2 configs of ``silica_core.model_factory.sd2_configs`` with seeded random weights, built
+Diffusion 2 configs of ``silica_core.model.factory.sd2_configs`` with seeded random weights, built
 straight on the device and never saved), and measures in one run:
 
 1. the matrix-product ceiling of this GPU per dtype (a large ``torch.matmul``);
@@ -14,7 +14,7 @@ straight on the device and never saved), and measures in one run:
    TFLOP/s and its share of the ceiling. Cells are time-boxed; a cell predicted to run past its box
    or the memory, or one started after the run's budget, is skipped and recorded as such;
 5. variants at one dtype / size (default bf16, the first size, batches 1 and 8): each acceleration
-   of ``silica_core.accel`` alone against the pipeline as it is, with its output error, then the
+   of ``silica_core.model.accel`` alone against the pipeline as it is, with its output error, then the
    ones that helped together; torch.compile last, its compile time reported apart.
 
 It prints a short table last and writes everything to ``$OUT/gpu_bench.json`` (``./out`` when
@@ -55,9 +55,9 @@ T0 = time.perf_counter()
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from silica_core import accel  # noqa: E402
-from silica_core.config import SilicaConfig  # noqa: E402
-from silica_core.pipeline import PreparedImage, SilicaPipeline, _is_oom  # noqa: E402
+from silica_core.model import accel  # noqa: E402
+from silica_core.model.config import SilicaConfig  # noqa: E402
+from silica_core.model.pipeline import PreparedImage, SilicaPipeline, _is_oom  # noqa: E402
 
 DTYPES = {"fp32": torch.float32, "tf32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
 
@@ -257,7 +257,7 @@ def first_k(maps: np.ndarray, k: int) -> np.ndarray:
 
 
 def load_configs(args) -> dict:
-    from silica_core.model_factory import sd2_configs, tiny_configs
+    from silica_core.model.factory import sd2_configs, tiny_configs
 
     if args.model:
         path = Path(args.model)
@@ -820,7 +820,7 @@ def recommend_scheduler(cells: list[dict], *, latency_cap_ms: float = 300.0, sha
 def flops_only(args) -> int:
     cfgs = load_configs(args)
     unet, vae = meta_from_configs(cfgs)
-    res = {"model": args.model or ("tiny" if args.smoke else "sd2 (silica_core.model_factory.sd2_configs)"),
+    res = {"model": args.model or ("tiny" if args.smoke else "sd2 (silica_core.model.factory.sd2_configs)"),
            "counter": "torch.utils.flop_counter.FlopCounterMode on meta-device modules; FLOP = 2 per multiply-add; "
                       "convolutions, linear layers and attention matmuls counted (norms, activations, "
                       "elementwise ops are not)",

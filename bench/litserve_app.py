@@ -14,12 +14,14 @@ import time
 
 import litserve as ls
 
-from silica_core import codecs, wire
+from silica_core import wire
+
+from silica_core.wire import codecs
 
 
 class SilicaLitAPI(ls.LitAPI):
     def setup(self, device):
-        from silica_core.pipeline import SilicaPipeline
+        from silica_core.model.pipeline import SilicaPipeline
 
         self.pipe = SilicaPipeline.from_pretrained(device="cpu")
         self.pipe([codecs.decode_image(codecs.encode_png_rgb(__import__("numpy").zeros((480, 640, 3), "uint8")))])

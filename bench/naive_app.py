@@ -13,11 +13,11 @@ import numpy as np
 import uvicorn
 from fastapi import FastAPI, File, UploadFile
 
-from silica_core import codecs
+from silica_core.wire import codecs
 
 
 def create_app() -> FastAPI:
-    from silica_core.pipeline import SilicaPipeline
+    from silica_core.model.pipeline import SilicaPipeline
 
     pipe = SilicaPipeline.from_pretrained(device="cpu")
     pipe([np.zeros((480, 640, 3), np.uint8)])  # warm up

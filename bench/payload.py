@@ -38,7 +38,7 @@ def main() -> int:
 
     from app.main import create_app
     from app.settings import Settings
-    from silica_core.pipeline import SilicaPipeline
+    from silica_core.model.pipeline import SilicaPipeline
 
     pipe = SilicaPipeline.from_pretrained(device="cpu")
     app = create_app(Settings(warmup=False, access_log=False, log_level="warning"), pipeline=pipe)

@@ -33,8 +33,8 @@ def _time(fn, repeats):
 def bench_one(pipe, h, w, repeats, processing_resolution=None):
     """Stage times for an ``h`` x ``w`` image at ``processing_resolution`` (None = the checkpoint's)."""
     from silica_core import wire
-    from silica_core.frame import process_frame
-    from silica_core.geometry import Intrinsics
+    from silica_core.maths.frame import process_frame
+    from silica_core.maths.geometry import Intrinsics
 
     rng = np.random.default_rng(0)
     img = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
@@ -85,7 +85,7 @@ def bench_one(pipe, h, w, repeats, processing_resolution=None):
 
 
 def main(argv=None):
-    from silica_core.pipeline import SilicaPipeline
+    from silica_core.model.pipeline import SilicaPipeline
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="480x640,720x1280", help="input sizes as HxW")

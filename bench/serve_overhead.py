@@ -34,7 +34,7 @@ DATA = Path(os.environ.get("SILICA_SHARED_DATA", REPO.parent / "shared" / "data"
 
 
 def load_frame():
-    from silica_core import codecs
+    from silica_core.wire import codecs
 
     rgb = codecs.decode_image((DATA / "rgbd" / "tum_color.png").read_bytes())
     depth_m = codecs.decode_depth_png16((DATA / "rgbd" / "tum_depth_x5000.png").read_bytes(), 5000.0)
@@ -83,7 +83,7 @@ def bench_model(pipe, rgb, batch: int, seconds: float, warm_seconds: float, warm
 
 def model_only(args) -> dict:
     """:func:`bench_model` on the TUM frame with the model of ``args`` (``--model-only`` runs it alone)."""
-    from silica_core.pipeline import SilicaPipeline
+    from silica_core.model.pipeline import SilicaPipeline
 
     rgb = load_frame()[0]
     pipe = SilicaPipeline.from_pretrained(args.model, device=args.device)
@@ -195,7 +195,7 @@ def bench_encoding(pipe, rgb, depth_m, reps: int) -> dict:
     import orjson
 
     from silica_core import wire
-    from silica_core.frame import check_sensor_depth, process_frame
+    from silica_core.maths.frame import check_sensor_depth, process_frame
 
     pred = pipe(rgb)[0]
     res = process_frame(pred.disparity, pred.mask, check_sensor_depth(depth_m, rgb.shape[:2]), None)
@@ -249,7 +249,7 @@ def main(argv=None) -> int:
 
     import torch
 
-    from silica_core.pipeline import SilicaPipeline
+    from silica_core.model.pipeline import SilicaPipeline
 
     load_before = os.getloadavg()
     rgb, depth_m, jpeg, depth_png = load_frame()

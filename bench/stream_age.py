@@ -37,8 +37,9 @@ import orjson
 
 from clients import SilicaClient
 from clients.stream import AsyncStream
-from silica_core import codecs, wire
-from silica_core.frame import process_frame
+from silica_core import wire
+from silica_core.wire import codecs
+from silica_core.maths.frame import process_frame
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
@@ -229,7 +230,7 @@ def main() -> int:
 
     from PIL import Image
 
-    from silica_core.pipeline import SilicaPipeline
+    from silica_core.model.pipeline import SilicaPipeline
 
     rgb = np.asarray(Image.open(DATA / "rgbd" / "tum_color.png").convert("RGB"))
     jpeg = codecs.encode_jpeg(rgb, quality=90)

@@ -16,7 +16,7 @@ import numpy as np
 import orjson
 
 from silica_core import wire
-from silica_core.geometry import Alignment
+from silica_core.maths.geometry import Alignment
 
 
 def _f(v: Any) -> float:

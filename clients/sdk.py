@@ -18,7 +18,7 @@ import orjson
 
 from silica_core import wire
 from silica_core.errors import InputError
-from silica_core.options import PredictFields
+from silica_core.wire.options import PredictFields
 
 from . import inputs as _in
 from .errors import ConnectionFailed, SilicaClientError, error_for

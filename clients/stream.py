@@ -36,9 +36,11 @@ from typing import Any, Callable, Optional
 import numpy as np
 import orjson
 
-from silica_core import codecs, wire
+from silica_core import wire
+
+from silica_core.wire import codecs
 from silica_core.errors import InputError
-from silica_core.options import StreamConfig
+from silica_core.wire.options import StreamConfig
 
 from . import inputs as _in
 from .errors import SilicaClientError
@@ -116,7 +118,7 @@ class AsyncStream:
         self._depth_scale = _in.resolve_depth_scale(depth_units, depth_scale)
         if self._depth_scale is not None:
             config["depth_scale"] = 1000.0 if depth_units is not None else self._depth_scale
-        try:  # the service's own declaration of the config (silica_core.options): bad values fail here
+        try:  # the service's own declaration of the config (silica_core.wire.options): bad values fail here
             self.config: dict[str, Any] = StreamConfig.parse(config).to_message()
         except InputError as exc:
             raise ValueError(f"{exc} [{exc.code}]") from exc

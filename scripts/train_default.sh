@@ -34,6 +34,6 @@ silica train --config configs/train_default_finetune_cpu.json
 silica eval runs/data/test cleargrasp --model runs/default_xl/model --out runs/eval/xl
 
 if [ "${1:-}" = "--ship" ]; then
-    python -c "from silica_core.train import ship; ship('runs/default_xl/model', 'silica_core/weights/default', \
+    python -c "from silica_core.training.train import ship; ship('runs/default_xl/model', 'silica_core/weights/default', \
 card=open('silica_core/weights/default/MODEL_CARD.md').read())"
 fi

@@ -1,8 +1,8 @@
 """SILICA core: the single-step glass segmentation + depth model and its maths. No HTTP here."""
 
-from .config import SilicaConfig
-from .errors import CodecError, InputError, ModelLoadError, SilicaError, TooLargeError, UnsupportedFormatError
-from .geometry import Alignment, Intrinsics
+from silica_core.model.config import SilicaConfig
+from silica_core.errors import CodecError, InputError, ModelLoadError, SilicaError, TooLargeError, UnsupportedFormatError
+from silica_core.maths.geometry import Alignment, Intrinsics
 
 __all__ = [
     "SilicaConfig", "SilicaError", "InputError", "CodecError", "TooLargeError", "UnsupportedFormatError",
@@ -13,7 +13,7 @@ __version__ = "0.1.0"
 
 def __getattr__(name):  # keep `import silica_core` light: torch/diffusers load on first use
     if name in ("SilicaPipeline", "SilicaOutput", "Prediction", "PreparedImage"):
-        from . import pipeline
+        from .model import pipeline
 
         return getattr(pipeline, name)
     raise AttributeError(name)

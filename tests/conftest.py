@@ -37,7 +37,7 @@ def manifest(shared_data) -> dict:
 @pytest.fixture(scope="session")
 def pipeline():
     """The embedded default model on CPU, loaded once per test session."""
-    from silica_core.pipeline import SilicaPipeline
+    from silica_core.model.pipeline import SilicaPipeline
 
     return SilicaPipeline.from_pretrained(device="cpu")
 
@@ -50,6 +50,6 @@ def rng() -> np.random.Generator:
 @pytest.fixture(scope="session")
 def small_pipeline():
     """The default model processing at 64 px: same code path, a fraction of the CPU time."""
-    from silica_core.pipeline import SilicaPipeline
+    from silica_core.model.pipeline import SilicaPipeline
 
     return SilicaPipeline.from_pretrained(device="cpu", processing_resolution=64)

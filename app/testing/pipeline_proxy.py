@@ -29,7 +29,7 @@ class ProxyPipeline:
         if self.delay:
             time.sleep(self.delay)
         if self.exhausted:
-            from silica_core.pipeline import ResourceExhaustedError
+            from silica_core.model.pipeline import ResourceExhaustedError
 
             raise ResourceExhaustedError("out of device memory on a batch of one")
         if self.poison_size is not None and any(p.original_size == self.poison_size for p in batch):

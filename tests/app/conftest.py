@@ -9,7 +9,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.main import create_app
-from silica_core import codecs
+from silica_core.wire import codecs
 
 from service_helpers import Loopback, make_settings, wait_ready
 

@@ -11,7 +11,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.main import create_app
-from silica_core import codecs, wire
+from silica_core import wire
+from silica_core.wire import codecs
 
 from service_helpers import ProxyPipeline, make_settings, wait_ready
 

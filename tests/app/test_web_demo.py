@@ -77,7 +77,7 @@ def test_web_demo_renders_a_real_photo(pipeline, loopback, data, tmp_path):
             page.click("#downloads a[download='fused_depth_mm.png']")
         saved = tmp_path / "fused_depth_mm.png"
         dl.value.save_as(saved)
-        from silica_core.codecs import decode_depth_png16
+        from silica_core.wire.codecs import decode_depth_png16
 
         assert decode_depth_png16(saved.read_bytes()).shape == (720, 1280)
         shot = tmp_path / "web_demo.png"
@@ -88,8 +88,8 @@ def test_web_demo_renders_a_real_photo(pipeline, loopback, data, tmp_path):
 @pytest.mark.browser
 def test_web_demo_with_a_depth_only_checkpoint(loopback, data, tmp_path):
     """A Marigold-layout checkpoint: the page asks only for what the model has and says it has no mask."""
-    from silica_core.model_factory import build_marigold_checkpoint
-    from silica_core.pipeline import SilicaPipeline
+    from silica_core.model.factory import build_marigold_checkpoint
+    from silica_core.model.pipeline import SilicaPipeline
 
     pipe = SilicaPipeline.from_pretrained(build_marigold_checkpoint(tmp_path / "m", prediction_type="depth"), device="cpu",
                                           processing_resolution=64)

@@ -14,7 +14,9 @@ from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
 from starlette.routing import Route
 
-from silica_core import codecs, wire
+from silica_core import wire
+
+from silica_core.wire import codecs
 
 
 class ContractServer:

@@ -10,7 +10,7 @@ import pytest
 
 from clients import (AsyncSilicaClient, AuthError, BadRequestError, RetryPolicy, ServiceUnavailable, SilicaClient)
 from clients.asgi import SyncASGITransport, lifespan
-from silica_core.io import read_depth, read_image
+from silica_core.wire.io import read_depth, read_image
 
 from client_helpers import make_app
 

@@ -14,7 +14,7 @@ from clients import (AsyncSilicaClient, AuthError, BadRequestError, ConnectionFa
                      ServiceUnavailable, SilicaClient)
 from clients.asgi import SyncASGITransport
 from clients.retry import parse_retry_after
-from silica_core import codecs
+from silica_core.wire import codecs
 
 RNG = np.random.default_rng(0)
 IMG = RNG.integers(0, 256, size=(48, 64, 3), dtype=np.uint8)

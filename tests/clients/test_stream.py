@@ -11,7 +11,7 @@ import pytest
 from app.testing.loopback import LoopbackServer, free_port
 from clients import AsyncSilicaClient, SilicaClient
 from clients.stream import StreamConfigError
-from silica_core.io import read_depth, read_image
+from silica_core.wire.io import read_depth, read_image
 
 from client_helpers import make_app
 

@@ -1,4 +1,4 @@
-"""silica_core.accel on the CPU: the accelerated step computes what the pipeline computes, the CUDA-only
+"""silica_core.model.accel on the CPU: the accelerated step computes what the pipeline computes, the CUDA-only
 options say they are no-ops here, the FLOP counter agrees with a real run and with the issue's SD2
 figures, and the output comparison catches what it should."""
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from silica_core import accel
-from silica_core.accel import TOLERANCE, accelerate_pipeline, count_flops, output_error
-from silica_core.pipeline import PreparedImage, SilicaPipeline
+from silica_core.model import accel
+from silica_core.model.accel import TOLERANCE, accelerate_pipeline, count_flops, output_error
+from silica_core.model.pipeline import PreparedImage, SilicaPipeline
 
 
 @pytest.fixture(scope="module")
@@ -158,7 +158,7 @@ def test_sd2_flops_match_the_issue():
     and ~25 TFLOP per 768x1024 frame, on the SD2 configs (meta device: no memory, ~1 s)."""
     from diffusers import AutoencoderKL, UNet2DConditionModel
 
-    from silica_core.model_factory import sd2_configs
+    from silica_core.model.factory import sd2_configs
 
     cfg = sd2_configs()
     with torch.device("meta"):

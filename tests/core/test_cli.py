@@ -47,7 +47,7 @@ def test_predict_errors_are_reported_not_raised(tmp_path, shared_data, capsys):
 
 
 def test_inspect_prints_the_profile_with_sources_and_refuses_what_it_would_refuse(tmp_path, capsys):
-    from silica_core.model_factory import build_lotus_d_checkpoint, build_marigold_checkpoint
+    from silica_core.model.factory import build_lotus_d_checkpoint, build_marigold_checkpoint
 
     assert main(["inspect"]) == 0
     out = capsys.readouterr().out
@@ -68,7 +68,7 @@ def test_inspect_prints_the_profile_with_sources_and_refuses_what_it_would_refus
 
 
 def test_predict_with_a_depth_only_checkpoint(tmp_path, shared_data):
-    from silica_core.model_factory import build_marigold_checkpoint
+    from silica_core.model.factory import build_marigold_checkpoint
 
     path = build_marigold_checkpoint(tmp_path / "m", prediction_type="depth")
     g = shared_data / "glass_gt"

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from silica_core import codecs
+from silica_core.wire import codecs
 from silica_core.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError
 
 

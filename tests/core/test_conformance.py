@@ -31,10 +31,10 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from silica_core.model_factory import build_lotus_d_checkpoint, build_marigold_checkpoint
+from silica_core.model.factory import build_lotus_d_checkpoint, build_marigold_checkpoint
 
 from silica_core.errors import ModelLoadError
-from silica_core.pipeline import SilicaPipeline
+from silica_core.model.pipeline import SilicaPipeline
 
 SIZES = [(131, 200), (97, 64), (48, 80), (61, 61)]
 TOL = 1e-4

@@ -7,7 +7,7 @@ import torch
 from PIL import Image
 
 from silica_core.errors import InputError, ModelLoadError
-from silica_core.pipeline import SilicaPipeline, resolve_source
+from silica_core.model.pipeline import SilicaPipeline, resolve_source
 
 
 def _check_prediction(out, i, h, w):
@@ -93,7 +93,7 @@ def test_oom_splits_the_batch_and_results_are_unchanged(small_pipeline, monkeypa
     assert calls[0] == 4 and calls.count(1) == 4
     for r, s in zip(reference, split):
         np.testing.assert_allclose(r.disparity, s.disparity, atol=1e-4)
-    from silica_core.pipeline import ResourceExhaustedError
+    from silica_core.model.pipeline import ResourceExhaustedError
 
     monkeypatch.setattr(small_pipeline, "_forward_tensor", lambda x: (_ for _ in ()).throw(RuntimeError("CUDA out of memory")))
     with pytest.raises(ResourceExhaustedError):
@@ -124,7 +124,7 @@ def test_text_encoder_is_not_kept(pipeline):
 
 
 def test_positional_switcher_checkpoint(tmp_path):
-    from silica_core.model_factory import build_checkpoint
+    from silica_core.model.factory import build_checkpoint
 
     build_checkpoint(tmp_path / "pos", positional_switcher=True, seed=3)
     pipe = SilicaPipeline.from_pretrained(tmp_path / "pos", device="cpu")
@@ -153,14 +153,14 @@ def test_model_sources_fail_fast_with_guidance(tmp_path):
 
 
 def test_default_checkpoint_size_budget():
-    from silica_core.pipeline import DEFAULT_MODEL_DIR
+    from silica_core.model.pipeline import DEFAULT_MODEL_DIR
 
     total = sum(p.stat().st_size for p in DEFAULT_MODEL_DIR.rglob("*") if p.is_file())
     assert total <= 20 * 1024 * 1024
 
 
 def test_check_load_args_fails_fast_before_loading(tmp_path):
-    from silica_core.pipeline import check_load_args
+    from silica_core.model.pipeline import check_load_args
 
     check_load_args(None, "cpu", "fp32")
     with pytest.raises(ModelLoadError, match="does not exist"):

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from silica_core.datasets import folder_records
+from silica_core.training.datasets import folder_records
 from silica_core.errors import InputError
-from silica_core.synth import write_split
-from silica_core.train import TrainConfig, normalize_disparity, train
+from silica_core.training.synth import write_split
+from silica_core.training.train import TrainConfig, normalize_disparity, train
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +64,7 @@ def test_resume_is_bitwise_exact(tmp_path, data):
 
 
 def test_resume_with_a_new_lr_or_length_uses_them(tmp_path, data):
-    from silica_core.train import _lr_factor
+    from silica_core.training.train import _lr_factor
 
     train(cfg(tmp_path, data), progress=False, stop_after=4)
     s = train(cfg(tmp_path, data, steps=10, lr=3e-4), progress=False)  # longer, lower lr
@@ -78,8 +78,8 @@ def test_resume_with_a_new_lr_or_length_uses_them(tmp_path, data):
 
 
 def test_positional_switcher_export_reproduces_validation(tmp_path, data):
-    from silica_core.evaluate import evaluate_records
-    from silica_core.pipeline import SilicaPipeline
+    from silica_core.evaluation.evaluate import evaluate_records
+    from silica_core.model.pipeline import SilicaPipeline
 
     s = train(cfg(tmp_path, data, task_switcher="positional", val_data=data[0], val_samples=3, steps=4),
               progress=False)
@@ -104,8 +104,8 @@ def test_single_task_and_bad_configs(tmp_path, data):
 
 
 def test_export_state_matches_the_final_export(tmp_path, data):
-    from silica_core.pipeline import SilicaPipeline
-    from silica_core.train import export_state
+    from silica_core.model.pipeline import SilicaPipeline
+    from silica_core.training.train import export_state
 
     train(cfg(tmp_path, data, steps=2, ckpt_every=2), progress=False)
     d = export_state(tmp_path)

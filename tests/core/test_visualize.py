@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from silica_core.visualize import colorize_depth, colorize_disparity, grid, overlay_mask
+from silica_core.evaluation.visualize import colorize_depth, colorize_disparity, grid, overlay_mask
 
 
 def _warm(px) -> bool:

@@ -13,7 +13,7 @@ depth pairs come from separate sample sets:
 
 Targets are encoded by the frozen VAE (``latent_dist.mode() * scaling_factor``): the mask in
 [-1, 1], and disparity ``1 / depth`` normalised to [-1, 1] between its 2 % and 98 % quantiles.
-The conditioning tensors are the ones :class:`~silica_core.pipeline.SilicaPipeline` builds, and
+The conditioning tensors are the ones :class:`~silica_core.model.pipeline.SilicaPipeline` builds, and
 validation runs a ``SilicaPipeline`` over the in-memory modules, so inference reproduces it.
 """
 
@@ -34,8 +34,8 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from .config import SilicaConfig
-from .errors import InputError
+from silica_core.model.config import SilicaConfig
+from silica_core.errors import InputError
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +137,7 @@ def load_pairs(records, task: str, h: int, w: int, limit: int = 0):
 
     ``task`` = "segmentation" (mask) or "depth" (normalised disparity of the depth label).
     """
-    from .datasets import load_item
+    from silica_core.training.datasets import load_item
 
     recs = list(records)[: limit or None]
     imgs = np.empty((len(recs), 3, h, w), np.uint8)
@@ -179,7 +179,7 @@ def _autocast(device: torch.device, mode: str):
 
 def init_checkpoint(cfg: TrainConfig, out: Path) -> Path:
     """Write the starting checkpoint to ``out/init`` (tiny random, or a copy of ``cfg.init``)."""
-    from .model_factory import build_checkpoint
+    from silica_core.model.factory import build_checkpoint
 
     dst = out / "init"
     if (dst / "unet").is_dir():
@@ -192,8 +192,8 @@ def init_checkpoint(cfg: TrainConfig, out: Path) -> Path:
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextModel, CLIPTokenizer
 
-    from .model_factory import save_checkpoint
-    from .pipeline import resolve_source
+    from silica_core.model.factory import save_checkpoint
+    from silica_core.model.pipeline import resolve_source
 
     src = resolve_source(cfg.init)
     extra = dict(class_embed_type="projection", projection_class_embeddings_input_dim=4) if positional else {}
@@ -316,8 +316,8 @@ class Conditioning:
     """The exact task conditioning :class:`SilicaPipeline` uses (text embeddings, switcher labels)."""
 
     def __init__(self, ckpt: Path, config: SilicaConfig, device):
-        from .pipeline import encode_prompts, profile_from_config
-        from .profile import SWITCHERS
+        from silica_core.model.pipeline import encode_prompts, profile_from_config
+        from silica_core.model.profile import SWITCHERS
 
         emb = encode_prompts(ckpt, profile_from_config(config))  # [1, L, C] each
         self.seg, self.depth = emb["segmentation"].float().to(device), emb["depth"].float().to(device)
@@ -389,7 +389,7 @@ def latest_state(out: Path) -> Optional[Path]:
 
 def build_pipeline(unet, vae, cond: Conditioning, config: SilicaConfig, device):
     """A :class:`SilicaPipeline` over the in-memory modules (validation = inference)."""
-    from .pipeline import SilicaPipeline
+    from silica_core.model.pipeline import SilicaPipeline
 
     conditions = {"segmentation": cond.seg, "depth": cond.depth}
     return SilicaPipeline(unet, vae, conditions, config, device=device, dtype=torch.float32, source="training")
@@ -399,7 +399,7 @@ def export(out_dir: Path, init_dir: Path, unet, vae, config: SilicaConfig, *, ha
     """Write a diffusers-layout checkpoint (the text encoder and tokenizer of the init)."""
     from transformers import CLIPTextModel, CLIPTokenizer
 
-    from .model_factory import save_checkpoint
+    from silica_core.model.factory import save_checkpoint
 
     text = CLIPTextModel.from_pretrained(init_dir / "text_encoder")
     tok = CLIPTokenizer.from_pretrained(init_dir / "tokenizer")
@@ -472,8 +472,8 @@ def train(cfg: TrainConfig, *, resume: bool = True, progress: bool = True, stop_
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from tqdm import tqdm
 
-    from .datasets import open_records
-    from .pipeline import _resolve_device
+    from silica_core.training.datasets import open_records
+    from silica_core.model.pipeline import _resolve_device
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -647,7 +647,7 @@ def train(cfg: TrainConfig, *, resume: bool = True, progress: bool = True, stop_
 
 def validate(unet, vae, cond: Conditioning, scfg: SilicaConfig, device, records) -> dict:
     """Run the inference pipeline over the in-memory modules on validation records."""
-    from .evaluate import evaluate_records
+    from silica_core.evaluation.evaluate import evaluate_records
 
     was = unet.training
     unet.eval()

@@ -16,7 +16,7 @@ def configure(p):
 
 
 def run(args) -> int:
-    from .model_factory import build_checkpoint, build_lotus_d_checkpoint, build_marigold_checkpoint
+    from silica_core.model.factory import build_checkpoint, build_lotus_d_checkpoint, build_marigold_checkpoint
 
     if args.layout == "marigold":
         path = build_marigold_checkpoint(args.out, seed=args.seed)

@@ -1,7 +1,7 @@
 """Dataset evaluation with the paper's protocol (tables I, II, III).
 
 - Table I, segmentation: per-image glass-class IoU and mean IoU over {background, glass}
-  (:mod:`silica_core.metrics`), averaged over images with a ground-truth mask; also the same average
+  (:mod:`silica_core.maths.metrics`), averaged over images with a ground-truth mask; also the same average
   over the images that contain glass (negatives predicted clean score 1.0 and flatter the first), the
   pooled all-pixel glass IoU and the share of glass-free images predicted clean.
 - Table II, depth: the predicted affine-invariant disparity is least-squares aligned to the
@@ -27,8 +27,8 @@ from typing import Optional
 
 import numpy as np
 
-from .geometry import DEFAULT_MIN_POINTS, aligned_depth, fit_scale_shift, fuse_depth
-from .metrics import DepthAccumulator, SegmentationAccumulator, depth_scores, eigen_crop_mask, evaluate_affine_depth
+from silica_core.maths.geometry import DEFAULT_MIN_POINTS, aligned_depth, fit_scale_shift, fuse_depth
+from silica_core.maths.metrics import DepthAccumulator, SegmentationAccumulator, depth_scores, eigen_crop_mask, evaluate_affine_depth
 
 
 @dataclass
@@ -121,7 +121,7 @@ def evaluate_records(pipe, records, *, options: EvalOptions | None = None, progr
     """Predict every record with ``pipe`` and score it; optionally save a picture grid."""
     from tqdm import tqdm
 
-    from .datasets import load_item
+    from silica_core.training.datasets import load_item
 
     opt = options or EvalOptions()
     seg = SegmentationAccumulator()
@@ -181,7 +181,7 @@ def evaluate_records(pipe, records, *, options: EvalOptions | None = None, progr
     if grid_path is not None and rows:
         from PIL import Image
 
-        from .visualize import grid
+        from silica_core.evaluation.visualize import grid
 
         Image.fromarray(grid(rows, height=140)).save(grid_path)
     return result
@@ -190,7 +190,7 @@ def evaluate_records(pipe, records, *, options: EvalOptions | None = None, progr
 def _grid_row(it, p, fused) -> list:
     """input | gt mask | predicted mask | gt depth | predicted disparity | fused depth (glass images with
     sensor depth only: table III; blank otherwise)."""
-    from .visualize import colorize_depth, colorize_disparity, overlay_mask
+    from silica_core.evaluation.visualize import colorize_depth, colorize_disparity, overlay_mask
 
     blank = np.zeros_like(it.rgb)
     row = [it.rgb, it.mask if it.mask is not None else blank, overlay_mask(it.rgb, p.mask) if p.mask is not None

@@ -33,7 +33,7 @@ def configure(p):
 def run(args) -> int:
     import json
 
-    from .train import TrainConfig, train
+    from silica_core.training.train import TrainConfig, train
 
     keys = ["out_dir", "val_data", "init", "task_switcher", "tasks", "depth_with_glass", "steps", "vae_steps",
             "batch_size", "lr", "height", "width", "seed", "device", "mixed_precision", "threads",

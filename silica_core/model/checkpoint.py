@@ -9,10 +9,10 @@ import os
 from pathlib import Path
 from typing import Optional
 
-from .errors import ModelLoadError
+from silica_core.errors import ModelLoadError
 
 #: The embedded default checkpoint shipped inside the package.
-DEFAULT_MODEL_DIR = Path(__file__).parent / "weights" / "default"
+DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "weights" / "default"
 
 #: module folder -> (weight file stem, what the folder must hold)
 MODULES = {

@@ -6,7 +6,7 @@ import json
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
-from .errors import ModelLoadError
+from silica_core.errors import ModelLoadError
 
 SEGMENTATION_PROMPT = "predict glass segmentation"
 DEPTH_PROMPT = "predict depth map"
@@ -25,7 +25,7 @@ class SilicaConfig:
         task_switcher: ``"clip"`` (the paper's text conditioning) or ``"positional"`` (eq. 3,
             a U-Net with ``class_embed_type="projection"`` gets the switcher vector as ``class_labels``).
         depth_output: what the depth head predicts: ``"disparity"`` (affine-invariant, the paper's) or ``"depth"``.
-        family: the checkpoint family (``silica``, ``lotus-d``, ``marigold``); see :mod:`silica_core.profile`.
+        family: the checkpoint family (``silica``, ``lotus-d``, ``marigold``); see :mod:`silica_core.model.profile`.
     """
 
     family: str = "silica"

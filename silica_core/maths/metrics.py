@@ -16,7 +16,7 @@ from typing import Literal
 
 import numpy as np
 
-from .errors import InputError
+from silica_core.errors import InputError
 
 Space = Literal["depth", "disparity"]
 

@@ -10,7 +10,7 @@ The call is split into three stages so a server can run them on different thread
 
 ``__call__`` runs all three for a list of images of any sizes, grouping equal processed shapes.
 How each stage computes (resizing, padding, conditioning, prediction type, decoding) is the
-checkpoint's :class:`~silica_core.profile.CheckpointProfile`, resolved once at load time.
+checkpoint's :class:`~silica_core.model.profile.CheckpointProfile`, resolved once at load time.
 """
 
 from __future__ import annotations
@@ -27,11 +27,11 @@ import torch
 import torch.nn.functional as F
 from PIL import Image, ImageOps
 
-from .checkpoint import DEFAULT_MODEL_DIR, check_modules, resolve_source, weight_variant
-from .codecs import pil_to_rgb_array
-from .config import SilicaConfig
-from .errors import InputError, ModelLoadError, SilicaError
-from .profile import CheckpointProfile, resolve_profile
+from silica_core.model.checkpoint import DEFAULT_MODEL_DIR, check_modules, resolve_source, weight_variant
+from silica_core.wire.codecs import pil_to_rgb_array
+from silica_core.model.config import SilicaConfig
+from silica_core.errors import InputError, ModelLoadError, SilicaError
+from silica_core.model.profile import CheckpointProfile, resolve_profile
 
 __all__ = ["SilicaPipeline", "SilicaOutput", "Prediction", "PreparedImage", "RawMaps", "DEFAULT_MODEL_DIR",
            "resolve_source", "check_load_args", "profile_from_config", "encode_prompts"]
@@ -215,7 +215,7 @@ def check_load_args(source: str | os.PathLike | None = None, device=None, dtype=
 
 def profile_from_config(config: SilicaConfig) -> CheckpointProfile:
     """The ``silica``-family profile of a :class:`SilicaConfig` (what training writes as silica.json)."""
-    from .profile import SWITCHERS
+    from silica_core.model.profile import SWITCHERS
 
     positional = config.task_switcher == "positional"
     return CheckpointProfile(

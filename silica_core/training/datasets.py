@@ -22,9 +22,9 @@ from typing import Optional
 
 import numpy as np
 
-from .errors import InputError
-from .geometry import Intrinsics
-from .io import read_depth, read_image, read_mask
+from silica_core.errors import InputError
+from silica_core.maths.geometry import Intrinsics
+from silica_core.wire.io import read_depth, read_image, read_mask
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".webp", ".ppm", ".bmp")
 

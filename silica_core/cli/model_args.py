@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .profile import FAMILIES
+from silica_core.model.profile import FAMILIES
 
 
 def add_model_arguments(p, *, device: bool = True) -> None:
@@ -18,7 +18,7 @@ def add_model_arguments(p, *, device: bool = True) -> None:
 
 
 def load_pipeline(args):
-    from .pipeline import SilicaPipeline
+    from silica_core.model.pipeline import SilicaPipeline
 
     return SilicaPipeline.from_pretrained(args.model, device=args.device, dtype=args.dtype, family=args.family,
                                           variant=args.variant, processing_resolution=args.processing_resolution)

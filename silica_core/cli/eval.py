@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .model_args import add_model_arguments, load_pipeline
+from silica_core.cli.model_args import add_model_arguments, load_pipeline
 
 
 def configure(p):
@@ -22,8 +22,8 @@ def configure(p):
 def run(args) -> int:
     from pathlib import Path
 
-    from .datasets import open_records
-    from .evaluate import EvalOptions, evaluate_records, write_result
+    from silica_core.training.datasets import open_records
+    from silica_core.evaluation.evaluate import EvalOptions, evaluate_records, write_result
     pipe = load_pipeline(args)
     opts = EvalOptions(min_depth=args.min_depth, max_depth=args.max_depth, grid_images=args.grid_images,
                        eigen_crop=args.eigen_crop)

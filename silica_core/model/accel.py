@@ -1,4 +1,4 @@
-"""Optional accelerations of :class:`~silica_core.pipeline.SilicaPipeline`'s device step.
+"""Optional accelerations of :class:`~silica_core.model.pipeline.SilicaPipeline`'s device step.
 
 ``accelerate_pipeline(pipe, ...)`` puts an :class:`AcceleratedForward` on one pipeline *instance*
 in place of its ``_forward_tensor``; ``pipe.forward`` / ``pipe(...)`` (and the OOM splitting there)
@@ -304,7 +304,7 @@ class AcceleratedForward:
                         self._capture(b, tuple(x.shape))
                     except Exception as exc:
                         b.graph_failed, b.graph, b.static_in, b.static_out = True, None, None, None
-                        from .pipeline import _is_oom
+                        from silica_core.model.pipeline import _is_oom
 
                         if _is_oom(exc):
                             raise
@@ -353,7 +353,7 @@ def accelerate_pipeline(pipe, *, compile: bool = False, cuda_graphs: bool = Fals
     for autotuned GEMM / convolution kernels.
     """
     if pipe.profile.family != "silica":
-        from .errors import ModelLoadError
+        from silica_core.errors import ModelLoadError
 
         raise ModelLoadError(f"the accelerated forward computes the silica family's step only; a "
                              f"{pipe.profile.family} checkpoint runs on the pipeline's own forward")

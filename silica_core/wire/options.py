@@ -17,9 +17,9 @@ from typing import Any, ClassVar, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from . import wire
-from .errors import InputError
-from .geometry import Intrinsics
+from silica_core import wire
+from silica_core.errors import InputError
+from silica_core.maths.geometry import Intrinsics
 
 #: field -> the error code a bad value of it gets
 ERROR_CODES = {"outputs": "bad_outputs", "formats": "bad_format", "intrinsics": "bad_intrinsics",

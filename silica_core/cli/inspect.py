@@ -11,7 +11,7 @@ import struct
 from collections import Counter
 from pathlib import Path
 
-from .model_args import add_model_arguments
+from silica_core.cli.model_args import add_model_arguments
 
 
 def configure(p):
@@ -28,7 +28,7 @@ def _safetensors_header(path: Path) -> dict:
 
 def weights_summary(folder: Path, variant: str | None) -> dict:
     """Parameter count, dtypes and files of one module folder (safetensors headers, or a .bin read on the CPU)."""
-    from .checkpoint import weight_variant
+    from silica_core.model.checkpoint import weight_variant
 
     v = weight_variant(folder, variant)
     files = [p for p in sorted(folder.glob("*")) if p.suffix in (".safetensors", ".bin")]
@@ -60,8 +60,8 @@ def weights_summary(folder: Path, variant: str | None) -> dict:
 
 
 def inspect_checkpoint(source, *, family=None, variant=None, processing_resolution=None) -> dict:
-    from .checkpoint import MODULES, check_modules, resolve_source
-    from .profile import describe, resolve_profile
+    from silica_core.model.checkpoint import MODULES, check_modules, resolve_source
+    from silica_core.model.profile import describe, resolve_profile
 
     path = resolve_source(source)
     profile = resolve_profile(path, family=family, label=str(source or ""),

@@ -22,12 +22,12 @@ from typing import Iterable
 import numpy as np
 from PIL import Image, ImageOps
 
-from .errors import CodecError, InputError, TooLargeError, UnsupportedFormatError, depth_size_mismatch
+from silica_core.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError, depth_size_mismatch
 
 try:  # zstandard is a hard dependency of the package; keep import errors readable
     import zstandard
 except ImportError as exc:  # pragma: no cover - installation problem
-    raise ImportError("silica_core.codecs needs the 'zstandard' package") from exc
+    raise ImportError("silica_core.wire.codecs needs the 'zstandard' package") from exc
 
 ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 NPY_MAGIC = b"\x93NUMPY"

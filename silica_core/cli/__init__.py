@@ -11,13 +11,13 @@ import sys
 
 #: name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "predict": ("silica_core.predict_cli", "predict glass mask and depth for image files"),
+    "predict": ("silica_core.cli.predict", "predict glass mask and depth for image files"),
     "serve": ("app.cli", "run the HTTP + WebSocket inference service"),
-    "synth": ("silica_core.synth_cli", "render a synthetic glass-scene dataset"),
-    "train": ("silica_core.train_cli", "train a SILICA checkpoint with the paper's joint loss"),
-    "eval": ("silica_core.evaluate_cli", "evaluate a checkpoint on a folder dataset (paper protocol)"),
-    "build-model": ("silica_core.build_cli", "write a randomly initialised checkpoint (tiny or sd2 configs)"),
-    "inspect": ("silica_core.inspect_cli", "show the profile a checkpoint would be run with, and its weights"),
+    "synth": ("silica_core.cli.synth", "render a synthetic glass-scene dataset"),
+    "train": ("silica_core.cli.train", "train a SILICA checkpoint with the paper's joint loss"),
+    "eval": ("silica_core.cli.eval", "evaluate a checkpoint on a folder dataset (paper protocol)"),
+    "build-model": ("silica_core.cli.build", "write a randomly initialised checkpoint (tiny or sd2 configs)"),
+    "inspect": ("silica_core.cli.inspect", "show the profile a checkpoint would be run with, and its weights"),
 }
 
 
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     args = cmd_parser.parse_args(rest)
     logging.basicConfig(level=logging.DEBUG if known.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from .errors import SilicaError
+    from silica_core.errors import SilicaError
 
     try:
         return int(module.run(args) or 0)

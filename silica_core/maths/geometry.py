@@ -18,7 +18,7 @@ from typing import Optional
 
 import numpy as np
 
-from .errors import InputError
+from silica_core.errors import InputError
 
 #: Fewer valid background pixels than this and the fit is refused.
 DEFAULT_MIN_POINTS = 100

@@ -42,8 +42,8 @@ from typing import Any
 import numpy as np
 import orjson
 
-from . import codecs
-from .errors import CodecError, InputError
+from silica_core.wire import codecs
+from silica_core.errors import CodecError, InputError
 
 RESULT_MAGIC = b"SLC1"
 FRAME_MAGIC = b"SLF1"
@@ -109,7 +109,7 @@ def encode_output(output: str, array: np.ndarray, fmt: str | None = None) -> tup
     elif fmt == "png16":
         blob, meta["dtype"], meta["scale"], meta["units"] = codecs.encode_depth_png16(a, 1000.0), "uint16", 1000, "mm"
     elif fmt == "ply":
-        from .geometry import ply_bytes
+        from silica_core.maths.geometry import ply_bytes
 
         blob, meta["dtype"] = ply_bytes(a), "float32"
     else:  # u8.zst / f16.zst / f32.zst

@@ -8,8 +8,8 @@ from typing import Optional
 
 import numpy as np
 
-from .errors import InputError, depth_size_mismatch
-from .geometry import DEFAULT_MIN_POINTS, Alignment, Intrinsics, backproject, recover_glass_depth
+from silica_core.errors import InputError, depth_size_mismatch
+from silica_core.maths.geometry import DEFAULT_MIN_POINTS, Alignment, Intrinsics, backproject, recover_glass_depth
 
 #: Sensor depths beyond this many metres are refused as absurd (no RGB-D camera reaches it).
 MAX_SENSOR_DEPTH_M = 100.0

@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from .config import SilicaConfig
+from silica_core.model.config import SilicaConfig
 
 # ----------------------------------------------------------------------------------------------
 # tokenizer: a small byte-level BPE vocabulary in CLIP's format

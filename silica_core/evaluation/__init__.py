@@ -1,0 +1,1 @@
+"""Evaluation: the paper's tables on a folder dataset, and the pictures of it."""

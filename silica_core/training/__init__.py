@@ -1,0 +1,1 @@
+"""Training: synthetic glass scenes, folder datasets, the joint training loop and its export."""
