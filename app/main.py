@@ -34,7 +34,7 @@ def create_app(settings: Optional[Settings] = None, *, pipeline=None) -> FastAPI
     runtime = Runtime(settings, metrics, pipeline)
 
     @asynccontextmanager
-    async def lifespan(app: FastAPI):
+    async def lifespan(app: FastAPI):  # noqa: ARG001 (FastAPI's lifespan signature)
         await runtime.startup()
         try:
             yield

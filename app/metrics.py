@@ -80,5 +80,5 @@ class Metrics(SchedulerObserver):
     def on_reject(self, reason: str) -> None:
         self.rejected.labels(reason).inc()
 
-    def on_failure(self, size: int) -> None:
+    def on_failure(self, size: int) -> None:  # noqa: ARG002 (the scheduler's observer protocol)
         self.batch_failures.inc()

@@ -14,7 +14,6 @@ from typing import Annotated, Callable, Optional
 
 from fastapi import Depends, Request
 
-
 from .errors import ServiceError
 from .metrics import Metrics
 from .service import Service

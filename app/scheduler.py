@@ -247,7 +247,7 @@ class BatchScheduler:
         self._idle.clear()
         if deadline != float("inf"):
             job._timer = loop.call_at(deadline, self._expire, job)
-        job.future.add_done_callback(lambda f, j=job: self._on_future_done(j))
+        job.future.add_done_callback(lambda _f, j=job: self._on_future_done(j))
         self._wakeup.set()
         return job
 

@@ -17,10 +17,10 @@ from typing import Any, Optional
 import numpy as np
 
 from silica_core import wire
-from silica_core.wire.codecs import NPY_MAGIC, PNG_MAGIC, ZSTD_MAGIC, decode_depth_npy, decode_depth_png16, decode_image
 from silica_core.errors import CodecError, InputError, UnsupportedFormatError
 from silica_core.maths.frame import check_sensor_depth, process_frame
 from silica_core.maths.geometry import Intrinsics
+from silica_core.wire.codecs import NPY_MAGIC, PNG_MAGIC, ZSTD_MAGIC, decode_depth_npy, decode_depth_png16, decode_image
 from silica_core.wire.options import FrameFields
 
 from .errors import ServiceError

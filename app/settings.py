@@ -38,10 +38,14 @@ class Settings(BaseSettings):
     model: Optional[str] = Field(None, description="checkpoint directory or hub id `owner/name`; unset = embedded default")
     device: Optional[str] = Field(None, description="`cuda`, `cuda:1`, `cpu`; unset = cuda if available")
     dtype: Optional[str] = Field(None, description="`fp32`, `fp16`, `bf16`; unset = bf16/fp16 on GPU, fp32 on CPU")
-    model_family: Optional[str] = Field(None, description="`silica`, `lotus-d`, `marigold`; unset = read from the checkpoint (`silica inspect`)")
-    model_variant: Optional[str] = Field(None, description="weight variant, e.g. `fp16`; unset = plain weights, or the only variant present")
-    processing_resolution: Optional[int] = Field(None, ge=0, le=4096, description="long edge the model sees (0 = native); unset = the checkpoint's")
-    warmup: bool = Field(True, description="run 640x480 frames (one, then a full batch) through the model before /readyz turns 200")
+    model_family: Optional[str] = Field(
+        None, description="`silica`, `lotus-d`, `marigold`; unset = read from the checkpoint (`silica inspect`)")
+    model_variant: Optional[str] = Field(
+        None, description="weight variant, e.g. `fp16`; unset = plain weights, or the only variant present")
+    processing_resolution: Optional[int] = Field(
+        None, ge=0, le=4096, description="long edge the model sees (0 = native); unset = the checkpoint's")
+    warmup: bool = Field(
+        True, description="run 640x480 frames (one, then a full batch) through the model before /readyz turns 200")
     log_level: str = Field("info", description="uvicorn / service log level")
     access_log: bool = Field(True, description="uvicorn access log")
 
@@ -74,8 +78,8 @@ class Settings(BaseSettings):
     image_formats: Annotated[list[str], NoDecode] = Field(list(_IMAGE_FORMATS),
                                                           description="accepted image formats (JPEG, PNG, WEBP)")
     point_stride: int = Field(1, ge=1, description="back-project every n-th row and column for `points`")
-    api_keys: Annotated[list[str], NoDecode] = Field(default_factory=list,
-                                                     description="comma list; set = /v1/* needs `Authorization: Bearer` or `X-API-Key`")
+    api_keys: Annotated[list[str], NoDecode] = Field(
+        default_factory=list, description="comma list; set = /v1/* needs `Authorization: Bearer` or `X-API-Key`")
     metrics_require_key: bool = Field(False, description="also protect /metrics with the API keys")
     cors_origins: Annotated[list[str], NoDecode] = Field(default_factory=list,
                                                          description="comma list of allowed browser origins; empty = CORS off")

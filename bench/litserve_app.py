@@ -15,12 +15,11 @@ import time
 import litserve as ls
 
 from silica_core import wire
-
 from silica_core.wire import codecs
 
 
 class SilicaLitAPI(ls.LitAPI):
-    def setup(self, device):
+    def setup(self, device):  # noqa: ARG002 (LitAPI's signature; the model runs on the CPU here)
         from silica_core.model.pipeline import SilicaPipeline
 
         self.pipe = SilicaPipeline.from_pretrained(device="cpu")

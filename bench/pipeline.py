@@ -89,7 +89,8 @@ def main(argv=None):
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="480x640,720x1280", help="input sizes as HxW")
-    ap.add_argument("--resolutions", default="default,0", help="processing resolutions: 'default' (silica.json) or pixels; 0 = native")
+    ap.add_argument("--resolutions", default="default,0",
+                    help="processing resolutions: 'default' (silica.json) or pixels; 0 = native")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--model", default=None)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "pipeline.json"))
@@ -112,7 +113,8 @@ def main(argv=None):
     print("\n| input | proc res | padded | " + " | ".join(cols) + " |")
     print("|---|---|---|" + "---|" * len(cols))
     for r in rows:
-        print(f"| {r['input']} | {r['processing_resolution']} | {r['padded']} | " + " | ".join(f"{r['ms'][c]:.1f}" for c in cols) + " |")
+        ms = " | ".join(f"{r['ms'][c]:.1f}" for c in cols)
+        print(f"| {r['input']} | {r['processing_resolution']} | {r['padded']} | {ms} |")
     return 0
 
 

@@ -49,8 +49,8 @@ def _children(pid: int) -> list[int]:
 def http_worker(url: str, k: int, stop: threading.Event, hostile_every: int, out: dict, lat: list, lock):
     import httpx
 
-    from clients import SilicaClient
     from app.testing.corpus import check_response, http_cases, jpeg, send_case
+    from clients import SilicaClient
 
     cases = [c for c in http_cases() if not c.valid and c.kind != "get"]
     image = jpeg(240, 320)
@@ -81,7 +81,7 @@ def http_worker(url: str, k: int, stop: threading.Event, hostile_every: int, out
                     out.setdefault("http_error_detail", Counter())[type(exc).__name__ + ": " + str(exc)[:80]] += 1
 
 
-async def stream_worker(ws_url: str, k: int, stop: threading.Event, hz: float, out: dict, lock):
+async def stream_worker(ws_url: str, k: int, stop: threading.Event, hz: float, out: dict, lock):  # noqa: ARG001
     import orjson
     from websockets.asyncio.client import connect
 

@@ -38,8 +38,8 @@ import orjson
 from clients import SilicaClient
 from clients.stream import AsyncStream
 from silica_core import wire
-from silica_core.wire import codecs
 from silica_core.maths.frame import process_frame
+from silica_core.wire import codecs
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"

@@ -11,8 +11,15 @@ diffusers or ``app``::
         r.points          # float32 [N, 3] metres
 """
 
-from .errors import (APIError, AuthError, BadRequestError, ConnectionFailed, DeadlineExceeded, ServiceUnavailable,
-                     SilicaClientError)
+from .errors import (
+                     APIError,
+                     AuthError,
+                     BadRequestError,
+                     ConnectionFailed,
+                     DeadlineExceeded,
+                     ServiceUnavailable,
+                     SilicaClientError,
+)
 from .results import Alignment, FrameInfo, PredictResult, StreamEvent, Timings
 from .retry import RetryPolicy
 from .sdk import AsyncSilicaClient, SilicaClient

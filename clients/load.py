@@ -385,7 +385,9 @@ def _print(rep: dict, out=None) -> None:
 
     def line(r: dict) -> str:
         lat = r["latency_ms"]
-        f = lambda v: "-" if v is None else f"{v:.0f}"
+        def f(v) -> str:
+            return "-" if v is None else f"{v:.0f}"
+
         srv = r["server"]
         return (f"offered {r['offered_rate']:6.2f}/s  achieved {r['achieved_rate']:6.2f}/s  "
                 f"p50 {f(lat['p50'])} p90 {f(lat['p90'])} p95 {f(lat['p95'])} p99 {f(lat['p99'])} "

@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 from typing import Any, Optional
 
 import numpy as np
-import orjson
 
 from silica_core import wire
 from silica_core.maths.geometry import Alignment

@@ -37,9 +37,8 @@ import numpy as np
 import orjson
 
 from silica_core import wire
-
-from silica_core.wire import codecs
 from silica_core.errors import InputError
+from silica_core.wire import codecs
 from silica_core.wire.options import StreamConfig
 
 from . import inputs as _in

@@ -1,8 +1,15 @@
 """SILICA core: the single-step glass segmentation + depth model and its maths. No HTTP here."""
 
-from silica_core.model.config import SilicaConfig
-from silica_core.errors import CodecError, InputError, ModelLoadError, SilicaError, TooLargeError, UnsupportedFormatError
+from silica_core.errors import (
+    CodecError,
+    InputError,
+    ModelLoadError,
+    SilicaError,
+    TooLargeError,
+    UnsupportedFormatError,
+)
 from silica_core.maths.geometry import Alignment, Intrinsics
+from silica_core.model.config import SilicaConfig
 
 __all__ = [
     "SilicaConfig", "SilicaError", "InputError", "CodecError", "TooLargeError", "UnsupportedFormatError",

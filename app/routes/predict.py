@@ -14,8 +14,8 @@ from starlette.requests import ClientDisconnect
 from silica_core.wire.options import PredictFields, text_field_schema
 
 from ..auth import client_identity, require_api_key
-from ..runtime import RuntimeDep, SettingsDep
 from ..errors import ServiceError, error_response, request_id_of, to_service_error
+from ..runtime import RuntimeDep, SettingsDep
 from ..service import MEDIA_TYPES, FrameOptions, choose_kind
 
 router = APIRouter(tags=["predict"])

@@ -28,7 +28,13 @@ from typing import Optional
 import numpy as np
 
 from silica_core.maths.geometry import DEFAULT_MIN_POINTS, aligned_depth, fit_scale_shift, fuse_depth
-from silica_core.maths.metrics import DepthAccumulator, SegmentationAccumulator, depth_scores, eigen_crop_mask, evaluate_affine_depth
+from silica_core.maths.metrics import (
+    DepthAccumulator,
+    SegmentationAccumulator,
+    depth_scores,
+    eigen_crop_mask,
+    evaluate_affine_depth,
+)
 
 
 @dataclass

@@ -27,11 +27,11 @@ import torch
 import torch.nn.functional as F
 from PIL import Image, ImageOps
 
-from silica_core.model.checkpoint import DEFAULT_MODEL_DIR, check_modules, resolve_source, weight_variant
-from silica_core.wire.codecs import pil_to_rgb_array
-from silica_core.model.config import SilicaConfig
 from silica_core.errors import InputError, ModelLoadError, SilicaError
+from silica_core.model.checkpoint import DEFAULT_MODEL_DIR, check_modules, resolve_source, weight_variant
+from silica_core.model.config import SilicaConfig
 from silica_core.model.profile import CheckpointProfile, resolve_profile
+from silica_core.wire.codecs import pil_to_rgb_array
 
 __all__ = ["SilicaPipeline", "SilicaOutput", "Prediction", "PreparedImage", "RawMaps", "DEFAULT_MODEL_DIR",
            "resolve_source", "check_load_args", "profile_from_config", "encode_prompts"]

@@ -42,8 +42,8 @@ from typing import Any
 import numpy as np
 import orjson
 
-from silica_core.wire import codecs
 from silica_core.errors import CodecError, InputError
+from silica_core.wire import codecs
 
 RESULT_MAGIC = b"SLC1"
 FRAME_MAGIC = b"SLF1"
@@ -145,10 +145,10 @@ def _decode_ply_points(blob: bytes) -> np.ndarray:
     if end < 0:
         raise CodecError("PLY has no end_header")
     header = blob[:end].decode("ascii", errors="replace").split("\n")
-    n = next((int(l.split()[-1]) for l in header if l.startswith("element vertex")), None)
+    n = next((int(line.split()[-1]) for line in header if line.startswith("element vertex")), None)
     if n is None:
         raise CodecError("PLY has no vertex count")
-    has_color = any("red" in l for l in header)
+    has_color = any("red" in line for line in header)
     dtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + ([("r", "u1"), ("g", "u1"), ("b", "u1")] if has_color else [])
     rec = np.frombuffer(blob, dtype=dtype, count=n, offset=end + len(b"end_header\n"))
     return np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float32)

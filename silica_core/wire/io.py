@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from silica_core.wire.codecs import decode_depth_npy, decode_depth_png16, decode_image
 from silica_core.errors import InputError
+from silica_core.wire.codecs import decode_depth_npy, decode_depth_png16, decode_image
 
 
 def read_image(path: str | Path) -> np.ndarray:

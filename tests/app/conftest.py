@@ -7,11 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from service_helpers import Loopback, make_settings, wait_ready
 
 from app.main import create_app
 from silica_core.wire import codecs
-
-from service_helpers import Loopback, make_settings, wait_ready
 
 
 @pytest.fixture(scope="session")

@@ -7,14 +7,13 @@ import numpy as np
 import orjson
 import pytest
 from fastapi.testclient import TestClient
-from silica_core.model.factory import build_marigold_checkpoint
+from service_helpers import make_settings, wait_ready
 
 from app.main import create_app
 from silica_core import wire
-from silica_core.wire import codecs
+from silica_core.model.factory import build_marigold_checkpoint
 from silica_core.model.pipeline import SilicaPipeline
-
-from service_helpers import make_settings, wait_ready
+from silica_core.wire import codecs
 
 
 @pytest.fixture(scope="module")

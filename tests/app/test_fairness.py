@@ -10,12 +10,11 @@ from types import SimpleNamespace
 import httpx
 import pytest
 from PIL import Image
+from service_helpers import ProxyPipeline, make_settings
 from starlette.requests import Request
 
 from app.auth import ApiKeys, client_identity
 from app.main import create_app
-
-from service_helpers import ProxyPipeline, make_settings
 
 
 def _jpeg(w: int, h: int) -> bytes:

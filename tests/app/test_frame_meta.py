@@ -13,7 +13,7 @@ from silica_core import wire
 
 
 def _model_calls(client) -> float:
-    line = next(l for l in client.get("/metrics").text.splitlines() if l.startswith("silica_batch_size_count"))
+    line = next(x for x in client.get("/metrics").text.splitlines() if x.startswith("silica_batch_size_count"))
     return float(line.split()[-1])
 
 

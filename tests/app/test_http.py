@@ -9,12 +9,11 @@ import numpy as np
 import orjson
 import pytest
 from fastapi.testclient import TestClient
+from service_helpers import ProxyPipeline, make_settings, wait_ready
 
 from app.main import create_app
 from silica_core import wire
 from silica_core.wire import codecs
-
-from service_helpers import ProxyPipeline, make_settings, wait_ready
 
 
 def post(client, image, depth=None, headers=None, **fields):
@@ -92,7 +91,8 @@ def test_predict_cleargrasp_multipart_json(client, cleargrasp):
     np.testing.assert_allclose(fused[outside], sensor[outside], atol=1e-3)  # sensor kept outside glass
     assert arrays["points"].shape[1] == 3 and len(arrays["points"]) == np.isfinite(fused).sum()
     al = doc["alignment"]
-    assert set(al) == {"scale", "shift", "points_used", "residual_rms", "ok", "reason", "space"} and al["space"] == "disparity" and al["points_used"] > 1000
+    assert set(al) == {"scale", "shift", "points_used", "residual_rms", "ok", "reason", "space"}
+    assert al["space"] == "disparity" and al["points_used"] > 1000
     # random weights: the fit may be refused (non-positive scale), but then it says why
     assert (al["ok"] and al["scale"] > 0 and al["reason"] is None) or (not al["ok"] and al["reason"])
     assert set(doc["timings_ms"]) == {"decode", "queue", "compute", "postprocess", "encode", "total"}
@@ -227,7 +227,7 @@ def test_unknown_route_and_method_are_json(client):
     assert_error(client.get("/v1/predict"), 405, "method_not_allowed")
 
 
-def test_limits_upload_size_pixels_and_formats(small_pipeline, small_jpeg):
+def test_limits_upload_size_pixels_and_formats(small_pipeline):
     from PIL import Image
 
     settings = make_settings(max_upload_bytes=4096, max_pixels=10_000, image_formats="JPEG")

@@ -13,12 +13,11 @@ import time
 import httpx
 import pytest
 from pydantic import ValidationError
+from service_helpers import ProxyPipeline, free_port, make_settings
 
 from app.main import create_app
-from clients import SilicaClient
 from app.settings import Settings
-
-from service_helpers import ProxyPipeline, free_port, make_settings
+from clients import SilicaClient
 
 RAW = {"Content-Type": "image/jpeg"}
 
@@ -43,8 +42,9 @@ def test_queue_full_is_503_with_retry_after_at_once(small_pipeline, small_jpeg, 
 
 
 def test_deadline_in_queue_is_504_and_never_computed(small_pipeline, small_jpeg, loopback):
-    from PIL import Image
     import io
+
+    from PIL import Image
 
     marked = io.BytesIO()
     Image.new("RGB", (90, 70), (1, 2, 3)).save(marked, format="JPEG")
@@ -69,8 +69,9 @@ def test_deadline_in_queue_is_504_and_never_computed(small_pipeline, small_jpeg,
 
 
 def test_client_disconnect_drops_its_queued_request(small_pipeline, small_jpeg, loopback):
-    from PIL import Image
     import io
+
+    from PIL import Image
 
     marked = io.BytesIO()
     Image.new("RGB", (91, 71), (1, 2, 3)).save(marked, format="JPEG")

@@ -26,5 +26,8 @@ def test_every_setting_is_in_the_docs_table_with_its_default():
         if default is None or default == []:
             assert shown in ("(unset)", "(empty)", "``"), (name, shown)
             continue
-        want = ",".join(default) if isinstance(default, list) else str(default).lower() if isinstance(default, bool) else str(default)
+        if isinstance(default, list):
+            want = ",".join(default)
+        else:
+            want = str(default).lower() if isinstance(default, bool) else str(default)
         assert shown.strip("`") == want, (name, shown, want)

@@ -8,8 +8,15 @@ import time
 
 import pytest
 
-from app.scheduler import (BatchScheduler, Cancelled, DeadlineExceeded, QueueFull, SchedulerObserver, Superseded,
-                           ShuttingDown)
+from app.scheduler import (
+    BatchScheduler,
+    Cancelled,
+    DeadlineExceeded,
+    QueueFull,
+    SchedulerObserver,
+    ShuttingDown,
+    Superseded,
+)
 
 
 class FakeModel:
@@ -48,10 +55,10 @@ class Recorder(SchedulerObserver):
     def on_reject(self, reason):
         self.rejects.append(reason)
 
-    def on_batch(self, size, compute_s):
+    def on_batch(self, size, compute_s):  # noqa: ARG002 (the observer protocol)
         self.sizes.append(size)
 
-    def on_failure(self, size):
+    def on_failure(self, size):  # noqa: ARG002 (the observer protocol)
         self.failures += 1
 
 
@@ -342,7 +349,7 @@ async def test_failure_without_isolation_fails_the_batch_and_worker_carries_on()
 
 
 async def test_wrong_result_count_is_a_failure():
-    s = await make(lambda items: [], max_batch_size=2, isolate_failures=False)
+    s = await make(lambda _items: [], max_batch_size=2, isolate_failures=False)
     with pytest.raises(RuntimeError, match="results"):
         await s.submit(1, key="k").future
     await s.stop()

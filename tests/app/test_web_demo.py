@@ -7,10 +7,9 @@ import contextlib
 import shutil
 
 import pytest
+from service_helpers import make_settings
 
 from app.main import create_app
-
-from service_helpers import make_settings
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

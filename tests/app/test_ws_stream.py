@@ -8,12 +8,11 @@ import numpy as np
 import orjson
 import pytest
 from fastapi.testclient import TestClient
+from service_helpers import ProxyPipeline, make_settings, wait_ready
 from starlette.websockets import WebSocketDisconnect
 
 from app.main import create_app
 from silica_core import wire
-
-from service_helpers import ProxyPipeline, make_settings, wait_ready
 
 
 def frame(seq, image, depth=None, **extra):

@@ -15,7 +15,6 @@ from starlette.responses import JSONResponse, Response
 from starlette.routing import Route
 
 from silica_core import wire
-
 from silica_core.wire import codecs
 
 

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import pytest
+from client_helpers import ContractServer, make_app
 
 from app.testing.loopback import LoopbackServer
-
-from client_helpers import ContractServer, make_app
 
 
 @pytest.fixture

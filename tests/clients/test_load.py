@@ -8,7 +8,7 @@ import numpy as np
 import orjson
 import pytest
 
-from clients.load import LoadConfig, _meets, find_images, main, percentiles, run_once, summarise, Sample
+from clients.load import LoadConfig, Sample, _meets, find_images, main, percentiles, run_once, summarise
 
 
 def _read(path):
@@ -33,7 +33,7 @@ def test_open_loop_http_report_and_plot(served, data_dir, tmp_path, capsys):
     assert "achieved" in capsys.readouterr().out
 
 
-def test_closed_loop_keeps_n_in_flight(served, data_dir, tmp_path):
+def test_closed_loop_keeps_n_in_flight(served, data_dir):
     cfg = LoadConfig(url=served.url, images=[data_dir / "nyu" / "nyu_bookstore_160x120_rgb.jpg"], mode="closed",
                      concurrency=2, duration=1.5, outputs="mask", progress=False)
     rep = asyncio.run(run_once(cfg))

@@ -10,8 +10,15 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from clients import (AsyncSilicaClient, AuthError, BadRequestError, ConnectionFailed, RetryPolicy,
-                     ServiceUnavailable, SilicaClient)
+from clients import (
+    AsyncSilicaClient,
+    AuthError,
+    BadRequestError,
+    ConnectionFailed,
+    RetryPolicy,
+    ServiceUnavailable,
+    SilicaClient,
+)
 from clients.asgi import SyncASGITransport
 from clients.retry import parse_retry_after
 from silica_core.wire import codecs
@@ -218,8 +225,8 @@ def test_wait_ready_stops_when_the_server_process_exits():
     import subprocess
     import sys
 
-    from clients import SilicaClient, SilicaClientError
     from app.testing.loopback import free_port
+    from clients import SilicaClient, SilicaClientError
 
     proc = subprocess.Popen([sys.executable, "-c", "import sys; sys.exit(3)"])
     t0 = time.monotonic()

@@ -7,13 +7,12 @@ import time
 
 import numpy as np
 import pytest
+from client_helpers import make_app
 
 from app.testing.loopback import LoopbackServer, free_port
 from clients import AsyncSilicaClient, SilicaClient
 from clients.stream import StreamConfigError
 from silica_core.wire.io import read_depth, read_image
-
-from client_helpers import make_app
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from silica_core.model import checkpoint
 from silica_core.errors import ModelLoadError
+from silica_core.model import checkpoint
 from silica_core.model.factory import build_checkpoint, build_lotus_d_checkpoint, build_marigold_checkpoint
 from silica_core.model.pipeline import SilicaPipeline, encode_prompts
 from silica_core.model.profile import resolve_profile
@@ -148,7 +148,7 @@ def test_hub_repos_with_only_bin_weights_fetch_the_bin_files(tmp_path, monkeypat
 
     calls = []
 
-    def fake_snapshot_download(repo_id, local_files_only=False, allow_patterns=None, **kw):
+    def fake_snapshot_download(repo_id, local_files_only=False, allow_patterns=None, **kw):  # noqa: ARG001
         calls.append((local_files_only, tuple(allow_patterns or ())))
         if local_files_only:
             raise FileNotFoundError("not cached")

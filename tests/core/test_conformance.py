@@ -31,9 +31,9 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from silica_core.model.factory import build_lotus_d_checkpoint, build_marigold_checkpoint
 
 from silica_core.errors import ModelLoadError
+from silica_core.model.factory import build_lotus_d_checkpoint, build_marigold_checkpoint
 from silica_core.model.pipeline import SilicaPipeline
 
 SIZES = [(131, 200), (97, 64), (48, 80), (61, 61)]

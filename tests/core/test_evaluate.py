@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 
-from silica_core.wire.codecs import encode_depth_png16, encode_mask_png1, encode_png_rgb
-from silica_core.training.datasets import cleargrasp_records, folder_records, load_item, open_records
 from silica_core.errors import InputError
 from silica_core.evaluation.evaluate import evaluate_records, glass_region_scores
 from silica_core.model.pipeline import Prediction, SilicaOutput
+from silica_core.training.datasets import cleargrasp_records, folder_records, load_item, open_records
+from silica_core.wire.codecs import encode_depth_png16, encode_mask_png1, encode_png_rgb
 
 H, W = 40, 60
 
@@ -176,7 +176,7 @@ def test_a_depth_only_prediction_is_scored_in_depth_space(tmp_path):
     depth_map = (0.2 * gt + 0.1).astype(np.float32)  # an affine map of the true depth, not of disparity
 
     class DepthOnly(TablePredictor):
-        def __call__(self, rgb):
+        def __call__(self, rgb):  # noqa: ARG002 (the pipeline's call signature)
             return SilicaOutput([None], [None], [depth_map], "depth")
 
     res = evaluate_records(DepthOnly([]), folder_records(tmp_path), progress=False)

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from silica_core.maths import geometry as g
 from silica_core.errors import InputError
+from silica_core.maths import geometry as g
 
 
 def test_fit_matches_numpy_lstsq(rng):

@@ -95,7 +95,7 @@ def test_oom_splits_the_batch_and_results_are_unchanged(small_pipeline, monkeypa
         np.testing.assert_allclose(r.disparity, s.disparity, atol=1e-4)
     from silica_core.model.pipeline import ResourceExhaustedError
 
-    monkeypatch.setattr(small_pipeline, "_forward_tensor", lambda x: (_ for _ in ()).throw(RuntimeError("CUDA out of memory")))
+    monkeypatch.setattr(small_pipeline, "_forward_tensor", lambda _x: (_ for _ in ()).throw(RuntimeError("CUDA out of memory")))
     with pytest.raises(ResourceExhaustedError):
         small_pipeline.forward(ims[:1])
 

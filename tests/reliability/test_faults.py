@@ -18,14 +18,13 @@ import numpy as np
 import orjson
 import pytest
 import torch
+from PIL import Image
 
 from app.testing.corpus import H, W, _multipart_bytes, _save, frame, png
 from app.testing.loopback import LoopbackServer as Loopback
 from silica_core import wire
 
 from .conftest import make_app
-
-from PIL import Image
 
 WHITE = _save(Image.fromarray(np.full((H, W, 3), 255, np.uint8)), "PNG")  # the poison frame
 

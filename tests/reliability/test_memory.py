@@ -8,7 +8,8 @@ import time
 
 import httpx
 
-BOMBS = ("depth_zstd_bomb", "depth_zstd_bomb_right_shape", "image_decompression_bomb_64mpx", "depth_npy_header_lies", "image_huge_dimensions_header")
+BOMBS = ("depth_zstd_bomb", "depth_zstd_bomb_right_shape", "image_decompression_bomb_64mpx", "depth_npy_header_lies",
+         "image_huge_dimensions_header")
 
 
 def test_bombs_leave_no_memory_behind():
