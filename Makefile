@@ -10,7 +10,7 @@ PYTEST_ARGS ?=
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 
-.PHONY: run test install install-test system-deps clean
+.PHONY: run test lint install install-test system-deps clean
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -37,6 +37,10 @@ system-deps:
 ## install everything the tests need (Python packages, Debian chromium and nginx) and run them all
 test: install-test system-deps
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+## the linter (ruff, configured in pyproject.toml), as .ci/run runs it
+lint: install-test
+	$(VENV)/bin/ruff check .
 
 clean:
 	rm -rf $(VENV) .pytest_cache
