@@ -27,8 +27,8 @@ from pathlib import Path
 import orjson
 from PIL import Image
 
-from clients import SilicaClient, SilicaClientError
-from clients.load import LoadConfig, run_once
+from silica_client import SilicaClient, SilicaClientError
+from silica_client.load import LoadConfig, run_once
 
 REPO = Path(__file__).resolve().parents[1]
 

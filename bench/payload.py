@@ -20,8 +20,8 @@ import httpx
 import numpy as np
 import orjson
 
-from clients.asgi import SyncASGITransport
-from clients.results import PredictResult
+from silica_client.asgi import SyncASGITransport
+from silica_client.results import PredictResult
 
 REPO = Path(__file__).resolve().parents[1]
 

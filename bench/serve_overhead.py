@@ -166,7 +166,7 @@ async def drive(url: str, jpeg: bytes, depth_png: bytes, concurrency: int, secon
 
 
 def bench_http(args, jpeg, depth_png) -> dict:
-    from clients import SilicaClient
+    from silica_client import SilicaClient
 
     port = free_port()
     env = {**os.environ, "SILICA_MAX_BATCH_SIZE": str(args.batch), "SILICA_ACCESS_LOG": "false",

@@ -50,7 +50,7 @@ def http_worker(url: str, k: int, stop: threading.Event, hostile_every: int, out
     import httpx
 
     from app.testing.corpus import check_response, http_cases, jpeg, send_case
-    from clients import SilicaClient
+    from silica_client import SilicaClient
 
     cases = [c for c in http_cases() if not c.valid and c.kind != "get"]
     image = jpeg(240, 320)

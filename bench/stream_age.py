@@ -35,8 +35,8 @@ from pathlib import Path
 import numpy as np
 import orjson
 
-from clients import SilicaClient
-from clients.stream import AsyncStream
+from silica_client import SilicaClient
+from silica_client.stream import AsyncStream
 from silica_core import wire
 from silica_core.maths.frame import process_frame
 from silica_core.wire import codecs
@@ -170,7 +170,7 @@ async def app_stream(url: str, jpeg: bytes, depth: bytes, *, fps: float, duratio
 async def app_fifo(url: str, jpeg: bytes, depth: bytes, *, fps: float, duration: float) -> dict:
     """The same service and model, frames consumed from a plain FIFO queue: the robot's loop appends
     every frame; one consumer posts them in order to ``/v1/predict`` and waits for each reply."""
-    from clients import AsyncSilicaClient
+    from silica_client import AsyncSilicaClient
 
     q: asyncio.Queue = asyncio.Queue()
     ages, computes = [], []

@@ -38,6 +38,8 @@ if "$WORK/venv/bin/python" -c "import silica_core, sys; sys.exit(0 if '$ROOT' in
   echo "check_wheel: silica_core was imported from the checkout, not the wheel" >&2
   exit 1
 fi
+# the SDK installs under its own name; nothing generic like `clients` lands in site-packages
+"$WORK/venv/bin/python" -c "import importlib.util as u, silica_client; assert u.find_spec('clients') is None, 'clients'"
 
 echo "check_wheel: starting silica serve on port $PORT"
 SILICA_PORT="$PORT" SILICA_ACCESS_LOG=false "$WORK/venv/bin/silica" serve > "$WORK/serve.log" 2>&1 &

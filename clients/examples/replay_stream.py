@@ -22,7 +22,7 @@ from typing import Optional
 
 import numpy as np
 
-from clients import SilicaClient
+from silica_client import SilicaClient
 from silica_core.maths.geometry import Intrinsics, backproject, points_colors, write_ply
 from silica_core.wire import codecs
 from silica_core.wire.io import read_depth, read_image

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from clients import SilicaClient
+from silica_client import SilicaClient
 from silica_core.maths.geometry import write_ply
 from silica_core.wire import codecs
 

@@ -17,7 +17,7 @@ from service_helpers import ProxyPipeline, free_port, make_settings
 
 from app.main import create_app
 from app.settings import Settings
-from clients import SilicaClient
+from silica_client import SilicaClient
 
 RAW = {"Content-Type": "image/jpeg"}
 

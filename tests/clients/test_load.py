@@ -8,7 +8,7 @@ import numpy as np
 import orjson
 import pytest
 
-from clients.load import LoadConfig, Sample, _meets, find_images, main, percentiles, run_once, summarise
+from silica_client.load import LoadConfig, Sample, _meets, find_images, main, percentiles, run_once, summarise
 
 
 def _read(path):

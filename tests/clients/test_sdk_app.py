@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from client_helpers import make_app
 
-from clients import AsyncSilicaClient, AuthError, BadRequestError, RetryPolicy, ServiceUnavailable, SilicaClient
-from clients.asgi import SyncASGITransport, lifespan
+from silica_client import AsyncSilicaClient, AuthError, BadRequestError, RetryPolicy, ServiceUnavailable, SilicaClient
+from silica_client.asgi import SyncASGITransport, lifespan
 from silica_core.wire.io import read_depth, read_image
 
 TUM_K = (525.0, 525.0, 319.5, 239.5)

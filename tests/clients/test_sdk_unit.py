@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from clients import (
+from silica_client import (
     AsyncSilicaClient,
     AuthError,
     BadRequestError,
@@ -19,8 +19,8 @@ from clients import (
     ServiceUnavailable,
     SilicaClient,
 )
-from clients.asgi import SyncASGITransport
-from clients.retry import parse_retry_after
+from silica_client.asgi import SyncASGITransport
+from silica_client.retry import parse_retry_after
 from silica_core.wire import codecs
 
 RNG = np.random.default_rng(0)
@@ -210,14 +210,15 @@ async def test_async_client_same_contract(server):
         assert r.frame.seq == 3
 
 
-def test_the_sdk_imports_without_torch_diffusers_or_app():
+def test_the_sdk_imports_without_torch_diffusers_or_app(tmp_path):
     import subprocess
     import sys
 
-    code = ("import sys, clients, clients.stream, clients.load, clients.asgi, clients.results; "
+    code = ("import sys, silica_client, silica_client.stream, silica_client.load, silica_client.asgi, silica_client.results; "
             "bad = [m for m in ('torch', 'diffusers', 'transformers', 'app', 'fastapi') if m in sys.modules]; "
             "print(bad); sys.exit(1 if bad else 0)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    # from another folder: what is importable is what is installed, not the checkout
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert out.returncode == 0, out.stdout + out.stderr
 
 
@@ -226,7 +227,7 @@ def test_wait_ready_stops_when_the_server_process_exits():
     import sys
 
     from app.testing.loopback import free_port
-    from clients import SilicaClient, SilicaClientError
+    from silica_client import SilicaClient, SilicaClientError
 
     proc = subprocess.Popen([sys.executable, "-c", "import sys; sys.exit(3)"])
     t0 = time.monotonic()
@@ -237,8 +238,8 @@ def test_wait_ready_stops_when_the_server_process_exits():
 
 
 def test_retryable_comes_from_the_server_flag_else_the_status():
-    from clients.sdk import _error_from_response
-    from clients.stream import _is_transient
+    from silica_client.sdk import _error_from_response
+    from silica_client.stream import _is_transient
 
     def resp(status, err):
         return httpx.Response(status, json={"error": err}, request=httpx.Request("POST", "http://x/v1/predict"))

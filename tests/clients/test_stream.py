@@ -10,8 +10,8 @@ import pytest
 from client_helpers import make_app
 
 from app.testing.loopback import LoopbackServer, free_port
-from clients import AsyncSilicaClient, SilicaClient
-from clients.stream import StreamConfigError
+from silica_client import AsyncSilicaClient, SilicaClient
+from silica_client.stream import StreamConfigError
 from silica_core.wire.io import read_depth, read_image
 
 

@@ -146,7 +146,7 @@ def test_malformed_websocket_handshake_is_a_4xx(cluster, name):
 
 def _load(cluster, seconds_before: float, stop_action, seconds_after: float, threads: int = 4):
     """``threads`` SDK clients (retries on) hammer nginx; ``stop_action()`` runs mid-way."""
-    from clients import RetryPolicy, SilicaClient
+    from silica_client import RetryPolicy, SilicaClient
 
     results, errors = [], []
     stop = threading.Event()

@@ -3,7 +3,7 @@
 ``send()`` never blocks the robot's loop: it stamps the frame and hands it to a one-slot outbox; a
 background task encodes it (in a worker thread) and writes it to the socket. If the link is slower
 than the robot, an unsent frame is replaced by the newer one and reported as ``dropped`` (latest
-frame wins, on the client too). Replies arrive as :class:`~clients.results.StreamEvent` s through an
+frame wins, on the client too). Replies arrive as :class:`~silica_client.results.StreamEvent` s through an
 async iterator or an ``on_event`` callback: ``result``, ``superseded``, ``expired``, ``error``,
 ``dropped`` and ``lost`` (sent, but the connection went down before the reply). The connection is
 re-opened automatically with jittered exponential backoff and the session config is sent again.

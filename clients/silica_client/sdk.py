@@ -286,7 +286,7 @@ class SilicaClient(_Base):
             time.sleep(interval)
 
     def stream(self, **kw):
-        """A robot streaming session run on a background thread; see :class:`clients.stream.Stream`."""
+        """A robot streaming session run on a background thread; see :class:`silica_client.stream.Stream`."""
         from .stream import Stream
 
         kw.setdefault("api_key", self.api_key)

@@ -3,7 +3,7 @@
 Needs only numpy, Pillow, zstandard, orjson, httpx (and websockets for streams); never torch,
 diffusers or ``app``::
 
-    from clients import SilicaClient
+    from silica_client import SilicaClient
     with SilicaClient("http://127.0.0.1:8000") as c:
         r = c.predict("photo.jpg", depth="depth_mm.png", intrinsics=(921, 921, 642, 359))
         r.mask            # bool [H, W]
