@@ -152,15 +152,8 @@ class FrameFields(_Fields):
     @field_validator("depth_scale", mode="before")
     @classmethod
     def _depth_scale(cls, value):
-        if value is None or value == "":
-            return 1000.0
-        try:
-            scale = float(value)
-        except (TypeError, ValueError):
-            raise InputError(f"depth_scale must be a number (units per metre), got {value!r}", code="bad_depth_scale")
-        if not (math.isfinite(scale) and scale > 0):
-            raise InputError(f"depth_scale must be a positive number, got {value!r}", code="bad_depth_scale")
-        return scale
+        scale = _positive(value, "depth_scale", "units per metre", "bad_depth_scale")
+        return 1000.0 if scale is None else scale
 
     # --- parsing and building
 
@@ -180,16 +173,21 @@ class FrameFields(_Fields):
         return Intrinsics(*self.intrinsics) if self.intrinsics is not None else None
 
 
-def _finite_ms(value, name: str):
+def _positive(value, name: str, unit: str, code: str) -> Optional[float]:
+    """A finite number > 0 from text or JSON (None when not given), else :class:`InputError` ``code``."""
     if value is None or value == "":
         return None
     try:
-        ms = float(value)
+        x = float(value)
     except (TypeError, ValueError):
-        raise InputError(f"{name} must be a number of milliseconds, got {value!r}", code="bad_timeout")
-    if not (math.isfinite(ms) and ms > 0):
-        raise InputError(f"{name} must be a positive number of milliseconds, got {value!r}", code="bad_timeout")
-    return ms
+        raise InputError(f"{name} must be a number ({unit}), got {value!r}", code=code)
+    if not (math.isfinite(x) and x > 0):
+        raise InputError(f"{name} must be a positive number ({unit}), got {value!r}", code=code)
+    return x
+
+
+def _finite_ms(value, name: str) -> Optional[float]:
+    return _positive(value, name, "milliseconds", "bad_timeout")
 
 
 class PredictFields(FrameFields, FrameMeta):
