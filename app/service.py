@@ -50,11 +50,13 @@ class FrameOptions:
     intrinsics: Optional[Intrinsics] = None
     depth_scale: float = 1000.0
     timeout_s: float = 30.0
+    fusion: str = "replace"
 
     @classmethod
     def from_fields(cls, fields: FrameFields, default_ms: float, max_ms: float) -> "FrameOptions":
         return cls(outputs=fields.outputs, formats=dict(fields.formats), intrinsics=fields.intrinsics_obj(),
-                   depth_scale=fields.depth_scale, timeout_s=fields.deadline_s(default_ms, max_ms))
+                   depth_scale=fields.depth_scale, timeout_s=fields.deadline_s(default_ms, max_ms),
+                   fusion=fields.fusion)
 
     def check(self, available: tuple[str, ...] = tuple(wire.OUTPUTS)) -> None:
         """What holds for every frame: the outputs are the model's (else ``output_unavailable``) and
@@ -89,7 +91,7 @@ class FrameOptions:
         i = self.intrinsics
         return {"outputs": list(self.outputs) if self.outputs is not None else None, "formats": dict(self.formats),
                 "intrinsics": [i.fx, i.fy, i.cx, i.cy] if i else None, "depth_scale": self.depth_scale,
-                "deadline_ms": round(self.timeout_s * 1000.0, 3)}
+                "deadline_ms": round(self.timeout_s * 1000.0, 3), "fusion": self.fusion}
 
 
 def choose_kind(accept: Optional[str]) -> str:
@@ -231,7 +233,8 @@ class Service:
         pred = self.pipe.finish(decoded.prepared, raw)
         want_points = "points" in decoded.outputs
         res = process_frame(pred.depth_map, pred.mask, decoded.sensor, decoded.options.intrinsics,
-                            want_points=want_points, point_stride=self.settings.point_stride, space=pred.depth_kind)
+                            want_points=want_points, point_stride=self.settings.point_stride, space=pred.depth_kind,
+                            fusion=decoded.options.fusion)
         t1 = time.perf_counter()
         arrays = {"mask": pred.mask, "glass_prob": pred.glass_prob, "disparity": pred.disparity,
                   "depth_map": pred.depth_map,
@@ -250,6 +253,7 @@ class Service:
             "model": self.model_name,
             "image": {"height": decoded.height, "width": decoded.width},
             "alignment": res.alignment.to_dict() if res.alignment is not None else None,
+            "fusion": res.fusion,
             "glass_fraction": float(np.mean(pred.mask)) if pred.mask is not None else None,
             "depth_kind": pred.depth_kind,
             "batch_size": job.batch_size,

@@ -251,10 +251,13 @@ async function render(doc, hasDepth, roundTripMs) {
     $("depth-caption").textContent = `fused depth ${(lo / 1000).toFixed(2)}–${(hi / 1000).toFixed(2)} m (near = warm, invalid = black)`;
     addDownload("fused_depth_mm.png", depthBytes, "image/png");
     const a = doc.alignment || {};
-    depthFacts = a.ok
+    const fu = doc.fusion;
+    const fusionFacts = fu ? [["fusion", fu.mode], ["sensor kept", fu.kept], ["replaced by model", fu.replaced],
+      ["filled by model", fu.filled], ["sensor dropped", fu.invalidated]] : [];
+    depthFacts = (a.ok
       ? [["alignment", "ok"], ["scale", a.scale.toFixed(4)], ["shift", a.shift.toFixed(4)],
          ["points used", a.points_used], ["residual (1/m)", a.residual_rms.toFixed(4)]]
-      : [["alignment", `refused: ${a.reason}`], ["points used", a.points_used]];
+      : [["alignment", `refused: ${a.reason}`], ["points used", a.points_used]]).concat(fusionFacts);
   }
   const t = doc.timings_ms;
   fillTable($("timings"), [["decode", t.decode], ["queue", t.queue], ["compute", t.compute],

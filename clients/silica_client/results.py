@@ -98,6 +98,9 @@ class PredictResult:
                          doc="float32 [H, W] in [0, 1], the depth head's map as predicted (see depth_kind)")
     depth_kind = property(lambda self: self.header.get("depth_kind", "disparity"),
                           doc="'disparity' or 'depth': what the model's depth map holds")
+    fusion = property(lambda self: self.header.get("fusion"),
+                      doc="{'mode', 'kept', 'replaced', 'filled', 'invalidated'}: what fusion did to the pixels "
+                          "(None without depth)")
     aligned_depth = property(lambda self: self._get("aligned_depth"), doc="float32 [H, W] m, NaN invalid")
     fused_depth = property(lambda self: self._get("fused_depth"), doc="float32 [H, W] m, NaN invalid")
     points = property(lambda self: self._get("points"), doc="float32 [N, 3] m, camera optical frame")

@@ -49,14 +49,15 @@ def build_predict_request(
     image, depth=None, intrinsics=None, *, outputs=None, formats=None, timeout: Optional[float] = None,
     depth_units: Optional[str] = None, depth_scale: Optional[float] = None, depth_encoding: str = "png16",
     image_encoding: str = "png", frame_id: Optional[str] = None, seq: Optional[int] = None,
-    stamp: Optional[float] = None, response_format: str = "binary",
+    stamp: Optional[float] = None, response_format: str = "binary", fusion: Optional[str] = None,
 ) -> PreparedRequest:
     """Validate and encode the caller's arguments into multipart fields (no I/O besides reading files)."""
     if response_format not in RESPONSE_MEDIA_TYPES:
         raise ValueError(f"response_format must be one of {', '.join(RESPONSE_MEDIA_TYPES)}, not {response_format!r}")
     img, media, ext = _in.encode_image(image, image_encoding=image_encoding)
     files: dict[str, Any] = {"image": (f"image.{ext}", img, media)}
-    fields: dict[str, Any] = {"outputs": outputs, "formats": formats, "frame_id": frame_id, "seq": seq, "stamp": stamp}
+    fields: dict[str, Any] = {"outputs": outputs, "formats": formats, "frame_id": frame_id, "seq": seq, "stamp": stamp,
+                              "fusion": fusion}
     if depth is not None:
         dbytes, scale, dext = _in.encode_depth(depth, depth_units=depth_units, depth_scale=depth_scale,
                                                depth_encoding=depth_encoding)
@@ -231,6 +232,8 @@ class SilicaClient(_Base):
             timeout: seconds; the server deadline (never computed if still queued past it) and the
                 budget retries must fit in.
             frame_id, seq, stamp: echoed in ``result.frame``.
+            fusion: ``"replace"`` (the service's default, the paper's rule) or ``"fill"`` (keep every sensor
+                reading inside the glass mask; fill only its holes); ``result.fusion`` counts the pixels.
             response_format: ``"binary"`` (default), ``"json"`` or ``"msgpack"``.
         Raises:
             BadRequestError (4xx), AuthError (401), ServiceUnavailable (503 after the retries),

@@ -104,13 +104,14 @@ class AsyncStream:
     """
 
     def __init__(self, base_url: str, *, outputs=None, formats=None, intrinsics=None, deadline_ms: Optional[int] = None,
+                 fusion: Optional[str] = None,
                  depth_units: Optional[str] = None, depth_scale: Optional[float] = None,
                  depth_encoding: str = "png16", image_encoding: str = "jpeg", jpeg_quality: int = 90,
                  on_event: Optional[Callable[[StreamEvent], Any]] = None, api_key: Optional[str] = None,
                  reconnect: bool = True, max_backoff: float = 2.0, connect_timeout: float = 10.0,
                  extra_config: Optional[dict] = None):
         self.url = ws_url(base_url)
-        config: dict[str, Any] = {"outputs": outputs, "formats": formats, "deadline_ms": deadline_ms,
+        config: dict[str, Any] = {"outputs": outputs, "formats": formats, "deadline_ms": deadline_ms, "fusion": fusion,
                                   "intrinsics": _in.intrinsics_list(intrinsics) if intrinsics is not None else None}
         # units of depth *arrays* given to send(); PNG bytes are sent untouched, in the session's
         # depth_scale (depth_scale if given, else 1000 = mm), and arrays are written in that scale too

@@ -17,6 +17,8 @@ def configure(p):
     p.add_argument("--intrinsics", help="fx,fy,cx,cy in pixels of the image (enables the PLY point cloud)")
     p.add_argument("--out", required=True, help="output directory")
     add_model_arguments(p)
+    p.add_argument("--fusion", choices=["replace", "fill"], default="replace",
+                   help="inside glass: replace the sensor's readings with model depth (the paper's), or fill its holes only")
     p.add_argument("--no-mask-filter", action="store_true",
                    help="align over all valid sensor pixels, glass included (the paper's ablation)")
 
@@ -48,7 +50,7 @@ def run(args) -> int:
         t2 = time.perf_counter()
         sensor = check_sensor_depth(read_depth(depths[i], args.depth_scale), rgb.shape[:2]) if depths else None
         res = process_frame(pred.depth_map, pred.mask, sensor, intr, use_mask_filter=not args.no_mask_filter,
-                            space=pred.depth_kind)
+                            space=pred.depth_kind, fusion=args.fusion)
         t3 = time.perf_counter()
         near = pred.depth_map if pred.depth_kind == "disparity" else 1.0 - pred.depth_map  # colour: near is warm
         files = {pred.depth_kind: f"{stem}_{pred.depth_kind}.png"}
@@ -72,6 +74,7 @@ def run(args) -> int:
             "model": pipe.info(), "glass_fraction": float(np.mean(pred.mask)) if pred.mask is not None else None,
             "depth_kind": pred.depth_kind,
             "alignment": res.alignment.to_dict() if res.alignment else None,
+            "fusion": res.fusion,
             "points": int(len(res.points)) if res.points is not None else None,
             "timings_ms": {"load": load_s * 1e3 if i == 0 else 0.0, "model": (t2 - t1) * 1e3, "geometry": (t3 - t2) * 1e3},
             "files": files,

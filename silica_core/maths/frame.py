@@ -24,6 +24,8 @@ class FrameResult:
     aligned_depth: Optional[np.ndarray]
     fused_depth: Optional[np.ndarray]
     points: Optional[np.ndarray]
+    #: ``{"mode": "replace" | "fill", "kept", "replaced", "filled", "invalidated"}`` pixel counts, or None
+    fusion: Optional[dict] = None
 
 
 def check_sensor_depth(depth: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
@@ -54,6 +56,7 @@ def process_frame(
     point_stride: int = 1,
     min_points: int = DEFAULT_MIN_POINTS,
     space: str = "disparity",
+    fusion: str = "replace",
 ) -> FrameResult:
     """Align the prediction to the sensor (background only), fuse, and back-project.
 
@@ -65,6 +68,7 @@ def process_frame(
     if intrinsics is not None:
         intrinsics.check_image(*disparity.shape)
     gd = recover_glass_depth(disparity, mask, sensor_depth, use_mask_filter=use_mask_filter, min_points=min_points,
-                             space=space)
+                             space=space, fusion=fusion)
     pts = backproject(gd.fused_depth, intrinsics, stride=point_stride) if (intrinsics and want_points) else None
-    return FrameResult(gd.alignment, gd.aligned_depth, gd.fused_depth, pts)
+    mode = gd.fusion if mask is not None else "fill"  # without a mask only holes are filled, whatever was asked
+    return FrameResult(gd.alignment, gd.aligned_depth, gd.fused_depth, pts, {"mode": mode, **gd.counts})

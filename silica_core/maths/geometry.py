@@ -13,7 +13,7 @@ Pure numpy functions. Conventions:
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Optional
 
 import numpy as np
@@ -211,21 +211,43 @@ def aligned_depth(pred_disparity: np.ndarray, alignment: Alignment) -> np.ndarra
     return disparity_to_depth(fitted)
 
 
-def fuse_depth(sensor_depth: np.ndarray, aligned: np.ndarray, mask: Optional[np.ndarray]) -> np.ndarray:
-    """Sensor depth where valid and not glass; aligned model depth inside the glass mask.
+#: How fusion treats the glass mask: ``replace`` (the paper's: inside glass the sensor sees through it, so
+#: its readings there are replaced by the aligned model depth) or ``fill`` (readings inside the mask are
+#: kept; only the pixels the sensor has no reading for are filled).
+FUSION_MODES = ("replace", "fill")
+
+
+def fuse_depth(sensor_depth: np.ndarray, aligned: np.ndarray, mask: Optional[np.ndarray], *,
+               mode: str = "replace") -> np.ndarray:
+    """Sensor depth where valid and not glass; inside the glass mask, aligned model depth (``replace``)
+    or the sensor's reading where it has one and aligned depth where it has none (``fill``).
 
     Outside the mask, pixels where the sensor is invalid stay NaN (no model depth is invented
     where the sensor is simply blind). Without a mask (a depth-only model: nothing says where the
     glass is, so no reading is replaced) the aligned depth fills only the pixels the sensor has no
     reading for. Returns float32 metres, NaN invalid.
     """
+    if mode not in FUSION_MODES:
+        raise InputError(f"fusion must be one of {', '.join(FUSION_MODES)}, got {mode!r}", code="bad_parameter")
     _check_same_shape(sensor_depth=sensor_depth, aligned=aligned, mask=mask)
     sensor = np.asarray(sensor_depth, dtype=np.float32)
     valid = valid_depth(sensor)
     out = np.where(valid, sensor, np.nan).astype(np.float32)
     m = ~valid if mask is None else np.asarray(mask, dtype=bool)
+    if mode == "fill":
+        m = m & ~valid
     out[m] = np.asarray(aligned, dtype=np.float32)[m]
     return out
+
+
+def fusion_counts(sensor_depth: np.ndarray, fused: np.ndarray) -> dict[str, int]:
+    """What fusion did to each pixel, so that no sensor data is lost silently: ``kept`` (the sensor's
+    reading), ``replaced`` (a reading replaced by model depth), ``filled`` (model depth where the sensor
+    had none) and ``invalidated`` (a reading dropped, e.g. inside glass when the fit was refused)."""
+    sv, fv = valid_depth(sensor_depth), valid_depth(fused)
+    same = sv & fv & (np.asarray(fused) == np.asarray(sensor_depth))
+    return {"kept": int(same.sum()), "replaced": int((sv & fv).sum() - same.sum()),
+            "filled": int((~sv & fv).sum()), "invalidated": int((sv & ~fv).sum())}
 
 
 def backproject(
@@ -299,6 +321,8 @@ class GlassDepth:
     alignment: Alignment
     aligned_depth: np.ndarray  # [H, W] float32 m, NaN invalid
     fused_depth: np.ndarray  # [H, W] float32 m, NaN invalid
+    counts: dict = field(default_factory=dict)  # fusion_counts(): kept, replaced, filled, invalidated
+    fusion: str = "replace"
 
 
 def recover_glass_depth(
@@ -309,8 +333,10 @@ def recover_glass_depth(
     use_mask_filter: bool = True,
     min_points: int = DEFAULT_MIN_POINTS,
     space: str = "disparity",
+    fusion: str = "replace",
 ) -> GlassDepth:
-    """The paper's III-C in one call: fit over background (mask excluded), align, fuse.
+    """The paper's III-C in one call: fit over background (mask excluded), align, fuse (``fusion``:
+    ``replace``, the paper's, or ``fill``; see :func:`fuse_depth`), and count what fusion did.
 
     ``mask=None`` (a depth-only model): the fit uses every valid pixel and fusion only fills holes.
     """
@@ -319,4 +345,5 @@ def recover_glass_depth(
     a = aligned_depth(pred_disparity, al)
     # a refused fit leaves `a` all NaN: glass pixels then stay invalid rather than keep the
     # sensor's wrong readings
-    return GlassDepth(al, a, fuse_depth(sensor_depth, a, mask))
+    fused = fuse_depth(sensor_depth, a, mask, mode=fusion)
+    return GlassDepth(al, a, fused, fusion_counts(sensor_depth, fused), fusion)

@@ -24,7 +24,8 @@ from silica_core.maths.geometry import Intrinsics
 #: field -> the error code a bad value of it gets
 ERROR_CODES = {"outputs": "bad_outputs", "formats": "bad_format", "intrinsics": "bad_intrinsics",
                "depth_scale": "bad_depth_scale", "timeout_ms": "bad_timeout", "deadline_ms": "bad_timeout",
-               "frame_id": "bad_parameter", "seq": "bad_parameter", "stamp": "bad_parameter"}
+               "frame_id": "bad_parameter", "seq": "bad_parameter", "stamp": "bad_parameter",
+               "fusion": "bad_parameter"}
 
 
 def _split(value: Any, what: str, code: str) -> Optional[list]:
@@ -99,6 +100,9 @@ class FrameFields(_Fields):
     intrinsics: Optional[tuple[float, float, float, float]] = Field(
         None, description="fx,fy,cx,cy in pixels of the image as sent (needed for points)", examples=["921,921,642,359"])
     depth_scale: float = Field(1000.0, description="16-bit PNG depth units per metre (1000 = millimetres)")
+    fusion: Literal["replace", "fill"] = Field(
+        "replace", description="inside the glass mask: `replace` the sensor's readings with the aligned model depth "
+        "(the paper's rule), or `fill` only the pixels the sensor has no reading for (keeps every reading)")
 
     @field_validator("outputs", mode="before")
     @classmethod

@@ -64,7 +64,9 @@ def test_web_demo_renders_a_real_photo(pipeline, loopback, data, tmp_path):
         for cid, st in stats.items():
             assert (st["w"], st["h"]) == (1280, 720), (cid, st)
             assert st["std"] > 10, (cid, st)  # a picture, not a blank canvas
-        glass_pct = float(page.inner_text("#facts").split("glass")[1].split("%")[0])
+        facts = page.inner_text("#facts")
+        assert "sensor kept" in facts and "sensor dropped" in facts  # what fusion did to the pixels, shown
+        glass_pct = float(facts.split("glass")[1].split("%")[0])
         assert glass_pct > 1.0  # this frame gets glass from the shipped model, so the overlay must differ
         assert abs(stats["c-overlay"]["mean"] - stats["c-input"]["mean"]) > 0.5  # the mask is drawn over it
         timings = page.inner_text("#timings")

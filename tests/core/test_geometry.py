@@ -176,3 +176,40 @@ def test_alignment_round_trips_through_its_document():
         back = Alignment.from_dict(al.to_dict())
         assert back.to_dict() == al.to_dict() and back.space == al.space
     assert Alignment.from_dict(None) is None
+
+
+def test_fusion_modes_replace_and_fill_and_their_counts():
+    """replace (the paper's): inside glass the model's depth replaces the sensor; fill: readings inside
+    the glass are kept and only the sensor's holes there are filled. The counts add up to the image."""
+    from silica_core.maths.geometry import fuse_depth, fusion_counts
+
+    sensor = np.full((10, 10), 2.0, np.float32)
+    sensor[0, :] = np.nan  # a blind row
+    mask = np.zeros((10, 10), bool)
+    mask[:5, :5] = True  # glass: 5 holes (row 0) and 20 readings inside it
+    aligned = np.full((10, 10), 3.0, np.float32)
+    aligned[4, :5] = np.nan  # the model has no depth for 5 glass pixels that the sensor reads
+
+    rep = fuse_depth(sensor, aligned, mask, mode="replace")
+    assert (rep[1:4, :5] == 3.0).all() and np.isnan(rep[4, :5]).all() and (rep[0, :5] == 3.0).all()
+    assert fusion_counts(sensor, rep) == {"kept": 100 - 10 - 20, "replaced": 15, "filled": 5, "invalidated": 5}
+    fill = fuse_depth(sensor, aligned, mask, mode="fill")
+    assert (fill[1:5, :5] == 2.0).all() and (fill[0, :5] == 3.0).all() and np.isnan(fill[0, 5:]).all()
+    assert fusion_counts(sensor, fill) == {"kept": 90, "replaced": 0, "filled": 5, "invalidated": 0}
+    c = fusion_counts(sensor, rep)
+    assert sum(c.values()) + int((~np.isfinite(sensor) & ~np.isfinite(rep)).sum()) == sensor.size
+    with pytest.raises(InputError, match="fusion"):
+        fuse_depth(sensor, aligned, mask, mode="average")
+
+
+def test_a_refused_fit_with_fill_keeps_every_reading_inside_the_mask():
+    from silica_core.maths.geometry import recover_glass_depth
+
+    sensor = np.full((20, 20), 2.0, np.float32)
+    mask = np.ones((20, 20), bool)  # all glass: no background to fit on -> refused
+    d = np.linspace(0.1, 0.9, 400, dtype=np.float32).reshape(20, 20)
+    gd = recover_glass_depth(d, mask, sensor, fusion="fill")
+    assert not gd.alignment.ok and (gd.fused_depth == 2.0).all()
+    assert gd.counts == {"kept": 400, "replaced": 0, "filled": 0, "invalidated": 0}
+    gd = recover_glass_depth(d, mask, sensor)  # replace: the paper's rule drops them, and says so
+    assert np.isnan(gd.fused_depth).all() and gd.counts["invalidated"] == 400
