@@ -277,6 +277,18 @@ def http_cases() -> list[Case]:
         Case("depth_scale_zero", 422, ("bad_depth_scale",), files=_img_depth(depth_png16), data={"depth_scale": "0"}),
         Case("depth_scale_nan", 422, ("bad_depth_scale",), files=_img_depth(depth_png16), data={"depth_scale": "nan"}),
         Case("depth_scale_text", 422, ("bad_depth_scale",), files=_img_depth(depth_png16), data={"depth_scale": "abc"}),
+        Case("depth_scale_overflows", 422, ("bad_depth",), files=_img_depth(depth_png16), data={"depth_scale": "1e-300"},
+             note="readings / 1e-300 are infinite metres: used to be 200 with an all-invalid fused depth"),
+        Case("depth_scale_micrometres", 422, ("bad_depth",), files=_img_depth(depth_png16), data={"depth_scale": "1e9"},
+             note="every reading under 1 cm: used to be a fit marked ok and 0 m fused depth everywhere"),
+        Case("fusion_unknown", 422, ("bad_parameter",), files=_img_depth(depth_png16), data={"fusion": "average"}),
+        # --- what is echoed must be echoable: checked before any compute
+        Case("seq_outside_int64", 422, ("bad_parameter",), files=_img(png), data={"seq": str(2 ** 64)},
+             note="used to be computed, then answered 500 (orjson cannot write it)"),
+        Case("seq_not_an_integer", 422, ("bad_parameter",), files=_img(png), data={"seq": "1.5"}),
+        Case("stamp_nan", 422, ("bad_parameter",), files=_img(png), data={"stamp": "nan"},
+             note="NaN was null in JSON but NaN in msgpack"),
+        Case("frame_id_too_long", 422, ("bad_parameter",), files=_img(png), data={"frame_id": "x" * 1000}),
         # --- intrinsics
         Case("intrinsics_three_numbers", 422, ("bad_intrinsics",), files=_img(png), data={"intrinsics": "1,2,3"}),
         Case("intrinsics_not_numbers", 422, ("bad_intrinsics",), files=_img(png), data={"intrinsics": "a,b,c,d"}),
@@ -443,6 +455,12 @@ def ws_cases() -> list[WsCase]:
         WsCase("ws_frame_blob_outside_body", _OK_CONFIG, ("bad_frame",),
                then=lambda: (lambda h: b"SLF1" + struct.pack("<I", len(h)) + h)(
                    orjson.dumps({"seq": 1, "blobs": {"image": {"offset": 0, "length": 10_000}}}))),
+        WsCase("ws_frame_seq_outside_int64", _OK_CONFIG, ("bad_frame",),
+               then=lambda: (lambda h: b"SLF1" + struct.pack("<I", len(h)) + h)(
+                   b'{"seq": 18446744073709551616, "blobs": {}}')),
+        WsCase("ws_frame_seq_an_object", _OK_CONFIG, ("bad_frame",),
+               then=lambda: wire.pack({"seq": {"a": 1}}, {"image": png()}, magic=wire.FRAME_MAGIC)),
+        WsCase("ws_config_bad_fusion", orjson.dumps({"fusion": "average"}).decode(), ("bad_parameter",)),
         WsCase("ws_frame_no_image", _OK_CONFIG, ("bad_frame",),
                then=lambda: wire.pack({"seq": 3}, {"depth": b"x"}, magic=wire.FRAME_MAGIC)),
         WsCase("ws_frame_garbage_image", _OK_CONFIG, ("unsupported_format",),

@@ -13,6 +13,9 @@ from silica_core.maths.geometry import DEFAULT_MIN_POINTS, Alignment, Intrinsics
 
 #: Sensor depths beyond this many metres are refused as absurd (no RGB-D camera reaches it).
 MAX_SENSOR_DEPTH_M = 100.0
+#: A frame whose every reading is closer than this is refused too (no RGB-D camera reads that close):
+#: a depth_scale off by orders of magnitude, e.g. 1e9, gives micrometres that encode as 0 mm.
+MIN_SENSOR_DEPTH_M = 0.01
 
 
 @dataclass
@@ -41,6 +44,10 @@ def check_sensor_depth(depth: np.ndarray, image_hw: tuple[int, int]) -> np.ndarr
         raise InputError("depth has negative values (use 0 or NaN for invalid pixels)", code="bad_depth")
     if (d[finite] > MAX_SENSOR_DEPTH_M).any():
         raise InputError(f"depth has values above {MAX_SENSOR_DEPTH_M} m: wrong depth_scale?", code="bad_depth")
+    readings = d[finite & (d > 0)]
+    if readings.size and readings.max() < MIN_SENSOR_DEPTH_M:
+        raise InputError(f"every depth reading is closer than {MIN_SENSOR_DEPTH_M * 100:g} cm "
+                         f"(the farthest is {readings.max():.3g} m): wrong depth_scale?", code="bad_depth")
     d[~finite | (d <= 0)] = np.nan
     return d
 

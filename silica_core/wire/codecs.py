@@ -148,7 +148,11 @@ def decode_depth_png16(data: bytes, scale: float = 1000.0, *, max_pixels: int = 
         raise CodecError(f"cannot decode depth PNG: {exc}") from exc
     if units.min(initial=0) < 0 or units.max(initial=0) > 65535:
         raise CodecError("depth PNG values outside the 16-bit range", code="bad_depth")
-    out = (units / scale).astype(np.float32)
+    out = units / scale
+    if np.isinf(out).any() or (out > np.finfo(np.float32).max).any():  # a scale like 1e-300 overflows
+        raise InputError(f"depth_scale {scale:g} turns the readings into infinite metres: wrong depth_scale?",
+                         code="bad_depth")
+    out = out.astype(np.float32)
     out[units == 0] = np.nan
     return out
 

@@ -64,3 +64,19 @@ def test_a_bad_fusion_mode_is_refused(client, frame130):
         ws.send_text(orjson.dumps({"fusion": "fill"}).decode())
         ready = orjson.loads(ws.receive_text())
         assert ready["type"] == "ready" and ready["config"]["fusion"] == "fill"
+
+
+@pytest.mark.parametrize("scale", ["1e-300", "1e-3", "1e9"])
+def test_a_depth_scale_off_by_orders_of_magnitude_is_refused_before_compute(client, frame130, scale):
+    """1e-300 used to answer 200 with an all-invalid fused depth and 1e9 a fit marked ok with 0 m
+    everywhere; like 1e-3 (readings past 100 m) they are 422 bad_depth now."""
+    r = client.post("/v1/predict", files={"image": ("a.jpg", frame130["image"], "image/jpeg"),
+                                          "depth": ("d.png", frame130["depth"], "image/png")},
+                    data={"depth_scale": scale, "outputs": "fused_depth"})
+    assert r.status_code == 422, r.text
+    err = r.json()["error"]
+    assert err["code"] == "bad_depth" and "depth_scale" in err["message"]
+    ok = client.post("/v1/predict", files={"image": ("a.jpg", frame130["image"], "image/jpeg"),
+                                           "depth": ("d.png", frame130["depth"], "image/png")},
+                     data={"depth_scale": "1000", "outputs": "fused_depth"})
+    assert ok.status_code == 200
