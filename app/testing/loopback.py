@@ -24,13 +24,22 @@ class LoopbackServer:
         import uvicorn
 
         self.app = app
-        self.port = port or free_port()
+        # bind here and hand the socket to uvicorn: a port picked, released and bound again later could be
+        # taken by another test's server in between (an explicit port is bound by uvicorn itself)
+        self._sock = None
+        if port is None:
+            self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self._sock.bind(("127.0.0.1", 0))
+            port = self._sock.getsockname()[1]
+        self.port = port
         self.url = f"http://127.0.0.1:{self.port}"
         self.ready_timeout = ready_timeout
         cfg = uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning", access_log=False,
                              lifespan="on", ws_ping_interval=5, ws_ping_timeout=5, timeout_graceful_shutdown=2)
         self.server = uvicorn.Server(cfg)
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        sockets = [self._sock] if self._sock is not None else None
+        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": sockets}, daemon=True)
 
     def start(self, timeout: float | None = None) -> "LoopbackServer":
         import httpx
@@ -50,6 +59,8 @@ class LoopbackServer:
     def stop(self) -> None:
         self.server.should_exit = True
         self.thread.join(20)
+        if self._sock is not None:
+            self._sock.close()
 
     def __enter__(self) -> "LoopbackServer":
         return self.start()

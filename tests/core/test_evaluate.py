@@ -130,14 +130,14 @@ def test_grid_picture_is_written(tmp_path):
     assert (tmp_path / "g.png").stat().st_size > 100
 
 
-def test_cleargrasp_adapter_reads_the_shared_frames():
-    recs = cleargrasp_records("/work/shared/data")
+def test_cleargrasp_adapter_reads_the_shared_frames(shared_data):
+    recs = cleargrasp_records(str(shared_data))
     assert [r.name for r in recs] == ["cleargrasp_080", "cleargrasp_130"]
     it = load_item(recs[0])
     assert it.rgb.shape == (720, 1280, 3) and it.mask.shape == (720, 1280) and it.mask.any()
     assert it.intrinsics.fx == 921.0
     assert np.nanmax(it.depth) < 5 and np.isfinite(it.sensor_depth).any()
-    assert [r.name for r in open_records("/work/shared/data/glass_gt")] == [r.name for r in recs]
+    assert [r.name for r in open_records(str(shared_data / "glass_gt"))] == [r.name for r in recs]
 
 
 def test_unknown_dataset_is_refused(tmp_path):
