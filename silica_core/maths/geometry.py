@@ -44,7 +44,7 @@ class Intrinsics:
     def parse(cls, text: str) -> "Intrinsics":
         """Parse ``"fx,fy,cx,cy"``."""
         parts = [p.strip() for p in str(text).split(",")]
-        if len(parts) != 4:
+        if len(parts) != 4 or any("_" in p for p in parts):  # float() would read "1_0" as 10
             raise InputError("intrinsics must be four numbers 'fx,fy,cx,cy'", code="bad_intrinsics")
         try:
             return cls(*(float(p) for p in parts))

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from typing import Any, ClassVar, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from silica_core import wire
 from silica_core.errors import InputError
@@ -43,6 +43,8 @@ class _Fields(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     unknown_code: ClassVar[str] = "unknown_field"
+    #: fields read as numbers from text: Python's int() / float() would take "1_0" as 10
+    NUMERIC: ClassVar[frozenset] = frozenset({"depth_scale", "timeout_ms", "deadline_ms", "seq", "stamp", "intrinsics"})
 
     @classmethod
     def parse(cls, data: dict):
@@ -51,6 +53,10 @@ class _Fields(BaseModel):
         if unknown:
             raise InputError(f"unknown fields {unknown}; accepted: {', '.join(cls.model_fields)}",
                              code=cls.unknown_code)
+        for name, value in data.items():
+            if name in cls.NUMERIC and isinstance(value, str) and "_" in value:
+                raise InputError(f"{name}: {value!r} is not a plain number (no '_' separators)",
+                                 code=ERROR_CODES.get(name, "bad_parameter"))
         try:
             return cls.model_validate({k: v for k, v in data.items() if v is not None})
         except ValidationError as exc:
@@ -127,6 +133,8 @@ class FrameFields(_Fields):
                 if ":" not in part:
                     raise InputError(f"formats entries are 'output:encoding', got {part!r}", code="bad_format")
                 k, v = part.split(":", 1)
+                if k.strip() in pairs:
+                    raise InputError(f"formats names {k.strip()!r} twice", code="bad_format")
                 pairs[k.strip()] = v.strip()
             value = pairs
         if not isinstance(value, dict):
@@ -134,6 +142,14 @@ class FrameFields(_Fields):
         for k, v in value.items():
             wire.check_format(str(k), str(v))
         return {str(k): str(v) for k, v in value.items()}
+
+    @model_validator(mode="after")
+    def _formats_name_requested_outputs(self):
+        extra = sorted(set(self.formats) - set(self.outputs)) if self.outputs is not None else []
+        if extra:
+            raise InputError(f"formats names {', '.join(extra)}, which outputs does not ask for "
+                             f"({', '.join(self.outputs)})", code="bad_format")
+        return self
 
     @field_validator("intrinsics", mode="before")
     @classmethod

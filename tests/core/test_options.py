@@ -93,3 +93,22 @@ def test_the_route_publishes_the_declared_schema(small_pipeline):
     assert {k: v for k, v in form["properties"].items() if k not in ("image", "depth")} == \
         text_field_schema(PredictFields)
     assert {p["name"] for p in op["parameters"]} == set(PredictFields.model_fields)
+
+
+@pytest.mark.parametrize("fields,code", [
+    ({"intrinsics": "1_0,2,3,4"}, "bad_intrinsics"),  # float() reads "1_0" as 10
+    ({"seq": "1_0"}, "bad_parameter"),
+    ({"depth_scale": "1_000"}, "bad_depth_scale"),
+    ({"timeout_ms": "1_000"}, "bad_timeout"),
+    ({"outputs": "mask", "formats": "fused_depth:f32.zst"}, "bad_format"),  # a format for an output not asked for
+    ({"formats": "mask:rle,mask:png1"}, "bad_format"),  # the same output twice: no silent last-wins
+])
+def test_what_used_to_pass_silently_is_refused(fields, code):
+    with pytest.raises(InputError) as ei:
+        PredictFields.parse(fields)
+    assert ei.value.code == code
+
+
+def test_names_with_underscores_are_still_names():
+    f = PredictFields.parse({"outputs": "fused_depth", "formats": "fused_depth:f32.zst", "frame_id": "cam_0"})
+    assert f.outputs == ("fused_depth",) and f.frame_id == "cam_0"
