@@ -6,9 +6,10 @@ Diffusion 2 configs of ``silica_core.model.factory.sd2_configs`` with seeded ran
 straight on the device and never saved), and measures in one run:
 
 1. the matrix-product ceiling of this GPU per dtype (a large ``torch.matmul``);
-2. the FLOPs of one step per image size (``FlopCounterMode`` on meta-device copies);
+2. the FLOPs of one step per image size (``FlopCounterMode`` on meta-device copies: ``bench/flops.py``);
 3. accuracy: fp16 / bf16 step outputs against the fp32 step on the same synthetic images (mask IoU,
-   disparity relative L2; fp32 is strict IEEE fp32 here, TF32 off);
+   disparity relative L2; fp32 is strict IEEE fp32 here, TF32 off), against the tolerance in
+   ``bench/accuracy.py``;
 4. the matrix: per dtype, size and batch size, the service's call ``pipe.forward(batch)`` (host
    batch in, host maps out): frames/s, p50 / p90 latency per batch, peak GPU memory, achieved
    TFLOP/s and its share of the ceiling. Cells are time-boxed; a cell predicted to run past its box
@@ -54,6 +55,8 @@ T0 = time.perf_counter()
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from accuracy import TOLERANCE, output_error  # noqa: E402  (bench/accuracy.py, beside this script)
+from flops import count_flops, count_flops_modules  # noqa: E402  (bench/flops.py)
 
 from silica_core.model import accel  # noqa: E402
 from silica_core.model.config import SilicaConfig  # noqa: E402
@@ -401,7 +404,7 @@ class Bench:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.out_dir / "gpu_bench.json"
         self.r: dict = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-                        "env": self.env(), "tolerance": accel.TOLERANCE, "ceiling": {}, "flops": {},
+                        "env": self.env(), "tolerance": TOLERANCE, "ceiling": {}, "flops": {},
                         "accuracy": [], "matrix": [], "variants": [], "stages": [], "skipped": [],
                         "errors": [], "aims": {}}
         self.refs: dict = {}  # size -> fp32 maps of the accuracy images
@@ -447,12 +450,13 @@ class Bench:
     def flops(self, pipe) -> None:
         for (h, w) in self.a.sizes:
             t0 = time.perf_counter()
-            f1 = accel.count_flops(pipe, 1, h, w)
+            f1 = count_flops(pipe, 1, h, w)
             self.r["flops"][f"{h}x{w}"] = {"per_image": f1, "tflop_per_image": round(f1["total"] / 1e12, 4),
                                            "count_s": round(time.perf_counter() - t0, 2)}
             self.r["flops"][f"{h}x{w}"]["frame"] = FRAME_OF.get(f"{h}x{w}", "")
             log(f"FLOPs {h}x{w}: {f1['total'] / 1e12:.3f} TFLOP/image "
-                f"(encode {f1['vae_encode'] / 1e12:.3f}, U-Net x2 {f1['unet'] / 1e12:.3f}, decode x2 {f1['vae_decode'] / 1e12:.3f})")
+                f"(encode {f1['vae_encode'] / 1e12:.3f}, U-Net x2 {f1['unet'] / 1e12:.3f}, "
+                f"decode x2 {f1['vae_decode'] / 1e12:.3f})")
         self.save()
 
     def flop_total(self, h, w, n) -> float:
@@ -479,7 +483,7 @@ class Bench:
                 continue
             if key not in self.refs:
                 continue
-            err = accel.output_error(self.refs[key], out, threshold=pipe.config.mask_threshold)
+            err = output_error(self.refs[key], out, threshold=pipe.config.mask_threshold)
             self.r["accuracy"].append({"dtype": dtype_name, "size": key, "images": self.a.acc_batch, **err})
             log(f"accuracy {dtype_name} {key}: mask IoU {err['mask_iou']:.4f}, disparity rel L2 "
                 f"{err['disparity_rel_l2']:.2e}, within tolerance: {err['within_tolerance']}")
@@ -620,13 +624,12 @@ class Bench:
                 if name == "pipeline":
                     base_out[n] = out
                 elif n in base_out:
-                    cell["error_vs_pipeline"] = accel.output_error(base_out[n], out,
-                                                                   threshold=pipe.config.mask_threshold)
+                    cell["error_vs_pipeline"] = output_error(base_out[n], out, threshold=pipe.config.mask_threshold)
                 ref = self.refs.get(f"{h}x{w}")
                 if ref is not None:
                     k = min(n, ref.shape[0] // 2)
-                    cell["error_vs_fp32"] = accel.output_error(first_k(ref, k), first_k(out, k),
-                                                               threshold=pipe.config.mask_threshold)
+                    cell["error_vs_fp32"] = output_error(first_k(ref, k), first_k(out, k),
+                                                         threshold=pipe.config.mask_threshold)
                 rec["cells"].append(cell)
                 ok = cell.get("error_vs_pipeline", {}).get("within_tolerance", True)
                 log(f"variant {name} b={n}: p50 {cell['p50_ms']:.1f} ms, {cell['fps']:.1f} frames/s, "
@@ -782,7 +785,8 @@ class Bench:
                 f"b={c['batch']} {c['p50_ms']:.1f} ms {c['fps']:.1f} f/s" + (
                     "" if c.get("error_vs_pipeline", {}).get("within_tolerance", True) else " OUT OF TOLERANCE")
                 if c.get("p50_ms") else f"b={c['batch']} {c.get('skipped') or 'error'}" for c in v["cells"])
-            lines.append(f"variant {v.get('group', 'main')[:7]:7} {v['variant']:18} {cells}" + (f"  ERROR {v['error'][:80]}" if v.get("error") else ""))
+            lines.append(f"variant {v.get('group', 'main')[:7]:7} {v['variant']:18} {cells}"
+                         + (f"  ERROR {v['error'][:80]}" if v.get("error") else ""))
         for k, v in self.r.get("scheduler", {}).items():
             if v.get("measured"):
                 lines.append(f"scheduler {k}: max_batch_size {v['max_batch_size']} "
@@ -827,8 +831,8 @@ def flops_only(args) -> int:
            "torch": torch.__version__, "unet_parameters": sum(p.numel() for p in unet.parameters()),
            "vae_parameters": sum(p.numel() for p in vae.parameters()), "sizes": {}}
     for (h, w) in args.sizes:
-        f = accel.count_flops_modules(unet, vae, 1, h, w)
-        f2 = accel.count_flops_modules(unet, vae, 2, h, w)
+        f = count_flops_modules(unet, vae, 1, h, w)
+        f2 = count_flops_modules(unet, vae, 2, h, w)
         res["sizes"][f"{h}x{w}"] = {"per_image_flops": f, "tflop": {k: round(v / 1e12, 3) for k, v in f.items()},
                                     "linear_in_batch": f2["total"] == 2 * f["total"]}
         print(f"{h}x{w}: " + ", ".join(f"{k} {v / 1e12:.3f} TFLOP" for k, v in f.items()), flush=True)

@@ -23,10 +23,9 @@ of both outputs, clamp, channel mean, map to [0, 1]); only *how* it runs changes
 Every option that cannot apply on this device is recorded in :attr:`AcceleratedForward.applied` as
 ``"no-op: <why>"`` rather than raising, so the same service settings run on CPU and GPU.
 
-``count_flops(pipe, batch, height, width)`` counts the step's floating-point operations with
-``torch.utils.flop_counter.FlopCounterMode`` on meta-device copies of the pipe's U-Net and VAE (no
-memory, no compute, about a second even for Stable Diffusion 2 sizes). ``output_error`` compares two
-step outputs (mask IoU, disparity relative L2) against :data:`TOLERANCE`.
+What only the GPU bench needs lives beside it: the step's FLOP count in ``bench/flops.py``
+(``count_flops``, ``count_flops_modules``, ``meta_modules``) and the accuracy tolerance and output
+comparison in ``bench/accuracy.py`` (``TOLERANCE``, ``output_error``).
 """
 
 from __future__ import annotations
@@ -37,17 +36,9 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
-import numpy as np
 import torch
 
 log = logging.getLogger(__name__)
-
-#: How far a reduced-precision (or compiled, or graph-replayed) step may move from the fp32 eager step.
-#: ``mask_iou_min``: IoU of the thresholded glass masks (mean over images; two empty masks count 1.0);
-#: ``disparity_rel_l2_max``: ||d - d_ref||_2 / ||d_ref||_2 per image, mean over images;
-#: ``glass_prob_max_abs``: largest absolute change of the glass probability (reported, not gated:
-#: one pixel may move a lot while the mask barely changes).
-TOLERANCE = {"mask_iou_min": 0.95, "disparity_rel_l2_max": 0.02}
 
 _ATTENTION = ("auto", "flash", "efficient", "cudnn", "math")
 
@@ -367,97 +358,3 @@ def accelerate_pipeline(pipe, *, compile: bool = False, cuda_graphs: bool = Fals
     pipe._forward_tensor = acc
     return acc
 
-
-# ----------------------------------------------------------------------------------------------
-# FLOPs
-
-
-def meta_modules(unet, vae):
-    """Meta-device copies (same class and config, no storage) of a U-Net and a VAE."""
-    with torch.device("meta"):
-        return type(unet).from_config(unet.config), type(vae).from_config(vae.config)
-
-
-def count_flops_modules(unet, vae, batch: int, height: int, width: int, *, embed_len: int = 77,
-                        unet_in_channels: int | None = None) -> dict:
-    """FLOPs of one step (``batch`` images of ``height x width``, both tasks) per stage.
-
-    ``unet`` / ``vae`` should be meta-device modules (see :func:`meta_modules`); attention counts
-    as the matrix products ``scaled_dot_product_attention`` decomposes into there (4 * L^2 * d per
-    head). Returns ``{"vae_encode", "unet", "vae_decode", "total"}`` in FLOPs (multiply-add = 2).
-    """
-    from torch.utils.flop_counter import FlopCounterMode
-
-    dev = next(unet.parameters()).device
-    latent = int(vae.config.latent_channels)
-    in_ch = int(unet_in_channels or unet.config.in_channels)
-    cross = unet.config.cross_attention_dim
-    cross = int(cross[0] if isinstance(cross, (list, tuple)) else cross)
-    n2 = 2 * batch
-    out = {}
-    with torch.inference_mode():
-        x = torch.empty(batch, 3, height, width, device=dev)
-        with FlopCounterMode(display=False) as fc:
-            z = vae.encode(x).latent_dist.mode()
-        out["vae_encode"] = int(fc.get_total_flops())
-        z = torch.empty(n2, in_ch, z.shape[2], z.shape[3], device=dev)
-        cond = torch.empty(n2, embed_len, cross, device=dev)
-        t = torch.full((n2,), 999, device=dev, dtype=torch.long)
-        labels = None
-        if unet.config.class_embed_type is not None:
-            labels = torch.empty(n2, int(unet.config.projection_class_embeddings_input_dim or 4), device=dev)
-        with FlopCounterMode(display=False) as fc:
-            pred = unet(z, t, encoder_hidden_states=cond, class_labels=labels, return_dict=False)[0]
-        out["unet"] = int(fc.get_total_flops())
-        with FlopCounterMode(display=False) as fc:
-            vae.decode(pred[:, :latent], return_dict=False)
-        out["vae_decode"] = int(fc.get_total_flops())
-    out["total"] = out["vae_encode"] + out["unet"] + out["vae_decode"]
-    return out
-
-
-def count_flops(pipe, batch: int, height: int, width: int) -> dict:
-    """FLOPs of ``pipe``'s single step on ``batch`` padded images of ``height x width`` (meta device:
-    no memory and no compute, whatever device the pipe is on)."""
-    unet, vae = meta_modules(pipe.unet, pipe.vae)
-    return count_flops_modules(unet, vae, batch, height, width, embed_len=int(pipe.seg_embedding.shape[1]),
-                               unet_in_channels=pipe.unet_in_channels)
-
-
-# ----------------------------------------------------------------------------------------------
-# output comparison
-
-
-def output_error(ref: np.ndarray | torch.Tensor, test: np.ndarray | torch.Tensor, *, threshold: float = 0.5) -> dict:
-    """Compare two step outputs ``[2N, H, W]`` (N glass maps, then N disparity maps).
-
-    Returns mean ``mask_iou`` (masks ``> threshold``; two empty masks = 1.0), ``glass_prob_max_abs``,
-    mean ``disparity_rel_l2`` (``||d - d_ref|| / ||d_ref||`` per image), ``disparity_max_abs``, the
-    share of reference glass pixels within 0.01 of the threshold (how brittle the IoU is), and
-    ``nonfinite`` (NaN / inf values in ``test``, e.g. fp16 overflow) and ``within_tolerance`` against
-    :data:`TOLERANCE` (false when anything is non-finite).
-    """
-    ref = np.asarray(ref.float().cpu() if isinstance(ref, torch.Tensor) else ref, dtype=np.float64)
-    test = np.asarray(test.float().cpu() if isinstance(test, torch.Tensor) else test, dtype=np.float64)
-    if ref.shape != test.shape or ref.ndim != 3 or ref.shape[0] % 2:
-        raise ValueError(f"expected two [2N, H, W] arrays of one shape, got {ref.shape} and {test.shape}")
-    n = ref.shape[0] // 2
-    ious, rels = [], []
-    for i in range(n):
-        a, b = ref[i] > threshold, test[i] > threshold
-        union = np.logical_or(a, b).sum()
-        ious.append(1.0 if union == 0 else float(np.logical_and(a, b).sum() / union))
-        d_ref, d = ref[n + i], test[n + i]
-        denom = float(np.linalg.norm(d_ref))
-        rels.append(float(np.linalg.norm(d - d_ref)) / max(denom, 1e-12))
-    err = {
-        "mask_iou": float(np.mean(ious)),
-        "glass_prob_max_abs": float(np.abs(test[:n] - ref[:n]).max()),
-        "disparity_rel_l2": float(np.mean(rels)),
-        "disparity_max_abs": float(np.abs(test[n:] - ref[n:]).max()),
-        "near_threshold_share": float((np.abs(ref[:n] - threshold) < 0.01).mean()),
-        "nonfinite": int((~np.isfinite(test)).sum()),
-    }
-    err["within_tolerance"] = bool(err["nonfinite"] == 0 and err["mask_iou"] >= TOLERANCE["mask_iou_min"]
-                                   and err["disparity_rel_l2"] <= TOLERANCE["disparity_rel_l2_max"])
-    return err

@@ -431,7 +431,7 @@ def _shift(img: np.ndarray, dx: float, dy: float) -> np.ndarray:
     return img[ys][:, xs]
 
 
-def _sensor(rng, bg_depth: np.ndarray, depth: np.ndarray, mask: np.ndarray, pane_id: np.ndarray,
+def _sensor(rng, bg_depth: np.ndarray, depth: np.ndarray, mask: np.ndarray, pane_id: np.ndarray,  # noqa: ARG001
             scene: Scene) -> np.ndarray:
     """A D435-like raw reading: sees through (or drops out on) glass, holes, noise, mm steps."""
     H, W = bg_depth.shape

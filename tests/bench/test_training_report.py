@@ -41,5 +41,6 @@ def test_report_collects_stages_models_and_ablations(tmp_path):
     assert a["runs"]["positional"]["test"]["segmentation"]["glass_iou"] == 0.2
     assert a["runs"]["clip"]["test"] is None and "--task-switcher positional" in a["runs"]["positional"]["command"]
     # the markdown row of the shipped model: IoU 70.0 / 50.0, AbsRel 0.250, filter gain 0.9 / 0.3
-    assert "| shipped: stage 4, synthetic test | 70.0 | 50.0 | - | - | 0.250 | - | 1.200 | 0.900 | 0.300 | 3.00x | - |" in r.stdout
+    row = "| shipped: stage 4, synthetic test | 70.0 | 50.0 | - | - | 0.250 | - | 1.200 | 0.900 | 0.300 | 3.00x | - |"
+    assert row in r.stdout
     assert "(not evaluated)" in r.stdout

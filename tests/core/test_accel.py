@@ -1,6 +1,7 @@
 """silica_core.model.accel on the CPU: the accelerated step computes what the pipeline computes, the CUDA-only
-options say they are no-ops here, the FLOP counter agrees with a real run and with the issue's SD2
-figures, and the output comparison catches what it should."""
+options say they are no-ops here, and bad options are refused. The bench-only parts that used to live
+there (the FLOP counter, the output comparison and its tolerance) are in bench/flops.py and
+bench/accuracy.py, tested in tests/bench/test_gpu_smoke.py."""
 
 from __future__ import annotations
 
@@ -8,8 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from silica_core.model import accel
-from silica_core.model.accel import TOLERANCE, accelerate_pipeline, count_flops, output_error
+from silica_core.model.accel import accelerate_pipeline
 from silica_core.model.pipeline import PreparedImage, SilicaPipeline
 
 
@@ -70,8 +70,7 @@ def test_fused_qkv_math_attention_and_channels_last_stay_in_tolerance(pipe, x):
         conv = pipe.unet.conv_in.weight
         assert conv.is_contiguous(memory_format=torch.channels_last) and not conv.is_contiguous()
         out = pipe._forward_tensor(x)
-        err = output_error(ref, out)
-        assert err["within_tolerance"], err
+        # well inside the bench's TOLERANCE (tests/bench/test_gpu_smoke.py checks that one); NaN fails too
         assert float((out - ref).abs().max()) < 1e-4
     finally:
         acc.restore()
@@ -134,73 +133,3 @@ def test_compile_captures_the_step_once(pipe, x):
         acc.restore()
         torch._dynamo.reset()
 
-
-def test_count_flops_matches_a_real_run_and_is_linear(pipe):
-    from torch.nn.attention import SDPBackend, sdpa_kernel
-    from torch.utils.flop_counter import FlopCounterMode
-
-    f1 = count_flops(pipe, 1, 64, 128)
-    f2 = count_flops(pipe, 2, 64, 128)
-    assert set(f1) == {"vae_encode", "unet", "vae_decode", "total"}
-    assert all(v > 0 for v in f1.values())
-    assert f1["total"] == f1["vae_encode"] + f1["unet"] + f1["vae_decode"]
-    assert f2["total"] == 2 * f1["total"]
-    assert f1["vae_decode"] > f1["vae_encode"]  # two maps decoded, one image encoded
-    # the real CPU step, attention forced to the math path (so its matmuls are counted too)
-    x = torch.zeros(2, 3, 64, 128)
-    with sdpa_kernel([SDPBackend.MATH]), FlopCounterMode(display=False) as fc:
-        pipe._forward_tensor(x)
-    assert fc.get_total_flops() == f2["total"]
-
-
-def test_sd2_flops_match_the_issue():
-    """The issue's figures: ~9.2 TFLOP per 480x640 frame (encode 1.3, U-Net x2 1.9, decode x2 5.9)
-    and ~25 TFLOP per 768x1024 frame, on the SD2 configs (meta device: no memory, ~1 s)."""
-    from diffusers import AutoencoderKL, UNet2DConditionModel
-
-    from silica_core.model.factory import sd2_configs
-
-    cfg = sd2_configs()
-    with torch.device("meta"):
-        unet, vae = UNet2DConditionModel(**cfg["unet"]), AutoencoderKL(**cfg["vae"])
-    assert 860e6 < sum(p.numel() for p in unet.parameters()) < 870e6
-    f = accel.count_flops_modules(unet, vae, 1, 480, 640)
-    assert f["vae_encode"] / 1e12 == pytest.approx(1.3, abs=0.05)
-    assert f["unet"] / 1e12 == pytest.approx(1.9, abs=0.05)
-    assert f["vae_decode"] / 1e12 == pytest.approx(5.9, abs=0.05)
-    assert f["total"] / 1e12 == pytest.approx(9.2, abs=0.1)
-    big = accel.count_flops_modules(unet, vae, 1, 768, 1024)
-    assert big["total"] / 1e12 == pytest.approx(25.3, abs=0.3)
-
-
-def test_output_error():
-    rng = np.random.default_rng(0)
-    ref = rng.uniform(0, 1, (4, 16, 16)).astype(np.float32)  # 2 glass maps, 2 disparity maps
-    same = output_error(ref, ref.copy())
-    assert same["mask_iou"] == 1.0 and same["disparity_rel_l2"] == 0.0 and same["within_tolerance"]
-    assert same["nonfinite"] == 0
-    # a disparity off by 5% fails; 0.5% passes
-    far = ref.copy()
-    far[2:] *= 1.05
-    assert output_error(ref, far)["disparity_rel_l2"] == pytest.approx(0.05, rel=1e-3)
-    assert not output_error(ref, far)["within_tolerance"]
-    near = ref.copy()
-    near[2:] *= 1.005
-    assert output_error(ref, near)["within_tolerance"]
-    # flipping the glass mask of one image halves the mean IoU
-    flip = ref.copy()
-    flip[0] = 1.0 - flip[0]
-    e = output_error(ref, flip)
-    assert e["mask_iou"] == pytest.approx(0.5, abs=0.01) and not e["within_tolerance"]
-    # fp16 overflow shows up as non-finite and never passes
-    bad = ref.copy()
-    bad[3, 0, 0] = np.nan
-    e = output_error(ref, bad)
-    assert e["nonfinite"] == 1 and not e["within_tolerance"]
-    # two empty masks agree fully; torch tensors are accepted
-    empty = np.zeros((2, 8, 8), np.float32)
-    empty[1] = 0.3
-    assert output_error(torch.from_numpy(empty), torch.from_numpy(empty))["mask_iou"] == 1.0
-    with pytest.raises(ValueError):
-        output_error(ref, ref[:2])
-    assert TOLERANCE["mask_iou_min"] <= 1.0

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from silica_core.training.datasets import folder_records
 from silica_core.errors import InputError
+from silica_core.training.datasets import folder_records
 from silica_core.training.synth import write_split
 from silica_core.training.train import TrainConfig, normalize_disparity, train
 
@@ -37,6 +37,22 @@ def test_normalize_disparity_quantiles():
     assert n[19, 49] == -1.0 and n[0, 1] == 1.0  # far = -1, near = +1
 
 
+def test_the_stage_modules_names_are_importable_from_train():
+    """train.py is the loop; what it defined before the split into stage modules is re-exported."""
+    from silica_core.training import config, data, export, start, state, step, vae, validate
+    from silica_core.training import train as loop
+
+    homes = {config: ["TrainConfig"], data: ["normalize_disparity", "_resize", "load_pairs", "to_unit"],
+             start: ["init_checkpoint"], step: ["_autocast", "_lr_factor", "LatentSet", "Conditioning", "joint_step"],
+             vae: ["vae_batch_from", "train_vae", "encode", "encode_targets", "_latent_key", "latent_scaling"],
+             state: ["save_state", "latest_state"], export: ["build_pipeline", "export", "export_state", "ship"],
+             validate: ["validate"]}
+    for mod, names in homes.items():
+        for name in names:
+            assert getattr(loop, name) is getattr(mod, name), name
+    assert sorted([n for ns in homes.values() for n in ns] + ["train"]) == sorted(loop.__all__)
+
+
 def test_short_run_lowers_the_loss(tmp_path, data):
     s = train(cfg(tmp_path, data, steps=40, ckpt_every=0, lr=2e-3), progress=False)
     first = np.mean([h["loss"] for h in s["history_tail"]])
@@ -64,7 +80,7 @@ def test_resume_is_bitwise_exact(tmp_path, data):
 
 
 def test_resume_with_a_new_lr_or_length_uses_them(tmp_path, data):
-    from silica_core.training.train import _lr_factor
+    from silica_core.training.step import _lr_factor
 
     train(cfg(tmp_path, data), progress=False, stop_after=4)
     s = train(cfg(tmp_path, data, steps=10, lr=3e-4), progress=False)  # longer, lower lr
@@ -105,7 +121,7 @@ def test_single_task_and_bad_configs(tmp_path, data):
 
 def test_export_state_matches_the_final_export(tmp_path, data):
     from silica_core.model.pipeline import SilicaPipeline
-    from silica_core.training.train import export_state
+    from silica_core.training.export import export_state
 
     train(cfg(tmp_path, data, steps=2, ckpt_every=2), progress=False)
     d = export_state(tmp_path)
