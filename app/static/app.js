@@ -218,6 +218,10 @@ async function run() {
     setStatus(`Done in ${(performance.now() - t0).toFixed(0)} ms (request ${doc.request_id}).`);
   } catch (err) {
     document.body.dataset.state = "error";
+    // the previous run's pictures and figures must not stay on screen under this error
+    $("results").hidden = true;
+    $("details").hidden = true;
+    $("downloads").replaceChildren();
     setStatus(String(err.message || err), true);
   } finally {
     $("run").disabled = false;

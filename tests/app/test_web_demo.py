@@ -108,3 +108,28 @@ def test_web_demo_with_a_depth_only_checkpoint(loopback, data, tmp_path):
             assert (st["w"], st["h"]) == (1280, 720) and st["std"] > 10, (cid, st)
         links = set(page.eval_on_selector_all("#downloads a", "as => as.map(a => a.download)"))
         assert {"depth_map.png", "fused_depth_mm.png"} <= links and "mask.png" not in links
+
+
+@pytest.mark.browser
+def test_web_demo_first_load_shows_no_empty_results_and_an_error_clears_the_last_run(small_pipeline, loopback,
+                                                                                     data, tmp_path):
+    srv = loopback(create_app(make_settings(), pipeline=small_pipeline))
+    not_an_image = tmp_path / "notes.jpg"
+    not_an_image.write_bytes(b"this is not a JPEG at all")
+    with demo_page(srv.url) as page:
+        # first load: no empty black canvases, no empty cards (the grid rules used to override `hidden`)
+        for sel in ("#results", "#details", "#c-overlay", "#c-disparity"):
+            assert not page.is_visible(sel), sel
+        page.set_input_files("#image", str(data / "glass_gt" / "cleargrasp_080_rgb.jpg"))
+        page.click("#run")
+        page.wait_for_function("['done', 'error'].includes(document.body.dataset.state)", timeout=60_000)
+        assert page.evaluate("document.body.dataset.state") == "done", page.inner_text("#status")
+        assert page.is_visible("#results") and page.is_visible("#details")
+        assert page.eval_on_selector_all("#downloads a", "as => as.length") > 0
+        # then a failing run: the error is shown, and the previous run's pictures and figures are gone
+        page.set_input_files("#image", str(not_an_image))
+        page.click("#run")
+        page.wait_for_function("document.body.dataset.state === 'error'", timeout=60_000)
+        assert "415" in page.inner_text("#status") or "unsupported" in page.inner_text("#status")
+        assert not page.is_visible("#results") and not page.is_visible("#details")
+        assert page.eval_on_selector_all("#downloads a", "as => as.length") == 0
