@@ -4,7 +4,8 @@
 # request and the demo page. An editable install can hide what a plain `pip install .` lacks (packaged
 # weights, static files, imports that only work next to the source tree); this does not.
 #
-#   bash scripts/check_wheel.sh            (run by .ci/run; about a minute with a warm pip cache)
+#   bash scripts/check_wheel.sh            (run by .ci/run; about two minutes with a warm pip cache)
+# Then the same for the robot's install: the silica-client wheel alone, in another venv, with no torch.
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 PYTHON="${PYTHON:-python3}"
@@ -94,4 +95,41 @@ assert page.status_code == 200 and "SILICA" in page.text, page.status_code
 js = httpx.get(f"{base}/static/app.js", timeout=10)
 assert js.status_code == 200 and "v1/predict" in js.text, js.status_code
 print(f"check_wheel: ok: RGB-D request answered ({doc['model']}, alignment ok={doc['alignment']['ok']}), demo page served")
+EOF
+
+# the robot's install: the silica-client wheel alone, in another fresh venv, against the same server
+echo "check_wheel: building and installing the silica-client wheel (no torch, no service)"
+PYTHON="$PYTHON" bash "$ROOT/scripts/build_client_wheel.sh" "$WORK/client-dist" > /dev/null
+"$PYTHON" -m venv "$WORK/client-venv"
+"$WORK/client-venv/bin/pip" install -q --upgrade pip
+CLIENT_WHEEL="$(ls "$WORK"/client-dist/silica_client-*.whl)"
+"$WORK/client-venv/bin/pip" install -q -c "$ROOT/constraints.txt" "${CLIENT_WHEEL}[stream]"
+"$WORK/client-venv/bin/python" - "$PORT" <<'EOF'
+import importlib.util
+import sys
+import threading
+
+import numpy as np
+
+missing = [m for m in ("torch", "diffusers", "transformers", "fastapi", "app", "clients") if importlib.util.find_spec(m)]
+assert not missing, f"the client install brought {missing}"
+from silica_client import SilicaClient
+
+url = f"http://127.0.0.1:{sys.argv[1]}"
+h, w = 120, 160
+rgb = np.dstack([np.tile(np.linspace(0, 255, w, dtype=np.uint8), (h, 1))] * 3)
+metres = np.tile(np.linspace(1.5, 2.5, w, dtype=np.float32), (h, 1))
+r = SilicaClient(url).predict(rgb, depth=metres, depth_units="m", intrinsics=(100, 100, 80, 60),
+                              outputs=["mask", "fused_depth", "points"], fusion="fill")
+assert r.fused_depth.shape == (h, w) and r.points.shape[1] == 3 and r.alignment is not None, r.header
+assert r.fusion["mode"] == "fill" and r.fusion["invalidated"] == 0, r.fusion
+got = threading.Event()
+s = SilicaClient(url).stream(outputs=["mask"], on_event=lambda ev: got.set() if ev.kind == "result" else None)
+s.start()
+try:
+    s.send(rgb)
+    assert got.wait(60), "no stream result"
+finally:
+    s.close()
+print(f"check_wheel: ok: silica-client alone (no torch, no app) predicted and streamed against {url}")
 EOF
