@@ -344,18 +344,26 @@ async def run_once(cfg: LoadConfig, rate: Optional[float] = None, duration: Opti
     return rep
 
 
+#: A step is sustained only when it completed, inside its window, at least this share of what it offered:
+#: a step that achieves a quarter less than it is offered has a growing queue, whatever its p99.
+SUSTAINED_SHARE = 0.95
+
+
 def _meets(step: dict, bound_ms: float, max_error: float) -> bool:
     p99 = step["latency_ms"]["p99"]
     total = max(1, step["completed"] + step["client_dropped"])
     ok = step["status_counts"].get("200", step["status_counts"].get("result", 0))
     errors = (total - ok) / total
-    return p99 is not None and p99 <= bound_ms and errors <= max_error
+    kept_up = step["achieved_rate"] >= SUSTAINED_SHARE * step["offered_rate"]
+    return p99 is not None and p99 <= bound_ms and errors <= max_error and kept_up
 
 
 async def sweep(cfg: LoadConfig, *, bound_ms: float, rate_max: float, step_duration: float, bisect: int = 3,
                 max_error: float = 0.01) -> dict:
-    """Highest open-loop rate whose p99 (of 200s) stays under ``bound_ms`` with at most ``max_error`` of
-    requests failing: double from ``cfg.rate`` until it breaks, then bisect ``bisect`` times."""
+    """Highest open-loop rate the service sustains: p99 (of 200s) under ``bound_ms``, at most ``max_error``
+    of requests failing, and achieved >= ``SUSTAINED_SHARE`` x offered (no growing queue). Doubles from
+    ``cfg.rate`` until a step fails, then bisects ``bisect`` times. Rates in the summary are the steps'
+    realised offered rates, not the nominal ones asked of the load generator."""
     steps, good, bad = [], None, None
     rate = cfg.rate
     while rate <= rate_max:
@@ -376,8 +384,16 @@ async def sweep(cfg: LoadConfig, *, bound_ms: float, rate_max: float, step_durat
     steps.sort(key=lambda s: s["offered_rate"])
     for s in steps[:-1]:
         s["samples"] = []  # keep the JSON small: only the heaviest step keeps its samples
+    met = [s for s in steps if s["meets_bound"]]
+    over = [s for s in steps if not s["meets_bound"]]
+    best = max(met, key=lambda s: s["offered_rate"]) if met else None
+    first_over = min(over, key=lambda s: s["offered_rate"]) if over else None
     return {"config": {**cfg.public(), "mode": "open"}, "sweep": True, "p99_bound_ms": bound_ms,
-            "max_error": max_error, "max_rate_under_bound": good, "first_rate_over_bound": bad, "steps": steps}
+            "max_error": max_error, "sustained_share": SUSTAINED_SHARE,
+            "max_rate_under_bound": best["offered_rate"] if best else None,
+            "achieved_at_max_rate": best["achieved_rate"] if best else None,
+            "first_rate_over_bound": first_over["offered_rate"] if first_over else None,
+            "max_nominal_rate_under_bound": good, "steps": steps}
 
 
 def _print(rep: dict, out=None) -> None:
@@ -398,7 +414,11 @@ def _print(rep: dict, out=None) -> None:
     if rep.get("sweep"):
         for s in rep["steps"]:
             print(("ok  " if s["meets_bound"] else "over") + "  " + line(s), file=out)
-        print(f"highest rate with p99 <= {rep['p99_bound_ms']:.0f} ms: {rep['max_rate_under_bound']}", file=out)
+        best = rep["max_rate_under_bound"]
+        share = rep.get("sustained_share", SUSTAINED_SHARE)
+        print(f"highest sustained rate (p99 <= {rep['p99_bound_ms']:.0f} ms, achieved >= {share:.0%} of offered): "
+              + (f"{best:.2f}/s offered, {rep['achieved_at_max_rate']:.2f}/s achieved" if best is not None
+                 else "none of the steps"), file=out)
     else:
         print(line(rep), file=out)
 

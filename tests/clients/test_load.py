@@ -59,7 +59,7 @@ def test_sweep_finds_a_rate_under_the_bound(served, data_dir, tmp_path):
           "--out", str(out), "--no-progress"])
     rep = _read(out)
     assert rep["sweep"] and len(rep["steps"]) >= 2
-    assert rep["max_rate_under_bound"] is not None and rep["max_rate_under_bound"] >= 2
+    assert rep["max_rate_under_bound"] is not None and rep["max_rate_under_bound"] >= 1.5  # realised, about 2
     assert out.with_suffix(".png").exists()
 
 
@@ -87,3 +87,23 @@ def test_find_images_skips_depth_and_masks(data_dir):
     assert [p.name for p in found] == ["cleargrasp_080_rgb.jpg", "cleargrasp_130_rgb.jpg"]
     with pytest.raises(SystemExit):
         find_images([str(data_dir / "nope")])
+
+
+def test_a_step_that_falls_behind_its_offered_rate_is_not_sustained():
+    """The sweep used to call a step sustained at 5.0/s while it achieved 3.9/s (its queue was growing)."""
+    step = {"latency_ms": {"p99": 1500.0}, "completed": 40, "client_dropped": 0, "status_counts": {"200": 40},
+            "offered_rate": 5.0, "achieved_rate": 3.9}
+    assert not _meets(step, 2000.0, 0.01)
+    assert _meets({**step, "achieved_rate": 4.9}, 2000.0, 0.01)
+
+
+def test_the_sweep_summary_speaks_in_realised_rates(served, data_dir, tmp_path, capsys):
+    out = tmp_path / "sweep.json"
+    main([served.url, "--images", str(data_dir / "nyu" / "nyu_bookstore_160x120_rgb.jpg"), "--sweep", "--rate", "2",
+          "--rate-max", "4", "--step-duration", "1", "--bisect", "0", "--p99-max", "60000", "--outputs", "mask",
+          "--out", str(out), "--no-progress"])
+    rep = _read(out)
+    met = [s for s in rep["steps"] if s["meets_bound"]]
+    assert rep["max_rate_under_bound"] == max(s["offered_rate"] for s in met)  # a realised rate, from a step
+    assert all(s["achieved_rate"] >= 0.95 * s["offered_rate"] for s in met)
+    assert "highest sustained rate" in capsys.readouterr().out
