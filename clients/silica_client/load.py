@@ -127,6 +127,7 @@ def summarise(cfg: LoadConfig, samples: list[Sample], issued: int, client_droppe
         server[name] = percentiles(vals)
     return {
         "config": cfg.public(),
+        "window_s": duration,
         "offered_rate": offered,
         # successes completed inside the load window, per second of window (a backlog drained after
         # the window does not count, so an overloaded server cannot look faster than it is)
@@ -345,8 +346,10 @@ async def run_once(cfg: LoadConfig, rate: Optional[float] = None, duration: Opti
 
 
 #: A step is sustained only when it completed, inside its window, at least this share of what it offered:
-#: a step that achieves a quarter less than it is offered has a growing queue, whatever its p99.
+#: a step that achieves a quarter less than it is offered has a growing queue, whatever its p99. Judged on
+#: steps of at least SUSTAINED_MIN_REQUESTS requests (fewer say more about where the window closed).
 SUSTAINED_SHARE = 0.95
+SUSTAINED_MIN_REQUESTS = 20
 
 
 def _meets(step: dict, bound_ms: float, max_error: float) -> bool:
@@ -354,7 +357,10 @@ def _meets(step: dict, bound_ms: float, max_error: float) -> bool:
     total = max(1, step["completed"] + step["client_dropped"])
     ok = step["status_counts"].get("200", step["status_counts"].get("result", 0))
     errors = (total - ok) / total
-    kept_up = step["achieved_rate"] >= SUSTAINED_SHARE * step["offered_rate"]
+    # one request may still be in flight when the window closes: a step should not fail on that alone
+    slack = 1.0 / step["window_s"] if step.get("window_s") else 0.0
+    judged = step.get("issued", step["completed"]) >= SUSTAINED_MIN_REQUESTS
+    kept_up = not judged or step["achieved_rate"] >= SUSTAINED_SHARE * step["offered_rate"] - slack
     return p99 is not None and p99 <= bound_ms and errors <= max_error and kept_up
 
 

@@ -34,6 +34,9 @@ RESPONSE_MEDIA_TYPES = {"binary": wire.BINARY_MEDIA_TYPE, "json": JSON_MEDIA_TYP
 READ_MARGIN_S = 30.0
 
 
+#: the connection went before a complete answer arrived (read / write failures, a truncated body)
+_DROPPED = (httpx.ReadError, httpx.WriteError, httpx.RemoteProtocolError)
+
 @dataclass
 class PreparedRequest:
     """A predict request as it goes on the wire (built once, re-sent unchanged on retries)."""
@@ -180,6 +183,11 @@ class _Base:
                 if delay is None:
                     raise ConnectionFailed(f"cannot reach {self.base_url}: {exc}") from exc
                 return delay
+            if isinstance(exc, _DROPPED):  # the connection went mid-answer (a replica killed behind a proxy):
+                delay = self._next_delay(req, attempt, None) if self.retry.retry_connect_errors else None
+                if delay is None:  # predict is idempotent, so another try is safe
+                    raise ConnectionFailed(f"{self.base_url} dropped the connection before answering: {exc}") from exc
+                return delay
             raise ConnectionFailed(f"{self.base_url} did not answer in time: {exc}") from exc
         if resp.status_code != 503 or not self.retry.should_retry(resp.status_code, attempt):
             return None
@@ -250,7 +258,7 @@ class SilicaClient(_Base):
             try:
                 resp = self._http.post(self._url("/v1/predict"), files=req.files, data=req.data, headers=req.headers,
                                        timeout=self._http_timeout(req))
-            except (httpx.ConnectError, httpx.TimeoutException) as e:
+            except (httpx.ConnectError, httpx.TimeoutException, *_DROPPED) as e:
                 exc = e
             rt = (time.perf_counter() - t0) * 1000.0
             delay = self._after_try(req, attempt, resp, exc)
@@ -334,7 +342,7 @@ class AsyncSilicaClient(_Base):
             resp = exc = None
             try:
                 resp = await self.post_once(req)
-            except (httpx.ConnectError, httpx.TimeoutException) as e:
+            except (httpx.ConnectError, httpx.TimeoutException, *_DROPPED) as e:
                 exc = e
             rt = (time.perf_counter() - t0) * 1000.0
             delay = self._after_try(req, attempt, resp, exc)

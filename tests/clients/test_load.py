@@ -92,9 +92,10 @@ def test_find_images_skips_depth_and_masks(data_dir):
 def test_a_step_that_falls_behind_its_offered_rate_is_not_sustained():
     """The sweep used to call a step sustained at 5.0/s while it achieved 3.9/s (its queue was growing)."""
     step = {"latency_ms": {"p99": 1500.0}, "completed": 40, "client_dropped": 0, "status_counts": {"200": 40},
-            "offered_rate": 5.0, "achieved_rate": 3.9}
+            "offered_rate": 5.0, "achieved_rate": 3.9, "window_s": 8.0}
     assert not _meets(step, 2000.0, 0.01)
     assert _meets({**step, "achieved_rate": 4.9}, 2000.0, 0.01)
+    assert _meets({**step, "completed": 5, "status_counts": {"200": 5}}, 2000.0, 0.01)  # too few to judge
 
 
 def test_the_sweep_summary_speaks_in_realised_rates(served, data_dir, tmp_path, capsys):
@@ -105,5 +106,5 @@ def test_the_sweep_summary_speaks_in_realised_rates(served, data_dir, tmp_path, 
     rep = _read(out)
     met = [s for s in rep["steps"] if s["meets_bound"]]
     assert rep["max_rate_under_bound"] == max(s["offered_rate"] for s in met)  # a realised rate, from a step
-    assert all(s["achieved_rate"] >= 0.95 * s["offered_rate"] for s in met)
+    assert all(s["achieved_rate"] >= 0.95 * s["offered_rate"] - 1 / s["window_s"] for s in met if s["issued"] >= 20)
     assert "highest sustained rate" in capsys.readouterr().out

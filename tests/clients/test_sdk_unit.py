@@ -250,3 +250,32 @@ def test_retryable_comes_from_the_server_flag_else_the_status():
     assert _is_transient({"code": "too_many_streams", "retryable": True})
     assert not _is_transient({"code": "too_many_streams", "retryable": False})  # the flag wins
     assert _is_transient({"code": "not_ready"}) and not _is_transient({"code": "unauthorized"})
+
+
+@pytest.mark.parametrize("dropped", [httpx.RemoteProtocolError("peer closed connection without sending complete "
+                                                               "message body"), httpx.ReadError("reset")])
+def test_a_connection_dropped_mid_answer_is_retried(dropped):
+    """A replica killed behind nginx can cut a response short: predict is idempotent, so the SDK tries
+    again (it used to raise httpx's error straight to the caller)."""
+    from silica_core import wire
+
+    calls = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(request.url.path)
+        if len(calls) == 1:
+            raise dropped
+        body = wire.encode_result({"request_id": "r", "frame": {"frame_id": None, "seq": None, "stamp": None},
+                                   "model": "m", "image": {"height": 2, "width": 2}, "alignment": None}, {}, {})
+        return httpx.Response(200, content=body, headers={"content-type": wire.BINARY_MEDIA_TYPE})
+
+    from silica_client.retry import RetryPolicy
+
+    c = SilicaClient("http://test", transport=httpx.MockTransport(handler),
+                     retry=RetryPolicy(max_retries=2, backoff_base=0.01, backoff_max=0.02))
+    r = c.predict(np.zeros((2, 2, 3), np.uint8))
+    assert r.attempts == 2 and calls == ["/v1/predict", "/v1/predict"]
+    c2 = SilicaClient("http://test", transport=httpx.MockTransport(lambda _req: (_ for _ in ()).throw(dropped)),
+                      retry=RetryPolicy(max_retries=1, backoff_base=0.01, backoff_max=0.02))
+    with pytest.raises(ConnectionFailed, match="dropped the connection"):
+        c2.predict(np.zeros((2, 2, 3), np.uint8))
