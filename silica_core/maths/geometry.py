@@ -227,6 +227,12 @@ def fuse_depth(sensor_depth: np.ndarray, aligned: np.ndarray, mask: Optional[np.
     glass is, so no reading is replaced) the aligned depth fills only the pixels the sensor has no
     reading for. Returns float32 metres, NaN invalid.
     """
+    return _fuse(sensor_depth, aligned, mask, mode)[0]
+
+
+def _fuse(sensor_depth, aligned, mask, mode: str) -> tuple[np.ndarray, dict[str, int]]:
+    """:func:`fuse_depth` and its :func:`fusion_counts`, from the masks the fusion computes anyway (one
+    pass less over the full frame than counting afterwards)."""
     if mode not in FUSION_MODES:
         raise InputError(f"fusion must be one of {', '.join(FUSION_MODES)}, got {mode!r}", code="bad_parameter")
     _check_same_shape(sensor_depth=sensor_depth, aligned=aligned, mask=mask)
@@ -236,8 +242,14 @@ def fuse_depth(sensor_depth: np.ndarray, aligned: np.ndarray, mask: Optional[np.
     m = ~valid if mask is None else np.asarray(mask, dtype=bool)
     if mode == "fill":
         m = m & ~valid
-    out[m] = np.asarray(aligned, dtype=np.float32)[m]
-    return out
+    written = np.asarray(aligned, dtype=np.float32)[m]
+    out[m] = written
+    had, good = valid[m], valid_depth(written)  # over the written pixels only
+    same = int((had & good & (written == sensor[m])).sum())
+    replaced = int((had & good).sum()) - same
+    counts = {"kept": int(valid.sum()) - int(had.sum()) + same, "replaced": replaced,
+              "filled": int((~had & good).sum()), "invalidated": int((had & ~good).sum())}
+    return out, counts
 
 
 def fusion_counts(sensor_depth: np.ndarray, fused: np.ndarray) -> dict[str, int]:
@@ -345,5 +357,5 @@ def recover_glass_depth(
     a = aligned_depth(pred_disparity, al)
     # a refused fit leaves `a` all NaN: glass pixels then stay invalid rather than keep the
     # sensor's wrong readings
-    fused = fuse_depth(sensor_depth, a, mask, mode=fusion)
-    return GlassDepth(al, a, fused, fusion_counts(sensor_depth, fused), fusion)
+    fused, counts = _fuse(sensor_depth, a, mask, fusion)
+    return GlassDepth(al, a, fused, counts, fusion)
