@@ -11,6 +11,7 @@ import struct
 from collections import Counter
 from pathlib import Path
 
+from silica_core import wire
 from silica_core.cli.model_args import add_model_arguments
 
 
@@ -70,13 +71,7 @@ def inspect_checkpoint(source, *, family=None, variant=None, processing_resoluti
     modules = {m: weights_summary(path / m, variant) for m in MODULES}
     return {"source": str(source or "default"), "path": str(path), "profile": profile.to_dict(),
             "fields": [{"field": f, "value": v, "source": s} for f, v, s in describe(profile)],
-            "outputs": _outputs(profile), "modules": modules}
-
-
-def _outputs(profile) -> list[str]:
-    outs = ["mask", "glass_prob"] if profile.has_mask else []
-    outs += ["depth_map"] + (["disparity"] if profile.depth_output == "disparity" else [])
-    return outs + ["aligned_depth", "fused_depth", "points"]
+            "outputs": list(wire.model_outputs(profile.has_mask, profile.depth_output)), "modules": modules}
 
 
 def run(args) -> int:

@@ -53,8 +53,8 @@ MAX_HEADER_BYTES = 1 << 20
 OUTPUTS: dict[str, tuple[str, ...]] = {
     "mask": ("png1", "rle", "u8.zst"),
     "glass_prob": ("png8", "f16.zst", "f32.zst"),
-    "disparity": ("f16.zst", "f32.zst", "png8"),
     "depth_map": ("f16.zst", "f32.zst", "png8"),
+    "disparity": ("f16.zst", "f32.zst", "png8"),
     "aligned_depth": ("png16", "f32.zst", "f16.zst"),
     "fused_depth": ("png16", "f32.zst", "f16.zst"),
     "points": ("f32.zst", "ply"),
