@@ -31,24 +31,35 @@ class FrameResult:
     fusion: Optional[dict] = None
 
 
-def check_sensor_depth(depth: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
-    """Validate raw sensor depth for an image of ``image_hw``; returns float32 metres, NaN invalid."""
+def check_sensor_depth(depth: np.ndarray, image_hw: tuple[int, int], *, copy: bool = True) -> np.ndarray:
+    """Validate raw sensor depth for an image of ``image_hw``; returns float32 metres, NaN invalid.
+
+    ``copy=False`` (for an array the caller owns, e.g. one just decoded): a float32 array is returned
+    itself, its 0 readings made NaN in place.
+    """
     d = np.asarray(depth)
     if d.ndim != 2:
         raise InputError(f"depth must be 2-D [H, W], got shape {d.shape}", code="bad_depth")
     if tuple(d.shape) != tuple(image_hw):
         raise depth_size_mismatch(d.shape, image_hw)
-    d = d.astype(np.float32, copy=True)
-    finite = np.isfinite(d)
-    if (d[finite] < 0).any():
+    d = d.astype(np.float32, copy=copy)
+    if d.size == 0:
+        return d
+    lo, hi = float(np.fmin.reduce(d, axis=None)), float(np.fmax.reduce(d, axis=None))  # NaN ignored
+    if not (np.isfinite(lo) and np.isfinite(hi)) and not np.isnan(lo):
+        finite = np.isfinite(d)  # infinities are invalid readings: the bounds over the finite ones
+        lo = float(d[finite].min(initial=0.0))
+        hi = float(d[finite].max(initial=0.0))
+        d = np.where(finite, d, np.nan).astype(np.float32)
+    if lo < 0:
         raise InputError("depth has negative values (use 0 or NaN for invalid pixels)", code="bad_depth")
-    if (d[finite] > MAX_SENSOR_DEPTH_M).any():
+    if hi > MAX_SENSOR_DEPTH_M:
         raise InputError(f"depth has values above {MAX_SENSOR_DEPTH_M} m: wrong depth_scale?", code="bad_depth")
-    readings = d[finite & (d > 0)]
-    if readings.size and readings.max() < MIN_SENSOR_DEPTH_M:
+    if 0 < hi < MIN_SENSOR_DEPTH_M:
         raise InputError(f"every depth reading is closer than {MIN_SENSOR_DEPTH_M * 100:g} cm "
-                         f"(the farthest is {readings.max():.3g} m): wrong depth_scale?", code="bad_depth")
-    d[~finite | (d <= 0)] = np.nan
+                         f"(the farthest is {hi:.3g} m): wrong depth_scale?", code="bad_depth")
+    if lo == 0:
+        d[d == 0] = np.nan
     return d
 
 

@@ -152,6 +152,7 @@ def fit_scale_shift(
     *,
     min_points: int = DEFAULT_MIN_POINTS,
     space: str = "disparity",
+    valid: Optional[np.ndarray] = None,
 ) -> Alignment:
     """Least-squares ``argmin_{s,t} sum (s * d_hat + t - target)^2`` over valid, non-excluded pixels,
     with ``target = 1 / D_raw`` (``space="disparity"``) or ``D_raw`` (``space="depth"``).
@@ -162,38 +163,50 @@ def fit_scale_shift(
         exclude: optional ``[H, W]`` bool; ``True`` pixels (predicted glass) are left out of the fit.
         min_points: refuse the fit with fewer usable pixels.
         space: what the model's map is: ``"disparity"`` or ``"depth"``.
+        valid: ``valid_depth(sensor_depth)`` if the caller has it already.
 
     Returns:
         :class:`Alignment`; refused (``ok=False``) when too few points, when the prediction is
         constant over them, or when the fitted scale is not positive.
+
+    One pass over the frame picks the pixels used; everything after works on those pixels only, as float32
+    arrays with float64 sums: ``s`` and ``t`` are float64 least squares' to 1e-7 of the target's magnitude
+    (``tests/core/test_cpu_paths.py``), far below a millimetre.
     """
     _check_same_shape(pred_disparity=pred_disparity, sensor_depth=sensor_depth, exclude=exclude)
     _check_space(space)
-    d_hat = np.asarray(pred_disparity, dtype=np.float64)
-    if space == "disparity":
-        target = depth_to_disparity(sensor_depth).astype(np.float64)
-    else:
-        raw = np.asarray(sensor_depth, dtype=np.float64)
-        target = np.where(valid_depth(raw), raw, np.nan)
-    use = np.isfinite(target) & np.isfinite(d_hat)
+    d_hat = np.asarray(pred_disparity)
+    raw = np.asarray(sensor_depth)
+    use = valid_depth(raw) if valid is None else valid.copy()
     if exclude is not None:
         use &= ~np.asarray(exclude, dtype=bool)
-    n = int(use.sum())
+    x = d_hat[use].astype(np.float32, copy=False)
+    raw_used = raw[use].astype(np.float32, copy=False)
+    finite = np.isfinite(x)
+    if not finite.all():
+        x, raw_used = x[finite], raw_used[finite]
+    y = np.float32(1.0) / raw_used if space == "disparity" else raw_used  # 1 / D in float32, as ever
+    n = int(x.size)
     nan = float("nan")
     if n < max(int(min_points), 2):
         return Alignment(nan, nan, n, nan, False, f"too few valid background points ({n} < {min_points})", space)
-    x = d_hat[use]
-    y = target[use]
-    # closed-form normal equations for [x 1] @ [s t]^T = y, centred for stability
-    xm, ym = x.mean(), y.mean()
-    xc = x - xm
-    var = float(xc @ xc)
+
+    def total(a: np.ndarray) -> float:
+        return float(np.add.reduce(a, dtype=np.float64))
+
+    # closed-form normal equations for [x 1] @ [s t]^T = y, centred for stability: on the float32 means,
+    # with the float64 remainders (cx, cy: the means of the centred values) taken out of the sums
+    xm, ym = total(x) / n, total(y) / n
+    xc, yc = x - np.float32(xm), y - np.float32(ym)
+    cx, cy = total(xc) / n, total(yc) / n
+    var = total(xc * xc) - n * cx * cx
     if var <= 1e-12 * n:
         return Alignment(nan, nan, n, nan, False, "degenerate fit: prediction is constant over the valid points",
                          space)
-    s = float(xc @ (y - ym)) / var
-    t = float(ym - s * xm)
-    resid = float(np.sqrt(np.mean((s * x + t - y) ** 2)))
+    s = (total(xc * yc) - n * cx * cy) / var
+    t = ym - s * xm
+    r = np.float32(s) * xc - yc - np.float32(s * cx - cy)  # s * x + t - y
+    resid = float(np.sqrt(total(r * r) / n))
     if not s > 0:
         return Alignment(s, t, n, resid, False, f"degenerate fit: non-positive scale ({s:.4g})", space)
     return Alignment(s, t, n, resid, True, None, space)
@@ -205,10 +218,13 @@ def aligned_depth(pred_disparity: np.ndarray, alignment: Alignment) -> np.ndarra
     d_hat = np.asarray(pred_disparity, dtype=np.float32)
     if not alignment.ok:
         return np.full(d_hat.shape, np.nan, dtype=np.float32)
-    fitted = alignment.scale * d_hat + alignment.shift
-    if alignment.space == "depth":
-        return np.where(np.isfinite(fitted) & (fitted > 0), fitted, np.nan).astype(np.float32)
-    return disparity_to_depth(fitted)
+    fitted = alignment.scale * d_hat + alignment.shift  # float32, one new array
+    with np.errstate(invalid="ignore", divide="ignore"):
+        bad = ~(fitted > 0) | ~np.isfinite(fitted)
+        if alignment.space != "depth":
+            np.divide(np.float32(1.0), fitted, out=fitted)
+    fitted[bad] = np.nan
+    return fitted
 
 
 #: How fusion treats the glass mask: ``replace`` (the paper's: inside glass the sensor sees through it, so
@@ -230,25 +246,29 @@ def fuse_depth(sensor_depth: np.ndarray, aligned: np.ndarray, mask: Optional[np.
     return _fuse(sensor_depth, aligned, mask, mode)[0]
 
 
-def _fuse(sensor_depth, aligned, mask, mode: str) -> tuple[np.ndarray, dict[str, int]]:
+def _fuse(sensor_depth, aligned, mask, mode: str, valid: Optional[np.ndarray] = None) -> tuple[np.ndarray, dict[str, int]]:
     """:func:`fuse_depth` and its :func:`fusion_counts`, from the masks the fusion computes anyway (one
-    pass less over the full frame than counting afterwards)."""
+    pass less over the full frame than counting afterwards). ``valid``: ``valid_depth(sensor_depth)``."""
     if mode not in FUSION_MODES:
         raise InputError(f"fusion must be one of {', '.join(FUSION_MODES)}, got {mode!r}", code="bad_parameter")
     _check_same_shape(sensor_depth=sensor_depth, aligned=aligned, mask=mask)
     sensor = np.asarray(sensor_depth, dtype=np.float32)
-    valid = valid_depth(sensor)
-    out = np.where(valid, sensor, np.nan).astype(np.float32)
+    a = np.asarray(aligned, dtype=np.float32)
+    if valid is None:
+        valid = valid_depth(sensor)
+    out = np.where(valid, sensor, np.float32(np.nan))
     m = ~valid if mask is None else np.asarray(mask, dtype=bool)
     if mode == "fill":
         m = m & ~valid
-    written = np.asarray(aligned, dtype=np.float32)[m]
-    out[m] = written
-    had, good = valid[m], valid_depth(written)  # over the written pixels only
-    same = int((had & good & (written == sensor[m])).sum())
-    replaced = int((had & good).sum()) - same
-    counts = {"kept": int(valid.sum()) - int(had.sum()) + same, "replaced": replaced,
-              "filled": int((~had & good).sum()), "invalidated": int((had & ~good).sum())}
+    np.copyto(out, a, where=m)
+    # counted with whole-frame boolean operations: cheaper than gathering the written pixels
+    good = m & valid_depth(a)  # written pixels that got a depth
+    had = m & valid  # written pixels that had a reading
+    had_good = had & good
+    same = int(np.count_nonzero(had_good & (a == sensor)))
+    n_had, n_had_good = int(np.count_nonzero(had)), int(np.count_nonzero(had_good))
+    counts = {"kept": int(np.count_nonzero(valid)) - n_had + same, "replaced": n_had_good - same,
+              "filled": int(np.count_nonzero(good)) - n_had_good, "invalidated": n_had - n_had_good}
     return out, counts
 
 
@@ -353,9 +373,10 @@ def recover_glass_depth(
     ``mask=None`` (a depth-only model): the fit uses every valid pixel and fusion only fills holes.
     """
     exclude = mask if (use_mask_filter and mask is not None) else None
-    al = fit_scale_shift(pred_disparity, sensor_depth, exclude, min_points=min_points, space=space)
+    valid = valid_depth(sensor_depth)  # once, for the fit and the fusion
+    al = fit_scale_shift(pred_disparity, sensor_depth, exclude, min_points=min_points, space=space, valid=valid)
     a = aligned_depth(pred_disparity, al)
     # a refused fit leaves `a` all NaN: glass pixels then stay invalid rather than keep the
     # sensor's wrong readings
-    fused, counts = _fuse(sensor_depth, a, mask, fusion)
+    fused, counts = _fuse(sensor_depth, a, mask, fusion, valid)
     return GlassDepth(al, a, fused, counts, fusion)

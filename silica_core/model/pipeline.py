@@ -16,6 +16,7 @@ checkpoint's :class:`~silica_core.model.profile.CheckpointProfile`, resolved onc
 from __future__ import annotations
 
 import logging
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -384,21 +385,24 @@ class SilicaPipeline:
     def padded_size(self, height: int, width: int, resolution: Optional[int] = None) -> tuple[int, int]:
         return self.profile.padded_size(height, width, resolution)
 
-    def prepare(self, image: ImageLike, *, processing_resolution: Optional[int] = None) -> PreparedImage:
+    def prepare(self, image: ImageLike, *, processing_resolution: Optional[int] = None,
+                original_size: Optional[tuple[int, int]] = None) -> PreparedImage:
         """Image -> resized, padded ``[3, Hp, Wp]`` tensor in [-1, 1] (CPU, thread-safe).
 
         ``processing_resolution`` overrides the checkpoint's long edge for this image (0 = native);
-        images of different resolutions get different batch keys.
+        images of different resolutions get different batch keys. ``original_size``: the ``(H, W)`` of the
+        image the outputs are for, when ``image`` is a smaller decode of it (a JPEG decoded at a reduced
+        scale, :meth:`draft_size`); sizes are computed from it and the maps come back at it.
         """
         if processing_resolution is not None and int(processing_resolution) < 0:
             raise InputError("processing_resolution must be >= 0", code="bad_request")
         p = self.profile
         rgb = to_rgb_array(image)  # [H, W, 3] uint8
-        H, W = rgb.shape[:2]
+        H, W = rgb.shape[:2] if original_size is None else (int(original_size[0]), int(original_size[1]))
         h, w = self.processed_size(H, W, processing_resolution)
         Hp, Wp = self.padded_size(H, W, processing_resolution)
         if p.resize_input == "pil-bilinear":
-            if (h, w) != (H, W):
+            if (h, w) != rgb.shape[:2]:
                 rgb = np.asarray(Image.fromarray(rgb).resize((w, h), Image.BILINEAR, reducing_gap=None))
             if (Hp, Wp) != (h, w):
                 rgb = np.pad(rgb, ((0, Hp - h), (0, Wp - w), (0, 0)), mode="edge")
@@ -407,11 +411,19 @@ class SilicaPipeline:
         # float resizing, as diffusers' Marigold image processor and Lotus do it
         t = torch.from_numpy(np.require(rgb, requirements=["C", "W"])).permute(2, 0, 1)[None].float()  # [1, 3, H, W]
         t = t / 127.5 - 1.0 if p.normalize == "div127.5" else (t / 255.0) * 2.0 - 1.0
-        if p.processing_resolution if processing_resolution is None else processing_resolution:
+        if (p.processing_resolution if processing_resolution is None else processing_resolution) or \
+                (h, w) != rgb.shape[:2]:
             t = F.interpolate(t, (h, w), mode="bilinear", antialias=True)
         if (Hp, Wp) != (h, w):
             t = F.pad(t, (0, Wp - w, 0, Hp - h), mode="replicate")
         return PreparedImage(t[0].contiguous(), (H, W), (h, w))
+
+    def draft_size(self, height: int, width: int, margin: float = 2.0) -> tuple[int, int]:
+        """The smallest ``(h, w)`` a ``height x width`` image may be decoded at for this model: ``margin``
+        times the processing size (the final resize then still averages ``margin``-fold), never more than
+        the image itself. A JPEG decoder's reduced-scale decoding (1/2, 1/4, 1/8) stays at or above it."""
+        h, w = self.processed_size(height, width)
+        return min(height, math.ceil(h * margin)), min(width, math.ceil(w * margin))
 
     # ------------------------------------------------------------------------------------------
     # 2. forward

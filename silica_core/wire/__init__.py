@@ -13,14 +13,16 @@ Two pieces:
    disparity      f16.zst, f32.zst, png8       float32 [H, W] in [0, 1] (affine-invariant)
    depth_map      f16.zst, f32.zst, png8       float32 [H, W] in [0, 1]: the depth head's map as predicted
                                                (``depth_kind`` in the document says disparity or depth)
-   aligned_depth  png16, f32.zst, f16.zst      float32 [H, W] metres, NaN invalid
-   fused_depth    png16, f32.zst, f16.zst      float32 [H, W] metres, NaN invalid
+   aligned_depth  u16.zst, png16, jxl16,       float32 [H, W] metres, NaN invalid
+                  f32.zst, f16.zst
+   fused_depth    (as aligned_depth)           float32 [H, W] metres, NaN invalid
    points         f32.zst, ply                 float32 [N, 3] metres, camera optical frame
    ============== ============================ =====================================================
 
-   ``png16`` is millimetres (``"scale": 1000`` units per metre), 0 = invalid; ``*.zst`` is a
-   zstd-compressed little-endian ``.npy`` (never pickled); ``rle`` is COCO RLE, whose blob is the
-   pycocotools ``counts`` string in ASCII and whose metadata carries ``"size": [H, W]``.
+   ``u16.zst``, ``png16`` and ``jxl16`` (lossless JPEG XL) are millimetres (``"scale": 1000`` units per
+   metre), 0 = invalid; ``*.zst`` is a zstd-compressed little-endian ``.npy`` (never pickled); ``rle`` is
+   COCO RLE, whose blob is the pycocotools ``counts`` string in ASCII and whose metadata carries
+   ``"size": [H, W]``.
 
 2. **The binary container** (``application/x-silica``): what binary HTTP responses, WebSocket replies
    and WebSocket frames are made of::
@@ -55,8 +57,8 @@ OUTPUTS: dict[str, tuple[str, ...]] = {
     "glass_prob": ("png8", "f16.zst", "f32.zst"),
     "depth_map": ("f16.zst", "f32.zst", "png8"),
     "disparity": ("f16.zst", "f32.zst", "png8"),
-    "aligned_depth": ("png16", "f32.zst", "f16.zst"),
-    "fused_depth": ("png16", "f32.zst", "f16.zst"),
+    "aligned_depth": ("u16.zst", "png16", "jxl16", "f32.zst", "f16.zst"),
+    "fused_depth": ("u16.zst", "png16", "jxl16", "f32.zst", "f16.zst"),
     "points": ("f32.zst", "ply"),
 }
 #: Outputs that need sensor depth (metric scale).
@@ -93,6 +95,13 @@ def check_format(output: str, fmt: str | None) -> None:
                          code="bad_format")
 
 
+#: depth as integer millimetres: the encoders and decoders of each encoding
+_DEPTH_UNIT_ENCODERS = {"u16.zst": codecs.encode_depth_u16zst, "png16": codecs.encode_depth_png16,
+                        "jxl16": codecs.encode_depth_jxl}
+_DEPTH_UNIT_DECODERS = {"u16.zst": codecs.decode_depth_u16zst, "png16": codecs.decode_depth_png16,
+                        "jxl16": codecs.decode_depth_jxl}
+
+
 def encode_output(output: str, array: np.ndarray, fmt: str | None = None) -> tuple[dict, bytes]:
     """Encode one output array; returns ``(metadata, blob)``."""
     fmt = fmt or default_format(output)
@@ -106,8 +115,8 @@ def encode_output(output: str, array: np.ndarray, fmt: str | None = None) -> tup
         blob, meta["dtype"], meta["size"] = rle["counts"].encode("ascii"), "bool", rle["size"]
     elif fmt == "png8":
         blob, meta["dtype"], meta["scale"] = codecs.encode_prob_png8(a), "uint8", 255
-    elif fmt == "png16":
-        blob, meta["dtype"], meta["scale"], meta["units"] = codecs.encode_depth_png16(a, 1000.0), "uint16", 1000, "mm"
+    elif fmt in _DEPTH_UNIT_ENCODERS:
+        blob, meta["dtype"], meta["scale"], meta["units"] = _DEPTH_UNIT_ENCODERS[fmt](a, 1000.0), "uint16", 1000, "mm"
     elif fmt == "ply":
         from silica_core.maths.geometry import ply_bytes
 
@@ -130,8 +139,8 @@ def decode_output(output: str, meta: dict, blob: bytes) -> np.ndarray:
         return codecs.decode_mask_rle({"size": meta["size"], "counts": blob.decode("ascii")})
     if fmt == "png8":
         return codecs.decode_prob_png8(blob)
-    if fmt == "png16":
-        return codecs.decode_depth_png16(blob, float(meta.get("scale", 1000)))
+    if fmt in _DEPTH_UNIT_DECODERS:
+        return _DEPTH_UNIT_DECODERS[fmt](blob, float(meta.get("scale", 1000)))
     if fmt == "ply":
         return _decode_ply_points(blob)
     arr = codecs.decode_npy(blob)

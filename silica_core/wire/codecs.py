@@ -3,6 +3,10 @@
 Formats (see docs/pipeline.md, "Wire formats"):
 
 - ``png16``: depth as a 16-bit greyscale PNG of integer units (millimetres by default), 0 = invalid.
+- ``u16.zst``: the same integer units as a zstd-compressed uint16 ``.npy`` (about 10x faster than PNG to
+  encode and to decode, and smaller on real sensor depth).
+- ``jxl16``: the same integer units as a lossless 16-bit JPEG XL (``imagecodecs``; the smallest at a
+  few ms; optional on clients: ``pip install 'silica[codecs]'``).
 - ``png1``: a boolean mask as a 1-bit PNG (browsers display it).
 - ``png8``: a probability map in [0, 1] as an 8-bit greyscale PNG (value = round(p * 255)).
 - ``rle``: COCO run-length encoding of a mask, column-major, in pycocotools' layout
@@ -20,7 +24,7 @@ import math
 from typing import Iterable
 
 import numpy as np
-from PIL import Image, ImageOps
+from PIL import ExifTags, Image, ImageOps
 
 from silica_core.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError, depth_size_mismatch
 
@@ -29,9 +33,16 @@ try:  # zstandard is a hard dependency of the package; keep import errors readab
 except ImportError as exc:  # pragma: no cover - installation problem
     raise ImportError("silica_core.wire.codecs needs the 'zstandard' package") from exc
 
+try:  # the service always has imagecodecs (libpng, libjxl); a client install may not: Pillow then does PNG
+    import imagecodecs
+except ImportError:  # pragma: no cover - depends on the install
+    imagecodecs = None
+
 ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 NPY_MAGIC = b"\x93NUMPY"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+#: a JPEG XL codestream, and the ISO BMFF container that may wrap one
+JXL_MAGICS = (b"\xff\x0a", b"\x00\x00\x00\x0cJXL \r\n\x87\n")
 
 DEFAULT_MAX_PIXELS = 40_000_000
 IMAGE_FORMATS = ("JPEG", "PNG", "WEBP")
@@ -73,12 +84,41 @@ def decode_image(
     """
     img = _open_image(data, max_pixels=max_pixels, formats=formats)
     try:
-        img = ImageOps.exif_transpose(img)
+        ImageOps.exif_transpose(img, in_place=True)  # without in_place, a copy of every image
         return pil_to_rgb_array(img)
     except InputError:
         raise
     except Exception as exc:  # truncated files fail here, at decode time
         raise CodecError(f"cannot decode image: {exc}") from exc
+
+
+def decode_image_at_least(
+    data: bytes,
+    min_size,
+    *,
+    max_pixels: int = DEFAULT_MAX_PIXELS,
+    formats: Iterable[str] | None = IMAGE_FORMATS,
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """:func:`decode_image`, but a JPEG may be decoded at a reduced scale (libjpeg's 1/2, 1/4, 1/8: less
+    work, done in the DCT) as long as it stays at least ``min_size(H, W) -> (h, w)``; returns the array
+    and the image's full ``(H, W)``. Images with an EXIF orientation and other formats decode in full."""
+    img = _open_image(data, max_pixels=max_pixels, formats=formats)
+    full = (img.height, img.width)
+    drafted = False
+    try:
+        if img.format == "JPEG" and img.mode in ("RGB", "L") and \
+                img.getexif().get(ExifTags.Base.Orientation, 1) == 1:
+            h, w = min_size(*full)
+            if (h, w) != full:
+                img.draft(img.mode, (w, h))
+                drafted = img.size != (full[1], full[0])
+        ImageOps.exif_transpose(img, in_place=True)
+        rgb = pil_to_rgb_array(img)
+    except InputError:
+        raise
+    except Exception as exc:  # truncated files fail here, at decode time
+        raise CodecError(f"cannot decode image: {exc}") from exc
+    return rgb, (full if drafted else rgb.shape[:2])
 
 
 def pil_to_rgb_array(img: Image.Image) -> np.ndarray:
@@ -114,7 +154,38 @@ def encode_jpeg(arr: np.ndarray, quality: int = 90) -> bytes:
 
 
 # ----------------------------------------------------------------------------------------------
-# depth as 16-bit PNG
+# depth as 16-bit integer units: PNG, zstd .npy, JPEG XL
+
+
+def depth_to_units(depth_m: np.ndarray, scale: float = 1000.0) -> np.ndarray:
+    """Float metres ``[H, W]`` (NaN/<=0 = invalid) -> uint16 ``round(depth * scale)``, 0 where invalid or
+    where the value does not fit in 16 bits.
+
+    >>> depth_to_units(np.array([[1.2344, np.nan, 0.0, 70.0]], np.float32)).tolist()
+    [[1234, 0, 0, 0]]
+    """
+    d = np.asarray(depth_m)
+    if d.ndim != 2:
+        raise InputError(f"depth must be 2-D [H, W], got shape {d.shape}")
+    units = np.multiply(d, scale, dtype=np.float64)  # float64: exact rounding for every float32 depth
+    np.rint(units, out=units)  # NaN and inf stay NaN and inf
+    with np.errstate(invalid="ignore"):
+        units[~((units >= 1) & (units <= 65535))] = 0  # NaN compares False: invalid too
+    return units.astype(np.uint16)
+
+
+def _units_to_metres(units: np.ndarray, scale: float) -> np.ndarray:
+    """uint16 (or 8-bit) units -> float32 metres, NaN where 0; refuses a scale that overflows float32."""
+    if not (scale > 0 and np.isfinite(scale)):
+        raise InputError(f"depth_scale must be a positive number, got {scale}")
+    top = int(units.max(initial=0))
+    if top / scale > float(np.finfo(np.float32).max):  # a scale like 1e-300 overflows
+        raise InputError(f"depth_scale {scale:g} turns the readings into infinite metres: wrong depth_scale?",
+                         code="bad_depth")
+    out = np.divide(units, scale, dtype=np.float32) if scale <= float(np.finfo(np.float32).max) else \
+        (units / scale).astype(np.float32)
+    out[units == 0] = np.nan
+    return out
 
 
 def encode_depth_png16(depth_m: np.ndarray, scale: float = 1000.0) -> bytes:
@@ -122,14 +193,34 @@ def encode_depth_png16(depth_m: np.ndarray, scale: float = 1000.0) -> bytes:
 
     Invalid pixels and values that do not fit in 16 bits are written as 0 (invalid).
     """
-    d = np.asarray(depth_m, dtype=np.float64)
-    if d.ndim != 2:
-        raise InputError(f"depth must be 2-D [H, W], got shape {d.shape}")
-    units = np.rint(np.where(np.isfinite(d) & (d > 0), d, 0.0) * scale)
-    units[(units < 0) | (units > 65535)] = 0
+    units = depth_to_units(depth_m, scale)
+    if imagecodecs is not None:
+        return imagecodecs.png_encode(units, level=1)
     buf = io.BytesIO()
-    Image.fromarray(units.astype(np.uint16)).save(buf, format="PNG", compress_level=1)
+    Image.fromarray(units).save(buf, format="PNG", compress_level=1)
     return buf.getvalue()
+
+
+def _png_units(data: bytes, max_pixels: int) -> np.ndarray:
+    """A single-channel 8/16-bit PNG -> its integer units (the pixel limit checked from the header)."""
+    img = _open_image(data, max_pixels=max_pixels, formats=("PNG",))
+    if img.mode not in ("I;16", "I;16B", "I;16L", "I", "L"):
+        raise CodecError(f"depth PNG must be single-channel 16-bit (or 8-bit), got mode {img.mode}",
+                         code="bad_depth")
+    try:
+        if imagecodecs is not None and img.mode != "I":  # libpng straight to uint16: no PIL image in between
+            units = imagecodecs.png_decode(data)
+        else:
+            units = np.asarray(img)
+    except Exception as exc:
+        raise CodecError(f"cannot decode depth PNG: {exc}") from exc
+    if units.ndim != 2:
+        raise CodecError(f"depth PNG must be single-channel, got shape {units.shape}", code="bad_depth")
+    if units.dtype.kind == "i":  # PIL's mode "I" (32-bit) PNGs
+        if units.min(initial=0) < 0 or units.max(initial=0) > 65535:
+            raise CodecError("depth PNG values outside the 16-bit range", code="bad_depth")
+        units = units.astype(np.uint16)
+    return units
 
 
 def decode_depth_png16(data: bytes, scale: float = 1000.0, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
@@ -138,23 +229,103 @@ def decode_depth_png16(data: bytes, scale: float = 1000.0, *, max_pixels: int = 
         raise UnsupportedFormatError("depth PNG payload does not start with the PNG signature")
     if not (scale > 0 and np.isfinite(scale)):
         raise InputError(f"depth_scale must be a positive number, got {scale}")
-    img = _open_image(data, max_pixels=max_pixels, formats=("PNG",))
-    if img.mode not in ("I;16", "I;16B", "I;16L", "I", "L"):
-        raise CodecError(f"depth PNG must be single-channel 16-bit (or 8-bit), got mode {img.mode}",
-                         code="bad_depth")
+    return _units_to_metres(_png_units(data, max_pixels), scale)
+
+
+def encode_depth_u16zst(depth_m: np.ndarray, scale: float = 1000.0) -> bytes:
+    """Float metres -> zstd-compressed uint16 ``.npy`` of ``round(depth * scale)``, 0 = invalid."""
+    return encode_npy(depth_to_units(depth_m, scale), compress=True, level=1)
+
+
+def decode_depth_u16zst(data: bytes, scale: float = 1000.0, *, shape: tuple[int, int] | None = None,
+                        max_bytes: int = 1 << 30) -> np.ndarray:
+    """Inverse of :func:`encode_depth_u16zst` -> float32 metres, NaN where the value is 0."""
+    units = decode_npy(data, max_bytes=max_bytes, check_header=_depth_header_check(shape, kinds="u"))
+    return _units_to_metres(units.reshape(units.shape[:2]), scale)
+
+
+def _need_imagecodecs(what: str):
+    if imagecodecs is None:
+        raise UnsupportedFormatError(f"{what} needs the 'imagecodecs' package (pip install 'silica[codecs]')")
+    return imagecodecs
+
+
+def encode_depth_jxl(depth_m: np.ndarray, scale: float = 1000.0, *, effort: int = 1) -> bytes:
+    """Float metres -> lossless 16-bit JPEG XL of ``round(depth * scale)``, 0 = invalid."""
+    return _need_imagecodecs("JPEG XL").jpegxl_encode(depth_to_units(depth_m, scale), lossless=True, effort=effort)
+
+
+def decode_depth_jxl(data: bytes, scale: float = 1000.0, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """A lossless single-channel JPEG XL of depth units -> float32 metres, NaN where the value is 0."""
+    if not data.startswith(JXL_MAGICS):
+        raise UnsupportedFormatError("depth JPEG XL payload does not start with a JPEG XL signature")
+    if not (scale > 0 and np.isfinite(scale)):
+        raise InputError(f"depth_scale must be a positive number, got {scale}")
+    codec = _need_imagecodecs("JPEG XL")
+    w, h = _jxl_size(data)
+    if w * h > max_pixels:
+        raise TooLargeError(f"depth is {w}x{h} = {w * h} pixels, above the limit of {max_pixels}")
     try:
-        units = np.asarray(img, dtype=np.float64)
+        units = codec.jpegxl_decode(data)
     except Exception as exc:
-        raise CodecError(f"cannot decode depth PNG: {exc}") from exc
-    if units.min(initial=0) < 0 or units.max(initial=0) > 65535:
-        raise CodecError("depth PNG values outside the 16-bit range", code="bad_depth")
-    out = units / scale
-    if np.isinf(out).any() or (out > np.finfo(np.float32).max).any():  # a scale like 1e-300 overflows
-        raise InputError(f"depth_scale {scale:g} turns the readings into infinite metres: wrong depth_scale?",
+        raise CodecError(f"cannot decode depth JPEG XL: {exc}") from exc
+    if units.ndim != 2 or units.dtype.kind not in "u":
+        raise CodecError(f"depth JPEG XL must be single-channel 8/16-bit, got {units.shape} {units.dtype}",
                          code="bad_depth")
-    out = out.astype(np.float32)
-    out[units == 0] = np.nan
-    return out
+    if units.shape != (h, w):
+        raise CodecError(f"the JPEG XL header says {w}x{h} but {units.shape[1]}x{units.shape[0]} was decoded")
+    return _units_to_metres(units, scale)
+
+
+def _jxl_codestream(data: bytes) -> bytes:
+    """The start of the JPEG XL codestream: the data itself, or the first ``jxlc`` / ``jxlp`` box's payload."""
+    if data.startswith(JXL_MAGICS[0]):
+        return data
+    pos = 0
+    while pos + 8 <= len(data):
+        size, kind = int.from_bytes(data[pos:pos + 4], "big"), data[pos + 4:pos + 8]
+        head = 8
+        if size == 1:  # a 64-bit size follows
+            size, head = int.from_bytes(data[pos + 8:pos + 16], "big"), 16
+        if kind == b"jxlc":
+            return data[pos + head:pos + head + 64]
+        if kind == b"jxlp":
+            return data[pos + head + 4:pos + head + 68]  # after the part's 4-byte index
+        if size < head:  # 0 = "to the end of the file": no codestream box before it
+            break
+        pos += size
+    raise CodecError("the JPEG XL container has no codestream box")
+
+
+_JXL_RATIOS = {1: (1, 1), 2: (12, 10), 3: (4, 3), 4: (3, 2), 5: (16, 9), 6: (5, 4), 7: (2, 1)}
+
+
+def _jxl_size(data: bytes) -> tuple[int, int]:
+    """``(width, height)`` from a JPEG XL SizeHeader (ISO/IEC 18181-1), before anything is decoded."""
+    code = _jxl_codestream(data)
+    if not code.startswith(JXL_MAGICS[0]) or len(code) < 8:
+        raise CodecError("cannot read the JPEG XL header: no codestream signature")
+    bits = int.from_bytes(code[2:], "little")  # fields are packed from the least significant bit on
+    pos = 0
+
+    def read(n: int) -> int:
+        nonlocal pos
+        v = (bits >> pos) & ((1 << n) - 1)
+        pos += n
+        return v
+
+    def size_u32() -> int:
+        return read((9, 13, 18, 30)[read(2)]) + 1
+
+    div8 = read(1)
+    height = (read(5) + 1) * 8 if div8 else size_u32()
+    ratio = read(3)
+    if ratio:
+        num, den = _JXL_RATIOS[ratio]
+        width = height * num // den
+    else:
+        width = (read(5) + 1) * 8 if div8 else size_u32()
+    return width, height
 
 
 # ----------------------------------------------------------------------------------------------
@@ -167,7 +338,7 @@ def encode_mask_png1(mask: np.ndarray) -> bytes:
     if m.ndim != 2:
         raise InputError(f"mask must be 2-D [H, W], got shape {m.shape}")
     buf = io.BytesIO()
-    Image.fromarray(m.astype(bool)).save(buf, format="PNG", optimize=False)
+    Image.fromarray(m.astype(bool, copy=False)).save(buf, format="PNG", compress_level=1)
     return buf.getvalue()
 
 
@@ -296,8 +467,9 @@ def decode_mask_rle(rle: dict) -> np.ndarray:
 _ZSTD_LEVEL = 3
 
 
-def encode_npy(arr: np.ndarray, *, dtype: str | np.dtype | None = None, compress: bool = True) -> bytes:
-    """Array -> little-endian ``.npy`` bytes, zstd-compressed unless ``compress=False``."""
+def encode_npy(arr: np.ndarray, *, dtype: str | np.dtype | None = None, compress: bool = True,
+               level: int = _ZSTD_LEVEL) -> bytes:
+    """Array -> little-endian ``.npy`` bytes, zstd-compressed (at ``level``) unless ``compress=False``."""
     a = np.asarray(arr)
     if dtype is not None:
         a = a.astype(np.dtype(dtype).newbyteorder("<"), copy=False)
@@ -308,7 +480,7 @@ def encode_npy(arr: np.ndarray, *, dtype: str | np.dtype | None = None, compress
     buf = io.BytesIO()
     np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
     raw = buf.getvalue()
-    return zstandard.ZstdCompressor(level=_ZSTD_LEVEL).compress(raw) if compress else raw
+    return zstandard.ZstdCompressor(level=level).compress(raw) if compress else raw
 
 
 def _read_full(src, n: int) -> bytes:
@@ -394,26 +566,34 @@ def decode_npy(data: bytes, *, max_bytes: int = 1 << 30, check_header=None) -> n
         raise CodecError(f"cannot read .npy payload: {exc}") from exc
 
 
-def _depth_header_check(shape_hw):
+def _depth_header_check(shape_hw, kinds: str = "fui"):
     def check(shape: tuple, dtype: np.dtype) -> None:
         if not (len(shape) == 2 or (len(shape) == 3 and shape[-1] == 1)):
             raise CodecError(f"depth array must be 2-D [H, W], got shape {shape}", code="bad_depth")
-        if dtype.kind not in "fui":
-            raise CodecError(f"depth array must be numeric, got dtype {dtype}", code="bad_depth")
+        if dtype.kind not in kinds or (kinds == "u" and dtype.itemsize > 2):
+            want = "uint8 or uint16 units" if kinds == "u" else "numeric"
+            raise CodecError(f"depth array must be {want}, got dtype {dtype}", code="bad_depth")
         if shape_hw is not None and tuple(shape[:2]) != tuple(shape_hw):
             raise depth_size_mismatch(shape[:2], shape_hw)
 
     return check
 
 
-def decode_depth_npy(data: bytes, *, shape: tuple[int, int] | None = None, max_bytes: int = 1 << 30) -> np.ndarray:
-    """``.npy`` float depth in metres (NaN, 0 or negative = invalid) -> float32 metres, NaN invalid.
+def decode_depth_npy(data: bytes, *, shape: tuple[int, int] | None = None, max_bytes: int = 1 << 30,
+                     scale: float = 1000.0) -> np.ndarray:
+    """``.npy`` depth (optionally zstd-compressed) -> float32 metres, NaN invalid. A float array is metres
+    (NaN, 0 or negative = invalid); an integer array is ``scale`` units per metre (0 = invalid), as
+    :func:`encode_depth_u16zst` writes them.
 
     ``shape``: the ``(H, W)`` the depth must have; checked from the header, before inflating.
     """
     arr = decode_npy(data, max_bytes=max_bytes, check_header=_depth_header_check(shape))
     if arr.ndim == 3:
         arr = arr[..., 0]
+    if arr.dtype.kind in "ui":
+        if arr.dtype.kind == "i" and arr.min(initial=0) < 0:
+            raise CodecError("integer depth has negative values (use 0 for invalid pixels)", code="bad_depth")
+        return _units_to_metres(arr, scale)
     d = arr.astype(np.float32)
     d[~np.isfinite(d) | (d <= 0)] = np.nan
     return d
