@@ -1,0 +1,112 @@
+"""Two ways to compute a frame: the local pipeline, or the service through the SDK's robot stream.
+
+Both take a :class:`~silica_core.ros.frames.Frame` and return :class:`~silica_core.ros.frames.FrameOutputs`;
+points are made from the fused depth afterwards, so both give the same cloud for the same depth.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from typing import Iterable, Optional
+
+from silica_core.errors import SilicaError
+from silica_core.maths.frame import process_frame
+from silica_core.ros.frames import OUTPUTS, Frame, FrameOutputs, outputs_from_result, service_outputs
+
+
+class FrameError(SilicaError):
+    """A frame could not be computed (the service refused it, or it never came back)."""
+
+    code = "frame_failed"
+
+
+class LocalBackend:
+    """The model in this process (``SilicaPipeline``) and ``silica_core.maths.frame.process_frame``."""
+
+    def __init__(self, pipeline, *, fusion: str = "replace"):
+        self.pipeline, self.fusion = pipeline, fusion
+
+    def __enter__(self) -> "LocalBackend":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+    def describe(self) -> str:
+        return f"local model {self.pipeline.info().get('name')}"
+
+    def process(self, frame: Frame) -> FrameOutputs:
+        pred = self.pipeline(frame.rgb)[0]
+        res = process_frame(pred.depth_map, pred.mask, frame.depth_m, None, want_points=False,
+                            space=pred.depth_kind, fusion=self.fusion)
+        return FrameOutputs(pred.mask, res.aligned_depth, res.fused_depth, res.alignment)
+
+
+class ServiceBackend:
+    """The service's ``WS /v1/stream`` through ``silica_client``, one frame in flight at a time.
+
+    A recording wants every frame, so the stream's latest-frame-wins rule is never given a frame to drop;
+    a frame ``lost`` / ``dropped`` / ``superseded`` / ``expired`` is sent again up to ``retries`` times.
+    Depth travels as float32 metres (bit exact) and comes back as float32 metres.
+    """
+
+    def __init__(self, url: str, *, api_key: Optional[str] = None, outputs: Iterable[str] = OUTPUTS,
+                 fusion: Optional[str] = None, image_encoding: str = "png", timeout: float = 60.0, retries: int = 2):
+        self.url, self.api_key, self.timeout, self.retries = url, api_key, float(timeout), int(retries)
+        wanted = service_outputs(outputs)
+        self._config = dict(outputs=wanted, formats={k: "f32.zst" for k in wanted if k.endswith("_depth")},
+                            fusion=fusion, depth_units="m", depth_encoding="npy", image_encoding=image_encoding,
+                            deadline_ms=int(self.timeout * 1000), connect_timeout=min(10.0, self.timeout))
+        self._seq = itertools.count()
+        self._stream = self._client = None
+
+    def __enter__(self) -> "ServiceBackend":
+        from silica_client import SilicaClient, SilicaClientError
+
+        self._client = SilicaClient(self.url, api_key=self.api_key)
+        try:
+            self._stream = self._client.stream(**self._config)
+            self._stream.start()
+        except (SilicaClientError, ValueError, OSError) as exc:
+            self._stream = None
+            self._client.close()
+            raise FrameError(f"cannot open a stream to {self.url}: {exc}", code="service_unavailable") from exc
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._stream is not None:
+            self._stream.close()
+            self._stream = None
+            self._client.close()
+
+    def describe(self) -> str:
+        return f"service {self.url} (session {self._stream.session_id if self._stream else None})"
+
+    def process(self, frame: Frame) -> FrameOutputs:
+        kinds = []
+        for _ in range(self.retries + 1):
+            seq = next(self._seq)
+            self._stream.send(frame.rgb, frame.depth_m, frame_id=frame.header.frame_id, seq=seq,
+                              stamp=frame.header.seconds)
+            ev = self._wait(seq)
+            if ev is None:
+                raise FrameError(f"no answer from {self.url} within {self.timeout:g} s", code="timeout")
+            if ev.kind == "result":
+                return outputs_from_result(ev.result)
+            if ev.kind == "error":
+                err = ev.error or {}
+                raise FrameError(f"the service refused the frame: {err.get('code')}: {err.get('message')}",
+                                 code="service_error")
+            kinds.append(ev.kind)
+        raise FrameError(f"the frame was {' then '.join(kinds)}; gave up after {len(kinds)} tries", code="frame_lost")
+
+    def _wait(self, seq: int):
+        end = time.monotonic() + self.timeout
+        while (left := end - time.monotonic()) > 0:
+            ev = self._stream.get(left)
+            if ev is None:
+                return None
+            if ev.seq == seq:
+                return ev
+        return None

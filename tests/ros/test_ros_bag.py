@@ -1,0 +1,255 @@
+"""``silica bag`` end to end on small recordings made from the real shared RGB-D frames.
+
+Each output is read back with ``mcap`` + ``mcap-ros2-support`` (not rosbags) and checked field by field:
+encodings, step, stamps, frame ids, bag times, fused depth equal to the sensor outside the glass mask and
+to the aligned depth inside it, the PointCloud2 layout and every point against the published depth.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import ros_helpers as rh
+from ros_helpers import PROCESSING
+
+from silica_core.cli import main
+from silica_core.errors import InputError
+from silica_core.ros.backends import LocalBackend, ServiceBackend
+from silica_core.ros.bag import BagOptions, process_bag
+
+OUT = ("glass_mask", "fused_depth", "aligned_depth", "points", "camera_info")
+TOPIC_ARGS = ["--color", rh.COLOR, "--depth", rh.DEPTH, "--info", rh.INFO]
+
+
+@pytest.fixture(scope="module")
+def shots169(shared_data):
+    """Two ClearGrasp frames, 160x90 (at PROCESSING px the model calls 130 all glass, 080 none)."""
+    return [rh.cleargrasp(shared_data, "130"), rh.cleargrasp(shared_data, "080")]
+
+
+@pytest.fixture(scope="module")
+def shots43(shared_data):
+    """TUM (partly glass, with an accepted fit) and NYU, 160x120."""
+    return [rh.tum(shared_data), rh.nyu(shared_data)]
+
+
+def expected_raw(sensor_m: np.ndarray, encoding: str) -> np.ndarray:
+    """The sensor depth as a REP 118 image holds it."""
+    if encoding == "16UC1":
+        return np.where(np.isfinite(sensor_m), np.rint(np.nan_to_num(sensor_m) * 1000.0), 0).astype(np.uint16)
+    return sensor_m.astype(np.float32)
+
+
+def to_metres(raw: np.ndarray, encoding: str) -> np.ndarray:
+    if encoding == "16UC1":
+        z = raw.astype(np.float32) / np.float32(1000.0)
+        z[raw == 0] = np.nan
+        return z
+    return raw
+
+
+def check_output(rec: rh.Recording, out_dir, encoding: str, *, copied=(rh.COLOR, rh.DEPTH, rh.INFO)) -> list:
+    """Check every output message of a run against the recording; returns (mask, fused raw, number of glass
+    pixels given model depth) per frame."""
+    got = rh.read_mcap(out_dir)
+    n = len(rec.shots)
+    schemas = {"glass_mask": "sensor_msgs/msg/Image", "fused_depth": "sensor_msgs/msg/Image",
+               "aligned_depth": "sensor_msgs/msg/Image", "points": "sensor_msgs/msg/PointCloud2",
+               "camera_info": "sensor_msgs/msg/CameraInfo"}
+    for name, schema in schemas.items():
+        assert [s for _, s, _ in got[f"/silica/{name}"]] == [schema] * n, name
+    frames, glass_seen, clear_seen = [], 0, 0
+    for i, shot in enumerate(rec.shots):
+        msgs = {name: got[f"/silica/{name}"][i] for name in OUT}
+        for name, (log_time, _, msg) in msgs.items():  # stamps, frame ids and bag times are the colour frame's
+            assert (log_time, rh.stamp_ns(msg), msg.header.frame_id) == (rec.bag_times[i], rec.color_stamps[i],
+                                                                       rh.OPTICAL), name
+        h, w = shot.depth_mm.shape
+        mask_msg = msgs["glass_mask"][2]
+        assert (mask_msg.encoding, mask_msg.height, mask_msg.width, mask_msg.step, mask_msg.is_bigendian) == (
+            "mono8", h, w, w, 0)
+        mask = rh.image_array(mask_msg)
+        assert set(np.unique(mask)) <= {0, 255}
+        glass = mask == 255
+        depth = {}
+        for name in ("fused_depth", "aligned_depth"):
+            msg = msgs[name][2]
+            size = 2 if encoding == "16UC1" else 4
+            assert (msg.encoding, msg.height, msg.width, msg.step, msg.is_bigendian) == (encoding, h, w, w * size, 0)
+            depth[name] = rh.image_array(msg)
+        fused, aligned = depth["fused_depth"], depth["aligned_depth"]
+        sensor = expected_raw(rec.sensor_m[i], encoding)
+        valid = np.isfinite(rec.sensor_m[i])
+        outside = ~glass & valid
+        assert np.array_equal(fused[outside], sensor[outside])  # the sensor, untouched, outside the glass
+        blind = ~glass & ~valid  # no reading and no glass: still invalid (0 / NaN)
+        assert (fused[blind] == 0).all() if encoding == "16UC1" else np.isnan(fused[blind]).all()
+        assert np.array_equal(fused[glass], aligned[glass], equal_nan=True)  # the model's depth inside it
+        glass_seen += int(glass.any())
+        clear_seen += int(outside.any())
+        # the cloud: x y z float32, dense, one point per valid fused pixel, row-major, from K
+        pc = msgs["points"][2]
+        assert [(f.name, f.offset, f.datatype, f.count) for f in pc.fields] == [("x", 0, 7, 1), ("y", 4, 7, 1),
+                                                                                ("z", 8, 7, 1)]
+        z = to_metres(fused, encoding)
+        keep = np.isfinite(z) & (z > 0)
+        assert (pc.height, pc.width, pc.point_step, pc.row_step, pc.is_bigendian, pc.is_dense) == (
+            1, int(keep.sum()), 12, 12 * int(keep.sum()), False, True)
+        pts = np.frombuffer(bytes(pc.data), "<f4").reshape(-1, 3)
+        assert len(bytes(pc.data)) == pc.row_step
+        fx, fy, cx, cy = shot.k
+        v, u = np.nonzero(keep)
+        assert np.array_equal(pts[:, 2], z[keep])
+        assert np.allclose(pts[:, 0], (u - cx) * z[keep] / fx, rtol=1e-5, atol=1e-6)
+        assert np.allclose(pts[:, 1], (v - cy) * z[keep] / fy, rtol=1e-5, atol=1e-6)
+        info = msgs["camera_info"][2]
+        assert list(info.k) == [fx, 0, cx, 0, fy, cy, 0, 0, 1] and (info.height, info.width) == (h, w)
+        assert info.distortion_model == "plumb_bob" and list(info.d) == [0.0] * 5
+        repaired = int((fused[glass] > 0).sum()) if encoding == "16UC1" else int(np.isfinite(fused[glass]).sum())
+        frames.append((glass, fused, repaired))
+    assert glass_seen and clear_seen, "the model found no glass, or only glass: these checks would be vacuous"
+    for topic in copied:  # copied through: every message, same bag times and stamps
+        times = [t for t, _, _ in got[topic]]
+        assert times == sorted(times) and len(times) >= n
+        assert {rh.stamp_ns(msg) for _, _, msg in got[topic]} >= set(rec.color_stamps if topic != rh.DEPTH
+                                                                       else rec.depth_stamps)
+    return frames
+
+
+def test_cli_local_on_a_sqlite3_bag_of_raw_images(tmp_path, shots169, ros_pipeline):
+    rec = rh.write_recording(tmp_path / "in", shots169, storage="sqlite3", color="rgb8", depth="16UC1",
+                             unpaired=True)
+    summary = tmp_path / "summary.json"
+    rc = main(["bag", str(rec.path), str(tmp_path / "out"), *TOPIC_ARGS, "--local", "--processing-resolution",
+               str(PROCESSING), "--summary", str(summary), "--no-progress"])
+    assert rc == 0
+    frames = check_output(rec, tmp_path / "out", "16UC1")
+    s = json.loads(summary.read_text())
+    assert (s["color_frames"], s["depth_frames"], s["paired"], s["processed"], s["unused_depth"]) == (3, 3, 2, 2, 1)
+    assert s["skipped"] == {"no depth frame within 0.05 s of the colour stamp": 1} and s["failed"] == {}
+    got = rh.read_mcap(tmp_path / "out")
+    assert len(got[rh.COLOR]) == 3 and len(got[rh.DEPTH]) == 3  # unpaired frames are still copied
+    assert np.array_equal(rh.image_array(got[rh.DEPTH][0][2]), shots169[0].depth_mm)  # byte for byte
+    # the same model in-process gives the same masks (the CLI loaded its own copy)
+    local = process_bag(rec.path, tmp_path / "again", LocalBackend(ros_pipeline), BagOptions(
+        rh.COLOR, rh.DEPTH, rh.INFO, progress=False))
+    assert local.processed == 2
+    for (glass, fused, _), (glass2, fused2, _) in zip(frames, check_output(rec, tmp_path / "again", "16UC1")):
+        assert np.array_equal(glass, glass2) and np.array_equal(fused, fused2)
+
+
+def test_cli_url_streams_a_compressed_mcap_through_the_service_without_torch(tmp_path, shots169, served,
+                                                                             ros_pipeline):
+    rec = rh.write_recording(tmp_path / "in", shots169, color="jpeg", depth="cd16")
+    code = ("import sys; from silica_core.cli import main; rc = main(sys.argv[1:]); "
+            "print('torch imported:', 'torch' in sys.modules); sys.exit(rc)")
+    run = subprocess.run([sys.executable, "-c", code, "bag", str(rec.path), str(tmp_path / "out"), *TOPIC_ARGS,
+                          "--url", served.url, "--no-progress"], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "torch imported: False" in run.stdout and "2 paired, 0 skipped, 2 processed, 0 failed" in run.stdout
+    remote = check_output(rec, tmp_path / "out", "16UC1")
+    # the service and the local pipeline agree on the same decoded frames
+    process_bag(rec.path, tmp_path / "local", LocalBackend(ros_pipeline), BagOptions(rh.COLOR, rh.DEPTH, rh.INFO,
+                                                                                     progress=False))
+    for (glass, fused, _), (glass2, fused2, _) in zip(remote, check_output(rec, tmp_path / "local", "16UC1")):
+        assert (glass == glass2).mean() > 0.995
+        same = glass == glass2
+        assert np.array_equal(fused[same & ~glass], fused2[same & ~glass])
+
+
+def test_32fc1_bgr8_mcap_keeps_metres_and_copies_every_topic(tmp_path, shots43, ros_pipeline):
+    rec = rh.write_recording(tmp_path / "in", shots43, color="bgr8", depth="32FC1", chatter=True)
+    s = process_bag(rec.path, tmp_path / "out", LocalBackend(ros_pipeline),
+                    BagOptions(rh.COLOR, rh.DEPTH, rh.INFO, copy="all", progress=False))
+    assert (s.paired, s.processed, dict(s.failed)) == (2, 2, {})
+    assert sum(r for _, _, r in check_output(rec, tmp_path / "out", "32FC1")) > 100  # glass given model depth
+    got = rh.read_mcap(tmp_path / "out")
+    assert [msg.data for _, _, msg in got["/chatter"]] == ["frame 0", "frame 1"]
+    assert s.copied["/chatter"] == 2
+    # the output as input (a bare .mcap file): its /silica/* topics are replaced, never doubled
+    s = process_bag(tmp_path / "out" / "out.mcap", tmp_path / "again", LocalBackend(ros_pipeline),
+                    BagOptions(rh.COLOR, rh.DEPTH, rh.INFO, copy="all", progress=False))
+    assert s.processed == 2 and set(s.not_copied) == {f"/silica/{n}" for n in OUT}
+    check_output(rec, tmp_path / "again", "32FC1")
+
+
+def test_service_backend_on_compressed_32fc1_depth_and_a_16uc1_override(tmp_path, shots43, served):
+    rec = rh.write_recording(tmp_path / "in", shots43, color="png", depth="cd32", storage="sqlite3")
+    with ServiceBackend(served.url) as backend:
+        s = process_bag(rec.path, tmp_path / "out", backend, BagOptions(rh.COLOR, rh.DEPTH, rh.INFO, progress=False))
+        assert (s.processed, dict(s.failed)) == (2, {})
+        frames = check_output(rec, tmp_path / "out", "32FC1")  # the input's encoding, exact outside the glass
+        assert sum(r for _, _, r in frames) > 100
+        s = process_bag(rec.path, tmp_path / "mm", backend, BagOptions(rh.COLOR, rh.DEPTH, rh.INFO, copy="none",
+                                                                       depth_encoding="16UC1", progress=False))
+    assert s.processed == 2
+    check_output(rec, tmp_path / "mm", "16UC1", copied=())
+    assert not set(rh.read_mcap(tmp_path / "mm")) & {rh.COLOR, rh.DEPTH, rh.INFO}  # --copy none
+
+
+def test_ros1_bag_in_gives_a_ros2_mcap_out(tmp_path, shots169, ros_pipeline):
+    rec = rh.write_recording(tmp_path / "in.bag", shots169, ros1=True, color="rgba8", depth="16UC1")
+    s = process_bag(rec.path, tmp_path / "out", LocalBackend(ros_pipeline),
+                    BagOptions(rh.COLOR, rh.DEPTH, rh.INFO, progress=False))
+    assert (s.processed, dict(s.failed), s.not_copied) == (2, {}, {})
+    check_output(rec, tmp_path / "out", "16UC1")
+    info = rh.read_mcap(tmp_path / "out")[rh.INFO][0][2]  # ROS 1's K is ROS 2's k in the copy
+    assert list(info.k)[:3] == [shots169[0].k[0], 0, shots169[0].k[2]]
+
+
+def test_a_distorted_camera_fails_every_frame_with_the_reason(tmp_path, shots169, served, capsys):
+    rec = rh.write_recording(tmp_path / "in", shots169, info_kwargs={"d": (0.1, 0.0, 0.0, 0.0, 0.0)})
+    rc = main(["bag", str(rec.path), str(tmp_path / "out"), *TOPIC_ARGS, "--url", served.url, "--no-progress"])
+    out = capsys.readouterr().out
+    assert rc == 1
+    assert "failed 2: unsupported_distortion: camera info has plumb_bob distortion with non-zero" in out
+    assert "no frame was processed" in out
+    # the same recording as rectified images: P is used and every frame goes through
+    assert main(["bag", str(rec.path), str(tmp_path / "rect"), *TOPIC_ARGS, "--url", served.url, "--rectified",
+                 "--no-progress"]) == 0
+
+
+def test_bad_inputs_are_refused_before_any_model_or_stream(tmp_path, shots169, capsys):
+    rec = rh.write_recording(tmp_path / "in", shots169[:1])
+    nowhere = ["--url", "http://127.0.0.1:9", "--timeout", "1"]  # nothing listens there
+
+    def err(*args):
+        assert main(["bag", *map(str, args), *nowhere, "--no-progress"]) == 1
+        return capsys.readouterr().err
+
+    e = err(rec.path, tmp_path / "o1", "--color", "/camera/rgb", "--depth", rh.DEPTH, "--info", rh.INFO)
+    assert "colour topic '/camera/rgb' is not in the bag; it has /camera/aligned_depth_to_color/image_raw " \
+           "(sensor_msgs/msg/Image)" in e
+    e = err(rec.path, tmp_path / "o2", "--color", rh.COLOR, "--depth", rh.DEPTH, "--info", rh.COLOR)
+    assert "camera info topic /camera/color/image_raw is sensor_msgs/msg/Image, expected sensor_msgs/msg/CameraInfo" in e
+    no_info = rh.write_recording(tmp_path / "noinfo", shots169[:1], info_messages=False)
+    e = err(no_info.path, tmp_path / "o3", *TOPIC_ARGS)
+    assert "camera info topic /camera/color/camera_info has no messages" in e
+    e = err(rec.path, rec.path, *TOPIC_ARGS)
+    assert "exists; choose a new output path" in e
+    (tmp_path / "junk").mkdir()
+    e = err(tmp_path / "junk", tmp_path / "o4", *TOPIC_ARGS)
+    assert "cannot read" in e and "as a bag" in e
+    e = err(rec.path, tmp_path / "o5", *TOPIC_ARGS, "--outputs", "mask,points")
+    assert "unknown outputs ['mask']" in e
+    broken = rh.write_recording(tmp_path / "broken", shots169[:1], corrupt=True)
+    e = err(broken.path, tmp_path / "o6", *TOPIC_ARGS)
+    assert "cannot decode the sensor_msgs/msg/Image on /camera/color/image_raw at bag time" in e
+    assert not any((tmp_path / f"o{i}").exists() for i in range(1, 7))
+    # a well-formed recording does reach the backend, and the dead service is reported as such
+    e = err(rec.path, tmp_path / "o7", *TOPIC_ARGS)
+    assert "cannot open a stream to http://127.0.0.1:9" in e and not (tmp_path / "o7").exists()
+
+
+def test_process_bag_refuses_bad_options(tmp_path, shots169, ros_pipeline):
+    rec = rh.write_recording(tmp_path / "in", shots169[:1])
+    with pytest.raises(InputError, match="copy must be one of inputs, all, none"):
+        process_bag(rec.path, tmp_path / "o", LocalBackend(ros_pipeline), BagOptions(rh.COLOR, rh.DEPTH, rh.INFO,
+                                                                                     copy="some"))
+    with pytest.raises(InputError, match="slop must be >= 0"):
+        process_bag(rec.path, tmp_path / "o", LocalBackend(ros_pipeline), BagOptions(rh.COLOR, rh.DEPTH, rh.INFO,
+                                                                                     slop_s=-1))
