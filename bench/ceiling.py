@@ -249,13 +249,17 @@ class Server:
         raise RuntimeError("the server did not become ready")
 
     def stop(self) -> None:
+        children = self.ps.children(recursive=True)  # before the parent goes: LitServe leaves its workers
         self.proc.terminate()
         try:
             self.proc.wait(20)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-        for p in self.ps.children(recursive=True) if self.ps.is_running() else []:
-            p.kill()
+        for p in children:
+            try:
+                p.kill()
+            except Exception:  # gone already
+                pass
 
 
 def free_port() -> int:

@@ -56,8 +56,22 @@ def _array_to_rgb(arr: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
-def encode_image(image: ImageInput, *, image_encoding: str = "png", jpeg_quality: int = 90) -> tuple[bytes, str, str]:
-    """-> ``(bytes, media type, file extension)``. Bytes and files are passed through untouched."""
+def downsize(arr: np.ndarray, long_edge: int) -> np.ndarray:
+    """``[H, W, 3]`` uint8 with its long edge brought down to ``long_edge`` (aspect kept; never enlarged)."""
+    H, W = arr.shape[:2]
+    if long_edge <= 0 or max(H, W) <= long_edge:
+        return arr
+    h, w = max(1, H * long_edge // max(H, W)), max(1, W * long_edge // max(H, W))
+    return np.asarray(Image.fromarray(arr).resize((w, h), Image.BILINEAR))
+
+
+def encode_image(image: ImageInput, *, image_encoding: str = "png", jpeg_quality: int = 90,
+                 max_long_edge: Optional[int] = None) -> tuple[bytes, str, str]:
+    """-> ``(bytes, media type, file extension)``. Bytes and files are passed through untouched, unless
+    ``max_long_edge`` asks for an image downsized to that long edge (then they are decoded first)."""
+    if max_long_edge and isinstance(image, (str, os.PathLike, bytes, bytearray, memoryview)):
+        data = Path(image).read_bytes() if isinstance(image, (str, os.PathLike)) else bytes(image)
+        image = codecs.decode_image(data)
     if isinstance(image, (str, os.PathLike)):
         data = Path(image).read_bytes()
         return (data, *_image_kind(data))
@@ -72,6 +86,8 @@ def encode_image(image: ImageInput, *, image_encoding: str = "png", jpeg_quality
         arr = _array_to_rgb(image)
     else:
         raise TypeError(f"image must be a path, bytes, a PIL image or a numpy array, not {type(image).__name__}")
+    if max_long_edge:
+        arr = downsize(arr, int(max_long_edge))
     if image_encoding == "png":
         return codecs.encode_png_rgb(arr), "image/png", "png"
     if image_encoding in ("jpeg", "jpg"):
@@ -94,14 +110,24 @@ def resolve_depth_scale(depth_units: Optional[str], depth_scale: Optional[float]
     return None
 
 
+#: how depth arrays can travel: integer units (``png16``, ``u16.zst``, ``jxl16``: lossless, in the frame's
+#: depth_scale) or float metres (``npy``)
+DEPTH_ENCODINGS = ("png16", "u16.zst", "jxl16", "npy")
+
+
 def encode_depth(depth: DepthInput, *, depth_units: Optional[str] = None, depth_scale: Optional[float] = None,
                  depth_encoding: str = "png16") -> tuple[bytes, float, str]:
     """-> ``(bytes, depth_scale to send, file extension)``.
 
-    Files and bytes are sent as they are: a 16-bit PNG's units are ``depth_scale`` per metre
-    (default 1000 = millimetres, e.g. 5000 for TUM); an ``.npy`` is float metres. Arrays need their
-    units stated: ``depth_units="m"|"mm"`` or ``depth_scale``.
+    Files and bytes are sent as they are: a 16-bit PNG's or JPEG XL's units are ``depth_scale`` per
+    metre (default 1000 = millimetres, e.g. 5000 for TUM); an ``.npy`` of floats is metres, of integers
+    units. Arrays need their units stated: ``depth_units="m"|"mm"`` or ``depth_scale``. ``depth_encoding``
+    (arrays): ``png16`` (default), ``u16.zst`` (zstd uint16: the cheapest to encode), ``jxl16`` (lossless
+    JPEG XL: the fewest bytes; needs ``imagecodecs``, ``pip install 'silica[codecs]'``) or ``npy`` (float32
+    metres).
     """
+    if depth_encoding not in DEPTH_ENCODINGS:
+        raise ValueError(f"depth_encoding must be one of {', '.join(DEPTH_ENCODINGS)}, not {depth_encoding!r}")
     scale = resolve_depth_scale(depth_units, depth_scale)
     if isinstance(depth, (str, os.PathLike)):
         depth = Path(depth).read_bytes()
@@ -109,12 +135,11 @@ def encode_depth(depth: DepthInput, *, depth_units: Optional[str] = None, depth_
         data = bytes(depth)
         if data.startswith(codecs.PNG_MAGIC):
             return data, (1000.0 if scale is None else scale), "png"
+        if data.startswith(codecs.JXL_MAGICS):
+            return data, (1000.0 if scale is None else scale), "jxl"
         if data.startswith(codecs.NPY_MAGIC) or data.startswith(codecs.ZSTD_MAGIC):
-            if scale not in (None, 1.0):
-                raise ValueError(".npy depth is float metres by definition; drop depth_units / depth_scale "
-                                 "or convert the array first")
-            return data, 1000.0, "npy"
-        raise ValueError("depth bytes must be a 16-bit PNG or .npy")
+            return data, (1000.0 if scale is None else scale), "npy"  # floats: metres; integers: these units
+        raise ValueError("depth bytes must be a 16-bit PNG, a JPEG XL or .npy")
     if not isinstance(depth, np.ndarray):
         raise TypeError(f"depth must be a path, bytes or a numpy array, not {type(depth).__name__}")
     if scale is None:
@@ -124,16 +149,19 @@ def encode_depth(depth: DepthInput, *, depth_units: Optional[str] = None, depth_
         d = d[..., 0]
     if d.ndim != 2:
         raise ValueError(f"depth must be [H, W], got shape {d.shape}")
-    if depth_encoding == "png16":
-        if d.dtype == np.uint16:  # already sensor units: send them untouched
-            return codecs.encode_depth_png16(d.astype(np.float64), 1.0), scale, "png"
-        metres = d.astype(np.float64) / scale
-        return codecs.encode_depth_png16(metres, 1000.0), 1000.0, "png"
     if depth_encoding == "npy":
         metres = d.astype(np.float32) / np.float32(scale)
         metres[~np.isfinite(metres) | (metres <= 0)] = np.nan
         return codecs.encode_npy(metres, dtype="float32", compress=False), 1000.0, "npy"
-    raise ValueError(f"depth_encoding must be 'png16' or 'npy', not {depth_encoding!r}")
+    if d.dtype == np.uint16:  # already sensor units: sent untouched, in their own scale
+        units, sent_scale = d, scale
+    else:
+        units, sent_scale = codecs.depth_to_units(d.astype(np.float64) / scale, 1000.0), 1000.0
+    if depth_encoding == "png16":
+        return codecs.encode_units_png16(units), sent_scale, "png"
+    if depth_encoding == "u16.zst":
+        return codecs.encode_npy(units, level=1), sent_scale, "npy"
+    return codecs.encode_units_jxl(units), sent_scale, "jxl"
 
 
 def format_intrinsics(intrinsics: IntrinsicsInput) -> str:

@@ -64,6 +64,7 @@ class LoadConfig:
     response_format: str = "binary"
     depth: Optional[Path] = None
     depth_scale: Optional[float] = None
+    depth_encoding: Optional[str] = None  # re-encode --depth (a 16-bit PNG) as u16.zst / jxl16 / npy first
     intrinsics: Optional[str] = None
     api_key: Optional[str] = None
     max_in_flight: int = 512
@@ -188,11 +189,24 @@ def _http_sample(resp: httpx.Response, t_send: float, latency_ms: float) -> Samp
     return s
 
 
+def _depth_to_send(cfg: LoadConfig):
+    """``--depth`` as sent: the file untouched, or (``--depth-encoding``) its 16-bit units as an array, which
+    the SDK then encodes as asked."""
+    if cfg.depth is None or not cfg.depth_encoding or cfg.depth_encoding == "png16":
+        return cfg.depth
+    from PIL import Image
+
+    return np.asarray(Image.open(cfg.depth), dtype=np.uint16)
+
+
 async def _run_http(cfg: LoadConfig, rate: float, duration: float) -> dict:
     reqs: list[PreparedRequest] = []
+    depth = _depth_to_send(cfg)
+    scale = (cfg.depth_scale or (1000.0 if isinstance(depth, np.ndarray) else None)) if cfg.depth else None
     for img in cfg.images:
-        reqs.append(build_predict_request(img, cfg.depth, cfg.intrinsics, outputs=cfg.outputs, formats=cfg.formats,
-                                          timeout=cfg.timeout, depth_scale=cfg.depth_scale if cfg.depth else None,
+        reqs.append(build_predict_request(img, depth, cfg.intrinsics, outputs=cfg.outputs, formats=cfg.formats,
+                                          timeout=cfg.timeout, depth_scale=scale,
+                                          depth_encoding=cfg.depth_encoding or "png16",
                                           response_format=cfg.response_format))
     n_conn = cfg.max_in_flight if cfg.mode == "open" else cfg.concurrency
     samples: list[Sample] = []
@@ -267,7 +281,8 @@ async def _run_ws(cfg: LoadConfig, rate: float, duration: float) -> dict:
     from .stream import AsyncStream
 
     images = [p.read_bytes() for p in cfg.images]
-    depth = cfg.depth.read_bytes() if cfg.depth else None
+    depth = _depth_to_send(cfg)
+    depth = depth.read_bytes() if isinstance(depth, Path) else depth
     samples: list[Sample] = []
     t0 = time.perf_counter()
     wall0 = time.time()
@@ -287,7 +302,10 @@ async def _run_ws(cfg: LoadConfig, rate: float, duration: float) -> dict:
 
     outputs = cfg.outputs.split(",") if cfg.outputs else None
     streams = [AsyncStream(cfg.url, outputs=outputs, formats=cfg.formats, intrinsics=cfg.intrinsics,
-                           deadline_ms=int(cfg.timeout * 1000), depth_scale=cfg.depth_scale if depth else None,
+                           deadline_ms=int(cfg.timeout * 1000),
+                           depth_scale=(cfg.depth_scale or (1000.0 if isinstance(depth, np.ndarray) else None))
+                           if depth is not None else None,
+                           depth_encoding=cfg.depth_encoding or "png16",
                            on_event=recorder(k), api_key=cfg.api_key) for k in range(n_streams)]
     await asyncio.gather(*(s.start() for s in streams))
     t0 = time.perf_counter()
@@ -444,6 +462,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--formats", help="e.g. mask:rle")
     p.add_argument("--depth", type=Path, help="a depth PNG/.npy sent with every frame (same size as the images)")
     p.add_argument("--depth-scale", type=float, help="units per metre of --depth PNGs (default 1000)")
+    p.add_argument("--depth-encoding", choices=["png16", "u16.zst", "jxl16", "npy"], default=None,
+                   help="send --depth (a 16-bit PNG) re-encoded: u16.zst (cheapest), jxl16 (smallest; imagecodecs)")
     p.add_argument("--intrinsics", help="fx,fy,cx,cy")
     p.add_argument("--timeout", type=float, default=30.0, help="per-request deadline, seconds (sent as timeout_ms)")
     p.add_argument("--format", dest="response_format", choices=("binary", "json", "msgpack"), default="binary",
@@ -472,6 +492,7 @@ def main(argv: Optional[list[str]] = None) -> int:
                      rate=args.rate or 1.0, concurrency=args.concurrency or 1, streams=args.streams,
                      duration=args.duration, outputs=args.outputs, formats=args.formats, timeout=args.timeout,
                      response_format=args.response_format, depth=args.depth, depth_scale=args.depth_scale,
+                     depth_encoding=args.depth_encoding,
                      intrinsics=args.intrinsics, api_key=args.api_key, max_in_flight=args.max_in_flight,
                      seed=args.seed, progress=not args.no_progress)
     if args.sweep:

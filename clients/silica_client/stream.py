@@ -98,7 +98,18 @@ class AsyncStream:
     Args:
         outputs, formats, intrinsics, deadline_ms: the session config (see docs/api.md).
         depth_units / depth_scale: units of depth arrays passed to :meth:`send` (PNG bytes: scale).
-        image_encoding: how arrays are sent: ``"jpeg"`` (default, what robots stream) or ``"png"``.
+        depth_encoding: how depth arrays travel: ``"png16"`` (default), ``"u16.zst"`` (the cheapest to
+            encode), ``"jxl16"`` (lossless JPEG XL, the fewest bytes; needs ``imagecodecs``) or ``"npy"``.
+        image_encoding: how arrays are sent: ``"jpeg"`` (default, what robots stream) or ``"png"``;
+            ``jpeg_quality`` its quality.
+        image_size: ``"model"``: send the image downsized to the model's processing size (the service
+            says it in the ready message); outputs stay at the depth's size. None (default): as given.
+        max_in_flight: at most this many frames sent but unanswered (default 2); a newer frame waits in the
+            one-slot outbox (and replaces an older one there), so frames do not age in socket buffers.
+            None: no bound (each frame is written as soon as the socket takes it).
+        edge_fusion: the service returns the model's maps at its processing size only, and alignment,
+            fusion and the point cloud run here, on the depth you pass to :meth:`send` (which then never
+            crosses the link; the image goes downsized); see :mod:`silica_client.edge`.
         on_event: called with every :class:`StreamEvent` (then the async iterator gets nothing).
         reconnect: re-open the socket when it drops; ``max_backoff`` caps the wait between tries.
     """
@@ -107,10 +118,28 @@ class AsyncStream:
                  fusion: Optional[str] = None,
                  depth_units: Optional[str] = None, depth_scale: Optional[float] = None,
                  depth_encoding: str = "png16", image_encoding: str = "jpeg", jpeg_quality: int = 90,
+                 image_size: Optional[str] = None, max_in_flight: Optional[int] = 2, edge_fusion: bool = False,
                  on_event: Optional[Callable[[StreamEvent], Any]] = None, api_key: Optional[str] = None,
                  reconnect: bool = True, max_backoff: float = 2.0, connect_timeout: float = 10.0,
                  extra_config: Optional[dict] = None):
+        if depth_encoding not in _in.DEPTH_ENCODINGS:
+            raise ValueError(f"depth_encoding must be one of {', '.join(_in.DEPTH_ENCODINGS)}, not {depth_encoding!r}")
+        if image_size not in (None, "model"):
+            raise ValueError(f"image_size must be None or 'model', not {image_size!r}")
+        if max_in_flight is not None and int(max_in_flight) < 1:
+            raise ValueError("max_in_flight must be at least 1 (or None for no bound)")
         self.url = ws_url(base_url)
+        self.max_in_flight = None if max_in_flight is None else int(max_in_flight)
+        self.edge_fusion = bool(edge_fusion)
+        self._image_size = "model" if edge_fusion else image_size
+        self._edge = None
+        if edge_fusion:  # kept here: the service sees the downsized image only
+            from silica_core.maths.geometry import Intrinsics
+
+            k = _in.intrinsics_list(intrinsics) if intrinsics is not None else None
+            self._edge = {"intrinsics": Intrinsics(*k) if k else None, "fusion": fusion or "replace",
+                          "outputs": tuple(outputs) if outputs is not None else None}
+            outputs, formats, intrinsics, fusion = None, None, None, None
         config: dict[str, Any] = {"outputs": outputs, "formats": formats, "deadline_ms": deadline_ms, "fusion": fusion,
                                   "intrinsics": _in.intrinsics_list(intrinsics) if intrinsics is not None else None}
         # units of depth *arrays* given to send(); PNG bytes are sent untouched, in the session's
@@ -131,6 +160,7 @@ class AsyncStream:
 
         self.session_id: Optional[str] = None
         self.server_config: Optional[dict] = None
+        self.server_model: dict = {}  # the ready message's model facts (processing_resolution, map_resize, ...)
         self.connects = 0
         self.stats = {k: 0 for k in ("sent", "result", "superseded", "expired", "error", "dropped", "lost")}
         self._seq = itertools.count()
@@ -155,9 +185,26 @@ class AsyncStream:
     async def __aexit__(self, *exc) -> None:
         await self.close()
 
+    async def _edge_config(self) -> None:
+        """The edge-fusion session asks for the maps the model has, at its processing size."""
+        import httpx
+
+        base = self.url[:-len("/v1/stream")].replace("wss://", "https://", 1).replace("ws://", "http://", 1)
+        async with httpx.AsyncClient(timeout=self.connect_timeout, headers=self._headers) as http:
+            r = await http.get(base + "/v1/info")
+        if r.status_code != 200:
+            raise SilicaClientError(f"edge fusion needs {base}/v1/info: {r.status_code} {r.text[:200]}")
+        available = r.json().get("outputs") or {}
+        maps = [o for o in ("glass_prob", "depth_map") if o in available]
+        from .edge import edge_formats
+
+        self.config.update(outputs=maps, formats={o: edge_formats()[o] for o in maps}, resolution="model")
+
     async def start(self, wait: bool = True) -> None:
         """Open the session; with ``wait`` return once the server said ``ready`` (raises if refused)."""
         self._loop = asyncio.get_running_loop()
+        if self.edge_fusion:
+            await self._edge_config()
         self._task = asyncio.create_task(self._run(), name="silica-stream")
         if wait:
             waiter = asyncio.create_task(self._connected.wait())
@@ -265,20 +312,49 @@ class AsyncStream:
             self._events.put_nowait(ev)
 
     def _encode(self, p: _Pending) -> bytes:
-        img, _, _ = _in.encode_image(p.image, image_encoding=self._image_encoding, jpeg_quality=self._jpeg_quality)
+        long_edge = self.server_model.get("processing_resolution") if self._image_size == "model" else None
+        img, _, _ = _in.encode_image(p.image, image_encoding=self._image_encoding, jpeg_quality=self._jpeg_quality,
+                                     max_long_edge=long_edge or None)
         blobs = {"image": img}
-        d = p.depth
+        d = None if self.edge_fusion else p.depth  # edge fusion: the depth stays on the robot
         if isinstance(d, (str, bytes, bytearray, memoryview)) or hasattr(d, "__fspath__"):
             blobs["depth"], _, _ = _in.encode_depth(d)  # a file's bytes, untouched
         elif d is not None:
-            if self._depth_scale is None:
-                raise ValueError("depth arrays need depth_units ('m' / 'mm') or depth_scale on the stream")
-            metres = np.asarray(d, dtype=np.float64) / self._depth_scale
+            metres = self._metres(d)
             if self._depth_encoding == "npy":
                 blobs["depth"], _, _ = _in.encode_depth(metres, depth_units="m", depth_encoding="npy")
-            else:
-                blobs["depth"] = codecs.encode_depth_png16(metres, float(self.config.get("depth_scale", 1000.0)))
+            else:  # integer units in the session's depth_scale
+                units = codecs.depth_to_units(metres, float(self.config.get("depth_scale", 1000.0)))
+                blobs["depth"], _, _ = _in.encode_depth(units, depth_scale=1.0, depth_encoding=self._depth_encoding)
         return wire.pack({"seq": p.seq, "frame_id": p.frame_id, "stamp": p.stamp}, blobs, magic=wire.FRAME_MAGIC)
+
+    def _metres(self, d) -> np.ndarray:
+        """A depth array given to :meth:`send` -> float metres (NaN / 0 invalid)."""
+        if self._depth_scale is None:
+            raise ValueError("depth arrays need depth_units ('m' / 'mm') or depth_scale on the stream")
+        return np.asarray(d, dtype=np.float64) / self._depth_scale
+
+    def _sensor_metres(self, d) -> Optional[np.ndarray]:
+        """The depth of a frame, for edge fusion: arrays in the stream's units, or a file's / bytes' content."""
+        if d is None:
+            return None
+        if isinstance(d, (str, bytes, bytearray, memoryview)) or hasattr(d, "__fspath__"):
+            data, scale, _ = _in.encode_depth(d, depth_scale=self._depth_scale)
+            if data.startswith(codecs.PNG_MAGIC):
+                return codecs.decode_depth_png16(data, scale)
+            if data.startswith(codecs.JXL_MAGICS):
+                return codecs.decode_depth_jxl(data, scale)
+            return codecs.decode_depth_npy(data, scale=scale)
+        m = self._metres(d).astype(np.float32)
+        m[~np.isfinite(m) | (m <= 0)] = np.nan
+        return m
+
+    def _fuse_here(self, p: _Pending, res: PredictResult) -> PredictResult:
+        from .edge import fuse_locally
+
+        e = self._edge
+        return fuse_locally(res, self._sensor_metres(p.depth), e["intrinsics"], outputs=e["outputs"],
+                            fusion=e["fusion"])
 
     async def _run(self) -> None:
         import websockets
@@ -297,6 +373,7 @@ class AsyncStream:
                             raise _Transient(err)
                         raise StreamConfigError(err)
                     self._ws, self.session_id, self.server_config = ws, hello.get("session_id"), hello.get("config")
+                    self.server_model = hello.get("model") or {}
                     self.connects += 1
                     attempt = 0
                     self._connected.set()
@@ -334,9 +411,13 @@ class AsyncStream:
             self._wake.clear()
             await self._wake.wait()
 
+    def _window_full(self) -> bool:
+        return self.max_in_flight is not None and len(self._inflight) >= self.max_in_flight
+
     async def _sender(self, ws) -> None:
         while True:
-            while not self._outbox:
+            # a frame goes out only when the window has room: until then the newest one waits in the outbox
+            while not self._outbox or self._window_full():
                 self._wake.clear()
                 await self._wake.wait()
                 if self._closing:
@@ -359,7 +440,14 @@ class AsyncStream:
                                               nbytes=len(msg))
                 tags = _tags(header)
                 p = self._inflight.pop(tags["seq"], None)
+                self._wake.set()  # room in the window
                 if p is not None:
+                    if self.edge_fusion:
+                        try:
+                            res = await asyncio.to_thread(self._fuse_here, p, res)
+                        except Exception as exc:
+                            self._emit("error", p, error={"code": "client_fusion_error", "message": str(exc)})
+                            continue
                     self._emit("result", p, result=res)
                 else:
                     self._emit("result", **tags, result=res)
@@ -373,6 +461,7 @@ class AsyncStream:
             elif kind in _STATUS_KINDS:
                 tags = _tags(doc)
                 p = self._inflight.pop(tags["seq"], None)
+                self._wake.set()  # room in the window
                 if p is not None:
                     self._emit(kind, p, error=doc.get("error"))
                 else:

@@ -498,15 +498,22 @@ class SilicaPipeline:
     # ------------------------------------------------------------------------------------------
     # 3. finish
 
+    def _unpad(self, maps: torch.Tensor, prepared: PreparedImage) -> torch.Tensor:
+        if self.profile.pad_mode == "none":  # nothing to unpad: the whole decoded map is resized (Lotus)
+            return maps
+        h, w = prepared.processed_size
+        return maps[:, :, :h, :w]
+
+    @property
+    def map_resize(self) -> str:
+        """How :meth:`finish` enlarges a map to the input size (``silica_core.maths.resize.enlarge``'s mode)."""
+        return "nearest-exact" if self.profile.resize_output == "nearest-exact" else "bilinear"
+
     def _resize_back(self, maps: torch.Tensor, prepared: PreparedImage) -> torch.Tensor:
         """``[1, C, Hd, Wd]`` decoded maps -> ``[1, C, H, W]`` at the input size, as the profile says."""
         p = self.profile
         H, W = prepared.original_size
-        if p.pad_mode == "none":  # nothing to unpad: the whole decoded map is resized (Lotus)
-            pass
-        else:
-            h, w = prepared.processed_size
-            maps = maps[:, :, :h, :w]
+        maps = self._unpad(maps, prepared)
         if p.resize_output == "nearest-exact":
             return F.interpolate(maps, size=(H, W), mode="nearest-exact")
         if p.resize_output == "bilinear":  # Marigold: always, without antialias
@@ -516,10 +523,20 @@ class SilicaPipeline:
             return maps
         return F.interpolate(maps, size=(H, W), mode="bilinear", align_corners=False, antialias=(H < h or W < w))
 
-    def finish(self, prepared: PreparedImage, raw: RawMaps) -> Prediction:
-        """Unpad and resize raw maps back to the input size (CPU, thread-safe)."""
+    def finish(self, prepared: PreparedImage, raw: RawMaps, *, at: str = "input") -> Prediction:
+        """Unpad and resize raw maps back to the input size (CPU, thread-safe).
+
+        ``at="model"``: the maps at the model's resolution (unpadded, not resized) when that is no larger
+        than the input; ``silica_core.maths.resize.enlarge(maps, input size, self.map_resize)``, then the
+        clamp and the mask threshold, gives what ``at="input"`` gives (within 1e-5)."""
         planes = [raw.depth] if raw.glass is None else [raw.glass, raw.depth]
-        both = self._resize_back(torch.from_numpy(np.stack(planes))[None], prepared)[0].clamp_(0.0, 1.0).numpy()
+        maps = torch.from_numpy(np.stack(planes))[None]
+        small = self._unpad(maps, prepared) if at == "model" else None
+        H, W = prepared.original_size
+        if small is not None and small.shape[-2] <= H and small.shape[-1] <= W:
+            both = small[0].clamp(0.0, 1.0).numpy()
+        else:
+            both = self._resize_back(maps, prepared)[0].clamp_(0.0, 1.0).numpy()
         depth = np.ascontiguousarray(both[-1], dtype=np.float32)
         if raw.glass is None:
             return Prediction(None, None, depth, self.depth_kind)
@@ -572,6 +589,7 @@ class SilicaPipeline:
             "processing_resolution": self.profile.processing_resolution,
             "pad_multiple": self.profile.pad_multiple if self.profile.pad_mode != "none" else 1,
             "mask_threshold": self.profile.mask_threshold if self.profile.has_mask else None,
+            "map_resize": self.map_resize,  # how maps at the model's size are enlarged (resolution=model)
             "task_switcher": self.profile.task_switcher,
             "prediction_type": self.profile.prediction_type,
             "timestep": self.profile.timestep,

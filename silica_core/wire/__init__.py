@@ -9,9 +9,11 @@ Two pieces:
    output         encodings (first = default)  decoded as
    ============== ============================ =====================================================
    mask           png1, rle, u8.zst            bool [H, W]
-   glass_prob     png8, f16.zst, f32.zst       float32 [H, W] in [0, 1]
-   disparity      f16.zst, f32.zst, png8       float32 [H, W] in [0, 1] (affine-invariant)
-   depth_map      f16.zst, f32.zst, png8       float32 [H, W] in [0, 1]: the depth head's map as predicted
+   glass_prob     png8, f16.zst, f32.zst,      float32 [H, W] in [0, 1]
+                  u16.zst, jxl16, jxl12
+   disparity      f16.zst, f32.zst, png8,      float32 [H, W] in [0, 1] (affine-invariant)
+                  u16.zst, jxl16, jxl12
+   depth_map      (as disparity)               float32 [H, W] in [0, 1]: the depth head's map as predicted
                                                (``depth_kind`` in the document says disparity or depth)
    aligned_depth  u16.zst, png16, jxl16,       float32 [H, W] metres, NaN invalid
                   f32.zst, f16.zst
@@ -19,10 +21,11 @@ Two pieces:
    points         f32.zst, ply                 float32 [N, 3] metres, camera optical frame
    ============== ============================ =====================================================
 
-   ``u16.zst``, ``png16`` and ``jxl16`` (lossless JPEG XL) are millimetres (``"scale": 1000`` units per
-   metre), 0 = invalid; ``*.zst`` is a zstd-compressed little-endian ``.npy`` (never pickled); ``rle`` is
-   COCO RLE, whose blob is the pycocotools ``counts`` string in ASCII and whose metadata carries
-   ``"size": [H, W]``.
+   ``u16.zst``, ``png16`` and ``jxl16`` (lossless JPEG XL) of depth are millimetres (``"scale": 1000`` units
+   per metre), 0 = invalid; of a [0, 1] map they are ``round(v * 65535)`` (``"scale": 65535``; ``jxl12``:
+   ``round(v * 4095)``, a third of the bytes, for edge fusion's depth map); ``*.zst``
+   is a zstd-compressed little-endian ``.npy`` (never pickled); ``rle`` is COCO RLE, whose blob is the
+   pycocotools ``counts`` string in ASCII and whose metadata carries ``"size": [H, W]``.
 
 2. **The binary container** (``application/x-silica``): what binary HTTP responses, WebSocket replies
    and WebSocket frames are made of::
@@ -54,9 +57,9 @@ MAX_HEADER_BYTES = 1 << 20
 
 OUTPUTS: dict[str, tuple[str, ...]] = {
     "mask": ("png1", "rle", "u8.zst"),
-    "glass_prob": ("png8", "f16.zst", "f32.zst"),
-    "depth_map": ("f16.zst", "f32.zst", "png8"),
-    "disparity": ("f16.zst", "f32.zst", "png8"),
+    "glass_prob": ("png8", "f16.zst", "f32.zst", "u16.zst", "jxl16", "jxl12"),
+    "depth_map": ("f16.zst", "f32.zst", "png8", "u16.zst", "jxl16", "jxl12"),
+    "disparity": ("f16.zst", "f32.zst", "png8", "u16.zst", "jxl16", "jxl12"),
     "aligned_depth": ("u16.zst", "png16", "jxl16", "f32.zst", "f16.zst"),
     "fused_depth": ("u16.zst", "png16", "jxl16", "f32.zst", "f16.zst"),
     "points": ("f32.zst", "ply"),
@@ -102,6 +105,10 @@ _DEPTH_UNIT_DECODERS = {"u16.zst": codecs.decode_depth_u16zst, "png16": codecs.d
                         "jxl16": codecs.decode_depth_jxl}
 
 
+#: [0, 1] maps as integers: the largest value of each encoding
+_MAP_SCALES = {"u16.zst": 65535, "jxl16": 65535, "jxl12": 4095}
+
+
 def encode_output(output: str, array: np.ndarray, fmt: str | None = None) -> tuple[dict, bytes]:
     """Encode one output array; returns ``(metadata, blob)``."""
     fmt = fmt or default_format(output)
@@ -115,8 +122,13 @@ def encode_output(output: str, array: np.ndarray, fmt: str | None = None) -> tup
         blob, meta["dtype"], meta["size"] = rle["counts"].encode("ascii"), "bool", rle["size"]
     elif fmt == "png8":
         blob, meta["dtype"], meta["scale"] = codecs.encode_prob_png8(a), "uint8", 255
-    elif fmt in _DEPTH_UNIT_ENCODERS:
+    elif fmt in _DEPTH_UNIT_ENCODERS and output in METRIC_OUTPUTS:
         blob, meta["dtype"], meta["scale"], meta["units"] = _DEPTH_UNIT_ENCODERS[fmt](a, 1000.0), "uint16", 1000, "mm"
+    elif fmt in _MAP_SCALES:  # a [0, 1] map in 16 (or 12) bits
+        top = _MAP_SCALES[fmt]
+        q = np.rint(np.clip(np.nan_to_num(np.asarray(a, np.float32)), 0.0, 1.0) * np.float32(top)).astype(np.uint16)
+        blob = codecs.encode_npy(q, level=1) if fmt == "u16.zst" else codecs.encode_units_jxl(q)
+        meta["dtype"], meta["scale"] = "uint16", top
     elif fmt == "ply":
         from silica_core.maths.geometry import ply_bytes
 
@@ -139,8 +151,11 @@ def decode_output(output: str, meta: dict, blob: bytes) -> np.ndarray:
         return codecs.decode_mask_rle({"size": meta["size"], "counts": blob.decode("ascii")})
     if fmt == "png8":
         return codecs.decode_prob_png8(blob)
-    if fmt in _DEPTH_UNIT_DECODERS:
+    if fmt in _DEPTH_UNIT_DECODERS and output in METRIC_OUTPUTS:
         return _DEPTH_UNIT_DECODERS[fmt](blob, float(meta.get("scale", 1000)))
+    if fmt in _MAP_SCALES:
+        q = codecs.decode_npy(blob) if fmt == "u16.zst" else codecs.decode_units_jxl(blob)
+        return (q.astype(np.float32) / np.float32(meta.get("scale", _MAP_SCALES[fmt]))).astype(np.float32)
     if fmt == "ply":
         return _decode_ply_points(blob)
     arr = codecs.decode_npy(blob)

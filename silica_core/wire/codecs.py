@@ -193,7 +193,12 @@ def encode_depth_png16(depth_m: np.ndarray, scale: float = 1000.0) -> bytes:
 
     Invalid pixels and values that do not fit in 16 bits are written as 0 (invalid).
     """
-    units = depth_to_units(depth_m, scale)
+    return encode_units_png16(depth_to_units(depth_m, scale))
+
+
+def encode_units_png16(units: np.ndarray) -> bytes:
+    """uint16 ``[H, W]`` -> 16-bit greyscale PNG (libpng at level 1, Pillow without imagecodecs)."""
+    units = np.ascontiguousarray(units, dtype=np.uint16)
     if imagecodecs is not None:
         return imagecodecs.png_encode(units, level=1)
     buf = io.BytesIO()
@@ -250,31 +255,41 @@ def _need_imagecodecs(what: str):
     return imagecodecs
 
 
+def encode_units_jxl(units: np.ndarray, *, effort: int = 1) -> bytes:
+    """A uint8/uint16 ``[H, W]`` array -> lossless JPEG XL."""
+    return _need_imagecodecs("JPEG XL").jpegxl_encode(np.ascontiguousarray(units), lossless=True, effort=effort)
+
+
 def encode_depth_jxl(depth_m: np.ndarray, scale: float = 1000.0, *, effort: int = 1) -> bytes:
     """Float metres -> lossless 16-bit JPEG XL of ``round(depth * scale)``, 0 = invalid."""
-    return _need_imagecodecs("JPEG XL").jpegxl_encode(depth_to_units(depth_m, scale), lossless=True, effort=effort)
+    return encode_units_jxl(depth_to_units(depth_m, scale), effort=effort)
 
 
 def decode_depth_jxl(data: bytes, scale: float = 1000.0, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
     """A lossless single-channel JPEG XL of depth units -> float32 metres, NaN where the value is 0."""
-    if not data.startswith(JXL_MAGICS):
-        raise UnsupportedFormatError("depth JPEG XL payload does not start with a JPEG XL signature")
     if not (scale > 0 and np.isfinite(scale)):
         raise InputError(f"depth_scale must be a positive number, got {scale}")
+    return _units_to_metres(decode_units_jxl(data, max_pixels=max_pixels), scale)
+
+
+def decode_units_jxl(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """A lossless single-channel 8/16-bit JPEG XL -> its integer units (the pixel limit checked first)."""
+    if not data.startswith(JXL_MAGICS):
+        raise UnsupportedFormatError("JPEG XL payload does not start with a JPEG XL signature")
     codec = _need_imagecodecs("JPEG XL")
     w, h = _jxl_size(data)
     if w * h > max_pixels:
-        raise TooLargeError(f"depth is {w}x{h} = {w * h} pixels, above the limit of {max_pixels}")
+        raise TooLargeError(f"JPEG XL is {w}x{h} = {w * h} pixels, above the limit of {max_pixels}")
     try:
         units = codec.jpegxl_decode(data)
     except Exception as exc:
         raise CodecError(f"cannot decode depth JPEG XL: {exc}") from exc
     if units.ndim != 2 or units.dtype.kind not in "u":
-        raise CodecError(f"depth JPEG XL must be single-channel 8/16-bit, got {units.shape} {units.dtype}",
+        raise CodecError(f"a JPEG XL of units must be single-channel 8/16-bit, got {units.shape} {units.dtype}",
                          code="bad_depth")
     if units.shape != (h, w):
         raise CodecError(f"the JPEG XL header says {w}x{h} but {units.shape[1]}x{units.shape[0]} was decoded")
-    return _units_to_metres(units, scale)
+    return units
 
 
 def _jxl_codestream(data: bytes) -> bytes:

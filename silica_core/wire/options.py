@@ -25,7 +25,7 @@ from silica_core.maths.geometry import Intrinsics
 ERROR_CODES = {"outputs": "bad_outputs", "formats": "bad_format", "intrinsics": "bad_intrinsics",
                "depth_scale": "bad_depth_scale", "timeout_ms": "bad_timeout", "deadline_ms": "bad_timeout",
                "frame_id": "bad_parameter", "seq": "bad_parameter", "stamp": "bad_parameter",
-               "fusion": "bad_parameter"}
+               "fusion": "bad_parameter", "resolution": "bad_parameter"}
 
 
 def _split(value: Any, what: str, code: str) -> Optional[list]:
@@ -109,6 +109,10 @@ class FrameFields(_Fields):
     fusion: Literal["replace", "fill"] = Field(
         "replace", description="inside the glass mask: `replace` the sensor's readings with the aligned model depth "
         "(the paper's rule), or `fill` only the pixels the sensor has no reading for (keeps every reading)")
+    resolution: Literal["input", "model"] = Field(
+        "input", description="`input`: outputs at the image's (or the depth's) size; `model`: the maps (mask, "
+        "glass_prob, disparity, depth_map) at the model's processing size, with `maps` in the answer saying how to "
+        "enlarge them (edge fusion: the robot aligns and fuses itself); metric outputs need `input`")
 
     @field_validator("outputs", mode="before")
     @classmethod

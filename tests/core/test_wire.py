@@ -20,7 +20,7 @@ def _sample(output, rng):
 
 
 TOL = {"png8": 0.5 / 255 + 1e-6, "f16.zst": 2e-3, "png16": 5e-4 + 1e-6, "u16.zst": 5e-4 + 1e-6, "jxl16": 5e-4 + 1e-6,
-       "f32.zst": 0.0, "ply": 0.0}
+       "jxl12": 0.5 / 4095 + 1e-6, "f32.zst": 0.0, "ply": 0.0}
 
 
 @pytest.mark.parametrize("output,fmt", [(o, f) for o, fs in wire.OUTPUTS.items() for f in fs])

@@ -1,0 +1,191 @@
+"""The stream options for a real-world link (issue #14), against the real app on loopback: the in-flight
+window, lean depth uplinks, a downsized image, and edge fusion equal to server-side fusion."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+
+import numpy as np
+import pytest
+from client_helpers import make_app
+from PIL import Image
+
+from app.testing.loopback import LoopbackServer
+from app.testing.pipeline_proxy import ProxyPipeline
+from silica_client import SilicaClient
+from silica_client.stream import AsyncStream
+from silica_core.maths.geometry import Intrinsics, backproject
+from silica_core.wire import codecs
+
+H, W = 120, 160
+K = (150.0, 150.0, 80.0, 60.0)
+
+
+@pytest.fixture(scope="module")
+def frame(shared_data):
+    """A real RGB-D frame (ClearGrasp 080), downscaled to 160x120; depth in millimetres (uint16)."""
+    rgb = np.asarray(Image.open(shared_data / "glass_gt" / "cleargrasp_080_rgb.jpg").convert("RGB")
+                     .resize((W, H), Image.BILINEAR))
+    mm = np.asarray(Image.open(shared_data / "glass_gt" / "cleargrasp_080_depth_sensor_mm.png"))
+    mm = np.asarray(Image.fromarray(mm).resize((W, H), Image.NEAREST), dtype=np.uint16)
+    return rgb, mm
+
+
+@pytest.fixture(scope="module")
+def slow(small_pipeline):
+    """The real app whose model takes 0.3 s a call: frames pile up if the client lets them."""
+    proxy = ProxyPipeline(small_pipeline, delay=0.3)
+    with LoopbackServer(make_app(proxy)) as srv:
+        yield srv
+
+
+def _window_run(url, frame, window, n=12):
+    """Send ``n`` frames back to back; the largest number in flight seen, and every frame's outcome."""
+
+    async def run():
+        rgb, mm = frame
+        seen, kinds = 0, {}
+        async with AsyncStream(url, outputs=["mask"], depth_units="mm", max_in_flight=window, deadline_ms=20000) as s:
+            for _ in range(n):
+                s.send(rgb, mm)
+                for _ in range(5):  # let the sender run
+                    await asyncio.sleep(0)
+                seen = max(seen, s.in_flight)
+                await asyncio.sleep(0.05)
+                seen = max(seen, s.in_flight)
+            await s.close(drain=20.0)
+        async for ev in s:
+            kinds[ev.kind] = kinds.get(ev.kind, 0) + 1
+        return seen, kinds
+
+    return asyncio.run(run())
+
+
+def test_the_window_bounds_frames_sent_but_unanswered(slow, frame):
+    seen, kinds = _window_run(slow.url, frame, window=1)
+    assert seen == 1
+    assert kinds.get("result", 0) >= 2 and kinds.get("dropped", 0) >= 6  # newer frames replaced the waiting one
+    assert sum(kinds.values()) == 12  # every frame accounted for
+    seen, kinds = _window_run(slow.url, frame, window=None)
+    assert seen >= 3  # unbounded: the sender writes whatever the socket takes
+    assert sum(kinds.values()) == 12
+
+
+@pytest.mark.parametrize("encoding", ["u16.zst", "jxl16", "npy"])
+def test_lean_depth_uplinks_give_the_png_result(served, frame, encoding):
+    rgb, mm = frame
+    with SilicaClient(served.url) as c:
+        ref = c.predict(rgb, mm, depth_units="mm", outputs=["mask", "fused_depth"], image_encoding="png")
+        got = c.predict(rgb, mm, depth_units="mm", outputs=["mask", "fused_depth"], image_encoding="png",
+                        depth_encoding=encoding)
+    np.testing.assert_array_equal(got.mask, ref.mask)
+    np.testing.assert_array_equal(got.fused_depth, ref.fused_depth)
+    assert got.alignment == ref.alignment
+
+
+def test_an_image_sent_downsized_gives_outputs_at_the_depths_size(served, frame):
+    rgb, mm = frame
+    small = np.asarray(Image.fromarray(rgb).resize((W // 2, H // 2), Image.BILINEAR))
+    with SilicaClient(served.url) as c:
+        res = c.predict(small, mm, depth_units="mm", intrinsics=K, outputs=["mask", "fused_depth", "points"],
+                        image_encoding="png")
+        assert res.mask.shape == (H, W) and res.fused_depth.shape == (H, W) and (res.height, res.width) == (H, W)
+        # the intrinsics are the depth's: the cloud is the fused depth back-projected with them
+        np.testing.assert_allclose(res.points, backproject(res.fused_depth, Intrinsics(*K)), rtol=1e-5, atol=1e-5)
+        wrong = np.zeros((H // 2 + 7, W // 2, 3), np.uint8)  # not the same picture downsized
+        with pytest.raises(Exception, match="shape_mismatch"):
+            c.predict(wrong, mm, depth_units="mm", image_encoding="png")
+
+
+def test_edge_fusion_equals_server_side_fusion(served, frame):
+    rgb, mm = frame
+    sensor = np.where(mm > 0, mm / 1000.0, np.nan).astype(np.float32)
+
+    async def run(**kw):
+        async with AsyncStream(served.url, depth_units="mm", intrinsics=K, outputs=["mask", "fused_depth", "points"],
+                               image_encoding="png", **kw) as s:
+            s.send(rgb, mm)
+            ev = await s.next_event(timeout=60)
+            return ev, s.server_model
+
+    server, _ = asyncio.run(run())
+    edge, model = asyncio.run(run(edge_fusion=True))
+    assert server.ok and edge.ok, (server, edge)
+    a, b = server.result, edge.result
+    assert b.header["edge_fusion"] and "maps" in b.header and b.mask.shape == (H, W)
+    # the maps travelled at the model's size and 16 bits: the mask differs at most on pixels within the
+    # quantisation of the threshold, and the fit uses (nearly) the same pixels
+    differ = a.mask != b.mask
+    assert differ.mean() < 0.002
+    assert abs(a.alignment.points_used - b.alignment.points_used) <= differ.sum()
+    assert b.alignment.scale == pytest.approx(a.alignment.scale, rel=1e-3)
+    same = ~differ
+    both = np.isfinite(a.fused_depth) & np.isfinite(b.fused_depth) & same
+    np.testing.assert_allclose(b.fused_depth[both], a.fused_depth[both], rtol=2e-3)
+    np.testing.assert_array_equal(np.isfinite(a.fused_depth)[same], np.isfinite(b.fused_depth)[same])
+    outside = same & ~a.mask & np.isfinite(sensor)
+    np.testing.assert_array_equal(b.fused_depth[outside], sensor[outside])  # the sensor, untouched
+    assert b.points.shape[1] == 3 and abs(len(b.points) - len(a.points)) <= differ.sum()
+
+
+def test_edge_fusion_sends_only_the_downsized_image(served, frame):
+    rgb, mm = frame
+    sizes = []
+
+    async def run():
+        async with AsyncStream(served.url, depth_units="mm", edge_fusion=True, image_encoding="png") as s:
+            orig = s._encode
+
+            def spy(p):
+                msg = orig(p)
+                sizes.append(msg)
+                return msg
+
+            s._encode = spy
+            s.send(rgb, mm)
+            ev = await s.next_event(timeout=60)
+            return ev, s.server_model
+
+    ev, model = asyncio.run(run())
+    assert ev.ok and ev.result.fused_depth.shape == (H, W)
+    from silica_core import wire
+
+    header, blobs = wire.unpack(sizes[0], magic=wire.FRAME_MAGIC)
+    assert set(blobs) == {"image"}  # the depth never crossed the link
+    img = codecs.decode_image(blobs["image"])
+    assert max(img.shape[:2]) == min(max(H, W), model["processing_resolution"])
+
+
+def test_the_sync_stream_takes_the_same_options(served, frame):
+    rgb, mm = frame
+    got = threading.Event()
+    events = []
+
+    def on_event(ev):
+        events.append(ev)
+        got.set()
+
+    with SilicaClient(served.url).stream(outputs=["mask", "fused_depth"], depth_units="mm", depth_encoding="u16.zst",
+                                         max_in_flight=1, on_event=on_event) as s:
+        s.send(rgb, mm)
+        assert got.wait(60)
+    assert events[0].ok and events[0].result.fused_depth.shape == (H, W)
+
+
+@pytest.mark.parametrize("transport", ["http", "ws"])
+def test_silica_load_sends_the_depth_re_encoded(served, shared_data, transport):
+    from silica_client.load import LoadConfig, run_once
+
+    cfg = LoadConfig(url=served.url, images=[shared_data / "nyu" / "nyu_bookstore_160x120_rgb.jpg"], mode="closed",
+                     transport=transport, concurrency=1, duration=1.0, outputs="mask,fused_depth", progress=False,
+                     depth=shared_data / "nyu" / "nyu_bookstore_160x120_depth_mm.png", depth_encoding="jxl16")
+    from silica_client import inputs
+    from silica_client.load import _depth_to_send
+
+    sent = _depth_to_send(cfg)  # the PNG's millimetres, which the SDK then encodes as asked
+    assert sent.dtype == np.uint16
+    assert inputs.encode_depth(sent, depth_scale=1000.0, depth_encoding="jxl16")[0].startswith(codecs.JXL_MAGICS)
+    rep = asyncio.run(run_once(cfg))
+    ok = rep["status_counts"].get("200" if transport == "http" else "result", 0)
+    assert ok >= 1 and ok == rep["completed"], rep["status_counts"]
