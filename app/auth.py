@@ -55,10 +55,16 @@ UNAUTHORIZED_MESSAGE = "a valid API key is required: send `Authorization: Bearer
 
 
 def require_api_key(request: Request) -> None:
-    """FastAPI dependency for the protected routes."""
+    """Refuse a request without a valid API key (when keys are configured)."""
     keys: ApiKeys = request.app.state.api_keys
     if not keys.check(ApiKeys.presented(request.headers)):
         raise ServiceError("unauthorized", UNAUTHORIZED_MESSAGE, headers={"WWW-Authenticate": "Bearer"})
+
+
+async def api_key_required(request: Request) -> None:
+    """:func:`require_api_key` as a FastAPI dependency. ``async`` so that FastAPI runs it on the event loop:
+    a plain ``def`` dependency costs every request a hop through the thread pool."""
+    require_api_key(request)
 
 
 def client_identity(request: Request) -> str:

@@ -86,16 +86,11 @@ def run(args) -> int:
         print(f"silica serve: invalid settings:\n{exc}", file=sys.stderr)
         return 2
     preflight(settings)  # a broken --model fails here, in seconds (ModelLoadError -> exit code 1)
-    import uvicorn
+    from .protocol import uvicorn_config
 
     app = create_app(settings)
-    config = uvicorn.Config(
-        app, host=settings.host, port=settings.port, log_level=settings.log_level.lower(),
-        access_log=settings.access_log, lifespan="on", ws_max_size=settings.max_upload_bytes,
-        ws_ping_interval=settings.ws_ping_interval_s, ws_ping_timeout=settings.ws_ping_timeout_s,
-        timeout_graceful_shutdown=GRACE_AFTER_DRAIN_S, server_header=False,
-        proxy_headers=True, forwarded_allow_ips=settings.forwarded_allow_ips,
-    )
+    # connection timeouts, header and connection limits, half-close: app/protocol.py
+    config = uvicorn_config(app, settings, timeout_graceful_shutdown=GRACE_AFTER_DRAIN_S)
     server = _server_class()(config, app.state.runtime)
     log.info("settings: %s", settings.public())
     server.run()

@@ -12,9 +12,11 @@ from fastapi.staticfiles import StaticFiles
 import silica_core
 
 from .auth import ApiKeys
-from .errors import install_handlers
+from .errors import ServiceError, error_response, install_handlers, new_request_id
 from .metrics import Metrics
 from .middleware import EdgeMiddleware
+from .openapi import install_openapi, mount_docs
+from .protocol import ConnectionMetrics
 from .routes import health, info, predict, stream, web
 from .runtime import Runtime
 from .settings import Settings
@@ -23,6 +25,27 @@ DESCRIPTION = """SILICA: glass segmentation and glass-aware metric depth from on
 
 See `docs/api.md` (the contract) and `docs/service.md` (running, configuration, the binary layout,
 the stream protocol, the scheduler). WebSocket: `WS /v1/stream` (not listed below)."""
+
+
+def _not_found(default):
+    """The router's answer when no route matches: HTTP as before (a 404 error document through the exception
+    handlers); a WebSocket handshake on a path with no WebSocket route is answered 404 with the same JSON
+    document (ASGI's WebSocket denial response), not Starlette's bare 403 close; a server without that
+    extension gets the close with code 1008 and reason ``not_found``."""
+
+    async def not_found(scope, receive, send):
+        if scope["type"] != "websocket":
+            await default(scope, receive, send)
+            return
+        rid = new_request_id(dict(scope.get("headers") or []).get(b"x-request-id", b"").decode("latin-1"))
+        if "websocket.http.response" in scope.get("extensions", {}):
+            err = ServiceError("not_found", f"no WebSocket endpoint at {scope.get('path')!r}; the stream is "
+                                            "/v1/stream")
+            await error_response(err, rid)(scope, receive, send)
+        else:
+            await send({"type": "websocket.close", "code": 1008, "reason": "not_found"})
+
+    return not_found
 
 
 def create_app(settings: Optional[Settings] = None, *, pipeline=None) -> FastAPI:
@@ -42,14 +65,18 @@ def create_app(settings: Optional[Settings] = None, *, pipeline=None) -> FastAPI
             await runtime.shutdown()
 
     app = FastAPI(title="SILICA inference service", version=silica_core.__version__, description=DESCRIPTION,
-                  lifespan=lifespan, docs_url="/docs", redoc_url=None, openapi_url="/openapi.json")
+                  lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url="/openapi.json")
     app.state.settings = settings
     app.state.metrics = metrics
     app.state.runtime = runtime
     app.state.api_keys = ApiKeys(settings.api_keys)
+    app.state.connection_metrics = ConnectionMetrics(metrics.registry)  # filled by app/protocol.py's layer
     install_handlers(app)
     for module in (health, info, predict, stream, web):
         app.include_router(module.router)
+    app.router.default = _not_found(app.router.default)
+    mount_docs(app, "/docs")  # Swagger UI from a packaged copy (no CDN): app/openapi.py
+    install_openapi(app, settings)
     app.mount("/static", StaticFiles(directory=web.STATIC_DIR), name="static")
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],

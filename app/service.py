@@ -17,10 +17,20 @@ from typing import Any, Optional
 import numpy as np
 
 from silica_core import wire
-from silica_core.errors import CodecError, InputError, UnsupportedFormatError
+from silica_core.errors import CodecError, InputError, UnsupportedFormatError, depth_size_mismatch
 from silica_core.maths.frame import check_sensor_depth, process_frame
 from silica_core.maths.geometry import Intrinsics
-from silica_core.wire.codecs import NPY_MAGIC, PNG_MAGIC, ZSTD_MAGIC, decode_depth_npy, decode_depth_png16, decode_image
+from silica_core.wire.codecs import (
+    JXL_MAGICS,
+    NPY_MAGIC,
+    PNG_MAGIC,
+    ZSTD_MAGIC,
+    decode_depth_jxl,
+    decode_depth_npy,
+    decode_depth_png16,
+    decode_image,
+    decode_image_at_least,
+)
 from silica_core.wire.options import FrameFields
 
 from .errors import ServiceError
@@ -51,12 +61,13 @@ class FrameOptions:
     depth_scale: float = 1000.0
     timeout_s: float = 30.0
     fusion: str = "replace"
+    resolution: str = "input"
 
     @classmethod
     def from_fields(cls, fields: FrameFields, default_ms: float, max_ms: float) -> "FrameOptions":
         return cls(outputs=fields.outputs, formats=dict(fields.formats), intrinsics=fields.intrinsics_obj(),
                    depth_scale=fields.depth_scale, timeout_s=fields.deadline_s(default_ms, max_ms),
-                   fusion=fields.fusion)
+                   fusion=fields.fusion, resolution=fields.resolution)
 
     def check(self, available: tuple[str, ...] = tuple(wire.OUTPUTS)) -> None:
         """What holds for every frame: the outputs are the model's (else ``output_unavailable``) and
@@ -68,6 +79,12 @@ class FrameOptions:
                              + f"available: {', '.join(available)}", code="output_unavailable")
         if self.outputs is not None and "points" in self.outputs and self.intrinsics is None:
             raise InputError("points need intrinsics 'fx,fy,cx,cy'", code="intrinsics_required")
+        if self.resolution == "model":
+            metric = [o for o in (self.outputs or ()) if o in wire.METRIC_OUTPUTS]
+            if self.outputs is None or metric:
+                raise InputError("resolution=model gives the maps only: name them in `outputs` (mask, glass_prob, "
+                                 f"disparity, depth_map){'; not ' + ', '.join(metric) if metric else ''}",
+                                 code="bad_parameter")
 
     def resolve_outputs(self, has_depth: bool, available: tuple[str, ...] = tuple(wire.OUTPUTS),
                         base: tuple[str, ...] = ("mask", "disparity")) -> tuple[str, ...]:
@@ -91,7 +108,7 @@ class FrameOptions:
         i = self.intrinsics
         return {"outputs": list(self.outputs) if self.outputs is not None else None, "formats": dict(self.formats),
                 "intrinsics": [i.fx, i.fy, i.cx, i.cy] if i else None, "depth_scale": self.depth_scale,
-                "deadline_ms": round(self.timeout_s * 1000.0, 3), "fusion": self.fusion}
+                "deadline_ms": round(self.timeout_s * 1000.0, 3), "fusion": self.fusion, "resolution": self.resolution}
 
 
 def choose_kind(accept: Optional[str]) -> str:
@@ -124,6 +141,27 @@ def choose_kind(accept: Optional[str]) -> str:
 
 # ----------------------------------------------------------------------------------------------
 # the frame path
+
+#: how much smaller than its depth an image may be sent, per side (e.g. 2048 px depth, 256 px image)
+MAX_DOWNSIZE = 8
+
+
+def frame_size(image_hw: tuple[int, int], depth_hw: tuple[int, int]) -> tuple[int, int]:
+    """The size a frame's outputs are at: the depth's. An image of another size is refused
+    (``shape_mismatch``) unless it is the same picture downsized (each side within a pixel of the depth's
+    times one factor, at most :data:`MAX_DOWNSIZE`), as a robot sends it to save its uplink.
+
+    >>> frame_size((144, 256), (720, 1280))
+    (720, 1280)
+    """
+    (h, w), (H, W) = image_hw, depth_hw
+    if (h, w) == (H, W):
+        return H, W
+    f = w / W
+    if h <= H and w <= W and f * MAX_DOWNSIZE >= 1 and abs(h - H * f) <= 1 and abs(w - W * (h / H)) <= 1:
+        return H, W
+    raise depth_size_mismatch(depth_hw, image_hw)
+
 
 
 @dataclass
@@ -194,24 +232,37 @@ class Service:
         if data.startswith(PNG_MAGIC):
             return decode_depth_png16(data, scale, max_pixels=self.settings.max_pixels)
         if data.startswith((ZSTD_MAGIC, NPY_MAGIC)):
-            # the header is checked before inflating: at most a float64 map of the image's size
-            return decode_depth_npy(data, shape=image_hw, max_bytes=image_hw[0] * image_hw[1] * 8)
-        raise UnsupportedFormatError("depth must be a 16-bit PNG (depth_scale units per metre) or a float32 .npy "
-                                     "in metres")
+            # the header is checked before inflating: at most a float64 map of 64x the image's pixels (an
+            # image sent downsized to the model's size, up to 8x per side)
+            # the header's size is checked first: the image's, or the image's at up to MAX_DOWNSIZE per side
+            limit = min(self.settings.max_pixels, image_hw[0] * image_hw[1] * MAX_DOWNSIZE ** 2)
+            return decode_depth_npy(data, shape=lambda hw: frame_size(image_hw, hw), max_bytes=limit * 8, scale=scale)
+        if data.startswith(JXL_MAGICS):
+            return decode_depth_jxl(data, scale, max_pixels=self.settings.max_pixels)
+        raise UnsupportedFormatError("depth must be a 16-bit PNG or a lossless JPEG XL (depth_scale units per "
+                                     "metre), a uint16 .npy(.zst) of the same units, or a float32 .npy(.zst) in "
+                                     "metres")
 
     def _decode(self, image: bytes, depth: Optional[bytes], options: FrameOptions) -> Decoded:
         t0 = time.perf_counter()
         outputs = options.resolve_outputs(depth is not None, *self.outputs)
-        rgb = decode_image(image, max_pixels=self.settings.max_pixels, formats=self.settings.image_formats)
-        H, W = rgb.shape[:2]
-        if options.intrinsics is not None:
-            options.intrinsics.check_image(H, W)
+        draft = getattr(self.pipe, "draft_size", None) if self.settings.jpeg_draft else None
+        if draft is not None:  # only the model looks at the RGB: a JPEG needs no more than its input size
+            rgb, (H, W) = decode_image_at_least(image, draft, max_pixels=self.settings.max_pixels,
+                                                formats=self.settings.image_formats)
+        else:
+            rgb = decode_image(image, max_pixels=self.settings.max_pixels, formats=self.settings.image_formats)
+            H, W = rgb.shape[:2]
         sensor = None
         if depth is not None:
             if not depth:
                 raise CodecError("the depth part is empty", code="empty_payload")
-            sensor = check_sensor_depth(self._decode_depth(depth, options.depth_scale, (H, W)), (H, W))
-        prepared = self.pipe.prepare(rgb)
+            sensor = self._decode_depth(depth, options.depth_scale, (H, W))
+            H, W = frame_size((H, W), sensor.shape[:2])  # the depth's, when the image was sent downsized
+            sensor = check_sensor_depth(sensor, (H, W), copy=False)
+        if options.intrinsics is not None:
+            options.intrinsics.check_image(H, W)
+        prepared = self.pipe.prepare(rgb) if rgb.shape[:2] == (H, W) else self.pipe.prepare(rgb, original_size=(H, W))
         dt = time.perf_counter() - t0
         self.metrics.observe_stage("decode", dt)
         return Decoded(prepared, H, W, sensor, outputs, options, dt)
@@ -230,9 +281,10 @@ class Service:
     def _finish(self, decoded: Decoded, raw, job: Job, kind: str, head: dict, arrival: float,
                 loop_now) -> bytes:
         t0 = time.perf_counter()
-        pred = self.pipe.finish(decoded.prepared, raw)
+        at_model = decoded.options.resolution == "model"
+        pred = self.pipe.finish(decoded.prepared, raw, at="model") if at_model else self.pipe.finish(decoded.prepared, raw)
         want_points = "points" in decoded.outputs
-        res = process_frame(pred.depth_map, pred.mask, decoded.sensor, decoded.options.intrinsics,
+        res = process_frame(pred.depth_map, pred.mask, None if at_model else decoded.sensor, decoded.options.intrinsics,
                             want_points=want_points, point_stride=self.settings.point_stride, space=pred.depth_kind,
                             fusion=decoded.options.fusion)
         t1 = time.perf_counter()
@@ -259,6 +311,9 @@ class Service:
             "batch_size": job.batch_size,
             "timings_ms": {k: round(v, 3) for k, v in timings.items()},
         }
+        if at_model:  # how the robot brings the maps to the image size (silica_core.maths.resize.enlarge)
+            doc["maps"] = {"size": list(pred.depth_map.shape), "for_size": [decoded.height, decoded.width],
+                           "resize": self.pipe.map_resize, "mask_threshold": self.pipe.profile.mask_threshold}
         return wire.encode_result(doc, metas, blobs, kind)
 
     async def finish(self, decoded: Decoded, raw, job: Job, *, kind: str, head: dict, arrival: float) -> bytes:

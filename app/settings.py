@@ -58,6 +58,9 @@ class Settings(BaseSettings):
     max_timeout_ms: int = Field(300_000, ge=1, description="largest timeout_ms / deadline_ms accepted")
     retry_after_s: int = Field(1, ge=0, description="Retry-After seconds on 503")
     cpu_workers: int = Field(0, ge=0, description="threads for decode / geometry / encode; 0 = min(4, cores)")
+    jpeg_draft: bool = Field(
+        True, description="decode a JPEG at 1/2, 1/4 or 1/8 scale when that still leaves twice the model's "
+                          "processing size (less CPU; the model's input differs by about a JPEG quality step)")
     http_fairness: Literal["client", "shared"] = Field(
         "client", description="`client`: each HTTP client (its API key, else its address) is its own round-robin "
                               "lane, so one client's backlog cannot delay another's frames; `shared`: one lane for all HTTP")
@@ -71,6 +74,29 @@ class Settings(BaseSettings):
     stream_config_timeout_s: float = Field(10.0, gt=0, description="time a new socket has to send its config")
     ws_ping_interval_s: float = Field(20.0, gt=0, description="WebSocket protocol ping interval")
     ws_ping_timeout_s: float = Field(20.0, gt=0, description="close a socket whose pong is this late")
+
+    # --- connections (app/protocol.py: answered before the app runs)
+    http_parser: Literal["auto", "httptools", "h11"] = Field(
+        "auto", description="uvicorn's HTTP/1.1 parser: `httptools`, `h11`; `auto` = httptools when installed")
+    keepalive_timeout_s: float = Field(5.0, gt=0, description="close a kept-alive connection idle this long between requests")
+    header_timeout_s: float = Field(
+        10.0, gt=0, description="a request head (request line and headers) must arrive within this, from the connection's "
+                                "start or the head's first byte: else 408 (a silent new connection is just closed)")
+    body_timeout_s: float = Field(
+        60.0, gt=0, description="the whole request body must arrive within this of its head: else 408 and close "
+                                "(raise it for large uploads over slow links)")
+    max_header_bytes: int = Field(32 * 1024, ge=1024, le=1024 * 1024,
+                                  description="largest request head (request line and headers): else 431 and close")
+    max_connections: int = Field(1000, ge=1, description="open connections (HTTP and WebSocket); one beyond it gets 503 "
+                                                         "`too_many_connections` at once and is closed")
+
+    # --- memory
+    max_pixels_in_flight: int = Field(
+        80_000_000, ge=0, description="image pixels being decoded, queued, computed or encoded at once (HTTP and "
+                                      "streams); a frame beyond it waits for room (or 503 `overloaded`); 0 = no bound")
+    trim_after_pixels: int = Field(
+        4_000_000, ge=0, description="after a frame of at least this many pixels is answered, hand freed heap memory "
+                                     "back to the OS (glibc `malloc_trim`); 0 = never")
 
     # --- limits and security
     max_upload_bytes: int = Field(32 * 1024 * 1024, ge=1024, description="largest request body / WebSocket message")
@@ -110,6 +136,9 @@ class Settings(BaseSettings):
             raise ValueError("default_timeout_ms must not exceed max_timeout_ms")
         if self.stream_deadline_ms > self.max_timeout_ms:
             raise ValueError("stream_deadline_ms must not exceed max_timeout_ms")
+        if self.max_pixels_in_flight and self.max_pixels_in_flight < self.max_pixels:
+            raise ValueError("max_pixels_in_flight must be 0 (no bound) or at least max_pixels, or the largest "
+                             "accepted image could never be admitted")
         return self
 
     @property

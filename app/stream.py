@@ -158,18 +158,21 @@ class StreamSession:
                 await self.abort()
 
     async def _on_text(self, text: str) -> None:
+        """A ping, or a message that is not a frame at all: ``bad_frame`` with null frame tags (docs/api.md)."""
         try:
             msg = orjson.loads(text)
         except orjson.JSONDecodeError:
-            await self._send_text({"type": "error", "error": error_doc("bad_request", "text messages must be JSON",
-                                                                       self.id)})
+            await self._not_a_frame("a text message must be JSON: {'type': 'ping'}; frames are binary SLF1 messages")
             return
         kind = msg.get("type") if isinstance(msg, dict) else None
         if kind == "ping":
             await self._send_text({"type": "pong", "t": time.time(), **({"id": msg["id"]} if "id" in msg else {})})
         else:
-            await self._send_text({"type": "error", "error": error_doc(
-                "bad_request", f"unknown message type {kind!r}; send binary frames or {{'type': 'ping'}}", self.id)})
+            await self._not_a_frame(f"unknown message type {str(kind)[:64]!r}; send binary SLF1 frames or "
+                                    "{'type': 'ping'}")
+
+    async def _not_a_frame(self, message: str) -> None:
+        await self._send_text({**_tagged("error", _NO_FRAME), "error": error_doc("bad_frame", message, self.id)})
 
     async def _on_frame(self, data: bytes) -> None:
         arrival = self._loop.time()
@@ -218,23 +221,43 @@ class StreamSession:
             self.metrics.on_drop("expired")
             await self._status(frame, "expired")
             return
-        try:
-            decoded = await self.service.decode(frame.image, frame.depth, self.options)
-        except SilicaError as exc:
-            await self._error(frame, exc)
-            return
-        try:
-            job = self.service.submit(decoded, lane=self.id, deadline=frame.deadline, latest_wins=True)
+        try:  # room for its pixels (SILICA_MAX_PIXELS_IN_FLIGHT), held until its answer is encoded
+            ticket = await self.service.admit(frame.image, frame.deadline)
         except DeadlineExceeded:
             await self._status(frame, "expired")
             return
-        except SilicaError as exc:  # queue full, shutting down
+        except SilicaError as exc:  # overloaded
             await self._error(frame, exc)
             return
-        frame.job = job
-        self._spawn(self._finish(frame, decoded, job))
+        handed_over = False
+        try:
+            try:
+                decoded = await self.service.decode(frame.image, frame.depth, self.options)
+            except SilicaError as exc:
+                await self._error(frame, exc)
+                return
+            try:
+                job = self.service.submit(decoded, lane=self.id, deadline=frame.deadline, latest_wins=True)
+            except DeadlineExceeded:
+                await self._status(frame, "expired")
+                return
+            except SilicaError as exc:  # queue full, shutting down
+                await self._error(frame, exc)
+                return
+            frame.job = job
+            self._spawn(self._finish(frame, decoded, job, ticket))
+            handed_over = True
+        finally:
+            if not handed_over:
+                self.service.done(ticket)
 
-    async def _finish(self, frame: Frame, decoded, job: Job) -> None:
+    async def _finish(self, frame: Frame, decoded, job: Job, ticket) -> None:
+        try:
+            await self._answer(frame, decoded, job)
+        finally:
+            self.service.done(ticket)
+
+    async def _answer(self, frame: Frame, decoded, job: Job) -> None:
         try:
             raw = await job.future
         except Superseded:

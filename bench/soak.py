@@ -10,6 +10,14 @@ outcomes, ``error`` is not). RSS of each replica and nginx is sampled every 5 s;
 floor (min over 30 s) from just after the first minute (warm-up: allocator pools, thread stacks) to
 the last 30 s, with the end value and the peak beside it.
 Writes bench/results/soak.json (or --out).
+
+Hostile phases, straight at replica r0 before the mixed load (``--minutes 0``: the phases only):
+``--slow-clients N`` holds N slow clients at once (silent, trickling a head, trickling a body;
+app.testing.rawhttp) and records how long each was held, the replica's file descriptors before, at
+their peak and after, and /readyz latency meanwhile; ``--large-frames N`` sends ``--large-rounds`` bursts of
+N concurrent ``--large-side`` square PNG uploads (app.testing.overload.large_frame_mix) and records RSS
+after start, at the peak and after each burst, and every answer. ``--replica-env KEY=VALUE`` sets a
+setting on every replica (e.g. ``SILICA_MAX_PIXELS_IN_FLIGHT=0`` for the unbounded baseline).
 """
 
 from __future__ import annotations
@@ -133,6 +141,13 @@ def main(argv=None) -> int:
     ap.add_argument("--hz", type=float, default=5.0, help="frames per second per stream")
     ap.add_argument("--hostile-every", type=int, default=10, help="every n-th HTTP request is a corpus case")
     ap.add_argument("--processing-resolution", type=int, default=64)
+    ap.add_argument("--slow-clients", type=int, default=0, help="slow clients held at once against r0 (phase)")
+    ap.add_argument("--large-frames", type=int, default=0, help="concurrent large PNG uploads to r0 (phase)")
+    ap.add_argument("--large-side", type=int, default=6000)
+    ap.add_argument("--large-rounds", type=int, default=2)
+    ap.add_argument("--large-outputs", default="mask,glass_prob,disparity")
+    ap.add_argument("--replica-env", action="append", default=[], metavar="KEY=VALUE",
+                    help="a SILICA_* setting for every replica (repeatable)")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "soak.json"))
     args = ap.parse_args(argv)
     from app.testing.cluster import Cluster
@@ -144,8 +159,32 @@ def main(argv=None) -> int:
     stop = threading.Event()
     samples: list[dict] = []
     seconds = args.minutes * 60
+    extra_env = dict(kv.split("=", 1) for kv in args.replica_env)
+    phases: dict = {}
     with Cluster(replicas=2, processing_resolution=args.processing_resolution, max_body=f"{CORPUS_MAX_UPLOAD // 1024}k",
-                 env={"SILICA_MAX_UPLOAD_BYTES": str(CORPUS_MAX_UPLOAD)}) as c:
+                 env={"SILICA_MAX_UPLOAD_BYTES": str(CORPUS_MAX_UPLOAD), **extra_env}) as c:
+        r0 = c.nodes[0]
+        phases["replica_rss_after_start_mb"] = round(rss_mb(r0.proc.pid), 1)
+        if args.slow_clients:
+            from app.testing.rawhttp import slow_client_run
+
+            run = slow_client_run(r0.url, r0.port, r0.proc.pid, args.slow_clients, limit_s=120)
+            run["results"] = [vars(r) for r in run.pop("results")][:20]  # a sample; the figures are above
+            phases["slow_clients"] = run
+            print("slow clients:", json.dumps({k: v for k, v in run.items() if k != "results"}), flush=True)
+        if args.large_frames:
+            from app.testing.overload import large_frame_mix
+
+            bursts = []
+            for _ in range(args.large_rounds):
+                res = large_frame_mix(r0.url, r0.proc.pid, n=args.large_frames, side=args.large_side,
+                                      outputs=args.large_outputs)
+                res["samples"] = res["samples"][::10]  # every 0.5 s
+                bursts.append(res)
+                print("large frames:", json.dumps({k: v for k, v in res.items() if k not in ("samples", "results")}),
+                      flush=True)
+            phases["large_frames"] = {"bursts": bursts, "peak_mb": max(b["peak_mb"] for b in bursts),
+                                      "after_mb": bursts[-1]["after_mb"]}
         procs = {n.name: n.proc.pid for n in c.nodes}
         procs["nginx-master"] = c.nginx.pid
         for i, child in enumerate(_children(c.nginx.pid)):
@@ -194,7 +233,7 @@ def main(argv=None) -> int:
         "http_latency_ms": {"p50": round(lat[len(lat) // 2], 1) if lat else None,
                             "p99": round(lat[int(len(lat) * 0.99)], 1) if lat else None},
         "nginx_5xx": len(five_xx), "nginx_5xx_sample": five_xx[:5], "served_200_per_replica": dict(per_replica),
-        "rss": growth, "rss_samples": samples,
+        "rss": growth, "rss_samples": samples, "replica_env": extra_env, "phases": phases,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=2, default=str))

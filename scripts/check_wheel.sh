@@ -131,5 +131,20 @@ try:
     assert got.wait(60), "no stream result"
 finally:
     s.close()
-print(f"check_wheel: ok: silica-client alone (no torch, no app) predicted and streamed against {url}")
+# edge fusion on the robot (numpy only; this venv has no imagecodecs: the maps come as png8 + u16.zst)
+events = []
+done = threading.Event()
+s = SilicaClient(url).stream(outputs=["mask", "fused_depth"], depth_units="m", edge_fusion=True,
+                             on_event=lambda ev: (events.append(ev), done.set()))
+s.start()
+try:
+    s.send(rgb, metres)
+    assert done.wait(60), "no edge-fusion result"
+finally:
+    s.close()
+ev = events[0]
+assert ev.ok and ev.result.header.get("edge_fusion") and ev.result.fused_depth.shape == (h, w), ev
+import silica_core.ros.messages  # noqa: F401 (the ROS conversions come with the wheel, numpy-only)
+print(f"check_wheel: ok: silica-client alone (no torch, no app) predicted, streamed and fused on the edge "
+      f"against {url}")
 EOF

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Depends, Request
 import silica_core
 from silica_core import wire
 
-from ..auth import require_api_key
+from ..auth import api_key_required
 from ..runtime import RuntimeDep, SettingsDep
 from ..service import MEDIA_TYPES
 
@@ -19,7 +19,7 @@ _NEEDS = {name: "depth" for name in wire.METRIC_OUTPUTS} | {"points": "depth+int
 
 
 @router.get("/v1/info", operation_id="info", summary="Model, device, batch settings, formats and limits",
-            dependencies=[Depends(require_api_key)])
+            dependencies=[Depends(api_key_required)])
 async def info(request: Request, rt: RuntimeDep, s: SettingsDep) -> dict:
     m = rt.model_info or {}
     available, base = rt.service.outputs if rt.service is not None else (tuple(wire.OUTPUTS), ("mask", "disparity"))
@@ -37,9 +37,12 @@ async def info(request: Request, rt: RuntimeDep, s: SettingsDep) -> dict:
         "default_outputs": f"{','.join(base)} (+ fused_depth with depth, + points with depth and intrinsics)",
         "response_types": list(MEDIA_TYPES.values()),
         "limits": {"max_upload_bytes": s.max_upload_bytes, "max_pixels": s.max_pixels,
-                   "image_formats": s.image_formats, "depth_formats": ["png16", "npy"],
+                   "image_formats": s.image_formats, "depth_formats": ["png16", "jxl16", "u16.zst", "npy"],
                    "default_timeout_ms": s.default_timeout_ms, "max_timeout_ms": s.max_timeout_ms,
-                   "point_stride": s.point_stride},
+                   "point_stride": s.point_stride, "max_pixels_in_flight": s.max_pixels_in_flight,
+                   "max_header_bytes": s.max_header_bytes, "max_connections": s.max_connections,
+                   "header_timeout_s": s.header_timeout_s, "body_timeout_s": s.body_timeout_s,
+                   "keepalive_timeout_s": s.keepalive_timeout_s},
         "stream": {"default_deadline_ms": s.stream_deadline_ms, "max_streams": s.max_streams,
                    "open_streams": len(rt.sessions), "ping_interval_s": s.ws_ping_interval_s},
         "auth": {"api_keys": request.app.state.api_keys.enabled},

@@ -13,7 +13,7 @@ from starlette.requests import ClientDisconnect
 
 from silica_core.wire.options import PredictFields, text_field_schema
 
-from ..auth import client_identity, require_api_key
+from ..auth import api_key_required, client_identity
 from ..errors import ServiceError, error_response, request_id_of, to_service_error
 from ..runtime import RuntimeDep, SettingsDep
 from ..service import MEDIA_TYPES, FrameOptions, choose_kind
@@ -68,11 +68,14 @@ async def _until_disconnect(receive) -> None:
 async def _read_request(request: Request) -> tuple[bytes, Optional[bytes], dict]:
     """(image bytes, depth bytes or None, text fields) from a multipart form or a raw image body."""
     fields: dict = {}
-    for k, v in request.query_params.items():
+    for k, v in request.query_params.multi_items():
         if k in FILE_FIELDS:
             raise ServiceError("bad_request", f"{k} cannot be a query parameter")
+        if k in fields:  # one value per field: never the last one silently
+            raise ServiceError("bad_request", f"{k} was sent twice")
         if k != "api_key":
             fields[k] = v
+    in_form: set = set()
     ctype = request.headers.get("content-type", "")
     media = ctype.split(";")[0].strip().lower()
     if media == "multipart/form-data":
@@ -89,6 +92,9 @@ async def _read_request(request: Request) -> tuple[bytes, Optional[bytes], dict]
                         raise ServiceError("bad_request", f"{k} was sent twice")
                     files[k] = await v.read()
                 else:
+                    if k in in_form:
+                        raise ServiceError("bad_request", f"{k} was sent twice")
+                    in_form.add(k)
                     fields[k] = v if isinstance(v, str) else None
                     if fields[k] is None:
                         raise ServiceError("bad_request", f"{k} must be a text field, not a file")
@@ -110,7 +116,7 @@ async def _read_request(request: Request) -> tuple[bytes, Optional[bytes], dict]
 
 
 @router.post("/v1/predict", operation_id="predict", summary="Glass mask, disparity and metric depth for one frame",
-             dependencies=[Depends(require_api_key)], openapi_extra=_OPENAPI, responses=_RESPONSES,
+             dependencies=[Depends(api_key_required)], openapi_extra=_OPENAPI, responses=_RESPONSES,
              response_class=Response)
 async def predict(request: Request, rt: RuntimeDep, settings: SettingsDep) -> Response:
     rid = request_id_of(request)

@@ -65,7 +65,10 @@ async def stream(ws: WebSocket) -> None:
         await _refuse(ws, exc.code, str(exc), CLOSE_POLICY)
         return
     session = StreamSession(ws, rt, options)
-    await ws.send_text(orjson.dumps({"type": "ready", "session_id": session.id, "config": options.public()}).decode())
+    m = rt.model_info or {}  # what a robot needs to send a downsized image or to enlarge maps itself
+    model = {k: m.get(k) for k in ("processing_resolution", "mask_threshold", "map_resize", "depth_kind")}
+    await ws.send_text(orjson.dumps({"type": "ready", "session_id": session.id, "config": options.public(),
+                                     "model": model}).decode())
     await session.run()
     if ws.application_state != WebSocketState.DISCONNECTED:
         try:

@@ -1,4 +1,6 @@
-"""A corpus of hostile, broken and valid-but-unusual inputs for ``POST /v1/predict`` and ``WS /v1/stream``.
+"""A corpus of hostile, broken and valid-but-unusual inputs for ``POST /v1/predict`` and ``WS /v1/stream``,
+and raw-socket cases for the connection layer (:func:`raw_cases`: half-closes, timeouts, head size,
+malformed framing, WebSocket handshakes on other paths).
 
 Each :class:`Case` says how to send itself and what the contract (docs/api.md) says must come back:
 the HTTP status and the stable error ``code`` (errors), or 200 with the output size (valid-but-unusual
@@ -306,6 +308,13 @@ def http_cases() -> list[Case]:
         Case("timeout_negative", 422, ("bad_timeout",), files=_img(png), data={"timeout_ms": "-1"}),
         Case("timeout_absurd", 422, ("bad_timeout",), files=_img(png), data={"timeout_ms": "1e15"}),
         Case("seq_not_integer", 422, ("bad_parameter",), files=_img(png), data={"seq": "seven"}),
+        Case("timeout_over_max", 422, ("bad_timeout",), files=_img(png), data={"timeout_ms": "300001"},
+             note="one past SILICA_MAX_TIMEOUT_MS, the schema's maximum"),
+        Case("form_field_twice", 400, ("bad_request",), kind="raw", content_type=mp,
+             body=lambda: _multipart_bytes([("image", "a.png", png()), ("seq", None, b"1"), ("seq", None, b"2")]),
+             note="the last value used to win silently"),
+        Case("query_param_twice", 400, ("bad_request",), kind="raw", content_type="image/png", body=png,
+             path="/v1/predict?seq=1&seq=2"),
         Case("unknown_field", 400, ("unknown_field",), files=_img(png), data={"colour": "red"}),
         Case("points_without_intrinsics", 422, ("intrinsics_required",), files=_img_depth(depth_png16),
              data={"outputs": "points"}),
@@ -357,6 +366,9 @@ def http_cases() -> list[Case]:
                                                                dname="d.npy"),
              size=(H, W), note="negative .npy metres count as invalid pixels (codecs.decode_depth_npy)"),
         Case("valid_raw_body_png", 200, kind="raw", content_type="image/png", body=png, size=(H, W)),
+        Case("valid_timeout_at_max", 200, files=_img(png), data={"timeout_ms": "300000"}, size=(H, W)),
+        Case("valid_form_and_query_field", 200, files=_img(png), data={"seq": "5"}, path="/v1/predict?seq=4",
+             size=(H, W), note="the same field as a form field and a query parameter: the form field wins"),
     ]
     names = [c.name for c in cases]
     assert len(names) == len(set(names)), "case names must be unique"
@@ -467,6 +479,162 @@ def ws_cases() -> list[WsCase]:
                then=lambda: frame(image=b"not an image at all")),
         WsCase("ws_frame_depth_wrong_size", orjson.dumps({"deadline_ms": 30000}).decode(),
                ("shape_mismatch", "bad_depth"), then=lambda: frame(depth=depth_png16(24, 32))),
-        WsCase("ws_text_not_json", _OK_CONFIG, ("bad_request",), then=lambda: "{{ nope"),
-        WsCase("ws_text_unknown_type", _OK_CONFIG, ("bad_request",), then=lambda: '{"type": "reboot"}'),
+        WsCase("ws_text_not_json", _OK_CONFIG, ("bad_frame",), then=lambda: "{{ nope"),
+        WsCase("ws_text_unknown_type", _OK_CONFIG, ("bad_frame",), then=lambda: '{"type": "reboot"}'),
+        WsCase("ws_text_json_array", _OK_CONFIG, ("bad_frame",), then=lambda: "[1, 2]"),
+        WsCase("ws_text_huge_type", _OK_CONFIG, ("bad_frame",), then=lambda: orjson.dumps({"type": "x" * 100_000}).decode()),
     ]
+
+
+# ----------------------------------------------------------------------------------------------
+# raw-socket cases: what the connection layer (app/protocol.py) answers, sent with
+# app.testing.rawhttp.exchange (no HTTP library would send them)
+
+#: the connection settings the raw cases are written for (tests start the app with them)
+RAW_SETTINGS = dict(header_timeout_s=1.5, body_timeout_s=2.0, keepalive_timeout_s=1.0, max_header_bytes=8192)
+
+
+def http_head(method: str, path: str, headers: Optional[dict] = None, version: str = "HTTP/1.1") -> bytes:
+    lines = [f"{method} {path} {version}", "Host: corpus"] + [f"{k}: {v}" for k, v in (headers or {}).items()]
+    return ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1")
+
+
+def _multipart_request(extra_headers: Optional[dict] = None) -> bytes:
+    body = _multipart_bytes([("image", "a.png", png())])
+    return http_head("POST", "/v1/predict", {"Content-Type": f"multipart/form-data; boundary={_BOUNDARY}",
+                                             "Content-Length": len(body), **(extra_headers or {})}) + body
+
+
+def _png_request(body: Optional[bytes] = None, length: Optional[int] = None) -> bytes:
+    body = png() if body is None else body
+    return http_head("POST", "/v1/predict", {"Content-Type": "image/png",
+                                             "Content-Length": len(body) if length is None else length}) + body
+
+
+def _huge_header_line(total: int = 32 * 1024 * 1024, chunk: int = 256 * 1024):
+    """A 32 MB header line, sent in chunks (the server answers long before the end)."""
+    def gen():
+        yield b"GET /healthz HTTP/1.1\r\nHost: corpus\r\nX-Huge: "
+        sent = 0
+        while sent < total:
+            yield b"a" * chunk
+            sent += chunk
+        yield b"\r\n\r\n"
+    return gen
+
+
+_WS_HEADERS = {"Upgrade": "websocket", "Connection": "Upgrade", "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ==",
+               "Sec-WebSocket-Version": "13"}
+
+
+@dataclass
+class RawCase:
+    """One raw-socket request and its contract answer. ``expect`` None: the connection is closed without an
+    answer. ``waits_for``: the setting (of :data:`RAW_SETTINGS`) whose time passes before the answer; without
+    it the answer must come at once."""
+
+    name: str
+    request: Callable[[], Any]  # bytes, or an iterable of chunks
+    expect: Optional[int]
+    codes: tuple[str, ...] = ()
+    half_close: bool = False
+    pace_s: float = 0.0
+    waits_for: Optional[str] = None
+    note: str = ""
+
+
+def raw_cases() -> list[RawCase]:
+    H_ = http_head
+    cases = [
+        # --- a half-close is not a disconnect: a complete request is answered
+        RawCase("half_closed_after_multipart_predict", _multipart_request, 200, half_close=True,
+                note="shutdown(SHUT_WR) after a complete request, as nc -N does: used to be dropped as 499"),
+        RawCase("half_closed_after_raw_png_predict", _png_request, 200, half_close=True),
+        RawCase("half_closed_after_get_healthz", lambda: H_("GET", "/healthz"), 200, half_close=True),
+        RawCase("half_closed_http10_get", lambda: H_("GET", "/healthz", version="HTTP/1.0"), 200, half_close=True),
+        # ... an incomplete one can never be completed
+        RawCase("half_closed_mid_body", lambda: _png_request(length=len(png()) * 2), 400, ("bad_request",),
+                half_close=True),
+        RawCase("half_closed_mid_head", lambda: b"GET /healthz HTTP/1.1\r\nHost: corp", 400, ("bad_request",),
+                half_close=True),
+        # --- timeouts: bodies and heads that never finish, silent connections
+        RawCase("content_length_longer_than_body", lambda: _png_request(length=len(png()) + 1000), 408,
+                ("request_timeout",), waits_for="body_timeout_s", note="used to wait forever"),
+        RawCase("body_trickled", lambda: (_png_request(b"", length=1000), *[b"\x00"] * 200), 408,
+                ("request_timeout",), pace_s=0.05, waits_for="body_timeout_s"),
+        RawCase("head_never_finished", lambda: b"GET /healthz HTTP/1.1\r\nHost: corpus\r\n", 408,
+                ("request_timeout",), waits_for="header_timeout_s"),
+        RawCase("head_trickled", lambda: iter([bytes([c]) for c in b"GET /healthz HTTP/1.1\r\nX-Slow: " + b"a" * 500]),
+                408, ("request_timeout",), pace_s=0.02, waits_for="header_timeout_s",
+                note="one byte every 20 ms: activity does not extend the head's deadline"),
+        RawCase("silent_connection", lambda: b"", None, waits_for="header_timeout_s",
+                note="connects and sends nothing: closed, no answer"),
+        # --- head size
+        RawCase("header_line_32mb", _huge_header_line(), 431, ("headers_too_large",),
+                note="used to be answered 200"),
+        RawCase("many_headers_over_limit", lambda: H_("GET", "/healthz", {f"X-H{i}": "v" * 16 for i in range(400)}),
+                431, ("headers_too_large",)),
+        RawCase("head_just_under_limit", lambda: H_("GET", "/healthz", {"X-Pad": "p" * 7000, "Connection": "close"}),
+                200),
+        # --- malformed framing: the parser's 400, as the JSON error document
+        RawCase("malformed_request_line", lambda: b"THIS IS NOT HTTP\r\n\r\n", 400, ("bad_request",)),
+        RawCase("malformed_header_line", lambda: b"GET /healthz HTTP/1.1\r\nHost corpus\r\n\r\n", 400,
+                ("bad_request",)),
+        RawCase("nul_in_header_value", lambda: b"GET /healthz HTTP/1.1\r\nHost: co\x00rpus\r\n\r\n", 400,
+                ("bad_request",)),
+        RawCase("bad_chunk_size", lambda: H_("POST", "/v1/predict", {"Content-Type": "image/png",
+                                                                     "Transfer-Encoding": "chunked"}) + b"zz\r\n",
+                400, ("bad_request",)),
+        RawCase("content_length_not_a_number", lambda: H_("POST", "/v1/predict", {"Content-Type": "image/png",
+                                                                                  "Content-Length": "12abc"}),
+                400, ("bad_request",)),
+        RawCase("content_length_and_chunked", lambda: H_("POST", "/v1/predict", {
+            "Content-Type": "image/png", "Content-Length": "5", "Transfer-Encoding": "chunked"}) + b"0\r\n\r\n",
+                400, ("bad_request", "empty_payload"),
+                note="request smuggling: httptools refuses it; h11 reads it chunked (RFC 9112), an empty body"),
+        RawCase("two_content_lengths", lambda: H_("POST", "/v1/predict", {"Content-Type": "image/png"})[:-2]
+                + b"Content-Length: 3\r\nContent-Length: 4\r\n\r\nabcd", 400, ("bad_request",)),
+        # --- WebSocket handshakes the app does not take: a 404 JSON error, not an empty 403
+        RawCase("ws_unknown_path", lambda: H_("GET", "/v1/nothing-here", _WS_HEADERS), 404, ("not_found",)),
+        RawCase("ws_upgrade_on_predict", lambda: H_("GET", "/v1/predict", _WS_HEADERS), 404, ("not_found",)),
+    ]
+    names = [c.name for c in cases]
+    assert len(names) == len(set(names)), "case names must be unique"
+    return cases
+
+
+def check_raw(case: RawCase, reply, *, slack_s: float = 5.0, settings: Optional[dict] = None) -> list[str]:
+    """What is wrong with ``reply`` (:class:`app.testing.rawhttp.RawReply`) for ``case`` (empty = as the
+    contract says); ``settings``: the server's connection settings (default :data:`RAW_SETTINGS`)."""
+    settings = settings or RAW_SETTINGS
+    problems = []
+    if reply.timed_out:
+        problems.append(f"no answer and not closed after {reply.elapsed_s} s")
+    if case.expect is None:
+        if reply.status is not None:
+            problems.append(f"answered {reply.status}, expected a close without an answer")
+    elif reply.status != case.expect:
+        problems.append(f"status {reply.status}, expected {case.expect}: {reply.body[:200]!r}")
+    wait = settings[case.waits_for] if case.waits_for else 0.0
+    if reply.elapsed_s > wait + slack_s:
+        problems.append(f"took {reply.elapsed_s} s, more than {wait} s + {slack_s} s")
+    if case.waits_for and reply.elapsed_s < wait * 0.9:
+        problems.append(f"answered after {reply.elapsed_s} s, before its {case.waits_for} ({wait} s)")
+    if case.expect is None or reply.status is None:
+        return problems
+    if case.expect >= 400:
+        if not reply.headers.get("content-type", "").startswith("application/json"):
+            problems.append(f"content-type {reply.headers.get('content-type')!r} is not JSON: {reply.body[:200]!r}")
+            return problems
+        try:
+            err = reply.json()["error"]
+        except Exception:
+            problems.append(f"not an error document: {reply.body[:200]!r}")
+            return problems
+        if case.codes and err.get("code") not in case.codes:
+            problems.append(f"code {err.get('code')!r}, expected one of {case.codes}")
+        if not err.get("message") or not err.get("request_id"):
+            problems.append("error document lacks message or request_id")
+        if err.get("retryable") is not (reply.status == 503):
+            problems.append(f"retryable is {err.get('retryable')!r} on a {reply.status}")
+    return problems

@@ -35,8 +35,15 @@ class LoopbackServer:
         self.port = port
         self.url = f"http://127.0.0.1:{self.port}"
         self.ready_timeout = ready_timeout
-        cfg = uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning", access_log=False,
-                             lifespan="on", ws_ping_interval=5, ws_ping_timeout=5, timeout_graceful_shutdown=2)
+        test_kw = dict(host="127.0.0.1", port=self.port, log_level="warning", access_log=False, lifespan="on",
+                       ws_ping_interval=5, ws_ping_timeout=5, timeout_graceful_shutdown=2)
+        settings = getattr(getattr(app, "state", None), "settings", None)
+        if settings is not None:  # the service's app: the connection layer of `silica serve` (app/protocol.py)
+            from app.protocol import uvicorn_config
+
+            cfg = uvicorn_config(app, settings, **test_kw)
+        else:
+            cfg = uvicorn.Config(app, **test_kw)
         self.server = uvicorn.Server(cfg)
         sockets = [self._sock] if self._sock is not None else None
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": sockets}, daemon=True)

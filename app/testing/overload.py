@@ -119,3 +119,84 @@ def run(url: str, pid: Optional[int], *, factor: float, seconds: float, deadline
     res["factor"] = factor
     res["deadline_ms"] = deadline_ms
     return res
+
+
+# ----------------------------------------------------------------------------------------------
+# memory under a hostile mix of large frames
+
+
+def large_png(side: int = 6000) -> bytes:
+    """A ``side`` x ``side`` RGB PNG of smooth gradients: about 100 KB on the wire for 6000 (36 Mpx, inside
+    the 40 Mpx limit), 108 MB once decoded."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    ramp = (np.arange(side, dtype=np.uint32) * 255 // max(side - 1, 1)).astype(np.uint8)
+    rgb = np.empty((side, side, 3), np.uint8)
+    rgb[..., 0] = ramp[None, :]
+    rgb[..., 1] = ramp[:, None]
+    rgb[..., 2] = 128
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="PNG", optimize=False, compress_level=9)
+    return buf.getvalue()
+
+
+async def _large_upload(http: httpx.AsyncClient, image: bytes, outputs: str) -> tuple:
+    t0 = time.perf_counter()
+    try:
+        r = await http.post("/v1/predict", files={"image": ("big.png", image, "image/png")},
+                            data={"outputs": outputs, "timeout_ms": "300000"})
+        code = None if r.status_code == 200 else r.json().get("error", {}).get("code")
+        return r.status_code, round(time.perf_counter() - t0, 2), code, len(r.content), r.headers.get("retry-after")
+    except httpx.HTTPError as exc:
+        return -1, round(time.perf_counter() - t0, 2), type(exc).__name__, 0, None
+
+
+async def _large_mix(url: str, pid: int, image: bytes, n: int, rounds: int, outputs: str, settle_s: float) -> dict:
+    samples: list[tuple[float, float]] = []
+    stop = asyncio.Event()
+    t0 = time.perf_counter()
+
+    async def sample():
+        while not stop.is_set():
+            samples.append((round(time.perf_counter() - t0, 2), round(rss_mb(pid), 1)))
+            try:
+                await asyncio.wait_for(stop.wait(), 0.05)
+            except asyncio.TimeoutError:
+                pass
+
+    start = rss_mb(pid)
+    sampler = asyncio.create_task(sample())
+    results = []
+    async with httpx.AsyncClient(base_url=url, timeout=600, limits=httpx.Limits(max_connections=n)) as http:
+        for _ in range(rounds):
+            results += await asyncio.gather(*(_large_upload(http, image, outputs) for _ in range(n)))
+        t_done = time.perf_counter() - t0
+        # memory handed back: the lowest RSS within settle_s after the last answer, polled
+        end = time.perf_counter() + settle_s
+        after = rss_mb(pid)
+        while time.perf_counter() < end:
+            await asyncio.sleep(0.1)
+            after = min(after, rss_mb(pid))
+    stop.set()
+    await sampler
+    return {"start_mb": round(start, 1), "peak_mb": max(m for _, m in samples), "after_mb": round(after, 1),
+            "wall_s": round(t_done, 2), "results": results, "samples": samples}
+
+
+def large_frame_mix(url: str, pid: int, *, n: int = 8, side: int = 6000, rounds: int = 1, outputs: str = "mask,disparity",
+                    settle_s: float = 5.0) -> dict:
+    """``rounds`` x ``n`` concurrent uploads of a ``side`` x ``side`` PNG to ``url`` (a server whose pid is
+    ``pid``), RSS sampled every 50 ms: RSS at the start, the peak, and after (the lowest within
+    ``settle_s`` of the last answer); every answer's status, seconds, error code, bytes, Retry-After."""
+    image = large_png(side)
+    res = asyncio.run(_large_mix(url, pid, image, n, rounds, outputs, settle_s))
+    res.update({"n": n, "side": side, "rounds": rounds, "upload_bytes": len(image), "outputs": outputs})
+    statuses: dict = {}
+    for status, _, code, _, _ in res["results"]:
+        key = str(status) if code is None else f"{status} {code}"
+        statuses[key] = statuses.get(key, 0) + 1
+    res["statuses"] = statuses
+    return res

@@ -582,25 +582,33 @@ def decode_npy(data: bytes, *, max_bytes: int = 1 << 30, check_header=None) -> n
 
 
 def _depth_header_check(shape_hw, kinds: str = "fui"):
+    """``shape_hw``: the ``(H, W)`` the depth must have, or a callable that takes the header's ``(H, W)``
+    and raises if the depth may not have it."""
+
     def check(shape: tuple, dtype: np.dtype) -> None:
         if not (len(shape) == 2 or (len(shape) == 3 and shape[-1] == 1)):
             raise CodecError(f"depth array must be 2-D [H, W], got shape {shape}", code="bad_depth")
         if dtype.kind not in kinds or (kinds == "u" and dtype.itemsize > 2):
             want = "uint8 or uint16 units" if kinds == "u" else "numeric"
             raise CodecError(f"depth array must be {want}, got dtype {dtype}", code="bad_depth")
-        if shape_hw is not None and tuple(shape[:2]) != tuple(shape_hw):
+        if callable(shape_hw):
+            shape_hw(tuple(shape[:2]))
+        elif shape_hw is not None and tuple(shape[:2]) != tuple(shape_hw):
             raise depth_size_mismatch(shape[:2], shape_hw)
+        if dtype.itemsize > 8:  # at most float64 / int64: more bytes per pixel is a bomb, not depth
+            raise TooLargeError(f"depth array of {dtype} ({dtype.itemsize} bytes per pixel): at most 8 are read")
 
     return check
 
 
-def decode_depth_npy(data: bytes, *, shape: tuple[int, int] | None = None, max_bytes: int = 1 << 30,
+def decode_depth_npy(data: bytes, *, shape=None, max_bytes: int = 1 << 30,
                      scale: float = 1000.0) -> np.ndarray:
     """``.npy`` depth (optionally zstd-compressed) -> float32 metres, NaN invalid. A float array is metres
     (NaN, 0 or negative = invalid); an integer array is ``scale`` units per metre (0 = invalid), as
     :func:`encode_depth_u16zst` writes them.
 
-    ``shape``: the ``(H, W)`` the depth must have; checked from the header, before inflating.
+    ``shape``: the ``(H, W)`` the depth must have (or a callable that refuses a header's ``(H, W)``);
+    checked from the header, before inflating.
     """
     arr = decode_npy(data, max_bytes=max_bytes, check_header=_depth_header_check(shape))
     if arr.ndim == 3:

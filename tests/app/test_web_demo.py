@@ -133,3 +133,59 @@ def test_web_demo_first_load_shows_no_empty_results_and_an_error_clears_the_last
         assert "415" in page.inner_text("#status") or "unsupported" in page.inner_text("#status")
         assert not page.is_visible("#results") and not page.is_visible("#details")
         assert page.eval_on_selector_all("#downloads a", "as => as.length") == 0
+
+
+def test_docs_page_references_only_assets_the_service_serves(small_pipeline):
+    """/docs (Swagger UI) loads its JS, CSS and icon from this service, never a CDN: every src/href in the
+    page is local and answered 200 with the right type."""
+    import re
+
+    from fastapi.testclient import TestClient
+
+    with TestClient(create_app(make_settings(), pipeline=small_pipeline)) as c:
+        html = c.get("/docs").text
+        urls = re.findall(r'(?:src|href)="([^"]+)"', html) + re.findall(r"url: '([^']+)'", html)
+        assert urls and all(u.startswith("/") and not u.startswith("//") for u in urls), urls
+        assert "http://" not in html and "https://" not in html, html
+        kinds = {}
+        for u in urls:
+            r = c.get(u)
+            assert r.status_code == 200 and r.content, u
+            kinds[u.rsplit(".", 1)[-1]] = r.headers["content-type"]
+        assert "javascript" in kinds["js"] and "css" in kinds["css"] and "json" in kinds["json"], kinds
+
+
+@pytest.mark.browser
+def test_docs_render_the_operations_without_internet(small_pipeline, loopback):
+    """Swagger UI at /docs in headless Chromium with every request off this host refused: it renders the
+    operations list (it used to be a blank page without internet: its files came from a CDN)."""
+    from urllib.parse import urlsplit
+
+    from playwright.sync_api import sync_playwright
+
+    srv = loopback(create_app(make_settings(), pipeline=small_pipeline))
+    refused: list[str] = []
+    errors: list[str] = []
+
+    def only_local(route):
+        if urlsplit(route.request.url).hostname == "127.0.0.1":
+            route.continue_()
+        else:
+            refused.append(route.request.url)
+            route.abort()
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            context = browser.new_context()
+            context.route("**/*", only_local)
+            page = context.new_page()
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(srv.url + "/docs")
+            page.wait_for_selector(".opblock-summary-path", timeout=30_000)
+            paths = page.eval_on_selector_all(".opblock-summary-path", "es => es.map(e => e.textContent.trim())")
+        finally:
+            browser.close()
+    assert {"/v1/predict", "/v1/info", "/healthz", "/readyz"} <= {p.replace("\u200b", "") for p in paths}, paths
+    assert not refused, refused
+    assert not errors, errors

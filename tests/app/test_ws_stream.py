@@ -7,12 +7,14 @@ import time
 import numpy as np
 import orjson
 import pytest
+from expected_depth import K, check, glass_scene, npy_bytes
 from fastapi.testclient import TestClient
-from service_helpers import ProxyPipeline, make_settings, wait_ready
+from service_helpers import ProxyPipeline, make_settings, metric, wait_ready, wait_until
 from starlette.websockets import WebSocketDisconnect
 
 from app.main import create_app
 from silica_core import wire
+from silica_core.wire import codecs
 
 
 def frame(seq, image, depth=None, **extra):
@@ -55,6 +57,20 @@ def test_session_result_echoes_frame_and_carries_outputs(client, small_jpeg, sma
         assert set(r["timings_ms"]) >= {"queue", "compute", "encode"} and r["alignment"] is not None
 
 
+@pytest.mark.parametrize("fusion", ["replace", "fill"])
+def test_stream_depth_and_points_inside_glass_match_an_independent_fit(client, fusion):
+    """Through the stream, the same metric answer as over HTTP: alignment, aligned and fused depth and the
+    point cloud equal numpy's least squares and the pinhole model from the returned map and mask."""
+    rgb, sensor = glass_scene()
+    with client.websocket_connect("/v1/stream") as ws:
+        start(ws, outputs=["mask", "depth_map", "aligned_depth", "fused_depth", "points"], intrinsics=list(K),
+              formats={"depth_map": "f32.zst", "aligned_depth": "f32.zst", "fused_depth": "f32.zst"}, fusion=fusion)
+        ws.send_bytes(frame(3, codecs.encode_png_rgb(rgb), npy_bytes(sensor)))
+        r = receive(ws)
+    assert r["type"] == "result" and r["frame"] == {"seq": 3, "frame_id": "f3", "stamp": 1003.0}, r
+    check(r["alignment"], r["fusion"], r["arrays"], sensor, mode=fusion)
+
+
 def test_default_outputs_follow_each_frame(client, small_jpeg, small_depth_png):
     with client.websocket_connect("/v1/stream") as ws:
         start(ws)
@@ -71,7 +87,8 @@ def test_ping_pong_and_bad_messages_keep_the_session(client, small_jpeg):
         pong = receive(ws)
         assert pong["type"] == "pong" and pong["id"] == 3 and abs(pong["t"] - time.time()) < 60
         ws.send_text("not json")
-        assert receive(ws)["error"]["code"] == "bad_request"
+        err = receive(ws)  # not a frame at all: bad_frame with null frame tags (docs/api.md)
+        assert err["error"]["code"] == "bad_frame" and err["frame"]["seq"] is None
         ws.send_bytes(b"SLC1 wrong magic")
         err = receive(ws)
         assert err["type"] == "error" and err["error"]["code"] == "bad_frame"
@@ -118,50 +135,69 @@ def test_binary_before_config_is_refused(client, small_jpeg):
 
 
 @pytest.fixture
-def slow_client(small_pipeline):
-    proxy = ProxyPipeline(small_pipeline, delay=0.4)
+def gated_client(small_pipeline):
+    """The app with one frame per model call and a gate on the model: ``proxy.hold()`` keeps the next batch
+    inside the model until ``proxy.release()`` (tests/app: no test sleeps to let the model be busy)."""
+    proxy = ProxyPipeline(small_pipeline)
     with TestClient(create_app(make_settings(max_batch_size=1), pipeline=proxy)) as c:
         wait_ready(c)
         c.proxy = proxy
-        yield c
+        c.scheduler = c.app.state.runtime.service.scheduler
+        try:
+            yield c
+        finally:
+            proxy.release()
 
 
-def test_latest_frame_wins_and_every_frame_is_answered_once(slow_client, small_jpeg):
-    with slow_client.websocket_connect("/v1/stream") as ws:
+def test_latest_frame_wins_and_every_frame_is_answered_once(gated_client, small_jpeg):
+    c = gated_client
+    c.proxy.hold()
+    with c.websocket_connect("/v1/stream") as ws:
         start(ws, deadline_ms=10_000)
-        for seq in range(6):
+        ws.send_bytes(frame(0, small_jpeg))
+        c.proxy.wait_entered()  # frame 0 is in the model
+        for seq in range(1, 6):
             ws.send_bytes(frame(seq, small_jpeg))
         replies = {}
+        while len(replies) < 4:  # each newer arrival made the waiting one stale, while the model was held
+            r = receive(ws)
+            assert r["seq"] not in replies, f"frame {r['seq']} answered twice"
+            replies[r["seq"]] = r["type"]
+        c.proxy.release()
         while len(replies) < 6:
             r = receive(ws)
             assert r["seq"] not in replies, f"frame {r['seq']} answered twice"
             replies[r["seq"]] = r["type"]
-        assert replies[5] == "result"  # the newest is always computed
-        assert list(replies.values()).count("superseded") >= 3, replies
-        assert set(replies.values()) <= {"result", "superseded"}
-        assert len(slow_client.proxy.calls) <= 3  # stale frames never reached the model
-    text = slow_client.get("/metrics").text
-    assert "silica_superseded_total" in text and 'silica_stream_frames_total{outcome="superseded"}' in text
+        assert replies == {0: "result", 1: "superseded", 2: "superseded", 3: "superseded", 4: "superseded",
+                           5: "result"}  # the one in the model and the newest are computed, nothing else
+        assert len(c.proxy.calls) == 2  # stale frames never reached the model
+    text = c.get("/metrics").text
+    assert metric(text, "silica_superseded_total") == 4
+    assert metric(text, 'silica_stream_frames_total{outcome="superseded"}') == 4
+    assert metric(text, 'silica_stream_frames_total{outcome="result"}') == 2
 
 
-def test_frame_past_its_deadline_is_expired_not_computed(slow_client, small_jpeg):
-    other = slow_client.websocket_connect("/v1/stream")
-    with other as busy, slow_client.websocket_connect("/v1/stream") as ws:
+def test_frame_past_its_deadline_is_expired_not_computed(gated_client, small_jpeg):
+    c = gated_client
+    c.proxy.hold()
+    with c.websocket_connect("/v1/stream") as busy, c.websocket_connect("/v1/stream") as ws:
         start(busy, deadline_ms=10_000)
         start(ws, deadline_ms=150)
-        busy.send_bytes(frame(100, small_jpeg))  # holds the model for 0.4 s
-        time.sleep(0.1)
-        calls_before = len(slow_client.proxy.calls)
+        busy.send_bytes(frame(100, small_jpeg))
+        c.proxy.wait_entered()  # the busy stream's frame holds the model
         ws.send_bytes(frame(1, small_jpeg))
-        r = receive(ws)
-        assert r["type"] == "expired" and r["seq"] == 1
+        r = receive(ws)  # answered at its deadline, while the model is still held
+        assert r["type"] == "expired" and r["seq"] == 1 and r["frame"]["frame_id"] == "f1" and "error" not in r
+        assert c.proxy.held and len(c.proxy.calls) == 1
+        c.proxy.release()
         assert receive(busy)["type"] == "result"
-        assert len(slow_client.proxy.calls) == calls_before
-    assert "silica_expired_total 1.0" in slow_client.get("/metrics").text
+        wait_until(lambda: c.scheduler.depth == 0 and c.scheduler.running == 0, "the model idle")
+        assert c.proxy.calls == [[(120, 160)]]  # the expired frame was never computed
+    assert metric(c.get("/metrics").text, "silica_expired_total") == 1
 
 
-def test_two_streams_both_progress(slow_client, small_jpeg):
-    with slow_client.websocket_connect("/v1/stream") as a, slow_client.websocket_connect("/v1/stream") as b:
+def test_two_streams_both_progress(gated_client, small_jpeg):
+    with gated_client.websocket_connect("/v1/stream") as a, gated_client.websocket_connect("/v1/stream") as b:
         start(a)
         start(b)
         for seq in range(3):
@@ -174,21 +210,24 @@ def test_two_streams_both_progress(slow_client, small_jpeg):
         assert "result" in got["a"] and "result" in got["b"]
 
 
-def test_closing_the_socket_cancels_queued_frames(slow_client, small_jpeg):
-    with slow_client.websocket_connect("/v1/stream") as busy:
+def test_closing_the_socket_cancels_queued_frames(gated_client, small_jpeg):
+    c = gated_client
+    c.proxy.hold()
+    with c.websocket_connect("/v1/stream") as busy:
         start(busy)
-        busy.send_bytes(frame(0, small_jpeg))  # occupies the model
-        time.sleep(0.1)
-        with slow_client.websocket_connect("/v1/stream") as ws:
+        busy.send_bytes(frame(0, small_jpeg))
+        c.proxy.wait_entered()  # occupies the model
+        with c.websocket_connect("/v1/stream") as ws:
             start(ws)
             ws.send_bytes(frame(1, small_jpeg))
-            time.sleep(0.1)  # decoded and queued behind the busy frame
-        time.sleep(0.1)
+            wait_until(lambda: c.scheduler.depth == 1, "the frame decoded and queued behind the busy one")
+        wait_until(lambda: c.scheduler.depth == 0, "the closed stream's frame dropped")
+        assert metric(c.get("/metrics").text, "silica_cancelled_total") == 1
+        c.proxy.release()
         assert receive(busy)["type"] == "result"
-    time.sleep(0.5)
-    text = slow_client.get("/metrics").text
-    assert "silica_cancelled_total 1.0" in text
-    assert len(slow_client.proxy.calls) == 1 + 0  # the cancelled frame never reached the model
+    wait_until(lambda: c.scheduler.running == 0, "the model idle")
+    assert len(c.proxy.calls) == 1  # the cancelled frame never reached the model
+    assert metric(c.get("/metrics").text, "silica_stream_sessions") == 0
 
 
 def test_stream_needs_the_api_key_when_configured(small_pipeline, small_jpeg):
@@ -214,15 +253,17 @@ def test_stream_limit(small_pipeline):
 
 
 def test_drain_answers_the_frame_in_flight_then_closes_1012(small_pipeline, small_jpeg):
-    proxy = ProxyPipeline(small_pipeline, delay=0.3)
+    proxy = ProxyPipeline(small_pipeline)
     app = create_app(make_settings(max_batch_size=1), pipeline=proxy)
     with TestClient(app) as c:
         wait_ready(c)
         with c.websocket_connect("/v1/stream") as ws:
             start(ws)
+            proxy.hold()
             ws.send_bytes(frame(1, small_jpeg))
-            time.sleep(0.1)
-            c.portal.call(app.state.runtime.begin_drain)
+            proxy.wait_entered()  # in flight when the drain begins
+            c.portal.call(lambda: app.state.runtime.begin_drain() and None)  # start it; the portal must not await it
+            proxy.release()
             assert receive(ws)["type"] == "result"
             assert receive(ws)["error"]["code"] == "shutting_down"
             with pytest.raises(WebSocketDisconnect) as info:

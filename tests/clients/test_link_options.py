@@ -68,7 +68,8 @@ def test_the_window_bounds_frames_sent_but_unanswered(slow, frame):
     assert kinds.get("result", 0) >= 2 and kinds.get("dropped", 0) >= 6  # newer frames replaced the waiting one
     assert sum(kinds.values()) == 12  # every frame accounted for
     seen, kinds = _window_run(slow.url, frame, window=None)
-    assert seen >= 3  # unbounded: the sender writes whatever the socket takes
+    # unbounded: every frame is written as it comes (none dropped here); the server supersedes the stale ones
+    assert kinds.get("dropped", 0) == 0 and kinds.get("superseded", 0) >= 6, kinds
     assert sum(kinds.values()) == 12
 
 

@@ -90,8 +90,14 @@ def test_the_route_publishes_the_declared_schema(small_pipeline):
         op = c.get("/openapi.json").json()["paths"]["/v1/predict"]["post"]
     form = op["requestBody"]["content"]["multipart/form-data"]["schema"]
     assert form["additionalProperties"] is False and form["required"] == ["image"]
-    assert {k: v for k, v in form["properties"].items() if k not in ("image", "depth")} == \
-        text_field_schema(PredictFields)
+    published = {k: v for k, v in form["properties"].items() if k not in ("image", "depth")}
+    declared = text_field_schema(PredictFields)
+    assert set(published) == set(declared)
+    for name, schema in declared.items():  # the declaration, plus what app/openapi.py adds (choices, patterns;
+        # examples that make a request valid together)
+        assert {k: published[name].get(k) for k in schema if k != "example"} == \
+            {k: v for k, v in schema.items() if k != "example"}, name
+    assert published["fusion"]["enum"] == ["replace", "fill"] and published["resolution"]["enum"] == ["input", "model"]
     assert {p["name"] for p in op["parameters"]} == set(PredictFields.model_fields)
 
 

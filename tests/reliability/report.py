@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
-FIGURE = re.compile(r"^(SIGTERM|SIGKILL|overload|RSS growth|schemathesis|broken)")
+FIGURE = re.compile(r"^(SIGTERM|SIGKILL|overload|RSS growth|schemathesis|broken|slow clients|large frames|raw corpus)")
 
 
 def main() -> int:
@@ -28,7 +28,7 @@ def main() -> int:
     lines = proc.stdout.splitlines()
     figures = [ln.strip() for ln in lines if FIGURE.match(ln.strip())]
     summary = next((ln for ln in reversed(lines) if re.search(r"\d+ (passed|failed)", ln)), "")
-    from app.testing.corpus import http_cases, ws_cases
+    from app.testing.corpus import http_cases, raw_cases, ws_cases
 
     cases = http_cases()
     res = {
@@ -37,6 +37,7 @@ def main() -> int:
         "exit_code": proc.returncode, "summary": summary.strip("= "),
         "corpus": {"http_cases": len(cases), "http_hostile": sum(not c.valid for c in cases),
                    "http_valid_unusual": sum(c.valid for c in cases), "ws_cases": len(ws_cases()),
+                   "raw_socket_cases": len(raw_cases()),
                    "valid_unusual": [c.name for c in cases if c.valid]},
         "figures": figures,
     }

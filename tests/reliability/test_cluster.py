@@ -124,21 +124,28 @@ MALFORMED_UPGRADES = {
     "plain_get_on_stream": b"GET /v1/stream HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n",
     "upgrade_on_predict": b"GET /v1/predict HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
                           b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n",
+    "upgrade_on_unknown_path": b"GET /v1/nothing HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\n"
+                               b"Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+                               b"Sec-WebSocket-Version: 13\r\n\r\n",
 }
+#: handshakes the app itself answers (a WebSocket denial response): a 404 JSON error from the replica too
+APP_ANSWERED = ("upgrade_on_predict", "upgrade_on_unknown_path")
 
 
 @pytest.mark.parametrize("name", sorted(MALFORMED_UPGRADES))
 def test_malformed_websocket_handshake_is_a_4xx(cluster, name):
-    """Straight at a replica: a 4xx, never a 5xx or a hang (for a broken handshake the body is uvicorn's
-    own text/plain: the app never runs). Through nginx: the same 4xx as a JSON error document."""
+    """Straight at a replica: a 4xx, never a 5xx or a hang (for a handshake the WebSocket library refuses,
+    the body is its own text/plain: the app never runs; a handshake on a path without a WebSocket endpoint
+    is the app's 404 JSON error). Through nginx: the same 4xx as a JSON error document."""
     status, headers, body = _raw_http(cluster.nodes[0].port, MALFORMED_UPGRADES[name])
     assert 400 <= status < 500, (name, status, body[:200])
+    if name in APP_ANSWERED:
+        assert status == 404 and orjson.loads(body)["error"]["code"] == "not_found", (name, status, body[:200])
     status, headers, body = _raw_http(cluster.port, MALFORMED_UPGRADES[name])
     assert 400 <= status < 500, (name, status, body[:200])
-    if name != "upgrade_on_predict":  # that one is uvicorn's bare 403 on a non-WebSocket route
-        assert headers["content-type"].startswith("application/json"), (name, headers, body[:200])
-        err = orjson.loads(body)["error"]
-        assert err["code"] in ("bad_handshake", "not_found") and err["request_id"], err
+    assert headers["content-type"].startswith("application/json"), (name, headers, body[:200])
+    err = orjson.loads(body)["error"]
+    assert err["code"] in ("bad_handshake", "not_found") and err["request_id"], err
 
 
 # --- stopping a replica under load (these run last: they stop r1) ---------------------------------

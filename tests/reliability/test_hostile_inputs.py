@@ -54,6 +54,7 @@ def test_ws_case(client, case):
         ws.send_bytes(bad) if isinstance(bad, bytes) else ws.send_text(bad)
         reply = _recv_json(ws)
         assert reply["type"] == "error" and reply["error"]["code"] in case.codes, reply
+        assert set(reply["frame"]) == {"seq", "frame_id", "stamp"}, reply  # tagged, null when not a frame at all
         assert reply["error"]["retryable"] is False, reply
         # the session survives: a heartbeat and a good frame still work
         ws.send_text('{"type": "ping"}')

@@ -1,12 +1,15 @@
 """Memory bombs leave no memory behind: a real replica answers a burst of decompression / zstd / npy
 bombs with 413 or 4xx and its RSS comes back to where it was (a refused payload must not stay
-referenced, e.g. by an exception traceback cycle waiting for the cyclic GC)."""
+referenced, e.g. by an exception traceback cycle waiting for the cyclic GC). Large frames are admitted by
+pixels in flight (SILICA_MAX_PIXELS_IN_FLIGHT): a hostile burst of them stays within the budget, what does
+not fit waits or gets 503 overloaded, and the heap is handed back afterwards (SILICA_TRIM_AFTER_PIXELS)."""
 
 from __future__ import annotations
 
 import time
 
 import httpx
+import pytest
 
 BOMBS = ("depth_zstd_bomb", "depth_zstd_bomb_right_shape", "image_decompression_bomb_64mpx", "depth_npy_header_lies",
          "image_huge_dimensions_header")
@@ -36,3 +39,77 @@ def test_bombs_leave_no_memory_behind():
     print(f"\nRSS growth after each of {len(after)} bombs (MB): {after}; at the end {end:.1f} MB")
     assert max(after) < 400, after  # one bomb's transient buffer at most, never several held at once
     assert end < 60, after
+
+
+# --- admission by pixels in flight (SILICA_MAX_PIXELS_IN_FLIGHT) --------------------------------------
+
+
+async def test_pixel_budget_admits_in_order_refuses_beyond_waiting_and_times_out():
+    import asyncio
+
+    from app.scheduler import DeadlineExceeded, Overloaded, PixelBudget
+
+    b = PixelBudget(100)
+    loop = asyncio.get_running_loop()
+    assert await b.acquire(60) == 60 and b.in_flight == 60
+    order = []
+
+    async def later(name, pixels, deadline=None):
+        held = await b.acquire(pixels, deadline)
+        order.append(name)
+        return held
+
+    big = asyncio.create_task(later("big", 70))
+    await asyncio.sleep(0)
+    small = asyncio.create_task(later("small", 10))  # fits, but waits behind the big one (first come first served)
+    await asyncio.sleep(0)
+    assert b.waiting == 80 and not order
+    with pytest.raises(Overloaded):  # 80 waiting + 30 > the limit: refused at once, never queued
+        await b.acquire(30)
+    b.release(60)
+    assert await big == 70 and await small == 10 and order == ["big", "small"] and b.in_flight == 80
+    with pytest.raises(DeadlineExceeded):
+        await b.acquire(50, deadline=loop.time() + 0.05)
+    assert b.waiting == 0 and b.in_flight == 80  # the one that timed out took nothing
+    b.release(80)
+    assert b.in_flight == 0 and b.peak == 80
+    assert await b.acquire(10**9) == 100  # larger than the limit: counted as the limit, never stuck
+    assert await PixelBudget(0).acquire(10**9) == 0  # 0 = no bound
+
+
+def test_large_frames_are_bounded_by_pixels_in_flight_and_memory_comes_back():
+    """A hostile mix of large frames against a real replica (8 concurrent 2000x2000 PNG uploads, 4 Mpx each,
+    with room for 8 Mpx in flight): at most the budget is ever in flight, what does not fit waits or gets
+    503 overloaded + Retry-After (nothing else), and RSS comes back down after each burst (malloc_trim)."""
+    from app.testing.cluster import Cluster
+    from app.testing.overload import large_frame_mix, rss_mb
+
+    budget = 8_000_000
+    env = {"SILICA_MAX_PIXELS": "4000000", "SILICA_MAX_PIXELS_IN_FLIGHT": str(budget), "SILICA_CPU_WORKERS": "4",
+           "SILICA_TRIM_AFTER_PIXELS": "1000000"}
+    with Cluster(replicas=1, with_nginx=False, env=env) as c:
+        node = c.nodes[0]
+        pid = node.proc.pid
+        up = rss_mb(pid)
+        large_frame_mix(node.url, pid, n=8, side=2000, settle_s=2.0)  # warm: allocator pools, thread stacks
+        runs = [large_frame_mix(node.url, pid, n=8, side=2000, settle_s=5.0) for _ in range(3)]
+        text = httpx.get(node.url + "/metrics", timeout=10).text
+    in_flight_max = float(next(ln.split()[-1] for ln in text.splitlines()
+                               if ln.startswith("silica_pixels_in_flight_max ")))
+    results = [r for run in runs for r in run["results"]]
+    statuses = {s for s, *_ in results}
+    assert statuses <= {200, 503}, [r for r in results if r[0] not in (200, 503)]
+    refused = [r for r in results if r[0] == 503]
+    assert all(code == "overloaded" and retry_after for _, _, code, _, retry_after in refused), refused
+    assert sum(s == 200 for s in statuses) and len(results) - len(refused) >= 3 * 2, results
+    assert 0 < in_flight_max <= budget, in_flight_max
+    start = runs[0]["start_mb"]
+    peaks = [r["peak_mb"] - start for r in runs]
+    afters = [r["after_mb"] - start for r in runs]
+    # two 4 Mpx frames in flight take about 200 MB; 8 at once (unbounded) would be four times that
+    assert max(peaks) < 450, peaks
+    assert max(afters) < 60, afters  # handed back after each burst, not kept
+    print(f"\nlarge frames: 3 x 8 concurrent 2000x2000 PNG (budget {budget / 1e6:g} Mpx in flight, most seen "
+          f"{in_flight_max / 1e6:g}): {len(results) - len(refused)} x 200, {len(refused)} x 503 overloaded; RSS "
+          f"{up:.0f} MB after start, {start:.0f} MB warm, peak +{max(peaks):.0f} MB, after each burst "
+          f"{', '.join(f'{a:+.0f}' for a in afters)} MB")
