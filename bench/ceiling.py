@@ -90,10 +90,18 @@ class Conn:
         self.reader = self.writer = None
 
     async def post(self, request: bytes) -> tuple[int, bytes]:
-        if self.writer is None:
+        fresh = self.writer is None
+        if fresh:
             self.reader, self.writer = await asyncio.open_connection("127.0.0.1", self.port)
         self.writer.write(request)
-        head = await self.reader.readuntil(b"\r\n\r\n")
+        try:
+            head = await self.reader.readuntil(b"\r\n\r\n")
+        except (asyncio.IncompleteReadError, ConnectionResetError):
+            if fresh:
+                raise
+            self.close()  # the server closed a kept-alive connection that sat idle: once more, on a new one
+            self.writer = None
+            return await self.post(request)
         lines = head.decode("latin-1").split("\r\n")
         status = int(lines[0].split()[1])
         length = next(int(v) for k, _, v in (ln.partition(":") for ln in lines[1:]) if k.lower() == "content-length")
@@ -399,6 +407,37 @@ def measure_tree(name: str, tree: Path, args, request: bytes, jpeg: bytes, png: 
         finally:
             srv.stop()
     return res
+
+
+def table(report: dict) -> str:
+    """The Markdown tables of a report (docs/benchmarks.md shows exactly this; tests/bench checks it)."""
+    out = ["| server | cpu_workers | requests/s | server CPU ms / frame | server cores | p50 ms |",
+           "|---|---|---|---|---|---|"]
+    for t in report["trees"]:
+        for r in t["closed_loop"]:
+            out.append(f"| {t['tree']} | {r['cpu_workers']} | {r['requests_per_s']} | {r['server_cpu_ms_per_frame']} | "
+                       f"{r['server_cores']} | {r['latency_ms_p50']} |")
+    if report.get("litserve"):
+        r = report["litserve"]
+        out.append(f"| LitServe 0.2.19, same null model and request | 1 worker | {r['requests_per_s']} | "
+                   f"{r['server_cpu_ms_per_frame']} | {r['server_cores']} | {r['latency_ms_p50']} |")
+    stages = report["trees"][0]["stages_cpu_ms"]
+    out += ["", "| stage (this tree, CPU ms per frame, one thread) | " + " | ".join(stages) + " |",
+            "|---|" + "---|" * len(stages),
+            "| | " + " | ".join(str(v) for v in stages.values()) + " |"]
+    for t in report["trees"]:
+        if t.get("open_loop"):
+            ol = "; ".join(f"{o['offered_per_s']:.1f}/s offered: {o['achieved_per_s']}/s, p50 {o['latency_ms_p50']} ms, "
+                           f"p99 {o['latency_ms_p99']} ms" for o in t["open_loop"])
+            out.append(f"\nOpen loop, {t['tree']} (50 % and 80 % of its ceiling): {ol}.")
+        if t.get("ws_closed_loop"):
+            w = t["ws_closed_loop"]
+            out.append(f"\nWebSocket, {t['tree']}: {w['frames_per_s']} frames/s, {w['server_cpu_ms_per_frame']} ms "
+                       "server CPU per frame.")
+    c = report["cores_per_gpu_at_floor"]
+    out.append(f"\nRatios: {report['ratios']}; cores needed per H100 at the FLOP floor ({c['frames_per_s_h100_floor']} "
+               f"frames/s): {c['cores']}.")
+    return "\n".join(out)
 
 
 def plot(report: dict, path: Path) -> None:

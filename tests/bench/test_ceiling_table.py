@@ -1,0 +1,68 @@
+"""docs/benchmarks.md shows the serving-ceiling figures bench/ceiling.py measured, as measured, and the
+report's ratios are the ones its rows give."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("ceiling_bench", ROOT / "bench" / "ceiling.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_ceiling_tables_in_the_docs_are_the_recorded_measurement():
+    report = json.loads((ROOT / "bench" / "results" / "ceiling.json").read_text())
+    main, *others = report["trees"]
+    first = main["closed_loop"][0]
+    if others:
+        base = others[0]["closed_loop"][0]
+        assert report["ratios"]["ceiling_vs_baseline"] == pytest.approx(first["requests_per_s"] / base["requests_per_s"],
+                                                                        abs=0.01)
+        assert report["ratios"]["cpu_per_frame_baseline_over_main"] == pytest.approx(
+            base["server_cpu_ms_per_frame"] / first["server_cpu_ms_per_frame"], abs=0.01)
+    if report.get("litserve"):
+        assert report["ratios"]["requests_per_s_vs_litserve"] == pytest.approx(
+            first["requests_per_s"] / report["litserve"]["requests_per_s"], abs=0.01)
+    assert _bench().table(report) in (ROOT / "docs" / "benchmarks.md").read_text()
+
+
+def test_the_raw_client_frames_a_valid_multipart_request():
+    """The bench's hand-built request is what the service parses (a 200 against the real app in-process)."""
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+    from app.settings import Settings
+    from silica_core.model.pipeline import SilicaPipeline
+
+    bench = _bench()
+    jpeg, png = bench.frame_bytes()
+    body = bench.multipart(jpeg, png)
+    pipe = SilicaPipeline.from_pretrained(device="cpu", processing_resolution=64)
+    with TestClient(create_app(Settings(warmup=False), pipeline=bench_instant(pipe))) as c:
+        r = c.post("/v1/predict", content=body, headers={"Accept": "application/x-silica",
+                                                           "Content-Type": f"multipart/form-data; boundary={bench.BOUNDARY}"})
+    assert r.status_code == 200 and r.content.startswith(b"SLC1"), r.text[:300]
+    from silica_core import wire
+
+    head, blobs = wire.unpack(r.content)
+    assert set(head["outputs"]) == {"mask", "fused_depth"} and head["outputs"]["fused_depth"]["shape"] == [480, 640]
+
+
+def bench_instant(pipe):
+    spec = importlib.util.spec_from_file_location("instant_bench", ROOT / "bench" / "instant.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    inst = mod.InstantPipeline(pipe)
+    first = inst.forward([pipe.prepare(__import__("numpy").zeros((480, 640, 3), "uint8"))])
+    again = inst.forward([pipe.prepare(__import__("numpy").zeros((480, 640, 3), "uint8"))] * 2)
+    assert inst.calls == 2 and again[0] is first[0] and len(again) == 2  # cached: one real forward per size
+    return inst
