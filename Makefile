@@ -7,10 +7,11 @@ HOST ?= 127.0.0.1
 PORT ?= 8000
 TORCH_SPEC ?= torch==2.13.0
 PYTEST_ARGS ?=
+MUTATION_ARGS ?=
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 
-.PHONY: run test lint install install-test system-deps clean
+.PHONY: run test lint mutation install install-test system-deps clean
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +42,12 @@ test: install-test system-deps
 ## the linter (ruff, configured in pyproject.toml), as .ci/run runs it
 lint: install-test
 	$(VENV)/bin/ruff check .
+
+## mutation testing of the core maths, codecs, wire, scheduler, stream session and SDK (docs/testing.md;
+## about 40 minutes on 2 cores, under nice; not part of CI): bench/results/mutation.json
+mutation: install-test
+	$(PIP) install -q -c constraints.txt -e '.[server,client,test,mutation]'
+	$(PY) scripts/mutation.py $(MUTATION_ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from model_cache import default_pipeline
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -36,10 +37,8 @@ def manifest(shared_data) -> dict:
 
 @pytest.fixture(scope="session")
 def pipeline():
-    """The embedded default model on CPU, loaded once per test session."""
-    from silica_core.model.pipeline import SilicaPipeline
-
-    return SilicaPipeline.from_pretrained(device="cpu")
+    """The embedded default model on CPU, loaded once per test session (per process: tests/model_cache.py)."""
+    return default_pipeline()
 
 
 @pytest.fixture
@@ -50,6 +49,4 @@ def rng() -> np.random.Generator:
 @pytest.fixture(scope="session")
 def small_pipeline():
     """The default model processing at 64 px: same code path, a fraction of the CPU time."""
-    from silica_core.model.pipeline import SilicaPipeline
-
-    return SilicaPipeline.from_pretrained(device="cpu", processing_resolution=64)
+    return default_pipeline(processing_resolution=64)

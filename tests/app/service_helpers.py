@@ -17,6 +17,34 @@ def make_settings(**overrides) -> Settings:
     return Settings(**opts)
 
 
+def wait_until(cond, what: str = "condition", timeout: float = 30.0) -> None:
+    """Poll ``cond()`` until it holds (a state the test waits for, not a time); fails after ``timeout`` s."""
+    end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError(f"{what}: not reached in {timeout} s")
+        time.sleep(0.005)
+
+
+async def async_wait_until(cond, what: str = "condition", timeout: float = 30.0) -> None:
+    """:func:`wait_until` for a coroutine (the loop keeps running while it waits)."""
+    import asyncio
+
+    end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError(f"{what}: not reached in {timeout} s")
+        await asyncio.sleep(0.005)
+
+
+def metric(text: str, sample: str) -> float:
+    """The value of one sample line of a /metrics text (``name`` or ``name{labels}``); 0 when absent."""
+    for line in text.splitlines():
+        if line.startswith(sample + " "):
+            return float(line.split()[-1])
+    return 0.0
+
+
 def wait_ready(client: TestClient, timeout: float = 60.0) -> None:
     end = time.monotonic() + timeout
     while time.monotonic() < end:

@@ -10,7 +10,7 @@ from types import SimpleNamespace
 import httpx
 import pytest
 from PIL import Image
-from service_helpers import ProxyPipeline, make_settings
+from service_helpers import ProxyPipeline, async_wait_until, make_settings
 from starlette.requests import Request
 
 from app.auth import ApiKeys, client_identity
@@ -29,16 +29,18 @@ def _position_of_the_light_client(srv, proxy) -> int:
     async def go():
         async with httpx.AsyncClient(base_url=srv.url, timeout=60) as c:
             def post(body, key):
-                return c.post("/v1/predict", content=body, headers={"Content-Type": "image/jpeg", "X-API-Key": key})
+                return asyncio.create_task(c.post("/v1/predict", content=body,
+                                                  headers={"Content-Type": "image/jpeg", "X-API-Key": key}))
 
-            backlog = [asyncio.create_task(post(heavy, "key-a")) for _ in range(6)]
             scheduler = srv.app.state.runtime.service.scheduler
-            for _ in range(500):  # A's six frames are in (one computing, five queued) before B sends one
-                if len(proxy.calls) + scheduler.depth >= 6:
-                    break
-                await asyncio.sleep(0.01)
-            assert scheduler.depth >= 4, "A's backlog did not build up"
-            rs = await asyncio.gather(post(light, "key-b"), *backlog)
+            proxy.hold()  # A's six frames are in (one in the model, five queued) before B sends one
+            backlog = [post(heavy, "key-a") for _ in range(6)]
+            await asyncio.to_thread(proxy.wait_entered)
+            await async_wait_until(lambda: scheduler.depth == 5, "A's backlog queued")
+            light_one = post(light, "key-b")
+            await async_wait_until(lambda: scheduler.depth == 6, "B's frame queued")
+            proxy.release()
+            rs = await asyncio.gather(light_one, *backlog)
             assert [r.status_code for r in rs] == [200] * 7
 
     asyncio.run(go())
@@ -50,12 +52,12 @@ def _position_of_the_light_client(srv, proxy) -> int:
 
 @pytest.mark.parametrize("mode", ["client", "shared"])
 def test_a_light_client_is_not_queued_behind_a_heavy_one(small_pipeline, loopback, mode):
-    proxy = ProxyPipeline(small_pipeline, delay=0.3)
+    proxy = ProxyPipeline(small_pipeline)
     srv = loopback(create_app(make_settings(max_batch_size=1, max_batch_delay_ms=0, http_fairness=mode,
                                             api_keys=["key-a", "key-b"]), pipeline=proxy))
     pos = _position_of_the_light_client(srv, proxy)
-    if mode == "client":
-        assert pos <= 3, f"B's frame computed {pos}th of 7"
+    if mode == "client":  # A's frame in the model, then one of A's and B's in turn: B's is the third computed
+        assert pos == 2, f"B's frame computed {pos + 1}th of 7"
     else:  # one shared lane is first come, first served: B waits for A's whole backlog
         assert pos == 6
 

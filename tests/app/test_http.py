@@ -8,6 +8,7 @@ import msgpack
 import numpy as np
 import orjson
 import pytest
+from expected_depth import K, check, expected, glass_scene, npy_bytes
 from fastapi.testclient import TestClient
 from service_helpers import ProxyPipeline, make_settings, wait_ready
 
@@ -54,18 +55,32 @@ def test_health_info_openapi(client, small_pipeline):
     assert "SILICA" in client.get("/").text
 
 
-def test_readyz_is_503_until_the_model_is_loaded_and_warmed():
-    """The lifespan loads the embedded model itself here (no injected pipeline) and warms it up."""
-    app = create_app(make_settings(warmup=True))
+def test_readyz_is_503_until_the_model_is_loaded_and_warmed(small_pipeline):
+    """The lifespan loads the model and warms it up in the background; until then /readyz and predict
+    answer 503 at once and say why. The model is held in its first (warm-up) call, so the not-ready
+    state is observed for sure, however fast the machine."""
+    proxy = ProxyPipeline(small_pipeline, hold=True)
+    app = create_app(make_settings(warmup=True), pipeline=proxy)
     with TestClient(app) as c:
+        proxy.wait_entered()  # warming up: a warm-up frame is in the model
         first = c.get("/readyz")
         assert c.get("/healthz").status_code == 200
-        if first.status_code == 503:  # loading or warming: answers at once, says which
-            assert first.json()["status"] in ("loading", "warming") and first.headers["retry-after"] == "1"
-            assert_error(post(c, b"x"), 503, "not_ready")
+        assert first.status_code == 503 and first.json()["status"] == "warming", first.text
+        assert first.headers["retry-after"] == "1"
+        err = assert_error(post(c, b"x"), 503, "not_ready")
+        assert err["message"] == "the model is not ready yet: warming"
+        proxy.release()
         wait_ready(c)
-        assert c.get("/readyz").json()["warmup_s"] > 0
-        assert c.get("/v1/info").json()["model"]["source"] == "default"
+        assert c.get("/readyz").json()["warmup_s"] > 0 and len(proxy.calls) >= 2  # alone, then a full batch
+        assert c.get("/v1/info").json()["model"]["name"] == small_pipeline.config.name
+
+
+def test_readyz_while_the_embedded_model_loads():
+    """No injected pipeline: the lifespan loads the embedded default itself, then answers ready."""
+    with TestClient(create_app(make_settings())) as c:
+        wait_ready(c)
+        info = c.get("/v1/info").json()
+        assert info["model"]["source"] == "default" and info["model"]["processing_resolution"] == 256
 
 
 # ----------------------------------------------------------------------------------------------
@@ -90,11 +105,18 @@ def test_predict_cleargrasp_multipart_json(client, cleargrasp):
     outside = ~arrays["mask"] & np.isfinite(sensor)
     np.testing.assert_allclose(fused[outside], sensor[outside], atol=1e-3)  # sensor kept outside glass
     assert arrays["points"].shape[1] == 3 and len(arrays["points"]) == np.isfinite(fused).sum()
+    # the points are the fused depth back-projected (here from its millimetre PNG: within 1 mm)
+    v, u = np.nonzero(np.isfinite(fused))
+    z = fused[v, u]
+    np.testing.assert_allclose(arrays["points"], np.stack([(u - 642) * z / 921, (v - 359) * z / 921, z], 1), atol=1e-3)
     al = doc["alignment"]
     assert set(al) == {"scale", "shift", "points_used", "residual_rms", "ok", "reason", "space"}
-    assert al["space"] == "disparity" and al["points_used"] > 1000
-    # random weights: the fit may be refused (non-positive scale), but then it says why
-    assert (al["ok"] and al["scale"] > 0 and al["reason"] is None) or (not al["ok"] and al["reason"])
+    # the fit is numpy's least squares over the background readings (from the float16 map: to 1e-2)
+    e = expected(arrays["disparity"], arrays["mask"], sensor)
+    assert al["space"] == "disparity" and al["points_used"] == e["points_used"] > 1000
+    assert al["ok"] is e["ok"] and (al["reason"] is None) is e["ok"]
+    if e["ok"]:
+        assert al["scale"] == pytest.approx(e["scale"], rel=1e-2) and al["shift"] == pytest.approx(e["shift"], rel=1e-2)
     assert set(doc["timings_ms"]) == {"decode", "queue", "compute", "postprocess", "encode", "total"}
     assert doc["timings_ms"]["compute"] > 0 and doc["timings_ms"]["total"] >= doc["timings_ms"]["compute"]
     assert 0 <= doc["glass_fraction"] <= 1 and doc["outputs"]["fused_depth"]["units"] == "mm"
@@ -108,15 +130,24 @@ def test_predict_raw_body_curl_style(client, small_jpeg):
     assert doc["frame"]["frame_id"] == "x" and doc["frame"]["seq"] == 3
 
 
-def test_png_and_webp_images(client, small_jpeg):
+def test_png_and_webp_images(client, small_jpeg, small_pipeline):
+    """Lossless PNG and WebP uploads are decoded to the very pixels sent: the answers are the model's
+    own outputs for those pixels (the pipeline called directly)."""
     from PIL import Image
 
     rgb = codecs.decode_image(small_jpeg)
-    for fmt, ctype in (("PNG", "image/png"), ("WEBP", "image/webp")):
+    want = small_pipeline(rgb)[0]
+    for fmt, ctype, opts in (("PNG", "image/png", {}), ("WEBP", "image/webp", {"lossless": True})):
         buf = io.BytesIO()
-        Image.fromarray(rgb).save(buf, format=fmt)
-        r = client.post("/v1/predict", content=buf.getvalue(), headers={"Content-Type": ctype})
-        assert r.status_code == 200 and r.json()["image"] == {"height": 120, "width": 160}
+        Image.fromarray(rgb).save(buf, format=fmt, **opts)
+        r = client.post("/v1/predict?outputs=mask,disparity,glass_prob&formats=disparity:f32.zst,glass_prob:f32.zst",
+                        content=buf.getvalue(), headers={"Content-Type": ctype})
+        assert r.status_code == 200 and r.json()["image"] == {"height": 120, "width": 160}, r.text
+        got = {n: wire.decode_output(n, *wire.output_from_json(it)) for n, it in r.json()["outputs"].items()}
+        np.testing.assert_array_equal(got["mask"], want.mask, err_msg=fmt)
+        np.testing.assert_allclose(got["disparity"], want.disparity, atol=1e-5, err_msg=fmt)
+        np.testing.assert_allclose(got["glass_prob"], want.glass_prob, atol=1e-5, err_msg=fmt)
+        assert r.json()["glass_fraction"] == pytest.approx(float(want.mask.mean()))
 
 
 def test_binary_and_msgpack_responses_match_json(client, small_jpeg, small_depth_png):
@@ -152,16 +183,54 @@ def test_accept_negotiation(client, small_jpeg):
 
 
 def test_npy_depth_in_metres(client, small_jpeg, small_depth_png):
+    """Float metres in a .npy (plain or zstd) arrive bit for bit: outside the (predicted) glass the fused
+    depth is the sent depth exactly, NaN where it had no reading; zstd and plain give the same answer."""
     d = codecs.decode_depth_png16(small_depth_png)
+    d[40:60, 50:90] = np.nan  # a hole
+    d[0, :5] = 0.0  # zeros mean "no reading" too
     buf = io.BytesIO()
     np.save(buf, d.astype(np.float32))
-    r = post(client, small_jpeg, buf.getvalue(), outputs="aligned_depth,fused_depth", formats="fused_depth:f32.zst")
+    fields = {"outputs": "mask,fused_depth", "formats": "fused_depth:f32.zst"}
+    r = post(client, small_jpeg, buf.getvalue(), **fields)
     assert r.status_code == 200, r.text
-    fused = wire.decode_output("fused_depth", *wire.output_from_json(r.json()["outputs"]["fused_depth"]))
-    assert np.isfinite(fused).sum() > 0.5 * fused.size
-    # zstd-compressed .npy works too
-    r2 = post(client, small_jpeg, codecs.encode_npy(d), outputs="fused_depth")
+    got = {n: wire.decode_output(n, *wire.output_from_json(it)) for n, it in r.json()["outputs"].items()}
+    fused, mask = got["fused_depth"], got["mask"]
+    has = np.isfinite(d) & (d > 0)
+    np.testing.assert_array_equal(fused[~mask & has], d[~mask & has])
+    assert np.isnan(fused[~mask & ~has]).all() and (~mask & ~has).sum() >= 20 * 40 + 5
+    # zstd-compressed .npy works too, with the same answer
+    r2 = post(client, small_jpeg, codecs.encode_npy(d), **fields)
     assert r2.status_code == 200, r2.text
+    fused2 = wire.decode_output("fused_depth", *wire.output_from_json(r2.json()["outputs"]["fused_depth"]))
+    np.testing.assert_array_equal(fused2, fused)
+    assert r2.json()["alignment"] == r.json()["alignment"] and r2.json()["fusion"] == r.json()["fusion"]
+
+
+@pytest.mark.parametrize("fusion", ["replace", "fill"])
+def test_aligned_and_fused_depth_and_points_inside_glass_match_an_independent_fit(client, fusion):
+    """A glass scene with sensor depth: the alignment, the aligned and fused depth and the point cloud are
+    what numpy's least squares and the pinhole model give from the returned map and mask
+    (tests/expected_depth.py); the default millimetre PNGs hold the same values rounded to 1 mm."""
+    rgb, sensor = glass_scene()
+    files = {"image": ("scene.png", codecs.encode_png_rgb(rgb), "image/png"),
+             "depth": ("depth.npy", npy_bytes(sensor), "application/octet-stream")}
+    base = {"intrinsics": ",".join(repr(v) for v in K), "fusion": fusion}
+    r = client.post("/v1/predict", files=files, data={
+        **base, "outputs": "mask,depth_map,aligned_depth,fused_depth,points",
+        "formats": "depth_map:f32.zst,aligned_depth:f32.zst,fused_depth:f32.zst"})
+    assert r.status_code == 200, r.text
+    doc = r.json()
+    arrays = {n: wire.decode_output(n, *wire.output_from_json(it)) for n, it in doc["outputs"].items()}
+    e = check(doc["alignment"], doc["fusion"], arrays, sensor, mode=fusion)
+    assert doc["depth_kind"] == "disparity" and doc["glass_fraction"] == pytest.approx(float(arrays["mask"].mean()))
+    # the same frame with the default encodings: millimetre PNGs of the same depths
+    r = client.post("/v1/predict", files=files, data={**base, "outputs": "aligned_depth,fused_depth"})
+    mm = {n: wire.decode_output(n, *wire.output_from_json(it)) for n, it in r.json()["outputs"].items()}
+    for name in ("aligned_depth", "fused_depth"):
+        want = e[name]
+        fits = np.isfinite(want) & (want * 1000 < 65535.5)  # a 16-bit PNG holds up to 65.535 m
+        np.testing.assert_allclose(mm[name][fits], want[fits], atol=5e-4 + 1e-6, err_msg=name)
+        assert np.isnan(mm[name][~fits]).all()
 
 
 def test_refused_alignment_is_reported_not_silent(client, small_jpeg):
@@ -340,6 +409,27 @@ def test_out_of_memory_for_one_frame_is_503(small_pipeline, small_jpeg):
         assert c.get("/healthz").status_code == 200
 
 
-def test_json_body_is_orjson_compatible(client, small_jpeg, small_pipeline):
-    r = client.post("/v1/predict", content=small_jpeg, headers={"Content-Type": "image/jpeg"})
-    assert orjson.loads(r.content)["model"] == small_pipeline.config.name
+def test_json_body_is_plain_json(client, small_pipeline):
+    """The JSON answer is strict JSON (no NaN / Infinity: a refused fit's numbers are null), the same document
+    for orjson and the standard library, and its outputs are the model's for the image sent."""
+    import json
+
+    from PIL import Image
+
+    rgb, _ = glass_scene()
+    empty = codecs.encode_depth_png16(np.zeros(rgb.shape[:2], np.float32))  # no readings: the fit is refused
+    r = post(client, codecs.encode_png_rgb(rgb), empty, outputs="mask,glass_prob,aligned_depth",
+             formats="glass_prob:f32.zst")
+    assert r.status_code == 200, r.text
+
+    def no_constants(name):
+        raise AssertionError(f"{name} in a JSON answer")
+
+    doc = json.loads(r.content, parse_constant=no_constants)
+    assert doc == orjson.loads(r.content) and doc["model"] == small_pipeline.config.name
+    assert doc["alignment"]["scale"] is None and doc["alignment"]["shift"] is None and doc["alignment"]["ok"] is False
+    want = small_pipeline(np.asarray(Image.fromarray(rgb)))[0]
+    got = {n: wire.decode_output(n, *wire.output_from_json(it)) for n, it in doc["outputs"].items()}
+    np.testing.assert_array_equal(got["mask"], want.mask)
+    np.testing.assert_allclose(got["glass_prob"], want.glass_prob, atol=1e-5)
+    assert np.isnan(got["aligned_depth"]).all()  # no fit, no metric depth

@@ -13,7 +13,7 @@ import time
 import httpx
 import pytest
 from pydantic import ValidationError
-from service_helpers import ProxyPipeline, free_port, make_settings
+from service_helpers import ProxyPipeline, async_wait_until, free_port, make_settings, metric, wait_until
 
 from app.main import create_app
 from app.settings import Settings
@@ -23,22 +23,31 @@ RAW = {"Content-Type": "image/jpeg"}
 
 
 def test_queue_full_is_503_with_retry_after_at_once(small_pipeline, small_jpeg, loopback):
-    proxy = ProxyPipeline(small_pipeline, delay=0.5)
+    """One frame in the model (held there) and two queued: the next five are refused 503 queue_full while the
+    model is still held, i.e. at once, not when it frees up; the three accepted ones are answered."""
+    proxy = ProxyPipeline(small_pipeline, hold=True)
     srv = loopback(create_app(make_settings(max_batch_size=1, max_queue=2), pipeline=proxy))
+    scheduler = srv.app.state.runtime.service.scheduler
 
     async def go():
         async with httpx.AsyncClient(base_url=srv.url, timeout=30) as c:
-            return await asyncio.gather(*(c.post("/v1/predict", content=small_jpeg, headers=RAW) for _ in range(8)))
+            post = lambda: asyncio.create_task(c.post("/v1/predict", content=small_jpeg, headers=RAW))  # noqa: E731
+            accepted = [post()]
+            await asyncio.to_thread(proxy.wait_entered)
+            accepted += [post(), post()]
+            await async_wait_until(lambda: scheduler.depth == 2, "two frames queued")
+            rejected = await asyncio.gather(*(post() for _ in range(5)))
+            assert proxy.held and scheduler.depth == 2  # answered while the model was still busy
+            proxy.release()
+            return await asyncio.gather(*accepted), rejected
 
-    t0 = time.perf_counter()
-    rs = asyncio.run(go())
-    statuses = sorted(r.status_code for r in rs)
-    assert set(statuses) == {200, 503} and statuses.count(503) >= 3, statuses
-    rejected = [r for r in rs if r.status_code == 503]
-    assert all(r.headers["retry-after"] == "1" and r.json()["error"]["code"] == "queue_full" for r in rejected)
-    assert time.perf_counter() - t0 < 8
-    metrics = httpx.get(srv.url + "/metrics").text
-    assert 'silica_rejected_total{reason="queue_full"}' in metrics
+    accepted, rejected = asyncio.run(go())
+    assert [r.status_code for r in accepted] == [200] * 3
+    assert [r.status_code for r in rejected] == [503] * 5
+    for r in rejected:
+        assert r.headers["retry-after"] == "1" and r.json()["error"]["code"] == "queue_full"
+        assert r.json()["error"]["message"] == "the queue is full (2 frames waiting); retry later"
+    assert metric(httpx.get(srv.url + "/metrics").text, 'silica_rejected_total{reason="queue_full"}') == 5
 
 
 def test_deadline_in_queue_is_504_and_never_computed(small_pipeline, small_jpeg, loopback):
@@ -48,24 +57,24 @@ def test_deadline_in_queue_is_504_and_never_computed(small_pipeline, small_jpeg,
 
     marked = io.BytesIO()
     Image.new("RGB", (90, 70), (1, 2, 3)).save(marked, format="JPEG")
-    proxy = ProxyPipeline(small_pipeline, delay=0.6)
+    proxy = ProxyPipeline(small_pipeline, hold=True)
     srv = loopback(create_app(make_settings(max_batch_size=1), pipeline=proxy))
+    scheduler = srv.app.state.runtime.service.scheduler
 
     async def go():
         async with httpx.AsyncClient(base_url=srv.url, timeout=30) as c:
             first = asyncio.create_task(c.post("/v1/predict", content=small_jpeg, headers=RAW))
-            await asyncio.sleep(0.2)
-            t0 = time.perf_counter()
+            await asyncio.to_thread(proxy.wait_entered)
             late = await c.post("/v1/predict?timeout_ms=150", content=marked.getvalue(), headers=RAW)
-            waited = time.perf_counter() - t0
-            return await first, late, waited
+            held = proxy.held  # answered at its deadline, while the model was still busy
+            proxy.release()
+            return await first, late, held
 
-    first, late, waited = asyncio.run(go())
-    assert first.status_code == 200
+    first, late, held = asyncio.run(go())
+    assert first.status_code == 200 and held
     assert late.status_code == 504 and late.json()["error"]["code"] == "deadline_exceeded"
-    assert waited < 0.5  # answered at its deadline, not after the model freed up
-    time.sleep(0.7)
-    assert (70, 90) not in proxy.computed_sizes()
+    wait_until(lambda: scheduler.depth == 0 and scheduler.running == 0, "the model idle")
+    assert proxy.computed_sizes() == [(120, 160)]  # the late frame was never computed
 
 
 def test_client_disconnect_drops_its_queued_request(small_pipeline, small_jpeg, loopback):
@@ -76,41 +85,47 @@ def test_client_disconnect_drops_its_queued_request(small_pipeline, small_jpeg, 
     marked = io.BytesIO()
     Image.new("RGB", (91, 71), (1, 2, 3)).save(marked, format="JPEG")
     body = marked.getvalue()
-    proxy = ProxyPipeline(small_pipeline, delay=0.8)
+    proxy = ProxyPipeline(small_pipeline, hold=True)
     srv = loopback(create_app(make_settings(max_batch_size=1), pipeline=proxy))
+    scheduler = srv.app.state.runtime.service.scheduler
 
     async def go():
         async with httpx.AsyncClient(base_url=srv.url, timeout=30) as c:
             first = asyncio.create_task(c.post("/v1/predict", content=small_jpeg, headers=RAW))
-            await asyncio.sleep(0.2)
+            await asyncio.to_thread(proxy.wait_entered)
             s = socket.create_connection(("127.0.0.1", srv.port))
             s.sendall(b"POST /v1/predict HTTP/1.1\r\nHost: x\r\nContent-Type: image/jpeg\r\n"
                       + f"Content-Length: {len(body)}\r\n\r\n".encode() + body)
-            await asyncio.sleep(0.2)  # decoded and queued behind the first
+            await async_wait_until(lambda: scheduler.depth == 1, "decoded and queued behind the first")
             s.close()  # the client goes away
+            await async_wait_until(lambda: scheduler.depth == 0, "its frame dropped from the queue")
+            proxy.release()
             return await first
 
     assert asyncio.run(go()).status_code == 200
-    time.sleep(1.0)
-    assert (71, 91) not in proxy.computed_sizes()
-    metrics = httpx.get(srv.url + "/metrics").text
-    assert "silica_cancelled_total 1.0" in metrics
-    assert 'status="499"' in metrics
+    wait_until(lambda: scheduler.running == 0, "the model idle")
+    assert proxy.computed_sizes() == [(120, 160)]  # the frame of the client that left was never computed
+    metrics = srv.wait_metric("silica_requests_total", 1, labels='{method="POST",route="/v1/predict",status="499"}')
+    assert metrics == 1
+    assert metric(httpx.get(srv.url + "/metrics").text, "silica_cancelled_total") == 1
 
 
 def test_in_process_drain_answers_queued_work_and_refuses_new(small_pipeline, small_jpeg, loopback):
-    proxy = ProxyPipeline(small_pipeline, delay=0.3)
+    proxy = ProxyPipeline(small_pipeline, hold=True)
     app = create_app(make_settings(max_batch_size=1), pipeline=proxy)
     srv = loopback(app)
+    scheduler = app.state.runtime.service.scheduler
 
     async def go():
         async with httpx.AsyncClient(base_url=srv.url, timeout=30) as c:
             queued = [asyncio.create_task(c.post("/v1/predict", content=small_jpeg, headers=RAW)) for _ in range(4)]
-            await asyncio.sleep(0.2)
+            await asyncio.to_thread(proxy.wait_entered)
+            await async_wait_until(lambda: scheduler.depth == 3, "one frame in the model, three queued")
             srv.server_loop.call_soon_threadsafe(app.state.runtime.begin_drain)
-            await asyncio.sleep(0.05)
+            await async_wait_until(lambda: app.state.runtime.phase == "draining", "draining")
             ready = await c.get("/readyz")
             refused = await c.post("/v1/predict", content=small_jpeg, headers=RAW)
+            proxy.release()
             return await asyncio.gather(*queued), ready, refused
 
     srv.server_loop = _server_loop(srv)
@@ -151,19 +166,28 @@ def test_sigterm_drains_then_exits_zero(small_jpeg):
         with SilicaClient(url, timeout=1) as c:
             c.wait_ready(180, 0.1, process=proc)  # a clear failure if it dies or never gets ready
 
+        async def counts(c) -> tuple[float, float]:
+            text = (await c.get("/metrics")).text
+            return (metric(text, "silica_inflight_requests"),
+                    metric(text, 'silica_requests_total{method="POST",route="/v1/predict",status="200"}'))
+
         async def go():
             async with httpx.AsyncClient(base_url=url, timeout=60) as c:
                 inflight = [asyncio.create_task(c.post("/v1/predict", content=small_jpeg, headers=RAW))
                             for _ in range(6)]
-                await asyncio.sleep(0.3)
+                end = time.monotonic() + 60
+                while sum(n := await counts(c)) < 6:  # every request arrived (in flight, or answered already)
+                    assert time.monotonic() < end, "the requests never arrived"
+                    await asyncio.sleep(0.01)
                 proc.send_signal(signal.SIGTERM)
                 t0 = time.monotonic()
-                await asyncio.sleep(0.2)
-                ready = await c.get("/readyz")
+                while (ready := await c.get("/readyz")).status_code == 200:  # the signal handled: draining
+                    assert time.monotonic() < t0 + 20, "still ready after SIGTERM"
+                    await asyncio.sleep(0.01)
                 refused = await c.post("/v1/predict", content=small_jpeg, headers=RAW)
-                return await asyncio.gather(*inflight), ready, refused, t0
+                return await asyncio.gather(*inflight), ready, refused, t0, n[0]
 
-        done, ready, refused, t0 = asyncio.run(go())
+        done, ready, refused, t0, in_flight_at_signal = asyncio.run(go())
         code = proc.wait(timeout=30)
         elapsed = time.monotonic() - t0
     finally:
@@ -171,7 +195,8 @@ def test_sigterm_drains_then_exits_zero(small_jpeg):
             proc.kill()
     out = proc.stdout.read()
     assert [r.status_code for r in done] == [200] * 6, out
-    assert ready.status_code == 503 and refused.status_code == 503
+    assert in_flight_at_signal >= 1  # the drain had work to finish
+    assert ready.status_code == 503 and ready.json()["status"] == "draining" and refused.status_code == 503
     assert refused.json()["error"]["code"] == "shutting_down"
     assert code == 0, out
     assert elapsed < 20 + 5, elapsed

@@ -74,9 +74,14 @@ def test_smoke_run_writes_the_bench_json(tmp_path):
         assert c["ceiling_share"] == pytest.approx(c["tflops"] / r["ceiling"]["fp32"]["tflops"], rel=1e-2)
 
     (acc,) = r["accuracy"]
-    assert acc["dtype"] == "bf16" and acc["images"] == 2
-    assert 0.0 <= acc["mask_iou"] <= 1.0 and acc["disparity_rel_l2"] >= 0.0 and acc["nonfinite"] == 0
-    assert isinstance(acc["within_tolerance"], bool)
+    assert acc["dtype"] == "bf16" and acc["images"] == 2 and acc["nonfinite"] == 0
+    # bf16 did run (it moves the maps, by a little: the same model) and the verdict is the tolerance rule
+    # applied to these very numbers
+    assert 0.0 < acc["disparity_rel_l2"] < 0.5 and 0.0 < acc["disparity_max_abs"] <= 1.0
+    assert 0.0 < acc["mask_iou"] <= 1.0 and 0.0 <= acc["glass_prob_max_abs"] <= 1.0
+    tol = accuracy.TOLERANCE
+    assert acc["within_tolerance"] is (acc["mask_iou"] >= tol["mask_iou_min"]
+                                       and acc["disparity_rel_l2"] <= tol["disparity_rel_l2_max"])
 
     variants = {v["variant"]: v for v in r["variants"]}
     assert {"pipeline", "accel_off", "fuse_qkv"} <= set(variants)

@@ -24,11 +24,22 @@ def test_open_loop_http_report_and_plot(served, data_dir, tmp_path, capsys):
     rep = _read(out)
     c = rep["status_counts"]
     assert set(c) >= {"200", "503", "504", "other"} and sum(c.values()) == rep["completed"] == rep["issued"]
-    assert c["200"] > 0 and rep["issued"] > 4  # Poisson at 8/s for 2 s
-    assert 2 < rep["offered_rate"] < 20
+    # the report is its samples, summarised: counts, rates and percentiles recomputed from them
+    samples = rep["samples"]
+    assert len(samples) == rep["issued"] and c["200"] == sum(1 for s in samples if s[2] == "200") > 0
+    assert rep["offered_rate"] == pytest.approx(rep["issued"] / 2.0) and rep["window_s"] == 2.0
+    sends = [s[0] for s in samples]
+    assert all(0 <= t < 2.0 + 0.5 for t in sends)  # the Poisson schedule lies in the window
+    assert 4 <= rep["issued"] <= 40  # Poisson at 8/s for 2 s: 16 expected, outside this once in 10^5 runs
+    ok_lat = np.array([s[1] for s in samples if s[2] == "200"])
     lat = rep["latency_ms"]
-    assert 0 < lat["p50"] <= lat["p90"] <= lat["p95"] <= lat["p99"] <= lat["max"]
-    assert rep["server"]["compute_ms"]["p50"] > 0 and rep["server"]["queue_ms"]["p50"] is not None
+    for q in (50, 90, 95, 99):
+        assert lat[f"p{q}"] == pytest.approx(np.percentile(ok_lat, q), abs=0.01)
+    assert lat["max"] == pytest.approx(ok_lat.max(), abs=0.01)
+    in_window = sum(1 for t, ms, st in samples if st == "200" and t + ms / 1000.0 <= 2.0)
+    assert rep["achieved_rate"] == pytest.approx(in_window / 2.0, abs=1 / 2.0)  # sends / latencies are rounded
+    srv = rep["server"]
+    assert 0 < srv["compute_ms"]["p50"] <= srv["server_total_ms"]["p50"] and srv["queue_ms"]["p50"] >= 0
     assert out.with_suffix(".png").stat().st_size > 10_000
     assert "achieved" in capsys.readouterr().out
 
@@ -39,6 +50,11 @@ def test_closed_loop_keeps_n_in_flight(served, data_dir):
     rep = asyncio.run(run_once(cfg))
     assert rep["status_counts"]["200"] == rep["completed"] >= 2
     assert rep["achieved_rate"] > 0
+    # two clients back to back: a client sends its next request when its previous answer is in, so at any
+    # send time at most two requests are out
+    spans = [(t, t + ms / 1000.0) for t, ms, _ in rep["samples"]]
+    for t, _ in spans:  # (5 ms of slack: the report rounds send times and latencies)
+        assert sum(1 for a, b in spans if a <= t < b - 0.005) <= 2, spans
 
 
 def test_websocket_open_loop(served, data_dir, tmp_path):
@@ -58,9 +74,29 @@ def test_sweep_finds_a_rate_under_the_bound(served, data_dir, tmp_path):
           "--rate-max", "8", "--step-duration", "1", "--bisect", "1", "--p99-max", "60000", "--outputs", "mask",
           "--out", str(out), "--no-progress"])
     rep = _read(out)
-    assert rep["sweep"] and len(rep["steps"]) >= 2
-    assert rep["max_rate_under_bound"] is not None and rep["max_rate_under_bound"] >= 1.5  # realised, about 2
-    assert out.with_suffix(".png").exists()
+    assert rep["sweep"] and rep["p99_bound_ms"] == 60000
+    # doubling from 2 up to the 8 allowed; one bisection step (6) only if a step fell short
+    nominal = sorted(s["config"]["rate"] for s in rep["steps"])
+    assert nominal in ([2.0, 4.0, 8.0], [2.0, 4.0, 6.0, 8.0]), nominal
+    for s in rep["steps"]:  # each step judged by the rule, on its own numbers
+        assert s["meets_bound"] == _meets(s, 60000, rep["max_error"]), s
+    met = [s for s in rep["steps"] if s["meets_bound"]]
+    assert met and rep["max_rate_under_bound"] == max(s["offered_rate"] for s in met)
+    assert rep["max_rate_under_bound"] >= 1.5  # realised, about 2 at least: the toy model serves ~10/s
+    assert out.with_suffix(".png").stat().st_size > 10_000
+
+
+def test_a_bound_no_step_meets_stops_the_sweep_at_its_first_step(served, data_dir, tmp_path, capsys):
+    out = tmp_path / "sweep.json"
+    main([served.url, "--images", str(data_dir / "nyu" / "nyu_bookstore_160x120_rgb.jpg"), "--sweep", "--rate", "2",
+          "--rate-max", "8", "--step-duration", "1", "--bisect", "2", "--p99-max", "0.001", "--outputs", "mask",
+          "--out", str(out), "--no-progress"])
+    rep = _read(out)
+    (step,) = rep["steps"]  # over the bound at once: no doubling, nothing to bisect between
+    assert step["meets_bound"] is False and step["latency_ms"]["p99"] > 0.001
+    assert rep["max_rate_under_bound"] is None and rep["max_nominal_rate_under_bound"] is None
+    assert rep["first_rate_over_bound"] == step["offered_rate"]
+    assert "none of the steps" in capsys.readouterr().out
 
 
 def test_summary_statistics_and_bound_logic():

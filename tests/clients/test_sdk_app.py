@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 
 import httpx
 import numpy as np
 import pytest
 from client_helpers import make_app
+from expected_depth import K, check, expected, glass_scene
 
 from silica_client import AsyncSilicaClient, AuthError, BadRequestError, RetryPolicy, ServiceUnavailable, SilicaClient
 from silica_client.asgi import SyncASGITransport, lifespan
@@ -36,14 +38,38 @@ def test_predict_rgbd_decodes_every_output_to_documented_types(client, data_dir,
         assert r.outputs[name].dtype == np.float32 and r.outputs[name].shape == (480, 640)
     assert r.points.dtype == np.float32 and r.points.ndim == 2 and r.points.shape[1] == 3
     assert (r.frame.frame_id, r.frame.seq, r.frame.stamp) == ("tum", 5, 1765620000.5)
-    assert r.alignment is not None and r.alignment.points_used > 100
     # outside the mask, the fused depth is the sensor's (millimetre PNG on the way back)
     sensor = read_depth(depth, 5000)
     keep = ~r.mask & np.isfinite(sensor)
     np.testing.assert_allclose(r.fused_depth[keep], sensor[keep], atol=6e-4)
     assert np.isnan(r.fused_depth[~np.isfinite(sensor) & ~r.mask]).all()
+    # the fit is numpy's least squares over the background readings (from the float16 map: to 1e-2)
+    e = expected(r.disparity, r.mask, sensor, TUM_K)
+    assert r.alignment is not None and r.alignment.points_used == e["points_used"] > 100
+    assert r.alignment.ok is e["ok"] and (r.alignment.reason is None) is e["ok"]
+    assert r.alignment.scale == pytest.approx(e["scale"], rel=1e-2)  # refused or not, the fitted scale is told
+    if not e["ok"]:  # refused (the toy model's map runs against this scene's depth): no metric depth from it
+        assert np.isnan(r.aligned_depth).all() and "non-positive scale" in r.alignment.reason
+    # the points are the fused depth back-projected through TUM's intrinsics (its millimetres: within 1 mm)
+    v, u = np.nonzero(np.isfinite(r.fused_depth))
+    z = r.fused_depth[v, u]
+    fx, fy, cx, cy = TUM_K
+    np.testing.assert_allclose(r.points, np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], 1), atol=1e-3)
     assert r.timings.compute > 0 and r.timings.queue >= 0 and r.timings.total >= r.timings.compute
     assert r.format == "binary" and r.attempts == 1
+
+
+@pytest.mark.parametrize("fusion", ["replace", "fill"])
+def test_depth_and_points_inside_glass_match_an_independent_fit(client, fusion):
+    """Through the SDK (arrays in, float32 metres out): the alignment, aligned and fused depth and the point
+    cloud equal numpy's least squares and the pinhole model from the returned map and mask."""
+    rgb, sensor = glass_scene()
+    r = client.predict(rgb, depth=sensor, depth_units="m", depth_encoding="npy", intrinsics=K, fusion=fusion,
+                       outputs=["mask", "depth_map", "aligned_depth", "fused_depth", "points"],
+                       formats={"depth_map": "f32.zst", "aligned_depth": "f32.zst", "fused_depth": "f32.zst"})
+    al = dataclasses.asdict(r.alignment)
+    check(al, r.fusion, r.outputs, sensor, mode=fusion)
+    assert r.depth_kind == "disparity" and r.glass_fraction == pytest.approx(float(r.mask.mean()))
 
 
 def test_array_inputs_and_units(client, data_dir):

@@ -126,16 +126,19 @@ def test_a_frame_in_flight_when_the_link_drops_is_reported_lost_then_the_stream_
 
     rgb, _ = frame
     events = []
-    with LoopbackServer(make_app(ProxyPipeline(small_pipeline, delay=1.0))) as srv:
+    proxy = ProxyPipeline(small_pipeline)
+    with LoopbackServer(make_app(proxy)) as srv:
         s = SilicaClient(srv.url).stream(outputs=["mask"], deadline_ms=10000, on_event=events.append)
         s.start()
         try:
+            proxy.hold()
             s.send(rgb)
             _wait(lambda: s.stream.stats["sent"] == 1)
-            time.sleep(0.3)  # the server is computing it
+            proxy.wait_entered()  # the server is computing it (and keeps at it until released)
             s.stream._loop.call_soon_threadsafe(s.stream._ws.transport.abort)  # the link dies, no close frame
             _wait(lambda: len(events) == 1)
-            assert events[0].kind == "lost" and s.stream.stats["lost"] == 1
+            assert events[0].kind == "lost" and s.stream.stats["lost"] == 1 and events[0].seq == 0
+            proxy.release()
             _wait(lambda: s.stream.connected, timeout=20)
             assert s.stream.connects == 2
             s.send(rgb)
@@ -155,7 +158,8 @@ def test_transient_refusal_is_retried_until_the_service_has_room(small_pipeline,
 
         opened = threading.Thread(target=second.start)
         opened.start()  # refused with too_many_streams, retried with backoff
-        time.sleep(0.5)
+        refused = srv.wait_metric("silica_rejected_total", 2, labels='{reason="too_many_streams"}', timeout=30)
+        assert refused >= 2  # refused, came back, refused again: still waiting for room
         assert not (second.stream and second.stream.connected)
         first.close()  # room now
         opened.join(15)

@@ -1,31 +1,76 @@
 import json
 
 import numpy as np
+import pytest
 from PIL import Image
 
 from silica_core.cli import main
 
 
-def test_predict_on_real_cleargrasp_frame_writes_everything(tmp_path, shared_data, manifest):
+def _read_ply(data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """A binary little-endian PLY of float x, y, z and uchar red, green, blue: ``(points, colours)``."""
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii").split("\n")
+    assert header[:2] == ["ply", "format binary_little_endian 1.0"]
+    assert [h for h in header if h.startswith("property")] == [
+        "property float x", "property float y", "property float z",
+        "property uchar red", "property uchar green", "property uchar blue"]
+    n = int(next(h for h in header if h.startswith("element vertex")).split()[-1])
+    rec = np.frombuffer(data, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")],
+                        count=n, offset=end)
+    assert len(data) == end + n * 15
+    return np.stack([rec["x"], rec["y"], rec["z"]], 1), np.stack([rec["r"], rec["g"], rec["b"]], 1)
+
+
+def test_predict_on_real_cleargrasp_frame_writes_everything(tmp_path, shared_data, manifest, pipeline):
+    """Every file ``silica predict`` writes holds what it should: the model's mask, the depth aligned by
+    numpy's least squares (computed here from the model's map), the sensor's millimetres outside the
+    glass, and the point cloud of the fused depth with the image's colours."""
+    from expected_depth import expected
+
+    from silica_core.wire import codecs
+
     f = manifest["glass_gt"]["frames"]["080"]
     k = manifest["glass_gt"]["intrinsics"]
+    K = (k["fx"], k["fy"], k["cx"], k["cy"])
     rc = main(["predict", str(shared_data / f["rgb"]), "--depth", str(shared_data / f["depth_sensor"]),
-               "--intrinsics", f"{k['fx']},{k['fy']},{k['cx']},{k['cy']}", "--out", str(tmp_path)])
+               "--intrinsics", ",".join(str(v) for v in K), "--out", str(tmp_path)])
     assert rc == 0
     summary = json.loads((tmp_path / "cleargrasp_080_rgb.json").read_text())
     assert summary["size"] == {"height": 720, "width": 1280}
     assert set(summary["files"]) >= {"mask", "disparity", "overlay", "aligned_depth", "fused_depth", "points"}
-    for name in summary["files"].values():
-        assert (tmp_path / name).stat().st_size > 0
+    read = lambda name: (tmp_path / summary["files"][name]).read_bytes()  # noqa: E731
+    rgb = codecs.decode_image((shared_data / f["rgb"]).read_bytes())
+    sensor_mm = np.asarray(Image.open(shared_data / f["depth_sensor"])).astype(np.int64)
+    want = pipeline(rgb)[0]  # the same default model, called directly
     mask = Image.open(tmp_path / summary["files"]["mask"])
     assert mask.mode == "1" and mask.size == (1280, 720)
-    fused = np.asarray(Image.open(tmp_path / summary["files"]["fused_depth"]))
-    assert fused.dtype == np.uint16 and fused.shape == (720, 1280)
+    mask = np.asarray(mask, bool)
+    assert (mask != want.mask).mean() < 1e-4  # the model's mask (up to a pixel at the threshold)
+    prob = codecs.decode_prob_png8(read("glass_prob"))
+    np.testing.assert_allclose(prob, want.glass_prob, atol=0.5 / 255 + 1e-4)
+    assert summary["glass_fraction"] == pytest.approx(float(mask.mean()), abs=1e-4)
+    # the alignment: least squares of the model's map to 1 / sensor depth over the background readings
+    e = expected(want.depth_map, mask, sensor_mm / 1000.0, K)
     al = summary["alignment"]
     assert set(al) == {"scale", "shift", "points_used", "residual_rms", "ok", "reason", "space"} and al["space"] == "disparity"
-    ply = (tmp_path / summary["files"]["points"]).read_bytes()
-    assert ply.startswith(b"ply\nformat binary_little_endian 1.0\n")
-    assert f"element vertex {summary['points']}".encode() in ply
+    assert al["ok"] is e["ok"] is True and al["points_used"] == e["points_used"]
+    assert al["scale"] == pytest.approx(e["scale"], rel=1e-3) and al["shift"] == pytest.approx(e["shift"], rel=1e-3)
+    aligned = np.asarray(Image.open(tmp_path / summary["files"]["aligned_depth"])).astype(np.int64)
+    fused = np.asarray(Image.open(tmp_path / summary["files"]["fused_depth"])).astype(np.int64)
+    assert aligned.shape == fused.shape == (720, 1280)
+    want_mm = np.where(np.isfinite(e["aligned_depth"]), np.rint(np.nan_to_num(e["aligned_depth"]) * 1000), 0)
+    want_mm[want_mm > 65535] = 0
+    assert np.abs(aligned - want_mm).max() <= 1  # millimetres, within rounding
+    np.testing.assert_array_equal(fused[~mask], sensor_mm[~mask])  # the sensor's readings outside glass
+    np.testing.assert_array_equal(fused[mask], aligned[mask])
+    # the point cloud: the fused depth back-projected row by row, coloured by the image
+    pts, cols = _read_ply(read("points"))
+    v, u = np.nonzero(fused > 0)
+    z = fused[v, u] / 1000.0
+    assert len(pts) == summary["points"] == len(v)
+    np.testing.assert_allclose(pts, np.stack([(u - K[2]) * z / K[0], (v - K[3]) * z / K[1], z], 1), atol=1e-5)
+    np.testing.assert_array_equal(cols, rgb[v, u])
 
 
 def test_predict_on_every_shared_rgb_image(tmp_path, shared_data):

@@ -122,12 +122,37 @@ def test_affine_depth_matches_hand_computed_abs_rel(tmp_path):
 
 
 def test_grid_picture_is_written(tmp_path):
+    """One row per image of six 140-pixel-high tiles: input, ground-truth mask, predicted mask over the input,
+    ground-truth depth, predicted disparity, fused depth; each tile shows its own picture."""
+    from PIL import Image
+
     gt, glass, sensor = scene()
-    write_ds(tmp_path / "d", {"a": (gt, glass, sensor)})
-    pred = Prediction(glass.astype(np.float32), glass, (1 / gt).astype(np.float32))
-    evaluate_records(TablePredictor([pred]), folder_records(tmp_path / "d"), progress=False,
+    other = np.zeros_like(glass)
+    other[10:30, 5:15] = True  # a second image: glass elsewhere, predicted nowhere
+    write_ds(tmp_path / "d", {"a": (gt, glass, sensor), "b": (gt, other, gt)})
+    preds = [Prediction(glass.astype(np.float32), glass, (1 / gt).astype(np.float32)),
+             Prediction(np.zeros((H, W), np.float32), np.zeros((H, W), bool), (1 / gt).astype(np.float32))]
+    evaluate_records(TablePredictor(preds), folder_records(tmp_path / "d"), progress=False,
                      grid_path=tmp_path / "g.png")
-    assert (tmp_path / "g.png").stat().st_size > 100
+    img = np.asarray(Image.open(tmp_path / "g.png").convert("RGB"))
+    tile_w = round(W * 140 / H)  # 210
+    assert img.shape == (2 * (140 + 4) + 4, 6 * tile_w + 7 * 4, 3)
+
+    def tile(row, col):
+        y, x = 4 + row * 144, 4 + col * (tile_w + 4)
+        return img[y:y + 140, x:x + tile_w].astype(int)
+
+    for row, m in ((0, glass), (1, other)):
+        shown = Image.fromarray(m.astype(np.uint8) * 255).resize((tile_w, 140), Image.BILINEAR)
+        np.testing.assert_allclose(tile(row, 1)[..., 0], np.asarray(shown), atol=1)  # the ground-truth mask
+        assert (tile(row, 0) == 0).all()  # the (black) input image
+    assert tile(0, 2)[70, 105].tolist() == [0, 100, 128]  # predicted glass: blue blended over black (alpha 0.5)
+    assert (tile(1, 2) == 0).all()  # nothing predicted: the input as it is
+    assert tile(0, 3).std() > 10 and tile(0, 4).std() > 10  # depth pictures, not blank
+    # the fused depth: repaired to the truth in the first image (a perfect prediction), the sensor's (the
+    # truth too, here) in the second: the same picture as the ground truth's
+    for row in (0, 1):
+        np.testing.assert_allclose(tile(row, 5), tile(row, 3), atol=2)
 
 
 def test_cleargrasp_adapter_reads_the_shared_frames(shared_data):

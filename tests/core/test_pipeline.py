@@ -16,6 +16,7 @@ def _check_prediction(out, i, h, w):
     assert out.disparity[i].shape == (h, w) and out.disparity[i].dtype == np.float32
     for a in (out.glass_prob[i], out.disparity[i]):
         assert np.isfinite(a).all() and a.min() >= 0.0 and a.max() <= 1.0
+        assert a.std() > 0  # a map, not a constant (a dropped or zeroed output would be)
     np.testing.assert_array_equal(out.mask[i], out.glass_prob[i] > 0.5)
 
 
@@ -27,6 +28,7 @@ def test_outputs_at_input_resolution_for_mixed_sizes(pipeline, rng):
     for i, (h, w) in enumerate(sizes):
         _check_prediction(out, i, h, w)
     assert set(out.timings) == {"prepare_s", "forward_s", "finish_s"}
+    assert np.abs(out.disparity[0] - out.disparity[2]).max() > 1e-3  # two images of one size, two answers
 
 
 def test_same_input_same_output_and_batching_invariance(small_pipeline, rng):
@@ -38,6 +40,14 @@ def test_same_input_same_output_and_batching_invariance(small_pipeline, rng):
     np.testing.assert_allclose(one.disparity[0], again.disparity[0], atol=1e-6)
     np.testing.assert_allclose(one.disparity[0], both.disparity[1], atol=1e-4)
     np.testing.assert_allclose(one.glass_prob[0], both.glass_prob[1], atol=1e-4)
+    # mixed sizes are grouped into batches by size and answered in input order: each gets its own answer
+    c = rng.integers(0, 255, (37, 50, 3), dtype=np.uint8)
+    mixed = small_pipeline([a, c, b], batch_size=4)
+    for i, img in enumerate((a, c, b)):
+        alone = small_pipeline([img])
+        np.testing.assert_allclose(mixed.disparity[i], alone.disparity[0], atol=1e-4, err_msg=str(i))
+        np.testing.assert_allclose(mixed.glass_prob[i], alone.glass_prob[0], atol=1e-4, err_msg=str(i))
+    assert np.abs(mixed.disparity[0] - mixed.disparity[2]).max() > 1e-3
 
 
 def test_image_kinds_are_handled(small_pipeline):

@@ -93,21 +93,61 @@ def test_resume_with_a_new_lr_or_length_uses_them(tmp_path, data):
     assert s["resumed"] == {"step": 10}
 
 
+def _scores_by_hand(pipe, records) -> dict:
+    """The validation's headline figures computed here with plain numpy from the pipeline's predictions:
+    per-image glass IoU; AbsRel after least squares of the disparity to 1 / depth (clipped to 1 mm - 30 m);
+    glass-region AbsRel after fitting to the sensor outside the predicted mask and fusing."""
+    from silica_core.training.datasets import load_item
+
+    ious, rels, glass_rels = [], [], []
+    for r in records:
+        it = load_item(r)
+        p = pipe(it.rgb)[0]
+        m, g = p.mask, it.mask
+        union = (m | g).sum()
+        ious.append(1.0 if union == 0 else (m & g).sum() / union)
+        gt = it.depth.astype(np.float64)
+        d = p.depth_map.astype(np.float64)
+        valid = np.isfinite(gt) & (gt > 1e-3) & (gt < 30.0)
+        (a, b), *_ = np.linalg.lstsq(np.stack([d[valid], np.ones(valid.sum())], 1), 1 / gt[valid], rcond=None)
+        aligned = np.clip(1 / np.maximum(a * d + b, 1 / 30.0), 1e-3, 30.0)
+        rels.append(np.mean(np.abs(aligned[valid] - gt[valid]) / gt[valid]))
+        if g.any():
+            sensor = it.sensor_depth.astype(np.float64)
+            has = np.isfinite(sensor) & (sensor > 0)
+            use = has & ~m
+            if use.sum() >= 100:
+                (a, b), *_ = np.linalg.lstsq(np.stack([d[use], np.ones(use.sum())], 1), 1 / sensor[use], rcond=None)
+            else:
+                a = b = np.nan
+            fitted = a * d + b if a > 0 else np.full_like(d, np.nan)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                model = np.where(fitted > 0, 1 / fitted, np.nan)
+            fused = np.where(m, model, np.where(has, sensor, np.nan))
+            region = g & valid & np.isfinite(fused)
+            if region.any():
+                glass_rels.append(np.mean(np.abs(fused[region] - gt[region]) / gt[region]))
+    return {"glass_iou": float(np.mean(ious)), "abs_rel": float(np.mean(rels)),
+            "glass_abs_rel_filter": float(np.mean(glass_rels)) if glass_rels else None}
+
+
 def test_positional_switcher_export_reproduces_validation(tmp_path, data):
-    from silica_core.evaluation.evaluate import evaluate_records
     from silica_core.model.pipeline import SilicaPipeline
 
     s = train(cfg(tmp_path, data, task_switcher="positional", val_data=data[0], val_samples=3, steps=4),
               progress=False)
     pipe = SilicaPipeline.from_pretrained(s["model_dir"])
     assert pipe.uses_class_labels and pipe.config.task_switcher == "positional"
-    res = evaluate_records(pipe, folder_records(data[0])[:3], progress=False).headline()
+    # the validation during training scored what the exported checkpoint predicts: the same figures,
+    # computed here by hand from the exported pipeline's outputs
+    want = _scores_by_hand(pipe, folder_records(data[0])[:3])
     val = s["val"][-1]
+    assert want["abs_rel"] > 0 and want["glass_abs_rel_filter"] is not None  # every figure computed
     for k in ("glass_iou", "abs_rel", "glass_abs_rel_filter"):
-        if val[k] is None:
-            assert res[k] is None
+        if want[k] is None:
+            assert val[k] is None, k
         else:
-            assert res[k] == pytest.approx(val[k], rel=1e-4, abs=1e-5), k
+            assert val[k] == pytest.approx(want[k], rel=1e-4, abs=1e-5), k
 
 
 def test_single_task_and_bad_configs(tmp_path, data):

@@ -1,0 +1,436 @@
+"""The codecs (silica_core/wire/codecs.py) through their public functions: what every image mode decodes to,
+the reduced-scale JPEG decode, integer depth units and their limits, the JPEG XL size header (bare and in
+its container), masks, probabilities, COCO RLE and .npy, and every refusal word for word. Expected values
+are worked out here from the inputs; pycocotools and imagecodecs are the independent references where
+they apply. The round trips and the bomb defences are tests/core/test_codecs.py."""
+
+from __future__ import annotations
+
+import io
+import struct
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from silica_core.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError
+from silica_core.wire import codecs
+
+ic = codecs.imagecodecs
+needs_imagecodecs = pytest.mark.skipif(ic is None, reason="imagecodecs is not installed")
+
+
+def png(img: Image.Image, **kw) -> bytes:
+    buf = io.BytesIO()
+    img.save(buf, format="PNG", **kw)
+    return buf.getvalue()
+
+
+def refused(call, kind=InputError):
+    with pytest.raises(kind) as ei:
+        call()
+    return ei.value
+
+
+# ----------------------------------------------------------------------------------------------
+# images
+
+
+def test_opening_refusals():
+    e = refused(lambda: codecs.decode_image(b""), CodecError)
+    assert (e.code, str(e)) == ("empty_payload", "empty image payload")
+    e = refused(lambda: codecs.decode_image(b"GIF89a not accepted"), UnsupportedFormatError)
+    assert str(e) == "bytes are not an image of an accepted format (JPEG, PNG, WEBP)"
+    e = refused(lambda: codecs.decode_image(b"neither", formats=None), UnsupportedFormatError)
+    assert str(e) == "bytes are not an image of an accepted format (any)"
+    ok = png(Image.new("RGB", (10, 5)))
+    assert codecs.decode_image(ok, max_pixels=50).shape == (5, 10, 3)  # exactly the limit
+    e = refused(lambda: codecs.decode_image(ok, max_pixels=49), TooLargeError)
+    assert str(e) == "image is 10x5 = 50 pixels, above the limit of 49"
+    bomb = bytearray(ok)
+    bomb[16:24] = struct.pack(">II", 40000, 40000)  # the header says 1.6 Gpx: PIL's own bomb check
+    bomb[29:33] = struct.pack(">I", __import__("zlib").crc32(bytes(bomb[12:29])))
+    e = refused(lambda: codecs.decode_image(bytes(bomb), max_pixels=10 ** 10), TooLargeError)
+    assert str(e).startswith("image rejected as a decompression bomb: ")
+    j = codecs.encode_jpeg(np.random.default_rng(0).integers(0, 255, (40, 60, 3), dtype=np.uint8))
+    e = refused(lambda: codecs.decode_image(j[: len(j) * 7 // 10]), CodecError)  # the header reads, the pixels do not
+    assert e.code == "decode_error" and str(e).startswith("cannot decode image: image file is truncated")
+    flat = codecs.encode_jpeg(np.zeros((40, 60, 3), np.uint8))
+    e = refused(lambda: codecs.decode_image(flat[: len(flat) // 2]), CodecError)  # not even the header
+    assert e.code == "decode_error" and str(e).startswith("cannot read image: ")
+
+
+def test_every_image_mode_becomes_8_bit_rgb():
+    grey = np.array([[0, 128, 255]], np.uint8)
+    got = codecs.decode_image(png(Image.fromarray(grey)))
+    np.testing.assert_array_equal(got, np.repeat(grey[..., None], 3, axis=2))
+    deep = np.array([[0, 32768, 65535]], np.uint16)
+    img16 = Image.fromarray(deep)
+    assert img16.mode.startswith("I;16")
+    np.testing.assert_array_equal(codecs.pil_to_rgb_array(img16)[..., 0], [[0, 128, 255]])  # /65535 * 255, rounded
+    small_i = Image.fromarray(np.array([[0, 100, 255]], np.int32))
+    assert small_i.mode == "I"
+    np.testing.assert_array_equal(codecs.pil_to_rgb_array(small_i)[..., 0], [[0, 100, 255]])  # fits 8 bits: as is
+    big_i = Image.fromarray(np.array([[0, 256, 65535]], np.int32))
+    np.testing.assert_array_equal(codecs.pil_to_rgb_array(big_i)[..., 0], [[0, 1, 255]])  # else over 16 bits
+    f = Image.fromarray(np.array([[2.0, 3.0, 4.0, np.nan]], np.float32))
+    assert f.mode == "F"
+    np.testing.assert_array_equal(codecs.pil_to_rgb_array(f)[..., 0], [[128, 191, 255, 0]])  # min..max, NaN as 0
+    flat = Image.fromarray(np.full((1, 2), 0.5, np.float32))
+    np.testing.assert_array_equal(codecs.pil_to_rgb_array(flat)[..., 0], [[128, 128]])  # 0..max when constant
+    rgba = np.array([[[10, 20, 30, 0], [40, 50, 60, 255]]], np.uint8)
+    np.testing.assert_array_equal(codecs.decode_image(png(Image.fromarray(rgba, "RGBA"))), rgba[..., :3])
+    la = Image.fromarray(np.array([[[7, 0], [9, 255]]], np.uint8), "LA")
+    np.testing.assert_array_equal(codecs.pil_to_rgb_array(la), [[[7, 7, 7], [9, 9, 9]]])
+    pal = Image.fromarray(np.array([[0, 1]], np.uint8), "P")
+    pal.putpalette([255, 0, 0, 0, 0, 255])
+    np.testing.assert_array_equal(codecs.pil_to_rgb_array(pal), [[[255, 0, 0], [0, 0, 255]]])
+    pal.info["transparency"] = 0
+    np.testing.assert_array_equal(codecs.pil_to_rgb_array(pal), [[[255, 0, 0], [0, 0, 255]]])  # alpha dropped
+    cmyk = Image.new("CMYK", (1, 1), (0, 0, 0, 0))
+    np.testing.assert_array_equal(codecs.pil_to_rgb_array(cmyk), [[[255, 255, 255]]])
+    out = codecs.pil_to_rgb_array(Image.new("RGB", (3, 2), (1, 2, 3)))
+    assert out.dtype == np.uint8 and out.flags["C_CONTIGUOUS"] and out.shape == (2, 3, 3)
+
+
+def jpeg(w: int, h: int, exif_orientation: int | None = None) -> bytes:
+    yy, xx = np.mgrid[0:h, 0:w]
+    arr = np.stack([xx * 255 // w, yy * 255 // h, np.full_like(xx, 90)], -1).astype(np.uint8)
+    buf = io.BytesIO()
+    kw = {}
+    if exif_orientation:
+        ex = Image.Exif()
+        ex[0x0112] = exif_orientation
+        kw["exif"] = ex
+    Image.fromarray(arr).save(buf, format="JPEG", quality=95, **kw)
+    return buf.getvalue()
+
+
+def test_a_jpeg_decodes_at_a_reduced_scale_but_never_below_what_is_asked():
+    data = jpeg(320, 240)
+    rgb, full = codecs.decode_image_at_least(data, lambda h, w: (h // 4, w // 4))
+    assert full == (240, 320) and rgb.shape == (60, 80, 3)  # libjpeg's 1/4
+    rgb, full = codecs.decode_image_at_least(data, lambda h, w: (h // 3, w // 3))
+    assert rgb.shape == (120, 160, 3) and full == (240, 320)  # 1/3 is not a libjpeg scale: 1/2 is the next
+    rgb, full = codecs.decode_image_at_least(data, lambda h, w: (h, w))
+    assert rgb.shape == (240, 320, 3) and full == (240, 320)  # no smaller size asked: full
+    whole = codecs.decode_image(data)
+    assert np.abs(codecs.decode_image_at_least(data, lambda h, w: (h, w))[0].astype(int) - whole).max() == 0
+    turned = jpeg(320, 240, exif_orientation=6)
+    rgb, full = codecs.decode_image_at_least(turned, lambda h, w: (h // 4, w // 4))
+    assert rgb.shape == (320, 240, 3) and full == (320, 240)  # EXIF-rotated: decoded in full, then turned
+    p = png(Image.new("RGB", (64, 48)))
+    rgb, full = codecs.decode_image_at_least(p, lambda h, w: (h // 8, w // 8))
+    assert rgb.shape == (48, 64, 3) and full == (48, 64)  # not a JPEG: full size
+    with pytest.raises(CodecError):
+        codecs.decode_image_at_least(data[:300], lambda h, w: (h // 2, w // 2))
+
+
+def test_encoders_of_images():
+    rgb = np.random.default_rng(0).integers(0, 255, (6, 7, 3), dtype=np.uint8)
+    p = codecs.encode_png_rgb(rgb)
+    assert p.startswith(codecs.PNG_MAGIC) and (np.asarray(Image.open(io.BytesIO(p))) == rgb).all()
+    j = codecs.encode_jpeg(rgb, quality=100)
+    assert j[:3] == b"\xff\xd8\xff" and Image.open(io.BytesIO(j)).size == (7, 6)
+    assert len(codecs.encode_jpeg(rgb, quality=10)) < len(j)
+
+
+# ----------------------------------------------------------------------------------------------
+# depth as integer units
+
+
+def test_depth_to_units_and_back():
+    d = np.array([[1.2344, 1.2346, 0.0004, 0.0015, 65.535, 65.536, -1.0, np.nan, np.inf, 0.0]], np.float32)
+    units = codecs.depth_to_units(d)
+    assert units.dtype == np.uint16
+    assert units.tolist() == [[1234, 1235, 0, 2, 65535, 0, 0, 0, 0, 0]]  # 0 = invalid or out of 16 bits
+    assert codecs.depth_to_units(np.array([[1.0]]), 5000.0).tolist() == [[5000]]
+    e = refused(lambda: codecs.depth_to_units(np.ones(3)))
+    assert str(e) == "depth must be 2-D [H, W], got shape (3,)"
+    for enc, dec in ((codecs.encode_depth_png16, codecs.decode_depth_png16),
+                     (codecs.encode_depth_u16zst, codecs.decode_depth_u16zst)):
+        back = dec(enc(d))
+        assert back.dtype == np.float32
+        np.testing.assert_allclose(back[0, [0, 1, 3, 4]], [1.234, 1.235, 0.002, 65.535], rtol=1e-6)
+        assert np.isnan(back[0, [2, 5, 6, 7, 8, 9]]).all()
+        np.testing.assert_allclose(dec(enc(d, 5000.0), 5000.0)[0, 0], 1.2344, atol=1e-4)
+
+
+def test_unit_decoding_refusals():
+    units = codecs.encode_depth_png16(np.ones((2, 2)))
+    e = refused(lambda: codecs.decode_depth_png16(b"not a png"), UnsupportedFormatError)
+    assert str(e) == "depth PNG payload does not start with the PNG signature"
+    for bad in (0.0, -5.0, float("inf"), float("nan")):
+        assert str(refused(lambda: codecs.decode_depth_png16(units, bad))) == f"depth_scale must be a positive " \
+                                                                                f"number, got {bad}"
+    e = refused(lambda: codecs.decode_depth_png16(units, 1e-300))
+    assert (e.code, str(e)) == ("bad_depth", "depth_scale 1e-300 turns the readings into infinite metres: wrong "
+                                             "depth_scale?")
+    tiny = codecs.decode_depth_png16(units, 1e39)  # beyond float32's range: divided in float64, then narrowed
+    assert tiny.dtype == np.float32 and (tiny == np.float32(1000.0 / 1e39)).all()
+    e = refused(lambda: codecs.decode_depth_png16(png(Image.new("RGB", (2, 2)))), CodecError)
+    assert (e.code, str(e)) == ("bad_depth", "depth PNG must be single-channel 16-bit (or 8-bit), got mode RGB")
+    e = refused(lambda: codecs.decode_depth_u16zst(codecs.encode_npy(np.ones((2, 2), np.float32))), CodecError)
+    assert (e.code, str(e)) == ("bad_depth", "depth array must be uint8 or uint16 units, got dtype float32")
+    e = refused(lambda: codecs.decode_depth_u16zst(codecs.encode_npy(np.ones((2, 2), np.uint32))), CodecError)
+    assert str(e) == "depth array must be uint8 or uint16 units, got dtype uint32"
+    e = refused(lambda: codecs.decode_depth_u16zst(codecs.encode_depth_u16zst(np.ones((2, 3))), shape=(3, 2)))
+    assert e.code == "shape_mismatch"
+
+
+def test_eight_bit_depth_pngs_are_units_too():
+    units = np.array([[0, 7, 255]], np.uint8)
+    np.testing.assert_allclose(codecs.decode_depth_png16(png(Image.fromarray(units)), 10.0), [[np.nan, 0.7, 25.5]],
+                               rtol=1e-6)
+
+
+def test_the_png_path_without_imagecodecs_gives_the_same(monkeypatch):
+    units = np.array([[0, 1, 1000, 65535]], np.uint16)
+    with_ic = codecs.encode_units_png16(units)
+    monkeypatch.setattr(codecs, "imagecodecs", None)
+    without = codecs.encode_units_png16(units)
+    assert without.startswith(codecs.PNG_MAGIC)
+    for data in (with_ic, without):
+        np.testing.assert_array_equal(codecs.decode_depth_png16(data, 1.0), [[np.nan, 1, 1000, 65535]])
+    e = refused(lambda: codecs.encode_units_jxl(units), UnsupportedFormatError)
+    assert str(e) == "JPEG XL needs the 'imagecodecs' package (pip install 'silica[codecs]')"
+
+
+# ----------------------------------------------------------------------------------------------
+# JPEG XL
+
+
+@needs_imagecodecs
+@pytest.mark.parametrize("h,w", [(77, 123), (64, 64), (90, 160), (100, 120), (60, 80), (40, 60), (80, 100),
+                                 (30, 60), (1, 1), (600, 5), (9000, 2), (2, 9000), (16, 24)])
+def test_jpeg_xl_size_is_read_from_the_header(h, w):
+    units = (np.arange(h * w, dtype=np.uint32).reshape(h, w) % 65536).astype(np.uint16)
+    data = codecs.encode_units_jxl(units)
+    assert codecs._jxl_size(data) == (w, h)
+    np.testing.assert_array_equal(codecs.decode_units_jxl(data), units)
+    assert str(refused(lambda: codecs.decode_units_jxl(data, max_pixels=h * w - 1), TooLargeError)) == \
+        f"JPEG XL is {w}x{h} = {h * w} pixels, above the limit of {h * w - 1}"
+    assert codecs.decode_units_jxl(data, max_pixels=h * w).shape == (h, w)
+
+
+def box(kind: bytes, payload: bytes, *, wide: bool = False) -> bytes:
+    if wide:
+        return struct.pack(">I", 1) + kind + struct.pack(">Q", 16 + len(payload)) + payload
+    return struct.pack(">I", 8 + len(payload)) + kind + payload
+
+
+def codestream(container: bytes) -> bytes:
+    """The bare codestream inside the ISO container imagecodecs writes (its jxlc box)."""
+    pos = 0
+    while True:
+        size, kind = int.from_bytes(container[pos:pos + 4], "big"), container[pos + 4:pos + 8]
+        if kind == b"jxlc":
+            return container[pos + 8:pos + size]
+        pos += size
+
+
+@needs_imagecodecs
+def test_jpeg_xl_size_from_the_iso_container():
+    units = np.arange(35 * 21, dtype=np.uint16).reshape(35, 21)
+    written = codecs.encode_units_jxl(units)
+    code = codestream(written)
+    assert code.startswith(codecs.JXL_MAGICS[0]) and codecs._jxl_size(code) == (21, 35)  # a bare codestream
+    sig = codecs.JXL_MAGICS[1]
+    ftyp = box(b"ftyp", b"jxl \x00\x00\x00\x00jxl ")
+    for data in (written, sig + ftyp + box(b"jxlc", code),
+                 sig + ftyp + box(b"jxll", b"\x05") + box(b"jxlc", code, wide=True),
+                 sig + ftyp + box(b"jxlp", b"\x00\x00\x00\x00" + code[:40]) + box(b"jxlp", b"\x80\x00\x00\x01" +
+                                                                               code[40:])):
+        assert codecs._jxl_size(data) == (21, 35)
+    e = refused(lambda: codecs._jxl_size(sig + ftyp + struct.pack(">I", 0) + b"free"), CodecError)
+    assert str(e) == "the JPEG XL container has no codestream box"
+    assert str(refused(lambda: codecs._jxl_size(sig + ftyp), CodecError)) == "the JPEG XL container has no " \
+                                                                             "codestream box"
+    e = refused(lambda: codecs._jxl_size(sig + box(b"jxlc", b"\x00" * 20)), CodecError)
+    assert str(e) == "cannot read the JPEG XL header: no codestream signature"
+    assert str(refused(lambda: codecs._jxl_size(b"\xff\x0a\x00"), CodecError)) == \
+        "cannot read the JPEG XL header: no codestream signature"
+
+
+@needs_imagecodecs
+def test_jpeg_xl_depth_and_its_refusals():
+    d = np.array([[1.25, 0.0, 2.0]], np.float32)
+    data = codecs.encode_depth_jxl(d)
+    np.testing.assert_allclose(codecs.decode_depth_jxl(data), [[1.25, np.nan, 2.0]])
+    np.testing.assert_allclose(codecs.decode_depth_jxl(codecs.encode_depth_jxl(d, 5000.0), 5000.0)[0, 0], 1.25)
+    assert str(refused(lambda: codecs.decode_depth_jxl(data, 0.0))) == "depth_scale must be a positive number, got 0.0"
+    e = refused(lambda: codecs.decode_units_jxl(b"\x89PNG not jxl"), UnsupportedFormatError)
+    assert str(e) == "JPEG XL payload does not start with a JPEG XL signature"
+    rgb = ic.jpegxl_encode(np.zeros((4, 5, 3), np.uint8), lossless=True)
+    e = refused(lambda: codecs.decode_units_jxl(rgb), CodecError)
+    assert (e.code, str(e)) == ("bad_depth", "a JPEG XL of units must be single-channel 8/16-bit, got (4, 5, 3) uint8")
+    e = refused(lambda: codecs.decode_units_jxl(data[:-3]), CodecError)
+    assert str(e).startswith("cannot decode depth JPEG XL: ")
+
+
+# ----------------------------------------------------------------------------------------------
+# masks and probabilities
+
+
+def test_masks_as_pngs():
+    m = np.array([[True, False, True]])
+    data = codecs.encode_mask_png1(m)
+    assert Image.open(io.BytesIO(data)).mode == "1"
+    np.testing.assert_array_equal(codecs.decode_mask_png(data), m)
+    grey = png(Image.fromarray(np.array([[0, 1, 255]], np.uint8)))
+    np.testing.assert_array_equal(codecs.decode_mask_png(grey), [[False, True, True]])  # non-zero is glass
+    rgb = png(Image.fromarray(np.array([[[0, 0, 0], [0, 9, 0]]], np.uint8)))
+    np.testing.assert_array_equal(codecs.decode_mask_png(rgb), [[False, True]])
+    assert str(refused(lambda: codecs.encode_mask_png1(np.zeros(3)))) == "mask must be 2-D [H, W], got shape (3,)"
+    assert refused(lambda: codecs.decode_mask_png(codecs.encode_jpeg(np.zeros((2, 2, 3)))), UnsupportedFormatError)
+
+
+def test_probabilities_as_pngs():
+    p = np.array([[-0.5, 0.0, 0.5, 1.0, 2.0, np.nan]], np.float32)
+    data = codecs.encode_prob_png8(p)
+    q = np.asarray(Image.open(io.BytesIO(data)))
+    assert q.dtype == np.uint8 and q.tolist() == [[0, 0, 128, 255, 255, 0]]
+    np.testing.assert_allclose(codecs.decode_prob_png8(data), q / 255.0)
+    assert str(refused(lambda: codecs.encode_prob_png8(np.zeros((1, 2, 3))))) == \
+        "probability map must be 2-D [H, W], got shape (1, 2, 3)"
+    e = refused(lambda: codecs.decode_prob_png8(png(Image.new("RGB", (2, 2)))), CodecError)
+    assert str(e) == "probability PNG must be 8-bit greyscale, got mode RGB"
+
+
+# ----------------------------------------------------------------------------------------------
+# COCO RLE
+
+
+def test_rle_against_pycocotools():
+    from pycocotools import mask as mask_utils
+
+    rng = np.random.default_rng(5)
+    for shape in ((7, 9), (1, 1), (3, 40), (0, 4)):
+        for m in (rng.random(shape) > 0.5, np.ones(shape, bool), np.zeros(shape, bool)):
+            ours = codecs.encode_mask_rle(m)
+            assert ours["size"] == list(shape)
+            if m.size:
+                ref = mask_utils.encode(np.asfortranarray(m.astype(np.uint8)))
+                assert ours["counts"] == ref["counts"].decode("ascii")
+                np.testing.assert_array_equal(mask_utils.decode({"size": list(shape), "counts": ours["counts"]}), m)
+            np.testing.assert_array_equal(codecs.decode_mask_rle(ours), m)
+            listed = codecs.encode_mask_rle(m, compressed=False)
+            assert isinstance(listed["counts"], list) and sum(listed["counts"]) == m.size
+            np.testing.assert_array_equal(codecs.decode_mask_rle(listed), m)
+            np.testing.assert_array_equal(codecs.decode_mask_rle({**ours, "counts": ours["counts"].encode()}), m)
+    long_runs = np.zeros((200, 300), bool)
+    long_runs[50:, 100:] = True  # runs in the thousands: several 5-bit groups, negative deltas
+    assert codecs.encode_mask_rle(long_runs)["counts"] == mask_utils.encode(
+        np.asfortranarray(long_runs.astype(np.uint8)))["counts"].decode()
+    np.testing.assert_array_equal(codecs.decode_mask_rle(codecs.encode_mask_rle(long_runs)), long_runs)
+    assert codecs.encode_mask_rle(np.array([[True, True]]), compressed=False)["counts"] == [0, 2]  # zeros first
+
+
+def test_rle_refusals():
+    assert str(refused(lambda: codecs.encode_mask_rle(np.zeros(4)))) == "mask must be 2-D [H, W], got shape (4,)"
+    for bad in ({"counts": "0"}, {"size": [2], "counts": "0"}, {"size": [1, 1]}, "not a mapping"):
+        assert str(refused(lambda: codecs.decode_mask_rle(bad), CodecError)) == \
+            "RLE must be a mapping with 'size': [h, w] and 'counts'"
+    assert str(refused(lambda: codecs.decode_mask_rle({"size": [-1, 2], "counts": []}), CodecError)) == \
+        "RLE size must be non-negative"
+    assert str(refused(lambda: codecs.decode_mask_rle({"size": [2, 2], "counts": [1, 2]}), CodecError)) == \
+        "RLE counts sum to 3, expected 4"
+    assert str(refused(lambda: codecs.decode_mask_rle({"size": [1, 2], "counts": [3, -1]}), CodecError)) == \
+        "RLE counts sum to 2, expected 2"  # a negative run is refused even when the sum matches
+    assert str(refused(lambda: codecs.decode_mask_rle({"size": [1, 2], "counts": "\x7f"}), CodecError)) == \
+        "RLE counts string has a character outside pycocotools' alphabet"
+    assert str(refused(lambda: codecs.decode_mask_rle({"size": [1, 2], "counts": "/"}), CodecError)) == \
+        "RLE counts string has a character outside pycocotools' alphabet"
+    assert str(refused(lambda: codecs.decode_mask_rle({"size": [1, 2], "counts": "P"}), CodecError)) == \
+        "truncated RLE counts string"  # a continued group with nothing after it
+
+
+# ----------------------------------------------------------------------------------------------
+# .npy
+
+
+def npy(arr, version=None) -> bytes:
+    buf = io.BytesIO()
+    if version is None:
+        np.save(buf, arr)
+    else:
+        np.lib.format.write_array(buf, arr, version=version)
+    return buf.getvalue()
+
+
+def test_npy_encoding():
+    a = np.arange(6, dtype=">i4").reshape(2, 3)
+    raw = codecs.encode_npy(a, compress=False)
+    assert raw.startswith(codecs.NPY_MAGIC)
+    back = np.load(io.BytesIO(raw))
+    assert back.dtype == np.dtype("<i4") and (back == a).all()  # little-endian on the wire
+    assert np.load(io.BytesIO(codecs.encode_npy(a, dtype="float16", compress=False))).dtype == np.dtype("<f2")
+    z = codecs.encode_npy(a)
+    assert z.startswith(codecs.ZSTD_MAGIC) and (codecs.decode_npy(z) == a).all()
+    assert (codecs.decode_npy(codecs.encode_npy(a, level=19)) == a).all()
+    assert str(refused(lambda: codecs.encode_npy(np.array([{}], dtype=object)))) == "object arrays cannot be encoded"
+    f = np.asfortranarray(np.arange(6.0).reshape(2, 3))
+    got = codecs.decode_npy(npy(f))
+    assert (got == f).all() and got.flags["WRITEABLE"]
+
+
+def test_npy_refusals():
+    good = npy(np.zeros((2, 2), np.float32))
+    assert str(refused(lambda: codecs.decode_npy(b"\x93NUMP"), UnsupportedFormatError)) == \
+        "payload is not .npy bytes (bad magic)"
+    assert str(refused(lambda: codecs.decode_npy(b"PK\x03\x04 a zip"), UnsupportedFormatError)) == \
+        "payload is not .npy bytes (bad magic)"
+    assert str(refused(lambda: codecs.decode_npy(good[:6] + b"\x03\x00" + good[8:]), CodecError)) == \
+        "unsupported .npy format version 3.0"
+    v2 = npy(np.ones((2, 2), np.float32), version=(2, 0))
+    assert (codecs.decode_npy(v2) == 1).all()
+    assert str(refused(lambda: codecs.decode_npy(good[:9]), CodecError)) == "cannot read .npy payload: bad header length"
+    long = good[:8] + struct.pack("<H", 0xFFFF) + good[10:]
+    assert str(refused(lambda: codecs.decode_npy(v2[:8] + struct.pack("<I", 70000) + v2[12:]), CodecError)) == \
+        "cannot read .npy payload: bad header length"
+    assert str(refused(lambda: codecs.decode_npy(long), CodecError)) == \
+        "cannot read .npy payload: the header is cut short"
+    assert str(refused(lambda: codecs.decode_npy(good[:10] + b"{'nonsense'" + good[21:]), CodecError)).startswith(
+        "cannot read .npy payload: ")
+    e = refused(lambda: codecs.decode_npy(npy(np.array([1, 2], dtype=object))), CodecError)
+    assert (e.code, str(e)) == ("pickle_refused", "pickled / object .npy payloads are refused")
+    assert str(refused(lambda: codecs.decode_npy(good[:-1]), CodecError)) == (
+        "cannot read .npy payload: the header says (2, 2) float32 but the payload is shorter")
+    z = codecs.encode_npy(np.zeros((2, 2), np.float32))
+    cut = __import__("zstandard").ZstdCompressor().compress(good[:-4])  # inflates to less than it declares
+    assert str(refused(lambda: codecs.decode_npy(cut), CodecError)) == (
+        "cannot read .npy payload: the header says (2, 2) float32 but the payload is shorter")
+    assert str(refused(lambda: codecs.decode_npy(z[:12] + bytes(b ^ 0xFF for b in z[12:])), CodecError)).startswith(
+        "cannot decompress zstd payload: ")
+    e = refused(lambda: codecs.decode_npy(z, max_bytes=15), TooLargeError)
+    assert str(e) == ".npy payload declares (2, 2) float32 = 16 bytes, above the limit of 15"
+    assert codecs.decode_npy(z, max_bytes=16).shape == (2, 2)
+    seen = []
+    codecs.decode_npy(z, check_header=lambda shape, dtype: seen.append((shape, str(dtype))))
+    assert seen == [((2, 2), "float32")]
+
+
+def test_npy_depth():
+    d = np.array([[1.5, 0.0, -2.0, np.nan, np.inf]], np.float64)
+    out = codecs.decode_depth_npy(codecs.encode_npy(d))
+    assert out.dtype == np.float32 and out[0, 0] == 1.5 and np.isnan(out[0, 1:]).all()
+    np.testing.assert_array_equal(codecs.decode_depth_npy(codecs.encode_npy(d[..., None]))[0, 0], 1.5)  # [H, W, 1]
+    mm = np.array([[1500, 0]], np.uint16)
+    np.testing.assert_allclose(codecs.decode_depth_npy(codecs.encode_npy(mm)), [[1.5, np.nan]])  # integers: units
+    np.testing.assert_allclose(codecs.decode_depth_npy(codecs.encode_npy(mm), scale=5000.0), [[0.3, np.nan]])
+    e = refused(lambda: codecs.decode_depth_npy(codecs.encode_npy(np.array([[5, -1]], np.int16))), CodecError)
+    assert (e.code, str(e)) == ("bad_depth", "integer depth has negative values (use 0 for invalid pixels)")
+    e = refused(lambda: codecs.decode_depth_npy(codecs.encode_npy(np.ones((2, 2, 2)))), CodecError)
+    assert (e.code, str(e)) == ("bad_depth", "depth array must be 2-D [H, W], got shape (2, 2, 2)")
+    e = refused(lambda: codecs.decode_depth_npy(codecs.encode_npy(np.array([["a"]]))), CodecError)
+    assert str(e) == "depth array must be numeric, got dtype <U1"
+    e = refused(lambda: codecs.decode_depth_npy(codecs.encode_npy(np.ones((1, 2), np.complex128))), CodecError)
+    assert str(e) == "depth array must be numeric, got dtype complex128"
+    e = refused(lambda: codecs.decode_depth_npy(codecs.encode_npy(np.ones((1, 2), np.float64)), shape=(2, 1)))
+    assert e.code == "shape_mismatch"
+    sizes = []
+    codecs.decode_depth_npy(codecs.encode_npy(np.ones((3, 4))), shape=sizes.append)
+    assert sizes == [(3, 4)]  # a callable is given the header's (H, W)
+    e = refused(lambda: codecs.decode_depth_npy(codecs.encode_npy(np.ones((1, 2), np.float128 if hasattr(
+        np, "float128") else np.longdouble)), max_bytes=1 << 20), TooLargeError)
+    assert "at most 8 are read" in str(e) or "bytes per pixel" in str(e)

@@ -1,0 +1,306 @@
+"""Metric depth for glass (silica_core/maths/geometry.py) through its public functions, on small cases
+whose answers are worked out here (numpy least squares, the pinhole model written out): every refusal and
+its message, the boundaries (the minimum number of points, positive scale, the principal point on the
+image's edge, max_depth), the alignment document both ways, fusion and its counts, and the PLY bytes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from silica_core.errors import InputError
+from silica_core.maths.geometry import (
+    DEFAULT_MIN_POINTS,
+    FUSION_MODES,
+    Alignment,
+    Intrinsics,
+    aligned_depth,
+    backproject,
+    depth_to_disparity,
+    disparity_to_depth,
+    fit_scale_shift,
+    fuse_depth,
+    fusion_counts,
+    ply_bytes,
+    points_colors,
+    recover_glass_depth,
+    valid_depth,
+    write_ply,
+)
+
+
+def refused(call) -> InputError:
+    with pytest.raises(InputError) as ei:
+        call()
+    return ei.value
+
+
+# ----------------------------------------------------------------------------------------------
+# intrinsics
+
+
+@pytest.mark.parametrize("vals,message", [
+    ((float("nan"), 1, 1, 1), "intrinsics must be finite numbers"),
+    ((1, 1, float("inf"), 1), "intrinsics must be finite numbers"),
+    ((0, 1, 1, 1), "intrinsics fx and fy must be positive"),
+    ((1, -1, 1, 1), "intrinsics fx and fy must be positive"),
+])
+def test_bad_intrinsics(vals, message):
+    e = refused(lambda: Intrinsics(*vals))
+    assert (e.code, str(e)) == ("bad_intrinsics", message)
+
+
+def test_intrinsics_text():
+    assert Intrinsics.parse(" 921 , 922.5,642,359 ") == Intrinsics(921.0, 922.5, 642.0, 359.0)
+    for bad in ("1,2,3", "1,2,3,4,5", "1_0,2,3,4"):
+        e = refused(lambda: Intrinsics.parse(bad))
+        assert (e.code, str(e)) == ("bad_intrinsics", "intrinsics must be four numbers 'fx,fy,cx,cy'")
+    e = refused(lambda: Intrinsics.parse("a,2,3,4"))
+    assert (e.code, str(e)) == ("bad_intrinsics", "intrinsics are not numbers: 'a,2,3,4'")
+
+
+def test_the_principal_point_may_lie_anywhere_on_the_image_including_its_edges():
+    k = Intrinsics(100, 100, 160, 90)
+    k.check_image(90, 160)  # on the far corner
+    Intrinsics(100, 100, 0, 0).check_image(90, 160)  # on the near one
+    e = refused(lambda: Intrinsics(100, 100, 160, 90).check_image(160, 90))  # height and width swapped
+    assert (e.code, str(e)) == ("bad_intrinsics", "principal point (160, 90) lies outside the 90x160 image")
+    for k in (Intrinsics(1, 1, -0.5, 10), Intrinsics(1, 1, 10, -0.5), Intrinsics(1, 1, 160.5, 10),
+              Intrinsics(1, 1, 10, 90.5)):
+        with pytest.raises(InputError):
+            k.check_image(90, 160)
+
+
+def test_scaled_intrinsics():
+    assert Intrinsics(100, 200, 50, 40).scaled(0.5, 0.25) == Intrinsics(50, 50, 25, 10)
+
+
+# ----------------------------------------------------------------------------------------------
+# alignment document
+
+
+def test_alignment_document_both_ways():
+    ok = Alignment(0.5, 0.25, 1200, 0.01, True, None, "depth")
+    assert ok.to_dict() == {"scale": 0.5, "shift": 0.25, "points_used": 1200, "residual_rms": 0.01, "ok": True,
+                            "reason": None, "space": "depth"}
+    assert Alignment.from_dict(ok.to_dict()) == ok
+    no = Alignment(float("nan"), float("nan"), 3, float("inf"), False, "too few")
+    d = no.to_dict()
+    assert (d["scale"], d["shift"], d["residual_rms"], d["space"]) == (None, None, None, "disparity")
+    back = Alignment.from_dict(d)
+    assert math.isnan(back.scale) and math.isnan(back.shift) and math.isnan(back.residual_rms)
+    assert (back.points_used, back.ok, back.reason, back.space) == (3, False, "too few", "disparity")
+    assert Alignment.from_dict(None) is None and Alignment.from_dict({}) is None
+    sparse = Alignment.from_dict({"scale": "2", "ok": 1})  # an older server's fields only
+    assert (sparse.scale, sparse.points_used, sparse.ok, sparse.space) == (2.0, 0, True, "disparity")
+    assert math.isnan(sparse.shift)
+
+
+# ----------------------------------------------------------------------------------------------
+# depth and disparity
+
+
+def test_valid_depth_and_its_inverses():
+    d = np.array([[2.0, 0.0, -1.0, np.nan, np.inf, 0.5]], np.float32)
+    assert valid_depth(d).tolist() == [[True, False, False, False, False, True]]
+    disp = depth_to_disparity(d)
+    assert disp.dtype == np.float32 and disp[0, 0] == 0.5 and disp[0, 5] == 2.0 and np.isnan(disp[0, 1:5]).all()
+    back = disparity_to_depth(np.array([[0.5, 0.0, -2.0, np.nan, np.inf, 4.0]]))
+    assert back.dtype == np.float32 and back[0, 0] == 2.0 and back[0, 5] == 0.25 and np.isnan(back[0, 1:5]).all()
+
+
+# ----------------------------------------------------------------------------------------------
+# the fit
+
+
+def plane(n_rows: int = 12, n_cols: int = 16, seed: int = 3):
+    rng = np.random.default_rng(seed)
+    d = rng.uniform(0.1, 0.9, (n_rows, n_cols)).astype(np.float32)
+    sensor = (1.0 / (0.6 * d.astype(np.float64) + 0.3) * rng.uniform(0.98, 1.02, d.shape)).astype(np.float32)
+    return d, sensor
+
+
+def numpy_fit(x, y):
+    a = np.stack([np.asarray(x, np.float64), np.ones(np.size(x))], 1)
+    (s, t), *_ = np.linalg.lstsq(a, np.asarray(y, np.float64), rcond=None)
+    return s, t, float(np.sqrt(np.mean((a @ [s, t] - y) ** 2)))
+
+
+def test_the_fit_is_least_squares_on_the_pixels_it_may_use():
+    d, sensor = plane()
+    sensor[0, :4] = [0.0, np.nan, -1.0, np.inf]  # no readings
+    d[1, 0] = np.nan  # no prediction
+    exclude = np.zeros(d.shape, bool)
+    exclude[:, 10:] = True
+    al = fit_scale_shift(d, sensor, exclude)
+    use = np.isfinite(sensor) & (sensor > 0) & np.isfinite(d) & ~exclude
+    s, t, r = numpy_fit(d[use], 1.0 / sensor[use].astype(np.float64))
+    assert al.ok and al.reason is None and al.space == "disparity" and al.points_used == use.sum()
+    assert (al.scale, al.shift, al.residual_rms) == (pytest.approx(s, rel=1e-5), pytest.approx(t, rel=1e-5),
+                                                     pytest.approx(r, rel=1e-3))
+    dep = fit_scale_shift(1.0 - d, sensor, exclude, space="depth")  # the fit targets the depth itself
+    s, t, r = numpy_fit(1.0 - d[use], sensor[use])
+    assert dep.space == "depth" and (dep.scale, dep.shift) == (pytest.approx(s, rel=1e-5), pytest.approx(t, rel=1e-5))
+    given = fit_scale_shift(d, sensor, exclude, valid=valid_depth(sensor) & (np.arange(16) < 5))  # a caller's mask
+    assert given.points_used == (use & (np.arange(16) < 5)).sum()
+
+
+def test_the_minimum_number_of_points():
+    assert DEFAULT_MIN_POINTS == 100
+    d, sensor = plane(10, 10)
+    assert fit_scale_shift(d, sensor).ok  # exactly 100: enough
+    sensor[0, 0] = np.nan
+    al = fit_scale_shift(d, sensor)
+    assert (al.ok, al.points_used, al.reason) == (False, 99, "too few valid background points (99 < 100)")
+    assert math.isnan(al.scale) and math.isnan(al.shift) and math.isnan(al.residual_rms)
+    two = np.full((1, 5), np.nan, np.float32)
+    two[0, :2] = [2.0, 1.0]
+    assert fit_scale_shift(np.array([[0.2, 0.4, 0.5, 0.6, 0.7]]), two, min_points=2).ok
+    one = fit_scale_shift(np.array([[0.2, 0.4, 0.5, 0.6, 0.7]]), np.where(np.arange(5) == 0, 1.0, np.nan)[None],
+                          min_points=1)
+    assert not one.ok and one.reason == "too few valid background points (1 < 1)"  # never fewer than two
+
+
+def test_degenerate_fits_are_refused_with_the_reason():
+    d, sensor = plane()
+    flat = fit_scale_shift(np.full(d.shape, 0.5, np.float32), sensor)
+    assert (flat.ok, flat.reason) == (False, "degenerate fit: prediction is constant over the valid points")
+    assert math.isnan(flat.scale) and flat.points_used == d.size
+    backwards = fit_scale_shift(1.0 - d, sensor)  # nearer where the sensor says farther: a negative scale
+    assert not backwards.ok and backwards.scale < 0 and np.isfinite(backwards.shift)
+    assert backwards.reason == f"degenerate fit: non-positive scale ({backwards.scale:.4g})"
+    assert backwards.residual_rms > 0
+
+
+def test_shape_and_space_are_checked():
+    d, sensor = plane()
+    e = refused(lambda: fit_scale_shift(d, sensor[:, :5]))
+    assert (e.code, str(e)) == ("shape_mismatch", "arrays must share one 2-D shape [H, W]: pred_disparity=(12, 16), "
+                                                  "sensor_depth=(12, 5)")
+    e = refused(lambda: fit_scale_shift(d[None], sensor[None]))
+    assert e.code == "shape_mismatch"
+    e = refused(lambda: fit_scale_shift(d, sensor, space="metres"))
+    assert str(e) == "space must be 'disparity' or 'depth', got 'metres'"
+
+
+# ----------------------------------------------------------------------------------------------
+# aligned depth and fusion
+
+
+def test_aligned_depth():
+    d = np.array([[0.2, 0.5, -1.0, np.nan]], np.float32)
+    al = Alignment(2.0, 0.1, 100, 0.0, True)
+    out = aligned_depth(d, al)
+    assert out.dtype == np.float32
+    np.testing.assert_allclose(out[0, :2], [1 / 0.5, 1 / 1.1], rtol=1e-6)
+    assert np.isnan(out[0, 2:]).all()  # 1 / (-1.9) and NaN: no depth
+    dep = aligned_depth(d, Alignment(2.0, 0.1, 100, 0.0, True, space="depth"))
+    np.testing.assert_allclose(dep[0, :2], [0.5, 1.1], rtol=1e-6)
+    assert np.isnan(dep[0, 2:]).all()
+    assert np.isnan(aligned_depth(d, Alignment(2.0, 0.1, 100, 0.0, False))).all()  # refused: nothing
+    assert np.isnan(aligned_depth(np.array([[np.inf]]), Alignment(1.0, 0.5, 9, 0.0, True, space="depth"))).all()
+
+
+def scene():
+    sensor = np.array([[1.0, 2.0, np.nan, 4.0, 0.0, 3.0]], np.float32)
+    aligned = np.array([[1.5, 2.0, 2.5, np.nan, 5.0, 6.0]], np.float32)
+    mask = np.array([[False, True, True, True, True, False]])
+    return sensor, aligned, mask
+
+
+def test_fusion_replace_fill_and_without_a_mask():
+    sensor, aligned, mask = scene()
+    r = fuse_depth(sensor, aligned, mask)
+    np.testing.assert_array_equal(r, [[1.0, 2.0, 2.5, np.nan, 5.0, 3.0]])  # the mask takes the model's depth
+    f = fuse_depth(sensor, aligned, mask, mode="fill")
+    np.testing.assert_array_equal(f, [[1.0, 2.0, 2.5, 4.0, 5.0, 3.0]])  # readings kept, holes filled
+    n = fuse_depth(sensor, aligned, None)
+    np.testing.assert_array_equal(n, [[1.0, 2.0, 2.5, 4.0, 5.0, 3.0]])  # no mask: only the holes
+    assert r.dtype == f.dtype == n.dtype == np.float32
+    assert FUSION_MODES == ("replace", "fill")
+    e = refused(lambda: fuse_depth(sensor, aligned, mask, mode="blend"))
+    assert (e.code, str(e)) == ("bad_parameter", "fusion must be one of replace, fill, got 'blend'")
+    assert refused(lambda: fuse_depth(sensor, aligned[:, :3], mask)).code == "shape_mismatch"
+
+
+def test_recover_counts_every_pixel():
+    d = np.linspace(0.1, 0.9, 12 * 16, dtype=np.float32).reshape(12, 16)
+    sensor = (1.0 / (0.5 * d + 0.2)).astype(np.float32)
+    sensor[:, 3] *= 1.01  # not exactly what the fit gives: replaced readings differ from the fused ones
+    mask = np.zeros(d.shape, bool)
+    mask[:, :4] = True
+    sensor[0, 0] = np.nan  # a hole inside the glass
+    g = recover_glass_depth(d, mask, sensor)
+    has = np.isfinite(sensor)
+    same = int((has & mask & (g.fused_depth == sensor)).sum())  # a model depth equal to the reading it replaced
+    assert g.fusion == "replace" and g.alignment.ok and g.alignment.points_used == (has & ~mask).sum()
+    assert g.counts == {"kept": int((has & ~mask).sum()) + same, "replaced": int((has & mask).sum()) - same,
+                        "filled": 1, "invalidated": 0}
+    assert sum(g.counts.values()) == d.size
+    unfiltered = recover_glass_depth(d, mask, sensor, use_mask_filter=False)
+    assert unfiltered.alignment.points_used == has.sum()
+    nomask = recover_glass_depth(d, None, sensor, fusion="fill")
+    assert nomask.fusion == "fill" and nomask.counts == {"kept": int(has.sum()), "replaced": 0, "filled": 1,
+                                                          "invalidated": 0}
+    refusal = recover_glass_depth(d, mask, sensor, min_points=10 ** 6)  # a refused fit invalidates glass readings
+    assert not refusal.alignment.ok and refusal.counts["invalidated"] == int((has & mask).sum())
+    assert np.isnan(refusal.fused_depth[mask]).all()
+    depth_space = recover_glass_depth(1.0 - d, mask, sensor, space="depth")
+    assert depth_space.alignment.space == "depth"
+
+
+def test_fusion_counts_of_any_two_maps():
+    sensor, aligned, mask = scene()
+    fused = fuse_depth(sensor, aligned, mask)
+    assert fusion_counts(sensor, fused) == {"kept": 3, "replaced": 0, "filled": 2, "invalidated": 1}
+    assert fusion_counts(sensor, np.array([[1.0, 2.5, np.nan, 4.0, np.nan, np.nan]])) == {
+        "kept": 2, "replaced": 1, "filled": 0, "invalidated": 1}
+
+
+# ----------------------------------------------------------------------------------------------
+# points
+
+
+def test_backproject_through_asymmetric_intrinsics():
+    depth = np.full((3, 4), np.nan, np.float32)
+    depth[0, 1], depth[2, 3], depth[1, 0], depth[2, 0] = 2.0, 4.0, 1.0, 9.0
+    k = Intrinsics(10.0, 20.0, 1.5, 0.5)
+    pts = backproject(depth, k)
+    want = [[(1 - 1.5) * 2 / 10, (0 - 0.5) * 2 / 20, 2], [(0 - 1.5) * 1 / 10, (1 - 0.5) * 1 / 20, 1],
+            [(0 - 1.5) * 9 / 10, (2 - 0.5) * 9 / 20, 9], [(3 - 1.5) * 4 / 10, (2 - 0.5) * 4 / 20, 4]]
+    np.testing.assert_allclose(pts, want, rtol=1e-6)  # row-major order
+    assert pts.dtype == np.float32
+    np.testing.assert_allclose(backproject(depth, k, max_depth=4.0)[:, 2], [2, 1, 4])  # 4 m itself is kept
+    strided = backproject(depth, k, stride=2)  # rows 0, 2 and columns 0, 2: only (2, 0)
+    np.testing.assert_allclose(strided, [[(0 - 1.5) * 9 / 10, (2 - 0.5) * 9 / 20, 9]], rtol=1e-6)
+    e = refused(lambda: backproject(depth[None], k))
+    assert str(e) == "depth must be 2-D [H, W], got shape (1, 3, 4)"
+    assert str(refused(lambda: backproject(depth, k, stride=0))) == "stride must be >= 1"
+
+
+def test_point_colours_follow_the_points():
+    depth = np.array([[1.0, np.nan, 2.0], [0.0, 3.0, 4.0]], np.float32)
+    image = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
+    np.testing.assert_array_equal(points_colors(image, depth), image[[0, 0, 1, 1], [0, 2, 1, 2]])
+    np.testing.assert_array_equal(points_colors(image, depth, stride=2), image[[0, 0], [0, 2]])
+
+
+def test_ply_bytes(tmp_path):
+    pts = np.array([[1.0, 2.0, 3.0], [-1.0, 0.5, 2.0]], np.float32)
+    cols = np.array([[255, 0, 10], [1, 2, 3]], np.uint8)
+    data = ply_bytes(pts, cols)
+    header = (b"ply\nformat binary_little_endian 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+              b"property float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    assert data.startswith(header) and len(data) == len(header) + 2 * 15
+    rec = np.frombuffer(data[len(header):], dtype=[("p", "<f4", 3), ("c", "u1", 3)])
+    np.testing.assert_array_equal(rec["p"], pts)
+    np.testing.assert_array_equal(rec["c"], cols)
+    plain = ply_bytes(pts)
+    assert plain.endswith(pts.astype("<f4").tobytes()) and b"red" not in plain and b"element vertex 2\n" in plain
+    write_ply(tmp_path / "p.ply", pts, cols)
+    assert (tmp_path / "p.ply").read_bytes() == data
+    assert str(refused(lambda: ply_bytes(pts[:, :2]))) == "points must be [N, 3], got (2, 2)"
+    assert str(refused(lambda: ply_bytes(pts[0]))) == "points must be [N, 3], got (3,)"
+    assert str(refused(lambda: ply_bytes(pts, cols[:1]))) == "colors must be [N, 3] like points, got (1, 3)"
