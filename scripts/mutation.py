@@ -254,7 +254,7 @@ def main(argv=None) -> int:
             shutil.rmtree(work, ignore_errors=True)
         ordered = write(out, rows, cfg, run, time.monotonic() - t_all)  # after each module: a long run is not lost
     print(markdown(ordered))
-    print(f"-> {out.relative_to(REPO)}")
+    print(f"-> {out.relative_to(REPO) if out.is_relative_to(REPO) else out}")
     return 0
 
 

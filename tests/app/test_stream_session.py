@@ -5,6 +5,7 @@ The broader stream behaviour (latest wins, deadlines, two streams, closing) is t
 
 from __future__ import annotations
 
+import asyncio
 import io
 import re
 import time
@@ -172,7 +173,7 @@ def test_a_frame_sent_while_draining_is_refused_and_the_session_closes(small_pip
             assert receive(ws) == error(sid, "shutting_down", "the service is shutting down", retryable=True)
             with pytest.raises(WebSocketDisconnect) as info:
                 ws.receive_text()
-            assert info.value.code == 1012
+            assert (info.value.code, info.value.reason) == (1012, "service restart")
         assert metric(c.get("/metrics").text, "silica_stream_sessions") == 0
 
 
@@ -233,3 +234,94 @@ def test_closing_with_a_frame_queued_is_logged_and_counted(c, small_jpeg, caplog
             assert metric(c.get("/metrics").text, "silica_cancelled_total") == before + 1
             c.proxy.release()
             assert receive(busy)["type"] == "result"
+
+
+def held_decoding(proxy):
+    """Make ``prepare`` (the decoding of a frame, in the CPU pool) wait for the returned event; ``entered``
+    counts the frames that reached it."""
+    import threading
+
+    real = proxy._pipe.prepare
+    gate, entered = threading.Event(), []
+
+    def prepare(*args, **kw):
+        entered.append(1)
+        assert gate.wait(30), "the test never let decoding go on"
+        return real(*args, **kw)
+
+    proxy.prepare = prepare
+    return gate, entered
+
+
+def test_frames_whose_deadline_passes_before_and_while_decoding_are_expired(small_pipeline, small_jpeg):
+    """Frame 1's deadline passes while it is decoded (the queue refuses it), frame 2's while it waits for
+    the decoder: both are answered expired, neither reaches the model."""
+    proxy = ProxyPipeline(small_pipeline)
+    gate, entered = held_decoding(proxy)
+    with TestClient(create_app(make_settings(), pipeline=proxy)) as c:
+        wait_ready(c)
+        with c.websocket_connect("/v1/stream") as ws:
+            sid = start(ws, deadline_ms=100)["session_id"]
+            names = c.portal.call(lambda: {t.get_name() for t in asyncio.all_tasks()})
+            assert f"{sid}-decode" in names
+            ws.send_bytes(frame(1, small_jpeg))
+            wait_until(lambda: len(entered) == 1, "frame 1 decoding")
+            ws.send_bytes(frame(2, small_jpeg))  # waits for the decoder
+            time.sleep(0.2)  # both deadlines pass (time that must pass, not synchronisation)
+            gate.set()
+            got = {r["seq"]: r for r in (receive(ws), receive(ws))}
+    for seq in (1, 2):
+        assert got[seq] == {"type": "expired", "frame": {"seq": seq, "frame_id": f"f{seq}", "stamp": 1000.0 + seq},
+                            "seq": seq, "frame_id": f"f{seq}", "stamp": 1000.0 + seq}
+    assert proxy.calls == [] and len(entered) == 1  # frame 2 was not even decoded
+
+
+def test_a_frame_waiting_for_the_decoder_when_the_socket_closes_is_cancelled(small_pipeline, small_jpeg, caplog):
+    import logging
+
+    proxy = ProxyPipeline(small_pipeline)
+    gate, entered = held_decoding(proxy)
+    with TestClient(create_app(make_settings(), pipeline=proxy)) as c:
+        wait_ready(c)
+        with caplog.at_level(logging.INFO, logger="app.stream"):
+            with c.websocket_connect("/v1/stream") as ws:
+                sid = start(ws)["session_id"]
+                ws.send_bytes(frame(1, small_jpeg))
+                wait_until(lambda: len(entered) == 1, "frame 1 decoding")
+                ws.send_bytes(frame(2, small_jpeg))  # waiting behind it
+                session = next(iter(c.app.state.runtime.sessions))
+                wait_until(lambda: session._waiting is not None, "frame 2 received and waiting")
+            wait_until(lambda: any(r.getMessage() == f"{sid} closed: 1 queued frames cancelled" for r in caplog.records),
+                       "the waiting frame cancelled")
+        assert metric(c.get("/metrics").text, "silica_cancelled_total") == 1
+        gate.set()
+        wait_until(lambda: c.app.state.runtime.service.pixels.in_flight == 0, "the decoding frame's pixels back")
+
+
+def test_frames_wait_for_pixels_in_flight_expire_there_or_are_refused(small_pipeline, small_jpeg):
+    """Room for one 160x120 frame in flight: while one holds the model, a second waits for room (and expires
+    there), a third finds the waiting room full (503 overloaded, retryable); all pixels come back."""
+    proxy = ProxyPipeline(small_pipeline, hold=True)
+    app = create_app(make_settings(max_batch_size=1, max_pixels=20_000, max_pixels_in_flight=20_000), pipeline=proxy)
+    with TestClient(app) as c:
+        wait_ready(c)
+        pixels = app.state.runtime.service.pixels
+        with c.websocket_connect("/v1/stream") as busy, c.websocket_connect("/v1/stream") as w, \
+                c.websocket_connect("/v1/stream") as v:
+            start(busy, deadline_ms=30_000)
+            start(w, deadline_ms=1000)
+            sid_v = start(v, deadline_ms=30_000)["session_id"]
+            busy.send_bytes(frame(1, small_jpeg))
+            proxy.wait_entered()
+            w.send_bytes(frame(2, small_jpeg))
+            wait_until(lambda: pixels.waiting == 19_200, "frame 2 waiting for room")
+            v.send_bytes(frame(3, small_jpeg))
+            assert receive(v) == error(sid_v, "overloaded", "too many image pixels in flight (19200 computing, 19200 "
+                                       "waiting, limit 20000); retry later", retryable=True, seq=3, frame_id="f3",
+                                       stamp=1003.0)
+            assert receive(w) == {"type": "expired", "frame": {"seq": 2, "frame_id": "f2", "stamp": 1002.0}, "seq": 2,
+                                  "frame_id": "f2", "stamp": 1002.0}
+            proxy.release()
+            assert receive(busy)["type"] == "result"
+        wait_until(lambda: pixels.in_flight == 0 and pixels.waiting == 0, "every pixel given back")
+        assert proxy.calls == [[(120, 160)]]

@@ -45,6 +45,7 @@ class FakeService:
 
     def __init__(self):
         self.info: dict | None = None  # GET /v1/info answers this (404 when None)
+        self.http_headers: list[dict] = []
         self.pong = True
         self.hellos: list[dict] = []
         self.script: list[str] = []
@@ -94,6 +95,7 @@ class FakeService:
 
     def _http(self, connection, request):
         """Plain HTTP on the same port: ``/v1/info`` (what edge fusion asks first)."""
+        self.http_headers.append({k.lower(): v for k, v in request.headers.raw_items()})
         if request.path == "/v1/info":
             if self.info is None:
                 return connection.respond(404, "no info here")
@@ -132,6 +134,12 @@ class FakeService:
                 await ws.send(result_body(header, blobs, flat=True))
             elif action == "stray":
                 await ws.send(result_body({**header, "seq": 999, "frame_id": "stray", "stamp": 1.5}, blobs))
+            elif action == "stray-status":  # a status for a frame this client never sent, then the result
+                stray = {"seq": 998, "frame_id": "gone", "stamp": 2.5}
+                await ws.send(orjson.dumps({"type": "expired", "frame": stray, **stray}).decode())
+                await ws.send(result_body(header, blobs))
+            elif action == "edge":  # the maps at a 6x8 model size, as the service answers resolution=model
+                await ws.send(edge_body(header))
             elif action == "noise":  # an unknown message and a pong nobody asked for, then the result
                 await ws.send(orjson.dumps({"type": "news", "frame": tags}).decode())
                 await ws.send(orjson.dumps({"type": "pong", "t": 1.0}).decode())
@@ -156,6 +164,23 @@ def result_body(header: dict, blobs: dict, flat: bool = False) -> bytes:
            "timings_ms": {"compute": 2.0}}
     meta, blob = wire.encode_output("mask", rgb[..., 0] > 127)
     return wire.encode_result(doc, {"mask": meta}, {"mask": blob}, "binary")
+
+
+def edge_body(header: dict) -> bytes:
+    """No glass anywhere (glass_prob 0) and a depth map: fused depth is then the robot's own depth."""
+    from silica_client.edge import edge_formats
+
+    tags = {k: header.get(k) for k in ("seq", "frame_id", "stamp")}
+    fmts = edge_formats()
+    maps = {"glass_prob": np.zeros((6, 8), np.float32), "depth_map": np.linspace(0.2, 0.8, 48, dtype=np.float32)
+            .reshape(6, 8)}
+    metas, blobs = {}, {}
+    for name, arr in maps.items():
+        metas[name], blobs[name] = wire.encode_output(name, arr, fmts[name])
+    doc = {"type": "result", "frame": tags, **tags, "model": "fake", "image": {"height": 24, "width": 32},
+           "depth_kind": "disparity", "alignment": None,
+           "maps": {"size": [6, 8], "for_size": [24, 32], "resize": "bilinear", "mask_threshold": 0.5}}
+    return wire.encode_result(doc, metas, blobs, "binary")
 
 
 def wait_for(cond, what: str = "condition") -> None:
@@ -195,6 +220,7 @@ def service():
 
 
 def test_ws_url():
+    assert ws_url("ws://boX/") == "ws://boX/v1/stream"  # only slashes are trimmed
     assert ws_url("http://h:8000") == "ws://h:8000/v1/stream"
     assert ws_url("https://h") == "wss://h/v1/stream"
     assert ws_url("ws://h:1") == "ws://h:1/v1/stream" and ws_url("ws://h:1/") == "ws://h:1/v1/stream"
@@ -420,9 +446,10 @@ async def test_a_final_refusal_raises_from_start_and_later_sends(service):
 
 async def test_an_unexpected_hello_is_final_too(service):
     service.hellos = [{"type": "welcome"}]
-    with pytest.raises(StreamConfigError, match=r"^unexpected: "):
+    with pytest.raises(StreamConfigError) as ei:
         async with AsyncStream(service.url):
             pass
+    assert ei.value.error == {"code": "unexpected", "message": "{'type': 'welcome'}"}
 
 
 async def test_a_transient_refusal_is_retried_with_growing_backoff(service, monkeypatch):
@@ -438,21 +465,30 @@ async def test_a_transient_refusal_is_retried_with_growing_backoff(service, monk
 
     monkeypatch.setattr("silica_client.stream.asyncio.wait_for", recording_wait_for)
     s = AsyncStream(service.url, max_backoff=0.15)
-    s._rng.uniform = lambda _a, b: b  # the top of the jitter range, to check the backoff itself
+    ranges = []
+
+    def uniform(a, b):  # the middle of the jitter range, to check the backoff itself
+        ranges.append((a, b))
+        return 0.5 * (a + b)
+
+    s._rng.uniform = uniform
     async with s:
         assert s.connects == 1 and service.connections == 4 and s.session_id == "s4"
-        assert waits == [0.05, 0.1, 0.15]  # 0.05 * 2 ** attempt, capped at max_backoff
+        assert waits == pytest.approx([0.0375, 0.075, 0.1125])  # 0.05 * 2 ** attempt, capped, times the jitter
+        assert ranges == [(0.5, 1.0)] * 3
         service.script = ["drop"]
         s.send(RGB)
         await until(lambda: s.connects == 2, "reconnected")
-        assert waits == [0.05, 0.1, 0.15, 0.05]  # a session that was open starts the backoff again
+        assert waits == pytest.approx([0.0375, 0.075, 0.1125, 0.0375])  # an open session resets the backoff
     jitter = AsyncStream("http://h")._rng.uniform
     assert all(0.5 <= jitter(0.5, 1.0) <= 1.0 for _ in range(20))
 
 
-async def test_a_dropped_link_reports_the_frame_in_flight_lost_then_reconnects_with_the_same_config(service):
+async def test_a_dropped_link_reports_the_frame_in_flight_lost_then_reconnects_with_the_same_config(service, caplog):
     service.script = ["drop"]
+    caplog.set_level(logging.INFO, logger="silica.stream")
     async with AsyncStream(service.url, outputs=["mask"]) as s:
+        assert any(t.get_name() == "silica-stream" for t in asyncio.all_tasks())
         s.send(RGB, frame_id="in-flight")
         ev = await next_event(s)
         assert ev.kind == "lost" and ev.frame_id == "in-flight" and ev.result is None
@@ -461,6 +497,18 @@ async def test_a_dropped_link_reports_the_frame_in_flight_lost_then_reconnects_w
         s.send(RGB)
         assert (await next_event(s)).kind == "result"
     assert service.configs == [{"type": "config", "outputs": ["mask"]}] * 2
+    assert [r.getMessage().startswith(f"stream connection to {s.url} failed or dropped: ") for r in caplog.records
+            if r.levelno == logging.INFO] == [True]  # the drop, once (not the close)
+
+
+async def test_a_transient_refusal_is_logged_with_what_the_service_said(service, caplog):
+    service.hellos = [{"type": "error", "error": {"code": "not_ready", "message": "loading", "retryable": True}}]
+    with caplog.at_level(logging.INFO, logger="silica.stream"):
+        async with AsyncStream(service.url) as s:
+            assert s.connects == 1
+    assert [r.getMessage() for r in caplog.records] == [
+        f"stream connection to {s.url} failed or dropped: {{'code': 'not_ready', 'message': 'loading', "
+        f"'retryable': True}}"]
 
 
 async def test_no_reconnect_when_asked_not_to(service):
@@ -536,6 +584,7 @@ def test_sync_stream_events_and_stats(service):
         ev = s.get(timeout=BOUND_S)
         assert abs(ev.stamp - t) < 5 and s.stats["result"] == 2 and s.stats is not s.stream.stats
         assert s.get(timeout=0.01) is None
+        assert list(s.events(timeout=0.05)) == []  # nothing within the timeout: the iteration ends
     assert list(s.events(timeout=BOUND_S)) == []  # closed: the end
     s.close()  # twice is fine
 
@@ -726,3 +775,66 @@ def test_sync_stream_before_start_and_its_thread(service):
         ev = s.get(timeout=BOUND_S)
         assert (ev.seq, ev.frame_id) == (77, "x") and service.frames[-1][0]["seq"] == 77
     assert s._q.get_nowait() is None  # closed: the end-of-stream marker is queued for get() / events()
+
+
+async def test_a_status_for_a_frame_not_in_flight_keeps_its_own_tags(service):
+    service.script = ["stray-status"]
+    async with AsyncStream(service.url) as s:
+        s.send(RGB, frame_id="mine")
+        stray, mine = await next_event(s), await next_event(s)
+    assert (stray.kind, stray.seq, stray.frame_id, stray.stamp) == ("expired", 998, "gone", 2.5)
+    assert (mine.kind, mine.frame_id) == ("result", "mine")
+
+
+async def test_unknown_messages_are_logged_at_debug(service, caplog):
+    service.script = ["noise"]
+    with caplog.at_level(logging.DEBUG, logger="silica.stream"):
+        async with AsyncStream(service.url) as s:
+            s.send(RGB)
+            await next_event(s)
+    assert any(r.levelno == logging.DEBUG and r.getMessage().startswith("ignoring stream message {'type': 'news'")
+               for r in caplog.records)
+
+
+@pytest.mark.parametrize("how", ["array", "png", "npy", "path", "jxl"])
+async def test_edge_fusion_uses_the_depth_given_to_send_in_any_form(service, tmp_path, how):
+    """The fused depth outside glass is the robot's own depth, whichever way it was handed to send()."""
+    if how == "jxl" and codecs.imagecodecs is None:
+        pytest.skip("imagecodecs is not installed")
+    service.info = {"outputs": {"glass_prob": {}, "depth_map": {}}}
+    service.script = ["edge"]
+    depth_m = np.linspace(0.5, 3.0, 24 * 32, dtype=np.float32).reshape(24, 32)
+    depth_m[0, 0] = 0.0  # no reading: no depth there (outside glass nothing is invented)
+    mm = np.rint(depth_m * 1000)
+    given = {"array": mm, "png": codecs.encode_depth_png16(depth_m), "npy": codecs.encode_npy(depth_m),
+             "jxl": codecs.encode_depth_jxl(depth_m) if how == "jxl" else None}.get(how)
+    if how == "path":
+        given = tmp_path / "d.png"
+        given.write_bytes(codecs.encode_depth_png16(depth_m))
+    async with AsyncStream(service.url, edge_fusion=True, depth_units="mm", intrinsics=(30, 31, 16, 12),
+                           api_key="k9") as s:
+        s.send(RGB, given)
+        ev = await next_event(s)
+    assert ev.kind == "result", ev.error
+    fused = ev.result.fused_depth
+    assert fused.shape == (24, 32) and np.isnan(fused[0, 0])
+    want = depth_m if how == "npy" else mm / 1000.0  # float metres travel as they are; the rest in millimetres
+    np.testing.assert_allclose(fused.ravel()[1:], want.ravel()[1:], atol=1e-6)
+    assert ev.result.points is not None and ev.result.mask.shape == (24, 32) and not ev.result.mask.any()
+    assert service.http_headers[-1]["authorization"] == "Bearer k9"  # /v1/info asked with the key
+
+
+async def test_edge_fusion_asks_the_info_of_the_streams_own_origin(monkeypatch):
+    import httpx
+
+    asked = []
+
+    async def get(self, url, **kw):  # noqa: ARG001 (httpx's signature)
+        asked.append(url)
+        return httpx.Response(503, text="busy")
+
+    monkeypatch.setattr(httpx.AsyncClient, "get", get)
+    for base in ("https://robot.example:8443", "http://10.0.0.2:8000"):
+        with pytest.raises(SilicaClientError, match="^edge fusion needs .*: 503 busy$"):
+            await AsyncStream(base, edge_fusion=True, depth_units="m").start()
+    assert asked == ["https://robot.example:8443/v1/info", "http://10.0.0.2:8000/v1/info"]

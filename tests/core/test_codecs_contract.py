@@ -434,3 +434,251 @@ def test_npy_depth():
     e = refused(lambda: codecs.decode_depth_npy(codecs.encode_npy(np.ones((1, 2), np.float128 if hasattr(
         np, "float128") else np.longdouble)), max_bytes=1 << 20), TooLargeError)
     assert "at most 8 are read" in str(e) or "bytes per pixel" in str(e)
+
+
+# ----------------------------------------------------------------------------------------------
+# edge cases the mutation run found untested (docs/testing.md)
+
+
+def rounded_8_bit(v, top):
+    """The documented rescale of pil_to_rgb_array, written out: v / top * 255, rounded half up, clipped."""
+    return np.clip(np.floor(np.asarray(v, np.float64) / top * 255.0 + 0.5), 0, 255).astype(np.uint8)
+
+
+def test_deep_and_integer_modes_are_rescaled_by_their_range():
+    v = np.array([[0, 51529, 65535]], np.uint16)  # 51529: 65535 vs 65536 as the top rounds differently
+    for mode, dt in (("I;16", "<u2"), ("I;16B", ">u2"), ("I;16L", "<u2")):
+        got = codecs.pil_to_rgb_array(Image.frombytes(mode, (3, 1), v.astype(dt).tobytes()))
+        assert got.shape == (1, 3, 3) and got.dtype == np.uint8
+        np.testing.assert_array_equal(got, np.repeat(rounded_8_bit(v, 65535.0)[..., None], 3, axis=2))
+    small16 = Image.frombytes("I;16", (3, 1), np.array([[0, 100, 200]], "<u2").tobytes())
+    np.testing.assert_array_equal(codecs.pil_to_rgb_array(small16)[..., 0], [[0, 0, 1]])  # 16-bit: 65535 is white
+    for vals, top in (([[0, 128, 256]], 65535.0), ([[0, 128, 255]], 255.0), ([[-5, 100000, 70000]], 65535.0)):
+        got = codecs.pil_to_rgb_array(Image.fromarray(np.array(vals, np.int32)))
+        assert got.shape == (1, 3, 3)
+        np.testing.assert_array_equal(got[..., 0], rounded_8_bit(vals, top))  # negatives 0, beyond 16 bits 255
+    f = Image.fromarray(np.array([[-2.0, 0.0, 2.0]], np.float32))  # min..max when below 0
+    got = codecs.pil_to_rgb_array(f)
+    assert got.shape == (1, 3, 3)
+    np.testing.assert_array_equal(got[..., 0], [[0, 128, 255]])
+    thin = codecs.decode_image(png(Image.fromarray(np.array([[9], [7]], np.uint8))))  # one pixel wide
+    np.testing.assert_array_equal(thin[..., 0], [[9], [7]])
+
+
+def test_a_palette_image_with_transparency_converts_without_warnings():
+    import warnings
+
+    pal = Image.fromarray(np.array([[0, 1]], np.uint8), "P")
+    pal.putpalette([255, 0, 0, 0, 0, 255])
+    pal.info["transparency"] = b"\x00\xff"  # per-entry alpha: Pillow warns when this goes straight to RGB
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        np.testing.assert_array_equal(codecs.pil_to_rgb_array(pal), [[[255, 0, 0], [0, 0, 255]]])
+        d = np.array([[np.nan, np.inf, -np.inf, -1.0, 0.0, 65.536, 1e30, 1.0]])
+        assert codecs.depth_to_units(d).tolist() == [[0, 0, 0, 0, 0, 0, 0, 1000]]  # no cast warnings either
+
+
+def test_reduced_decoding_of_grey_jpegs_and_what_it_refuses():
+    grey = (np.arange(240 * 320) % 251).astype(np.uint8).reshape(240, 320)
+    buf = io.BytesIO()
+    Image.fromarray(grey).save(buf, format="JPEG", quality=95)
+    rgb, full = codecs.decode_image_at_least(buf.getvalue(), lambda h, w: (h // 4, w // 4))
+    assert rgb.shape == (60, 80, 3) and full == (240, 320)  # greyscale JPEGs are drafted too
+    bmp = io.BytesIO()
+    Image.new("RGB", (8, 8)).save(bmp, format="BMP")
+    e = refused(lambda: codecs.decode_image_at_least(bmp.getvalue(), lambda h, w: (h, w)), UnsupportedFormatError)
+    assert str(e) == "bytes are not an image of an accepted format (JPEG, PNG, WEBP)"
+    data = jpeg(320, 240)
+    e = refused(lambda: codecs.decode_image_at_least(data[: len(data) * 7 // 10], lambda h, w: (h // 2, w // 2)),
+                CodecError)
+    assert str(e).startswith("cannot decode image: ")
+
+
+def test_image_encoders_take_any_integer_array():
+    rgb = np.random.default_rng(1).integers(0, 255, (4, 5, 3))  # int64
+    np.testing.assert_array_equal(np.asarray(Image.open(io.BytesIO(codecs.encode_png_rgb(rgb)))), rgb)
+    assert codecs.encode_jpeg(rgb) == codecs.encode_jpeg(rgb.astype(np.uint8), quality=90)  # the default quality
+    units = np.array([[0, 1, 65535]], np.int64)
+    np.testing.assert_array_equal(codecs.decode_depth_png16(codecs.encode_units_png16(units), 1.0), [[np.nan, 1, 65535]])
+
+
+def test_the_png_path_without_imagecodecs_takes_any_integer_array(monkeypatch):
+    monkeypatch.setattr(codecs, "imagecodecs", None)
+    units = np.array([[0, 7, 60000]], np.int32)
+    np.testing.assert_array_equal(codecs.decode_depth_png16(codecs.encode_units_png16(units), 1.0), [[np.nan, 7, 60000]])
+    e = refused(lambda: codecs.decode_units_jxl(codecs.JXL_MAGICS[0] + b"\x00" * 10), UnsupportedFormatError)
+    assert str(e) == "JPEG XL needs the 'imagecodecs' package (pip install 'silica[codecs]')"
+
+
+@needs_imagecodecs
+def test_depth_png_refusals_of_libpng():
+    buf = io.BytesIO()
+    Image.fromarray(np.array([[0, 5, 9]], np.uint16)).save(buf, format="PNG", transparency=5)
+    e = refused(lambda: codecs.decode_depth_png16(buf.getvalue()), CodecError)  # libpng adds the alpha channel
+    assert (e.code, str(e)) == ("bad_depth", "depth PNG must be single-channel, got shape (1, 3, 2)")
+    p = codecs.encode_units_png16(np.random.default_rng(1).integers(0, 65535, (64, 64)))
+    e = refused(lambda: codecs.decode_depth_png16(p[: len(p) // 2]), CodecError)
+    assert str(e).startswith("cannot decode depth PNG: ")
+
+
+def test_the_scale_is_checked_before_the_payload():
+    for bad in (0.0, -1.0):
+        for call in (lambda: codecs.decode_depth_png16(codecs.PNG_MAGIC + b"junk", bad),
+                     lambda: codecs.decode_depth_jxl(codecs.JXL_MAGICS[0] + b"junk", bad)):
+            assert str(refused(call)) == f"depth_scale must be a positive number, got {bad}"
+    if ic is not None:
+        np.testing.assert_allclose(codecs.decode_depth_jxl(codecs.encode_depth_jxl(np.full((1, 2), 4.0), 0.5), 0.5),
+                                   [[4.0, 4.0]])  # below 1 unit per metre is a scale too
+
+
+def test_integer_units_of_every_container():
+    z = codecs.encode_depth_u16zst(np.array([[1.5, 0.0]]))
+    assert z.startswith(codecs.ZSTD_MAGIC)  # the wire format is compressed
+    for bad in (0.0, -2.0, float("inf"), float("nan")):
+        assert str(refused(lambda: codecs.decode_depth_u16zst(z, bad))) == f"depth_scale must be a positive number, " \
+                                                                            f"got {bad}"
+        assert str(refused(lambda: codecs.decode_depth_npy(codecs.encode_npy(np.array([[1]], np.uint16)), scale=bad))) \
+            == f"depth_scale must be a positive number, got {bad}"
+    column = codecs.decode_depth_u16zst(codecs.encode_npy(np.array([[[1000]], [[0]]], np.uint16)))
+    assert column.shape == (2, 1) and column[0, 0] == 1.0 and np.isnan(column[1, 0])  # [H, W, 1] is [H, W]
+    assert str(refused(lambda: codecs.decode_depth_u16zst(z, max_bytes=3), TooLargeError)) == \
+        ".npy payload declares (1, 2) uint16 = 4 bytes, above the limit of 3"
+    assert codecs.decode_depth_u16zst(codecs.encode_npy(np.zeros((0, 3), np.uint16))).shape == (0, 3)
+    zeros = codecs.decode_depth_u16zst(codecs.encode_npy(np.zeros((1, 2), np.uint16)), 1e-300)
+    assert np.isnan(zeros).all()  # nothing to overflow: all invalid
+    fmax = float(np.finfo(np.float32).max)
+    edge = codecs.decode_depth_u16zst(codecs.encode_npy(np.array([[65535]], np.uint16)), 65535 / fmax)
+    assert np.isfinite(edge).all() and edge[0, 0] == pytest.approx(fmax, rel=1e-6)  # exactly the largest float32
+    ints = codecs.decode_depth_npy(codecs.encode_npy(np.array([[0, 1500]], np.int32)))
+    assert np.isnan(ints[0, 0]) and ints[0, 1] == 1.5  # signed units with 0 = invalid are fine
+    assert codecs.decode_depth_npy(codecs.encode_npy(np.zeros((0, 3), np.int16))).shape == (0, 3)
+    sizes = []
+    codecs.decode_depth_npy(codecs.encode_npy(np.ones((3, 4, 1))), shape=sizes.append)
+    assert sizes == [(3, 4)]  # the callable sees (H, W) of an [H, W, 1] array too
+
+
+def jxl_header(w: int, h: int, *, div8: bool = False, ratio: int = 0) -> bytes:
+    """A bare JPEG XL codestream's signature and SizeHeader (ISO/IEC 18181-1 D.2), packed from bit 0 on."""
+    fields = []
+
+    def u32(v):
+        sel = next(i for i, n in enumerate((9, 13, 18, 30)) if v - 1 < 1 << n)
+        fields.extend([(sel, 2), (v - 1, (9, 13, 18, 30)[sel])])
+
+    fields.append((int(div8), 1))
+    fields.append((h // 8 - 1, 5)) if div8 else u32(h)
+    fields.append((ratio, 3))
+    if not ratio:
+        fields.append((w // 8 - 1, 5)) if div8 else u32(w)
+    bits, pos = 0, 0
+    for v, n in fields:
+        bits |= v << pos
+        pos += n
+    return codecs.JXL_MAGICS[0] + bits.to_bytes(6 if pos <= 48 else 12, "little")
+
+
+def test_jpeg_xl_size_headers_written_by_hand():
+    assert len(jxl_header(5, 3)) == 8 and codecs._jxl_size(jxl_header(5, 3)) == (5, 3)  # the shortest header
+    assert codecs._jxl_size(jxl_header(40, 16, div8=True)) == (40, 16)
+    assert codecs._jxl_size(jxl_header(0, 16, div8=True, ratio=7)) == (32, 16)  # 2:1
+    assert codecs._jxl_size(jxl_header(0, 30, ratio=2)) == (36, 30)  # 12:10
+    assert codecs._jxl_size(jxl_header(5, 300_000)) == (5, 300_000)  # a 30-bit height
+    assert codecs._jxl_size(jxl_header(300_000, 7)) == (300_000, 7)
+    assert codecs._jxl_size(jxl_header(8192, 3)) == (8192, 3) and codecs._jxl_size(jxl_header(8193, 3)) == (8193, 3)
+
+
+def test_jpeg_xl_container_boxes_by_hand():
+    sig, code = codecs.JXL_MAGICS[1], jxl_header(21, 35)
+    for data in (sig + box(b"jxlc", code),  # shorter than the 64 bytes read of a codestream
+                 sig + box(b"jxlp", b"\x80\x00\x00\x00" + code),
+                 sig + box(b"free", b"xyz", wide=True) + box(b"jxlc", code),  # a 64-bit size to skip
+                 sig + box(b"free", b"") + box(b"jxlc", code)):  # an empty box to skip
+        assert codecs._jxl_size(data) == (21, 35)
+    e = refused(lambda: codecs._jxl_size(sig + box(b"jxlc", b"")), CodecError)  # the last box, empty
+    assert str(e) == "cannot read the JPEG XL header: no codestream signature"
+
+
+@needs_imagecodecs
+def test_jpeg_xl_whose_pixels_disagree_with_its_header(monkeypatch):
+    data = codecs.encode_units_jxl(np.zeros((3, 5), np.uint16))
+    real = ic.jpegxl_decode
+    monkeypatch.setattr(codecs, "imagecodecs", type("Fake", (), {"jpegxl_decode": staticmethod(
+        lambda d: real(d).T.copy())}))
+    e = refused(lambda: codecs.decode_units_jxl(data), CodecError)
+    assert str(e) == "the JPEG XL header says 5x3 but 3x5 was decoded"
+
+
+class Trickle(io.RawIOBase):
+    """A stream that returns one byte per read."""
+
+    def __init__(self, data: bytes):
+        self.data = data
+
+    def read(self, n=-1):  # noqa: ARG002 - one byte whatever is asked
+        out, self.data = self.data[:1], self.data[1:]
+        return out
+
+
+class Dribble(Trickle):
+    """A stream that returns at most three bytes per read, never more than asked."""
+
+    def read(self, n=-1):
+        out, self.data = self.data[:min(n, 3)], self.data[min(n, 3):]
+        return out
+
+
+def test_short_reads_are_joined():
+    assert codecs._read_full(Trickle(b"abcdef"), 4) == b"abcd"
+    assert codecs._read_full(Dribble(b"abcdefgh"), 5) == b"abcde"
+    assert codecs._read_full(Trickle(b"ab"), 4) == b"ab"
+    assert codecs._read_full(io.BytesIO(b"abcdef"), 6) == b"abcdef"
+
+
+def npy_header(descr: str, shape: tuple) -> bytes:
+    """A version 1.0 .npy preamble and header, written out, with no data after it."""
+    hdr = f"{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}"
+    hdr += " " * (63 - 10 - len(hdr) % 64) + "\n"
+    return codecs.NPY_MAGIC + b"\x01\x00" + struct.pack("<H", len(hdr)) + hdr.encode()
+
+
+def test_npy_header_edges():
+    v2 = npy(np.ones((2, 2), np.float32), version=(2, 0))
+    assert str(refused(lambda: codecs.decode_npy(v2[:10]), CodecError)) == "cannot read .npy payload: bad header length"
+    at_limit = v2[:8] + struct.pack("<I", 1 << 16) + v2[12:]
+    assert str(refused(lambda: codecs.decode_npy(at_limit), CodecError)) == \
+        "cannot read .npy payload: the header is cut short"  # 64 KiB of header is allowed, this one is short
+    void = npy_header("|V0", (2,))
+    assert str(refused(lambda: codecs.decode_npy(void), CodecError)) == \
+        "cannot read .npy payload: itemsize cannot be zero in type"
+    huge = npy_header("<f8", (99999, 99999))  # 80 GB declared, none sent, uncompressed: short, not too large
+    assert str(refused(lambda: codecs.decode_npy(huge), CodecError)) == \
+        "cannot read .npy payload: the header says (99999, 99999) float64 but the payload is shorter"
+    cut = npy(np.zeros((2, 2), np.float32))[:-4]  # 12 of 16 bytes: short is said before too large
+    assert str(refused(lambda: codecs.decode_npy(cut, max_bytes=15), CodecError)) == \
+        "cannot read .npy payload: the header says (2, 2) float32 but the payload is shorter"
+
+
+def test_rle_edges():
+    assert codecs.encode_mask_rle(np.array([[1, 2, 0]]), compressed=False)["counts"] == [0, 2, 1]  # non-zero is True
+    empty = codecs.decode_mask_rle({"size": [4, 0], "counts": [0]})
+    assert empty.shape == (4, 0) and empty.dtype == bool
+    m = codecs.decode_mask_rle({"size": [1, 3], "counts": [1.0, 2.0]})  # counts as JSON floats
+    assert m.dtype == bool and m.tolist() == [[False, True, True]]
+    assert codecs.decode_mask_rle(codecs.encode_mask_rle(np.eye(3, dtype=bool))).dtype == bool
+    assert str(refused(lambda: codecs.decode_mask_rle({"size": [1, 2], "counts": "p"}), CodecError)) == \
+        "RLE counts string has a character outside pycocotools' alphabet"  # 48 + 64: one past the last
+
+
+def test_mask_and_probability_png_edges():
+    pal = Image.fromarray(np.array([[0, 1, 2]], np.uint8), "P")
+    pal.putpalette([255, 255, 255, 0, 0, 0, 9, 9, 9])  # index 0 is white, 1 is black
+    np.testing.assert_array_equal(codecs.decode_mask_png(png(pal)), [[False, True, True]])  # the index counts
+    m = codecs.encode_mask_png1(np.random.default_rng(1).random((64, 64)) > 0.5)
+    assert str(refused(lambda: codecs.decode_mask_png(m[: len(m) // 2]), CodecError)).startswith(
+        "cannot decode mask PNG: ")
+    p = codecs.decode_prob_png8(codecs.encode_prob_png8(np.array([[0.0, 1.0]])))
+    assert p.dtype == np.float32 and p.tolist() == [[0.0, 1.0]]
+    grey_jpeg = io.BytesIO()
+    Image.new("L", (4, 4)).save(grey_jpeg, format="JPEG")
+    e = refused(lambda: codecs.decode_prob_png8(grey_jpeg.getvalue()), UnsupportedFormatError)
+    assert str(e) == "bytes are not an image of an accepted format (PNG)"

@@ -304,3 +304,100 @@ def test_ply_bytes(tmp_path):
     assert str(refused(lambda: ply_bytes(pts[:, :2]))) == "points must be [N, 3], got (2, 2)"
     assert str(refused(lambda: ply_bytes(pts[0]))) == "points must be [N, 3], got (3,)"
     assert str(refused(lambda: ply_bytes(pts, cols[:1]))) == "colors must be [N, 3] like points, got (1, 3)"
+
+
+# ----------------------------------------------------------------------------------------------
+# edge cases the mutation run found untested (docs/testing.md)
+
+
+def test_intrinsics_fy_zero_is_refused():
+    e = refused(lambda: Intrinsics(1, 0, 1, 1))
+    assert str(e) == "intrinsics fx and fy must be positive"
+
+
+def test_the_fit_on_a_large_offset_with_a_small_spread():
+    """Centring must be exact where the values sit far from 0 with a spread of a few ulps' hundreds: the
+    normal equations on uncentred or wrongly centred values lose the scale there."""
+    k = np.arange(1000)
+    x = (1000.0 + 1e-3 * ((k * 7919) % 1000) / 1000.0 * 40).astype(np.float32).reshape(25, 40)
+    depth = (100.0 + 0.5 * (x.astype(np.float64) - 1000.0) + 1e-5 * np.sin(k).reshape(25, 40)).astype(np.float32)
+    al = fit_scale_shift(x, depth, space="depth")
+    s, t, r = numpy_fit(x.ravel(), depth.ravel().astype(np.float64))
+    assert al.ok and al.scale == pytest.approx(s, rel=1e-6) and al.shift == pytest.approx(t, rel=1e-7)
+    assert al.residual_rms == pytest.approx(r, rel=1e-3)  # about 1e-5 m: a remainder of the mean would show
+
+
+def test_a_prediction_that_varies_by_a_few_ulps_is_constant():
+    x = np.full((10, 10), 0.5, np.float32)
+    x[:, ::2] = np.nextafter(np.float32(0.5), np.float32(1.0), dtype=np.float32)  # 1 ulp, on half the points
+    x[:, ::4] += np.float32(2 * 5.96e-8)
+    d, sensor = plane(10, 10)
+    al = fit_scale_shift(x, sensor)
+    assert (al.ok, al.reason) == (False, "degenerate fit: prediction is constant over the valid points")
+
+
+def test_every_refusal_keeps_the_space_and_the_count():
+    d, sensor = plane()
+    flat = fit_scale_shift(np.full(d.shape, 0.5, np.float32), sensor, space="depth")
+    assert (flat.space, flat.points_used) == ("depth", d.size)
+    assert math.isnan(flat.scale) and math.isnan(flat.shift) and math.isnan(flat.residual_rms)
+    few = fit_scale_shift(d, sensor, space="depth", min_points=d.size + 1)
+    assert (few.ok, few.space, few.points_used) == (False, "depth", d.size)
+    back = fit_scale_shift(d, sensor, space="depth")  # depth rises as disparity falls: a negative scale in depth
+    assert (back.ok, back.space, back.points_used) == (False, "depth", d.size) and back.scale < 0
+    level = fit_scale_shift(d, np.full(d.shape, 2.0, np.float32))  # a flat wall: scale exactly 0
+    assert (level.ok, level.scale, level.reason) == (False, 0.0, "degenerate fit: non-positive scale (0)")
+
+
+def test_masks_and_exclusions_may_be_integers_and_must_fit():
+    d, sensor = plane()
+    ex = np.zeros(d.shape, np.uint8)
+    ex[:, 10:] = 1
+    assert fit_scale_shift(d, sensor, ex) == fit_scale_shift(d, sensor, ex.astype(bool))
+    e = refused(lambda: fit_scale_shift(d, sensor, ex[:, :5]))
+    assert str(e) == "arrays must share one 2-D shape [H, W]: pred_disparity=(12, 16), sensor_depth=(12, 16), " \
+                     "exclude=(12, 5)"
+    s, a, m = scene()
+    np.testing.assert_array_equal(fuse_depth(s, a, m.astype(np.uint8)), fuse_depth(s, a, m))
+    np.testing.assert_array_equal(fuse_depth(s, a, m.astype(np.uint8), mode="fill"), fuse_depth(s, a, m, mode="fill"))
+    for bad in (dict(sensor_depth=s[:, :3]), dict(mask=m[:, :3])):
+        args = {"sensor_depth": s, "aligned": a, "mask": m, **bad}
+        e = refused(lambda: fuse_depth(args["sensor_depth"], a, args["mask"]))
+        assert str(e) == "arrays must share one 2-D shape [H, W]: " + ", ".join(
+            f"{k}={np.shape(v)}" for k, v in args.items())
+
+
+def test_outputs_are_float32_whatever_comes_in():
+    s, a, m = scene()
+    assert fuse_depth(s.astype(np.float64), a, m).dtype == np.float32
+    assert fuse_depth(s.astype(np.float64), a.astype(np.float64), None, mode="fill").dtype == np.float32
+    refused_fit = Alignment(float("nan"), float("nan"), 0, float("nan"), False)
+    assert aligned_depth(np.zeros((2, 2)), refused_fit).dtype == np.float32
+    assert aligned_depth(np.zeros((2, 2)), Alignment(1.0, 1.0, 9, 0.0, True)).dtype == np.float32
+
+
+def test_a_fit_that_reaches_zero_gives_no_depth_and_no_warnings():
+    import warnings
+
+    d = np.array([[0.5, 1.0]], np.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = aligned_depth(d, Alignment(1.0, -0.5, 9, 0.0, True))  # s * d + t = 0 at the first pixel
+        dep = aligned_depth(d, Alignment(1.0, -0.5, 9, 0.0, True, space="depth"))
+    assert np.isnan(out[0, 0]) and out[0, 1] == 2.0
+    assert np.isnan(dep[0, 0]) and dep[0, 1] == 0.5
+
+
+def test_max_depth_keeps_dropping_invalid_pixels():
+    depth = np.array([[0.0, -1.0, np.nan, 1.0, 5.0]], np.float32)
+    pts = backproject(depth, Intrinsics(1, 1, 0, 0), max_depth=2.0)
+    np.testing.assert_array_equal(pts, [[3.0, 0.0, 1.0]])
+
+
+def test_recover_returns_the_aligned_map_it_fused():
+    d, sensor = plane()
+    mask = np.zeros(d.shape, bool)
+    mask[3:6, 4:9] = True
+    g = recover_glass_depth(d, mask, sensor)
+    np.testing.assert_array_equal(g.aligned_depth, aligned_depth(d, g.alignment))
+    np.testing.assert_array_equal(g.fused_depth, fuse_depth(sensor, g.aligned_depth, mask))

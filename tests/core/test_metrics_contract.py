@@ -43,9 +43,9 @@ def test_eigen_crop():
     assert m.shape == (480, 640) and m.dtype == bool and EIGEN_CROP == (slice(45, 471), slice(41, 601))
     assert m.sum() == 426 * 560 and m[45, 41] and m[470, 600] and not m[44, 41] and not m[45, 40]
     assert not m[471, 600] and not m[470, 601]
-    for bad in ((481, 640), (480, 641), (640, 480)):
+    for bad in ((481, 640), (480, 641), (640, 480), (481, 640, 3)):
         with pytest.raises(InputError, match=r"^the Eigen crop is defined for 480x640 NYUv2 frames, got "
-                                             + re.escape(str(bad)) + "$"):
+                                             + re.escape(str(bad[:2])) + "$"):  # the frame's size only
             eigen_crop_mask(bad)
 
 
@@ -66,6 +66,9 @@ def test_align_affine_defaults_and_validity():
     good = np.isfinite(gt) & (gt > 0)
     np.testing.assert_allclose(out[good], gt[good], rtol=1e-5)  # depths below 1 m are valid too
     np.testing.assert_array_equal(out, align_affine(pred, gt, space="disparity"))  # the default space
+    near = np.array([[0.5, 0.8, 0.6, 0.0]], np.float32)  # every valid depth under a metre
+    np.testing.assert_allclose(align_affine(2.0 / np.where(near > 0, near, 1.0) + 1.0, near)[0, :3], near[0, :3],
+                               rtol=1e-5)
     d = align_affine(2.0 * gt + 1.0, gt, good, space="depth")
     np.testing.assert_allclose(d[good], gt[good], rtol=1e-5)
     with pytest.raises(InputError, match=r"^space must be 'depth' or 'disparity', got 'metres'$"):
@@ -104,6 +107,7 @@ def test_delta_thresholds_on_both_sides():
     assert delta_acc(pred, gt, v) == pytest.approx(2 / 7)  # < 1.25
     assert delta_acc(pred, gt, v, 1.25 ** 2) == pytest.approx(4 / 7)  # < 1.5625
     assert delta_acc(pred, gt, v, 2.1) == pytest.approx(6 / 7)  # a zero prediction is never within
+    assert delta_acc(np.zeros(2), np.zeros(2), np.ones(2, bool)) == 0.0  # 0 / 0: not within either, quietly
     s = depth_scores(pred, gt, v)
     assert (s.delta1, s.delta2, s.n_pixels) == (pytest.approx(2 / 7), pytest.approx(4 / 7), 7)
     assert s.abs_rel == pytest.approx(np.mean(np.abs(pred - 1)))
@@ -180,10 +184,12 @@ def test_segmentation_accumulator_without_negatives_or_without_glass():
     clean = SegmentationAccumulator()
     empty = np.zeros((1, 2), bool)
     clean.update(empty, empty)
+    clean.update(empty, empty)
     clean.update(glass, empty)  # a false alarm on a glass-free image
     r = clean.compute()
-    assert r.negatives_clean == 0.5 and math.isnan(r.glass_iou_glass_images) and r.n_glass_images == 0
-    assert r.to_dict() == {"glass_iou": 0.5, "miou": r.miou, "n_images": 2, "glass_iou_glass_images": r.to_dict()[
-        "glass_iou_glass_images"], "n_glass_images": 0, "negatives_clean": 0.5, "pooled_glass_iou": 0.0}
+    assert r.negatives_clean == pytest.approx(2 / 3) and math.isnan(r.glass_iou_glass_images) and r.n_glass_images == 0
+    assert r.to_dict() == {"glass_iou": pytest.approx(2 / 3), "miou": r.miou, "n_images": 3,
+                           "glass_iou_glass_images": r.to_dict()["glass_iou_glass_images"], "n_glass_images": 0,
+                           "negatives_clean": pytest.approx(2 / 3), "pooled_glass_iou": 0.0}
     assert set(SegScores(0.0, 0.0, 0).to_dict()) == {"glass_iou", "miou", "n_images", "glass_iou_glass_images",
                                                       "n_glass_images", "negatives_clean", "pooled_glass_iou"}

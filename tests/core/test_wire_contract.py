@@ -60,6 +60,8 @@ def test_the_metadata_of_every_output_in_every_encoding(rng, output, fmt):
     assert meta == expected_meta(output, fmt, a.shape)
     back = wire.decode_output(output, meta, blob)
     assert back.shape == a.shape and back.dtype == (bool if output == "mask" else np.float32)
+    if fmt in ("u8.zst", "f16.zst", "f32.zst", "u16.zst"):
+        assert codecs.decode_npy(blob).dtype == np.dtype(meta["dtype"])  # the blob holds what the metadata says
 
 
 def test_default_encodings_are_the_first_listed():
@@ -163,7 +165,7 @@ def test_json_form_of_one_output():
     assert wire.output_from_json({"encoding": "f32.zst"}) == ({"encoding": "f32.zst"}, b"")  # no data: empty
     assert wire.output_from_json({"encoding": "rle", "data": "PQ4"}) == ({"encoding": "rle"}, b"PQ4")
     with pytest.raises(CodecError) as ei:
-        wire.output_from_json({"encoding": "png1", "data": "not base64!"})
+        wire.output_from_json({"encoding": "png1", "data": "AP8=!!"})  # stray characters are not skipped
     assert ei.value.code == "decode_error" and str(ei.value).startswith("output data is not valid base64: ")
 
 
@@ -238,6 +240,10 @@ def test_container_refusals_say_what_is_wrong():
     assert str(refusal(message(len(head), head + b"xy"))) == "blob 'a' (0+3) lies outside the 2-byte body"
     head = b'{"blobs": {"a": {"offset": 2, "length": 1}}}'
     assert str(refusal(message(len(head), head + b"xy"))) == "blob 'a' (2+1) lies outside the 2-byte body"
+    head = b'{"blobs": {"a": {"offset": -1, "length": 1}}}'
+    assert str(refusal(message(len(head), head + b"xy"))) == "blob 'a' (-1+1) lies outside the 2-byte body"
+    head = b'{"blobs": {"a": {"offset": 0, "length": -1}}}'
+    assert str(refusal(message(len(head), head + b"xy"))) == "blob 'a' (0+-1) lies outside the 2-byte body"
     head = b'{"blobs": {"a": {"offset": "x", "length": 1}}}'
     assert str(refusal(message(len(head), head))) == "blob 'a' needs integer offset and length"
 
