@@ -138,6 +138,18 @@ class FakeService:
                 stray = {"seq": 998, "frame_id": "gone", "stamp": 2.5}
                 await ws.send(orjson.dumps({"type": "expired", "frame": stray, **stray}).decode())
                 await ws.send(result_body(header, blobs))
+            elif action == "stray-error":  # an error for a frame this client never sent, then the result
+                stray = {"seq": 997, "frame_id": "other", "stamp": 3.5}
+                await ws.send(orjson.dumps({"type": "error", "frame": stray, **stray, "error": {
+                    "code": "queue_full", "message": "full", "retryable": True}}).decode())
+                await ws.send(result_body(header, blobs))
+            elif action == "bare-expired":  # a status that names the frame by its seq alone
+                await ws.send(orjson.dumps({"type": "expired", "seq": header.get("seq")}).decode())
+            elif action == "huge":  # one message just over the client's 64 MiB limit
+                try:
+                    await ws.send(b"\0" * ((64 << 20) + 1))
+                except Exception:  # the client closes the link on it
+                    return
             elif action == "edge":  # the maps at a 6x8 model size, as the service answers resolution=model
                 await ws.send(edge_body(header))
             elif action == "noise":  # an unknown message and a pong nobody asked for, then the result
@@ -838,3 +850,242 @@ async def test_edge_fusion_asks_the_info_of_the_streams_own_origin(monkeypatch):
         with pytest.raises(SilicaClientError, match="^edge fusion needs .*: 503 busy$"):
             await AsyncStream(base, edge_fusion=True, depth_units="m").start()
     assert asked == ["https://robot.example:8443/v1/info", "http://10.0.0.2:8000/v1/info"]
+
+
+# ----------------------------------------------------------------------------------------------
+# what a robot sees at the edges: defaults, the link's limits and timeouts, replies that name a frame
+# only in part, edge fusion's options (issue 17: each test from a mutant the suite let through)
+
+
+async def test_before_start_the_stream_has_no_model_facts_and_closes_cleanly():
+    s = AsyncStream("http://h")
+    assert s.server_model == {} and s.server_model.get("processing_resolution") is None
+    await s.close()  # never started: nothing to stop, and the iteration ends
+    assert await s.next_event(timeout=BOUND_S) is None
+
+
+async def test_close_leaves_no_task_behind_and_the_stream_disconnected(service):
+    s = AsyncStream(service.url)
+    await s.start()
+    assert s.connected and any(t.get_name() == "silica-stream" for t in asyncio.all_tasks())
+    await s.close()
+    assert not s.connected
+    assert not any(t.get_name() == "silica-stream" for t in asyncio.all_tasks())  # its task ended with close()
+
+
+async def test_images_are_sent_as_jpeg_of_quality_90_by_default(service):
+    async with AsyncStream(service.url) as s:
+        s.send(RGB)
+        await next_event(s)
+    assert service.frames[0][1]["image"] == codecs.encode_jpeg(RGB, quality=90)  # docs/sdk.md: default 90
+
+
+async def test_the_image_goes_as_given_unless_the_models_size_is_asked_for(service):
+    ready = {"type": "ready", "session_id": "s1", "config": {}, "model": {"processing_resolution": 16}}
+    service.hellos = [dict(ready)]
+    async with AsyncStream(service.url, image_encoding="png") as s:  # the service says its size; not asked
+        assert s.server_model == {"processing_resolution": 16}
+        s.send(RGB)
+        await next_event(s)
+    assert codecs.decode_image(service.frames[0][1]["image"]).shape == (24, 32, 3)
+
+
+async def test_float16_depth_arrays_are_converted_to_metres_in_float64(service):
+    """A float16 depth map in millimetres: its metres are the exact quotient rounded once (float32 on the
+    wire), not a float16 division (1234 / 1000 in float16 is 1.234375)."""
+    depth_mm = np.full((24, 32), 1234.0, np.float16)
+    async with AsyncStream(service.url, depth_units="mm", depth_encoding="npy") as s:
+        s.send(RGB, depth_mm)
+        await next_event(s)
+    got = codecs.decode_depth_npy(service.frames[0][1]["depth"])
+    assert got.dtype == np.float32 and got[3, 3] == np.float32(1.234)
+
+
+async def test_a_status_naming_its_frame_by_seq_alone_keeps_the_tags_the_frame_was_sent_with(service):
+    service.script = ["bare-expired"]
+    async with AsyncStream(service.url) as s:
+        s.send(RGB, frame_id="cam/7", stamp=77.5)
+        ev = await next_event(s)
+    assert (ev.kind, ev.seq, ev.frame_id, ev.stamp) == ("expired", 0, "cam/7", 77.5) and ev.error is None
+
+
+async def test_an_error_for_a_frame_not_in_flight_carries_the_services_error(service):
+    service.script = ["stray-error"]
+    async with AsyncStream(service.url) as s:
+        s.send(RGB, frame_id="mine")
+        stray, mine = await next_event(s), await next_event(s)
+    assert (stray.kind, stray.seq, stray.frame_id, stray.stamp) == ("error", 997, "other", 3.5)
+    assert stray.error == {"code": "queue_full", "message": "full", "retryable": True}
+    assert (mine.kind, mine.frame_id) == ("result", "mine") and s.stats["error"] == 1 and s.stats["result"] == 1
+
+
+async def test_the_socket_limits_and_keepalive_asked_of_websockets(service, monkeypatch):
+    """64 MiB messages at most, the handshake bounded by connect_timeout, a WebSocket ping every 10 s and
+    the link declared dead 20 s without its pong."""
+    import websockets.asyncio.client as wsc
+
+    real, asked = wsc.connect, []
+
+    def connect(url, **kw):
+        asked.append((url, kw))
+        return real(url, **kw)
+
+    monkeypatch.setattr(wsc, "connect", connect)
+    async with AsyncStream(service.url, connect_timeout=3.5, api_key="k2") as s:
+        pass
+    assert asked == [(s.url, {"additional_headers": {"Authorization": "Bearer k2", "X-API-Key": "k2"},
+                              "max_size": 64 << 20, "open_timeout": 3.5, "ping_interval": 10, "ping_timeout": 20})]
+
+
+async def test_a_message_over_64_mib_drops_the_link_and_the_stream_reconnects(service):
+    service.script = ["huge"]
+    async with AsyncStream(service.url) as s:
+        s.send(RGB, frame_id="big")
+        ev = await next_event(s)
+        assert (ev.kind, ev.frame_id) == ("lost", "big")  # refused unread: its reply died with the link
+        await until(lambda: s.connects == 2, "reconnected")
+        s.send(RGB)
+        assert (await next_event(s)).kind == "result"
+    assert service.connections == 2
+
+
+async def test_a_service_that_never_answers_the_config_is_tried_again_after_connect_timeout(service):
+    service.hellos = [{"type": "silent"}] * 100
+    s = AsyncStream(service.url, connect_timeout=0.2)
+    await s.start(wait=False)
+    await until(lambda: service.connections >= 3, "two more tries after the silent ones")
+    await s.close()
+    assert not s.connected and s.connects == 0
+
+
+async def test_a_handshake_that_never_completes_is_abandoned_after_connect_timeout():
+    """A TCP peer that accepts and never speaks WebSocket: each try gives up after connect_timeout."""
+    accepted = []
+
+    async def mute(reader, writer):
+        accepted.append(1)
+        await reader.read()  # until the client gives up
+        writer.close()
+
+    server = await asyncio.start_server(mute, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    s = AsyncStream(f"http://127.0.0.1:{port}", connect_timeout=0.2)
+    try:
+        await s.start(wait=False)
+        await until(lambda: len(accepted) >= 3, "two more tries after the first handshake hung")
+    finally:
+        await s.close()
+        server.close()
+
+
+async def test_edge_fusion_gives_up_on_an_info_request_after_connect_timeout():
+    import httpx
+
+    async def mute(reader, writer):
+        await reader.read()
+        writer.close()
+
+    server = await asyncio.start_server(mute, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    s = AsyncStream(f"http://127.0.0.1:{port}", edge_fusion=True, depth_units="m", connect_timeout=0.2)
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(httpx.TimeoutException):
+            await s.start()
+    finally:
+        server.close()
+    assert time.monotonic() - t0 < 4.0  # its own 0.2 s, not httpx's default 5 s
+
+
+async def test_edge_fusion_quotes_at_most_200_characters_of_a_refusal(monkeypatch):
+    import httpx
+
+    async def get(self, url, **kw):  # noqa: ARG001 (httpx's signature)
+        return httpx.Response(502, text="x" * 300)
+
+    monkeypatch.setattr(httpx.AsyncClient, "get", get)
+    with pytest.raises(SilicaClientError) as ei:
+        await AsyncStream("http://gw", edge_fusion=True, depth_units="m").start()
+    assert str(ei.value) == "edge fusion needs http://gw/v1/info: 502 " + "x" * 200
+
+
+async def test_edge_fusion_rewrites_only_the_scheme_of_the_streams_url(monkeypatch):
+    """A path that itself holds a ws:// or wss:// text (a relay's) is kept as it is."""
+    import httpx
+
+    asked = []
+
+    async def get(self, url, **kw):  # noqa: ARG001 (httpx's signature)
+        asked.append(url)
+        return httpx.Response(503, text="busy")
+
+    monkeypatch.setattr(httpx.AsyncClient, "get", get)
+    for base in ("http://gw/relay/ws://inner/ws://x", "https://gw/relay/wss://inner/wss://x"):
+        with pytest.raises(SilicaClientError):
+            await AsyncStream(base, edge_fusion=True, depth_units="m").start()
+    assert asked == ["http://gw/relay/ws://inner/ws://x/v1/info", "https://gw/relay/wss://inner/wss://x/v1/info"]
+
+
+async def test_edge_fusion_keeps_only_the_outputs_asked_for_and_fuses_as_asked(service):
+    service.info = {"outputs": {"glass_prob": {}, "depth_map": {}}}
+    service.script = ["edge", "edge"]
+    depth_m = np.linspace(0.5, 3.0, 24 * 32, dtype=np.float32).reshape(24, 32)
+    depth_m[0, 0] = 0.0  # no reading there
+    async with AsyncStream(service.url, edge_fusion=True, depth_units="m", intrinsics=(30, 31, 16, 12),
+                           outputs=["fused_depth"], fusion="fill") as s:
+        s.send(RGB, depth_m)
+        ev = await next_event(s)
+    assert ev.kind == "result", ev.error
+    assert set(ev.result.outputs) == {"fused_depth"}  # no mask, no points: not asked for
+    assert ev.result.header["fusion"]["mode"] == "fill"  # as asked, not the default
+    async with AsyncStream(service.url, edge_fusion=True, depth_units="m", outputs=["fused_depth"]) as s:
+        s.send(RGB, depth_m)
+        ev = await next_event(s)
+    assert ev.result.header["fusion"]["mode"] == "replace"
+
+
+async def test_a_frame_edge_fusion_cannot_fuse_does_not_cost_the_connection(service):
+    service.info = {"outputs": {"glass_prob": {}, "depth_map": {}}}
+    service.script = ["result", "edge"]  # the first answer has no maps: fusion fails for it
+    async with AsyncStream(service.url, edge_fusion=True, depth_units="m") as s:
+        s.send(RGB, np.ones((24, 32)), frame_id="a")
+        assert (await next_event(s)).kind == "error"
+        s.send(RGB, np.ones((24, 32)), frame_id="b")
+        ev = await next_event(s)
+        assert (ev.kind, ev.frame_id) == ("result", "b") and s.connects == 1
+    assert service.connections == 1
+
+
+async def test_the_backoff_is_the_capped_exponential_times_the_drawn_jitter(service):
+    busy = {"type": "error", "error": {"code": "not_ready", "message": "loading", "retryable": True}}
+    service.hellos = [busy, busy]
+    s = AsyncStream(service.url, max_backoff=1.0)
+    drawn = []
+
+    def uniform(a, b):
+        drawn.append((a, b))
+        return 3.0  # a factor no real draw gives: only a product waits this long
+
+    s._rng.uniform = uniform
+    t0 = time.monotonic()
+    async with s:
+        assert s.connects == 1 and service.connections == 3
+    assert time.monotonic() - t0 >= (0.05 + 0.1) * 3.0 and drawn == [(0.5, 1.0)] * 2
+
+
+def test_sync_send_stamps_the_frame_when_it_is_called_not_when_the_thread_gets_to_it(service):
+    with Stream(service.url) as s:
+        busy, go = threading.Event(), threading.Event()
+
+        def block():
+            busy.set()
+            go.wait(BOUND_S)
+
+        s._loop.call_soon_threadsafe(block)  # the stream's thread is busy
+        assert busy.wait(BOUND_S)
+        t0 = time.time()
+        s.send(RGB)
+        t1 = time.time()
+        go.set()
+        ev = s.get(timeout=BOUND_S)
+    assert t0 <= ev.stamp <= t1
