@@ -1089,3 +1089,53 @@ def test_sync_send_stamps_the_frame_when_it_is_called_not_when_the_thread_gets_t
         go.set()
         ev = s.get(timeout=BOUND_S)
     assert t0 <= ev.stamp <= t1
+
+
+def recording_sleeps(monkeypatch) -> list:
+    """asyncio.sleep records what it was asked to sleep (and sleeps at most 1 ms)."""
+    slept, real = [], asyncio.sleep
+
+    async def sleep(delay, *a, **kw):
+        slept.append(delay)
+        return await real(min(delay, 0.001), *a, **kw)
+
+    monkeypatch.setattr("silica_client.stream.asyncio.sleep", sleep)
+    return slept
+
+
+async def test_close_with_drain_polls_for_the_replies_every_10_ms(service, monkeypatch):
+    service.script = ["hold"]
+    async with AsyncStream(service.url) as s:
+        s.send(RGB)
+        await until(lambda: s.in_flight == 1)
+        slept = recording_sleeps(monkeypatch)
+        closing = asyncio.create_task(s.close(drain=BOUND_S))
+        await until(lambda: slept.count(0.01) >= 2, "close waiting for the reply")
+        await asyncio.to_thread(service.release)
+        await asyncio.wait_for(closing, BOUND_S)
+        monkeypatch.undo()
+    assert max(slept) == 0.01 and (await next_event(s)).kind == "result"
+
+
+async def test_close_without_drain_does_not_wait_for_replies(service, monkeypatch):
+    service.script = ["hold"]
+    s = AsyncStream(service.url)
+    await s.start()
+    s.send(RGB, frame_id="h")
+    await until(lambda: s.in_flight == 1)
+    slept = recording_sleeps(monkeypatch)
+    await s.close()
+    monkeypatch.undo()
+    assert 0.01 not in slept and (await next_event(s)).kind == "lost"
+
+
+def test_sync_close_without_drain_does_not_wait_for_replies(service, monkeypatch):
+    service.script = ["hold"]
+    s = Stream(service.url)
+    s.start()
+    s.send(RGB)
+    wait_for(lambda: s.stream.in_flight == 1)
+    slept = recording_sleeps(monkeypatch)
+    s.close()
+    monkeypatch.undo()
+    assert 0.01 not in slept and s.get(timeout=BOUND_S).kind == "lost"
