@@ -1139,3 +1139,21 @@ def test_sync_close_without_drain_does_not_wait_for_replies(service, monkeypatch
     s.close()
     monkeypatch.undo()
     assert 0.01 not in slept and s.get(timeout=BOUND_S).kind == "lost"
+
+
+async def test_ping_waits_5_s_for_its_pong_and_close_5_s_for_the_connection_to_end(service, monkeypatch):
+    """The bounds, as asked of asyncio.wait_for: a ping's default timeout, and how long close() waits for the
+    connection task before cancelling it."""
+    bounds, real_wait_for = [], asyncio.wait_for
+
+    def recording_wait_for(aw, timeout):
+        bounds.append((getattr(aw, "get_name", lambda: type(aw).__name__)(), timeout))
+        return real_wait_for(aw, timeout)
+
+    s = AsyncStream(service.url)
+    await s.start()
+    monkeypatch.setattr("silica_client.stream.asyncio.wait_for", recording_wait_for)
+    await s.ping()
+    await s.close()
+    monkeypatch.undo()
+    assert ("Future", 5.0) in bounds and ("silica-stream", 5.0) in bounds
