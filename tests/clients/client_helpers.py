@@ -7,6 +7,9 @@ derived from it (so a wrong encoding on either side fails a test), and can be sc
 
 from __future__ import annotations
 
+import asyncio
+import time
+
 import numpy as np
 import orjson
 from starlette.applications import Starlette
@@ -57,6 +60,18 @@ class ContractServer:
 # ----------------------------------------------------------------------------------------------
 # the real app: in-process (ASGI) and on loopback (uvicorn in a thread)
 
+
+
+BOUND_S = 60.0  # the most any wait on a state may take (a loaded machine only makes the tests slower)
+
+
+async def async_wait_until(cond, what: str, timeout: float = BOUND_S) -> None:
+    """Poll ``cond()`` while the loop runs (a state the test waits for, not a time); fails after ``timeout`` s."""
+    end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError(f"{what}: not reached in {timeout} s")
+        await asyncio.sleep(0.005)
 
 
 def make_app(pipeline, **overrides):

@@ -8,7 +8,7 @@ import threading
 
 import numpy as np
 import pytest
-from client_helpers import make_app
+from client_helpers import BOUND_S, async_wait_until, make_app
 from PIL import Image
 
 from app.testing.loopback import LoopbackServer
@@ -33,28 +33,49 @@ def frame(shared_data):
 
 
 @pytest.fixture(scope="module")
-def slow(small_pipeline):
-    """The real app whose model takes 0.3 s a call: frames pile up if the client lets them."""
-    proxy = ProxyPipeline(small_pipeline, delay=0.3)
+def gated(small_pipeline):
+    """The real app whose model a test can hold (a gate, not a delay): frames pile up while it is held."""
+    proxy = ProxyPipeline(small_pipeline, gate_timeout=BOUND_S)
     with LoopbackServer(make_app(proxy)) as srv:
+        srv.proxy = proxy
         yield srv
 
 
-def _window_run(url, frame, window, n=12):
-    """Send ``n`` frames back to back; the largest number in flight seen, and every frame's outcome."""
+def _window_run(srv, frame, window, n=12):
+    """The first frame held inside the model, then ``n - 1`` more sent one after the other (unbounded: each
+    once the one before is written); once the older ones have settled on the client (dropped unsent) or the
+    server (superseded), the model is let go.
+    Returns the largest number in flight seen and every frame's outcome."""
+    proxy = srv.proxy
 
     async def run():
         rgb, mm = frame
         seen, kinds = 0, {}
-        async with AsyncStream(url, outputs=["mask"], depth_units="mm", max_in_flight=window, deadline_ms=20000) as s:
-            for _ in range(n):
+        entered = len(proxy.calls)
+        proxy.hold()
+        try:
+            async with AsyncStream(srv.url, outputs=["mask"], depth_units="mm", max_in_flight=window,
+                                   deadline_ms=60000) as s:
                 s.send(rgb, mm)
-                for _ in range(5):  # let the sender run
-                    await asyncio.sleep(0)
+                await async_wait_until(lambda: len(proxy.calls) == entered + 1, "the first frame in the model")
+                for i in range(2, n + 1):
+                    s.send(rgb, mm)
+                    for _ in range(5):  # let the sender run
+                        await asyncio.sleep(0)
+                    if window is None:  # the next frame comes once this one is written (the outbox has one slot)
+                        await async_wait_until(lambda: s.stats["sent"] == i, f"frame {i} written")
+                    seen = max(seen, s.in_flight)
+                if window == 1:  # the window stayed full: the newest frame waits in the outbox, the others dropped
+                    assert s.stats["sent"] == 1 and s.stats["dropped"] == n - 2, s.stats
+                else:  # every frame written: the server supersedes each queued one with the next
+                    await async_wait_until(lambda: s.stats["superseded"] == n - 2, "stale frames superseded")
+                    assert s.stats["dropped"] == 0, s.stats
                 seen = max(seen, s.in_flight)
-                await asyncio.sleep(0.05)
-                seen = max(seen, s.in_flight)
-            await s.close(drain=20.0)
+                assert len(proxy.calls) == entered + 1  # nothing else reached the model meanwhile
+                proxy.release()
+                await s.close(drain=BOUND_S)
+        finally:
+            proxy.release()
         async for ev in s:
             kinds[ev.kind] = kinds.get(ev.kind, 0) + 1
         return seen, kinds
@@ -62,15 +83,14 @@ def _window_run(url, frame, window, n=12):
     return asyncio.run(run())
 
 
-def test_the_window_bounds_frames_sent_but_unanswered(slow, frame):
-    seen, kinds = _window_run(slow.url, frame, window=1)
+def test_the_window_bounds_frames_sent_but_unanswered(gated, frame):
+    seen, kinds = _window_run(gated, frame, window=1)
     assert seen == 1
-    assert kinds.get("result", 0) >= 2 and kinds.get("dropped", 0) >= 6  # newer frames replaced the waiting one
-    assert sum(kinds.values()) == 12  # every frame accounted for
-    seen, kinds = _window_run(slow.url, frame, window=None)
+    # newer frames replaced the waiting one: the held frame and the newest are answered, the ten between dropped
+    assert kinds == {"result": 2, "dropped": 10}, kinds
+    seen, kinds = _window_run(gated, frame, window=None)
     # unbounded: every frame is written as it comes (none dropped here); the server supersedes the stale ones
-    assert kinds.get("dropped", 0) == 0 and kinds.get("superseded", 0) >= 6, kinds
-    assert sum(kinds.values()) == 12
+    assert seen > 1 and kinds == {"result": 2, "superseded": 10}, kinds
 
 
 @pytest.mark.parametrize("encoding", ["u16.zst", "jxl16", "npy"])

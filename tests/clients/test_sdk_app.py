@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import time
 
 import httpx
 import numpy as np
 import pytest
-from client_helpers import make_app
+from client_helpers import BOUND_S, async_wait_until, make_app
 from expected_depth import K, check, expected, glass_scene
 
+from app.testing.pipeline_proxy import ProxyPipeline
 from silica_client import AsyncSilicaClient, AuthError, BadRequestError, RetryPolicy, ServiceUnavailable, SilicaClient
 from silica_client.asgi import SyncASGITransport, lifespan
 from silica_core.wire.io import read_depth, read_image
@@ -120,23 +122,71 @@ def test_api_key(small_pipeline, data_dir):
         assert c.predict(img).mask.shape == (120, 160)
 
 
+class _Recording(httpx.ASGITransport):
+    """The in-process transport, keeping the status of every /v1/predict answer it carried."""
+
+    def __init__(self, app):
+        super().__init__(app)
+        self.statuses: list[int] = []
+
+    async def handle_async_request(self, request):
+        response = await super().handle_async_request(request)
+        if request.url.path == "/v1/predict":
+            self.statuses.append(response.status_code)
+        return response
+
+
 async def test_async_client_queue_full_503_then_retries(small_pipeline, data_dir):
-    app = make_app(small_pipeline, max_queue=1, max_batch_size=1, retry_after_s=0)
+    """One frame held inside the model (a gate, not a delay) and one queued: the next requests are refused
+    503 queue_full at once, while the model is still held; clients with a retry policy that met the full
+    queue come back after the model is let go and are answered."""
+    proxy = ProxyPipeline(small_pipeline, hold=True, gate_timeout=BOUND_S)
+    app = make_app(proxy, max_queue=1, max_batch_size=1, retry_after_s=0)
     img = (data_dir / "rgbd" / "tum_color.png").read_bytes()
+    policy = RetryPolicy(max_retries=200, backoff_base=0.02, backoff_max=0.2)
+    tasks: list[asyncio.Task] = []
     async with lifespan(app):
-        tr = httpx.ASGITransport(app)
-        async with AsyncSilicaClient("http://silica", transport=tr, retry=0) as c:
-            while not await c.ready():
-                await asyncio.sleep(0.02)
-            got = await asyncio.gather(*(c.predict(img) for _ in range(6)), return_exceptions=True)
-            full = [g for g in got if isinstance(g, ServiceUnavailable)]
-            assert full and all(g.code == "queue_full" and g.retry_after == 0 for g in full)
-            assert all(not isinstance(g, Exception) or isinstance(g, ServiceUnavailable) for g in got)
-        policy = RetryPolicy(max_retries=50, backoff_base=0.02, backoff_max=0.2)
-        async with AsyncSilicaClient("http://silica", transport=tr, retry=policy) as c:
-            got = await asyncio.gather(*(c.predict(img, outputs="mask") for _ in range(6)))
-            assert all(r.mask.shape == (480, 640) for r in got)
-            assert max(r.attempts for r in got) > 1  # someone met the full queue and came back
+        scheduler = app.state.runtime.service.scheduler
+        tr = _Recording(app)
+        retry_trs = [_Recording(app) for _ in range(3)]
+        try:
+            async with AsyncSilicaClient("http://silica", transport=tr, retry=0) as c:
+                end = time.monotonic() + BOUND_S
+                while not await c.ready():
+                    assert time.monotonic() < end, "the app never got ready"
+                    await asyncio.sleep(0.02)
+                tasks.append(asyncio.create_task(c.predict(img)))
+                await async_wait_until(lambda: len(proxy.calls) == 1, "one frame in the model")
+                tasks.append(asyncio.create_task(c.predict(img)))
+                await async_wait_until(lambda: scheduler.depth == 1, "one frame queued")
+                full = await asyncio.gather(*(c.predict(img) for _ in range(4)), return_exceptions=True)
+                assert proxy.held and scheduler.depth == 1 and len(proxy.calls) == 1  # refused while held
+                for g in full:
+                    assert isinstance(g, ServiceUnavailable), g
+                    assert g.code == "queue_full" and g.retry_after == 0 and g.attempts == 1
+                clients = [AsyncSilicaClient("http://silica", transport=t, retry=policy) for t in retry_trs]
+                try:
+                    tasks += [asyncio.create_task(rc.predict(img, outputs="mask")) for rc in clients]
+                    # every retrying client has met the full queue at least once before the model is let go
+                    await async_wait_until(lambda: all(503 in t.statuses for t in retry_trs),
+                                           "each retrying client refused once")
+                    assert proxy.held
+                    proxy.release()
+                    got = await asyncio.wait_for(asyncio.gather(*tasks), BOUND_S)
+                finally:
+                    for rc in clients:
+                        await rc.aclose()
+        finally:
+            proxy.release()  # a failing test never leaves the model thread waiting on the gate
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+    first, queued, *retried = got
+    assert first.attempts == queued.attempts == 1 and tr.statuses == [503, 503, 503, 503, 200, 200]
+    assert all(r.mask.shape == (480, 640) for r in got)
+    for r, t in zip(retried, retry_trs):
+        assert r.attempts == len(t.statuses) > 1 and t.statuses[-1] == 200 and set(t.statuses[:-1]) == {503}
+    assert len(proxy.calls) == 5  # the held one, the queued one and the three that came back
 
 
 def test_keep_alive_reuses_one_connection(served, data_dir):

@@ -30,6 +30,24 @@ def _entries(cluster, prefix: str) -> list[dict]:
     return [e for e in cluster.access_entries() if e["rid"].startswith(prefix)]
 
 
+def _upgrades(cluster) -> list[dict]:
+    return [e for e in cluster.access_entries() if e["request"].startswith("GET /v1/stream") and e["status"] == 101]
+
+
+def _wait_in_rotation(cluster, node, timeout: float = 30.0) -> None:
+    """Requests through nginx until one is answered by ``node``: nginx takes a replica it marked failed back
+    only after its fail_timeout (2 s), and then only when a request is sent to it; a state, not a time."""
+    tag = "back-" + uuid.uuid4().hex[:8]
+    deadline = time.monotonic() + timeout
+    with httpx.Client(base_url=cluster.url, timeout=10) as http:
+        for i in range(10**6):
+            http.get("/healthz", headers={"X-Request-ID": f"{tag}-{i}"})
+            if any(node.addr in e["upstream"] and e["status"] == 200 for e in _entries(cluster, tag)):
+                return
+            assert time.monotonic() < deadline, f"nginx sent nothing to {node.name} for {timeout} s"
+            time.sleep(0.05)
+
+
 def test_http_reaches_both_replicas(cluster):
     tag = "http-" + uuid.uuid4().hex[:8]
     with httpx.Client(base_url=cluster.url, timeout=30) as http:
@@ -49,6 +67,7 @@ def test_websocket_upgrade_through_nginx_reaches_both_replicas(cluster):
     from websockets.sync.client import connect
 
     sessions = []
+    upgrades_before = len(_upgrades(cluster))
     for s in range(4):
         with connect(cluster.ws_url, open_timeout=10, close_timeout=5, max_size=2**24) as ws:
             ws.send(orjson.dumps({"outputs": ["mask", "disparity"], "deadline_ms": 30000}).decode())
@@ -62,9 +81,11 @@ def test_websocket_upgrade_through_nginx_reaches_both_replicas(cluster):
                 assert head["outputs"]["mask"]["shape"] == [H, W]
             ws.send('{"type": "ping"}')
             assert orjson.loads(ws.recv(timeout=10))["type"] == "pong"
-    time.sleep(0.2)  # nginx writes the 101 line when the tunnel closes
-    upgrades = [e for e in cluster.access_entries() if e["request"].startswith("GET /v1/stream") and e["status"] == 101]
-    assert len(upgrades) >= 4
+    # nginx writes the 101 line when the tunnel closes: wait for the four sessions' lines, not for a time
+    deadline = time.monotonic() + 30
+    while len(upgrades := _upgrades(cluster)) < upgrades_before + 4:
+        assert time.monotonic() < deadline, f"{len(upgrades) - upgrades_before} of 4 upgrade lines logged"
+        time.sleep(0.02)
     assert set(e["upstream"] for e in upgrades[-4:]) == set(cluster.by_addr())
     # each replica counted its own sessions' frames
     for node in cluster.nodes:
@@ -207,7 +228,7 @@ def test_sigterm_one_replica_under_load_loses_nothing(cluster):
     print(f"\nSIGTERM r1 under load: {len(results)} requests, 0 errors, {retried} retried by the SDK, "
           f"r1 statuses {dict(on_r1)}, exit {code} after {exit_s:.2f} s")
     cluster.restart(r1)
-    time.sleep(2.5)  # nginx's fail_timeout for r1 (2 s) runs out
+    _wait_in_rotation(cluster, r1)  # the next test kills r1 while it serves
 
 
 def test_sigkill_one_replica_under_load_only_its_in_flight_fail_and_are_retried(cluster):

@@ -48,8 +48,9 @@ def test_sigterm_answers_every_accepted_request_then_exits():
                 queued = _gauge((await http.get("/metrics")).text, "silica_queue_depth")
                 t_sig = time.monotonic()
                 node.proc.send_signal(signal.SIGTERM)
-                await asyncio.sleep(0.1)
-                ready = await http.get("/readyz")
+                while (ready := await http.get("/readyz")).status_code == 200:  # until the signal is handled
+                    assert time.monotonic() < t_sig + 20, "still ready 20 s after SIGTERM"
+                    await asyncio.sleep(0.01)
                 late = await http.post("/v1/predict", files={"image": ("a.jpg", image, "image/jpeg")})
                 answers = await asyncio.gather(*work)
                 return t_sig, queued, ready, late, answers

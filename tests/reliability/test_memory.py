@@ -33,8 +33,10 @@ def test_bombs_leave_no_memory_behind():
                 for case in cases:
                     assert not check_response(case, send_case(http, case)), case.name
                     after.append(round(rss_mb(node.proc.pid) - base, 1))
-            time.sleep(0.5)
-            end = rss_mb(node.proc.pid) - base
+            # the last answer is sent before its buffers are freed: wait (bounded) for the RSS to come back down
+            deadline = time.monotonic() + 10
+            while (end := rss_mb(node.proc.pid) - base) >= 60 and time.monotonic() < deadline:
+                time.sleep(0.05)
             assert http.post("/v1/predict", files={"image": ("a.png", png(), "image/png")}).status_code == 200
     print(f"\nRSS growth after each of {len(after)} bombs (MB): {after}; at the end {end:.1f} MB")
     assert max(after) < 400, after  # one bomb's transient buffer at most, never several held at once
