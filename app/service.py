@@ -19,17 +19,18 @@ import numpy as np
 from silica_core import wire
 from silica_core.errors import CodecError, InputError, UnsupportedFormatError, depth_size_mismatch
 from silica_core.maths.frame import check_sensor_depth, process_frame
-from silica_core.maths.geometry import Intrinsics
+from silica_core.maths.geometry import Intrinsics, SensorDepth
+from silica_core.maths.units import UnitDepth
 from silica_core.wire.codecs import (
     JXL_MAGICS,
     NPY_MAGIC,
     PNG_MAGIC,
     ZSTD_MAGIC,
-    decode_depth_jxl,
     decode_depth_npy,
-    decode_depth_png16,
     decode_image,
     decode_image_at_least,
+    decode_units_jxl,
+    decode_units_png16,
 )
 from silica_core.wire.options import FrameFields
 
@@ -169,7 +170,7 @@ class Decoded:
     prepared: Any  # silica_core.model.pipeline.PreparedImage
     height: int
     width: int
-    sensor: Optional[np.ndarray]
+    sensor: Optional[SensorDepth]  # a 16-bit frame stays integer units (UnitDepth)
     outputs: tuple[str, ...]
     options: FrameOptions
     decode_s: float
@@ -228,17 +229,19 @@ class Service:
 
     # --- 1. decode (thread pool)
 
-    def _decode_depth(self, data: bytes, scale: float, image_hw: tuple[int, int]) -> np.ndarray:
+    def _decode_depth(self, data: bytes, scale: float, image_hw: tuple[int, int]) -> SensorDepth:
+        """Integer depth (PNG, JPEG XL, an 8/16-bit .npy) as its units, a float .npy as metres."""
         if data.startswith(PNG_MAGIC):
-            return decode_depth_png16(data, scale, max_pixels=self.settings.max_pixels)
+            return UnitDepth(decode_units_png16(data, max_pixels=self.settings.max_pixels), scale)
         if data.startswith((ZSTD_MAGIC, NPY_MAGIC)):
             # the header is checked before inflating: at most a float64 map of 64x the image's pixels (an
             # image sent downsized to the model's size, up to 8x per side)
             # the header's size is checked first: the image's, or the image's at up to MAX_DOWNSIZE per side
             limit = min(self.settings.max_pixels, image_hw[0] * image_hw[1] * MAX_DOWNSIZE ** 2)
-            return decode_depth_npy(data, shape=lambda hw: frame_size(image_hw, hw), max_bytes=limit * 8, scale=scale)
+            return decode_depth_npy(data, shape=lambda hw: frame_size(image_hw, hw), max_bytes=limit * 8, scale=scale,
+                                    keep_units=True)
         if data.startswith(JXL_MAGICS):
-            return decode_depth_jxl(data, scale, max_pixels=self.settings.max_pixels)
+            return UnitDepth(decode_units_jxl(data, max_pixels=self.settings.max_pixels), scale)
         raise UnsupportedFormatError("depth must be a 16-bit PNG or a lossless JPEG XL (depth_scale units per "
                                      "metre), a uint16 .npy(.zst) of the same units, or a float32 .npy(.zst) in "
                                      "metres")
@@ -288,12 +291,12 @@ class Service:
                             want_points=want_points, point_stride=self.settings.point_stride, space=pred.depth_kind,
                             fusion=decoded.options.fusion)
         t1 = time.perf_counter()
-        arrays = {"mask": pred.mask, "glass_prob": pred.glass_prob, "disparity": pred.disparity,
-                  "depth_map": pred.depth_map,
-                  "aligned_depth": res.aligned_depth, "fused_depth": res.fused_depth, "points": res.points}
+        arrays = {"mask": lambda: pred.mask, "glass_prob": lambda: pred.glass_prob, "disparity": lambda: pred.disparity,
+                  "depth_map": lambda: pred.depth_map, "aligned_depth": lambda: res.aligned_depth,
+                  "fused_depth": lambda: res.fused, "points": lambda: res.points}  # made only when asked for
         metas, blobs = {}, {}
         for name in decoded.outputs:
-            metas[name], blobs[name] = wire.encode_output(name, arrays[name], decoded.options.formats.get(name))
+            metas[name], blobs[name] = wire.encode_output(name, arrays[name](), decoded.options.formats.get(name))
         t2 = time.perf_counter()
         self.metrics.observe_stage("postprocess", t1 - t0)
         self.metrics.observe_stage("encode", t2 - t1)

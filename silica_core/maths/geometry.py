@@ -3,7 +3,9 @@
 Pure numpy functions. Conventions:
 
 - depth maps are float32 metres ``[H, W]`` with NaN = invalid (REP 118); 0 and negatives are
-  treated as invalid on input;
+  treated as invalid on input; sensor depth may also come as a :class:`~silica_core.maths.units.UnitDepth`
+  (its integer frame), and fusion returns a :class:`~silica_core.maths.units.FusedDepth`, made into
+  metres or units when asked;
 - disparity is ``1 / depth`` in 1/m (sensor) or affine-invariant in [0, 1] (model);
 - a model's map lives in its own ``space``: ``"disparity"`` (the fit targets ``1 / D``, as Lotus v2 and
   this project) or ``"depth"`` (the fit targets ``D``, as Marigold's protocol);
@@ -13,12 +15,17 @@ Pure numpy functions. Conventions:
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
-from typing import Optional
+from dataclasses import asdict, dataclass
+from functools import cached_property
+from typing import Callable, Optional, Union
 
 import numpy as np
 
 from silica_core.errors import InputError
+from silica_core.maths.units import FusedDepth, UnitDepth
+
+#: sensor depth: float metres (NaN/0 = invalid) or the sensor's integer frame
+SensorDepth = Union[np.ndarray, UnitDepth]
 
 #: Fewer valid background pixels than this and the fit is refused.
 DEFAULT_MIN_POINTS = 100
@@ -100,8 +107,10 @@ class Alignment:
                    bool(d.get("ok")), d.get("reason"), d.get("space") or "disparity")
 
 
-def valid_depth(depth: np.ndarray) -> np.ndarray:
-    """Boolean ``[H, W]``: finite and strictly positive."""
+def valid_depth(depth: SensorDepth) -> np.ndarray:
+    """Boolean ``[H, W]``: finite and strictly positive (a reading, for a :class:`UnitDepth`)."""
+    if isinstance(depth, UnitDepth):
+        return depth.valid()
     d = np.asarray(depth)
     return np.isfinite(d) & (d > 0)
 
@@ -147,7 +156,7 @@ def _check_space(space: str) -> None:
 
 def fit_scale_shift(
     pred_disparity: np.ndarray,
-    sensor_depth: np.ndarray,
+    sensor_depth: SensorDepth,
     exclude: Optional[np.ndarray] = None,
     *,
     min_points: int = DEFAULT_MIN_POINTS,
@@ -159,7 +168,7 @@ def fit_scale_shift(
 
     Args:
         pred_disparity: ``[H, W]`` the model's affine-invariant map (disparity or depth, see ``space``).
-        sensor_depth: ``[H, W]`` raw sensor depth in metres (NaN/0 = invalid).
+        sensor_depth: ``[H, W]`` raw sensor depth in metres (NaN/0 = invalid), or a :class:`UnitDepth`.
         exclude: optional ``[H, W]`` bool; ``True`` pixels (predicted glass) are left out of the fit.
         min_points: refuse the fit with fewer usable pixels.
         space: what the model's map is: ``"disparity"`` or ``"depth"``.
@@ -169,19 +178,20 @@ def fit_scale_shift(
         :class:`Alignment`; refused (``ok=False``) when too few points, when the prediction is
         constant over them, or when the fitted scale is not positive.
 
-    One pass over the frame picks the pixels used; everything after works on those pixels only, as float32
-    arrays with float64 sums: ``s`` and ``t`` are float64 least squares' to 1e-7 of the target's magnitude
-    (``tests/core/test_cpu_paths.py``), far below a millimetre.
+    One pass over the frame picks the pixels used; everything after works on those pixels only: the
+    prediction and the float32 target (``1 / D`` in float32, as ever) in float64, centred on their means,
+    with sums of products (no BLAS: a BLAS library's threads would spin on the server's cores). ``s`` and
+    ``t`` are float64 least squares' (``tests/core/test_cpu_paths.py``).
     """
     _check_same_shape(pred_disparity=pred_disparity, sensor_depth=sensor_depth, exclude=exclude)
     _check_space(space)
     d_hat = np.asarray(pred_disparity)
-    raw = np.asarray(sensor_depth)
-    use = valid_depth(raw) if valid is None else valid.copy()
+    use = valid_depth(sensor_depth) if valid is None else valid
     if exclude is not None:
-        use &= ~np.asarray(exclude, dtype=bool)
+        use = np.greater(use, np.asarray(exclude, dtype=bool))  # use & ~exclude, in one pass
     x = d_hat[use].astype(np.float32, copy=False)
-    raw_used = raw[use].astype(np.float32, copy=False)
+    raw_used = sensor_depth.metres_at(use) if isinstance(sensor_depth, UnitDepth) else \
+        np.asarray(sensor_depth)[use].astype(np.float32, copy=False)
     finite = np.isfinite(x)
     if not finite.all():
         x, raw_used = x[finite], raw_used[finite]
@@ -190,23 +200,19 @@ def fit_scale_shift(
     nan = float("nan")
     if n < max(int(min_points), 2):
         return Alignment(nan, nan, n, nan, False, f"too few valid background points ({n} < {min_points})", space)
-
-    def total(a: np.ndarray) -> float:
-        return float(np.add.reduce(a, dtype=np.float64))
-
-    # closed-form normal equations for [x 1] @ [s t]^T = y, centred for stability: on the float32 means,
-    # with the float64 remainders (cx, cy: the means of the centred values) taken out of the sums
-    xm, ym = total(x) / n, total(y) / n
-    xc, yc = x - np.float32(xm), y - np.float32(ym)
-    cx, cy = total(xc) / n, total(yc) / n
-    var = total(xc * xc) - n * cx * cx
-    if var <= 1e-12 * n:
+    xc, yc = x.astype(np.float64), y.astype(np.float64)
+    xm, ym = float(xc.sum()) / n, float(yc.sum()) / n
+    xc -= xm
+    yc -= ym
+    sxx = float(np.einsum("i,i->", xc, xc))
+    if sxx <= 1e-12 * n:
         return Alignment(nan, nan, n, nan, False, "degenerate fit: prediction is constant over the valid points",
                          space)
-    s = (total(xc * yc) - n * cx * cy) / var
+    s = float(np.einsum("i,i->", xc, yc)) / sxx
     t = ym - s * xm
-    r = np.float32(s) * xc - yc - np.float32(s * cx - cy)  # s * x + t - y
-    resid = float(np.sqrt(total(r * r) / n))
+    xc *= s
+    xc -= yc  # the residuals s * x + t - y
+    resid = float(np.sqrt(np.einsum("i,i->", xc, xc) / n))
     if not s > 0:
         return Alignment(s, t, n, resid, False, f"degenerate fit: non-positive scale ({s:.4g})", space)
     return Alignment(s, t, n, resid, True, None, space)
@@ -214,16 +220,18 @@ def fit_scale_shift(
 
 def aligned_depth(pred_disparity: np.ndarray, alignment: Alignment) -> np.ndarray:
     """Metres from the model's map and a fit: ``1 / (s * d_hat + t)`` in disparity space, ``s * d_hat + t``
-    in depth space; NaN where that is <= 0 or the fit was refused."""
+    in depth space; NaN where that is <= 0 or the fit was refused. Any shape; each value depends on its own
+    pixel only, so the values at some pixels are those of the whole map at them."""
     d_hat = np.asarray(pred_disparity, dtype=np.float32)
     if not alignment.ok:
         return np.full(d_hat.shape, np.nan, dtype=np.float32)
     fitted = alignment.scale * d_hat + alignment.shift  # float32, one new array
-    with np.errstate(invalid="ignore", divide="ignore"):
-        bad = ~(fitted > 0) | ~np.isfinite(fitted)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        good = fitted > 0
+        good &= fitted < np.inf  # NaN compares False in both
         if alignment.space != "depth":
             np.divide(np.float32(1.0), fitted, out=fitted)
-    fitted[bad] = np.nan
+    fitted[~good] = np.nan
     return fitted
 
 
@@ -233,7 +241,7 @@ def aligned_depth(pred_disparity: np.ndarray, alignment: Alignment) -> np.ndarra
 FUSION_MODES = ("replace", "fill")
 
 
-def fuse_depth(sensor_depth: np.ndarray, aligned: np.ndarray, mask: Optional[np.ndarray], *,
+def fuse_depth(sensor_depth: SensorDepth, aligned: np.ndarray, mask: Optional[np.ndarray], *,
                mode: str = "replace") -> np.ndarray:
     """Sensor depth where valid and not glass; inside the glass mask, aligned model depth (``replace``)
     or the sensor's reading where it has one and aligned depth where it has none (``fill``).
@@ -243,33 +251,38 @@ def fuse_depth(sensor_depth: np.ndarray, aligned: np.ndarray, mask: Optional[np.
     glass is, so no reading is replaced) the aligned depth fills only the pixels the sensor has no
     reading for. Returns float32 metres, NaN invalid.
     """
-    return _fuse(sensor_depth, aligned, mask, mode)[0]
+    _check_same_shape(sensor_depth=sensor_depth, aligned=aligned, mask=mask)
+    a = np.asarray(aligned, dtype=np.float32).reshape(-1)
+    return _fuse(sensor_depth, lambda idx: a[idx], mask, mode)[0].metres()
 
 
-def _fuse(sensor_depth, aligned, mask, mode: str, valid: Optional[np.ndarray] = None) -> tuple[np.ndarray, dict[str, int]]:
-    """:func:`fuse_depth` and its :func:`fusion_counts`, from the masks the fusion computes anyway (one
-    pass less over the full frame than counting afterwards). ``valid``: ``valid_depth(sensor_depth)``."""
+def _fuse(sensor_depth: SensorDepth, aligned_at: Callable[[np.ndarray], np.ndarray], mask: Optional[np.ndarray],
+          mode: str, valid: Optional[np.ndarray] = None) -> tuple[FusedDepth, dict[str, int]]:
+    """:func:`fuse_depth` and its :func:`fusion_counts`, with the aligned depth asked for at the written
+    pixels only (``aligned_at(flat indices)`` -> float32 metres): the other pixels are the sensor's, kept as
+    they are until metres or units are asked of the :class:`FusedDepth`. ``valid``: ``valid_depth(sensor)``."""
     if mode not in FUSION_MODES:
         raise InputError(f"fusion must be one of {', '.join(FUSION_MODES)}, got {mode!r}", code="bad_parameter")
-    _check_same_shape(sensor_depth=sensor_depth, aligned=aligned, mask=mask)
-    sensor = np.asarray(sensor_depth, dtype=np.float32)
-    a = np.asarray(aligned, dtype=np.float32)
+    _check_same_shape(sensor_depth=sensor_depth, mask=mask)
     if valid is None:
-        valid = valid_depth(sensor)
-    out = np.where(valid, sensor, np.float32(np.nan))
+        valid = valid_depth(sensor_depth)
     m = ~valid if mask is None else np.asarray(mask, dtype=bool)
     if mode == "fill":
-        m = m & ~valid
-    np.copyto(out, a, where=m)
-    # counted with whole-frame boolean operations: cheaper than gathering the written pixels
-    good = m & valid_depth(a)  # written pixels that got a depth
-    had = m & valid  # written pixels that had a reading
+        m = np.greater(m, valid)  # m & ~valid
+    idx = np.flatnonzero(m)
+    a = np.asarray(aligned_at(idx), dtype=np.float32)
+    if isinstance(sensor_depth, UnitDepth):
+        sensor_at = sensor_depth.metres_at(idx)
+    else:
+        sensor_at = np.asarray(sensor_depth, dtype=np.float32).reshape(-1)[idx]
+    had = valid.reshape(-1)[idx]  # written pixels that had a reading
+    good = valid_depth(a)  # written pixels that got a depth
     had_good = had & good
-    same = int(np.count_nonzero(had_good & (a == sensor)))
+    same = int(np.count_nonzero(had_good & (a == sensor_at)))
     n_had, n_had_good = int(np.count_nonzero(had)), int(np.count_nonzero(had_good))
     counts = {"kept": int(np.count_nonzero(valid)) - n_had + same, "replaced": n_had_good - same,
               "filled": int(np.count_nonzero(good)) - n_had_good, "invalidated": n_had - n_had_good}
-    return out, counts
+    return FusedDepth(sensor_depth, valid, idx, np.where(good, a, np.float32(np.nan))), counts
 
 
 def fusion_counts(sensor_depth: np.ndarray, fused: np.ndarray) -> dict[str, int]:
@@ -348,19 +361,30 @@ def write_ply(path, points: np.ndarray, colors: np.ndarray | None = None) -> Non
 
 @dataclass
 class GlassDepth:
-    """Everything the metric-depth step produces for one frame."""
+    """Everything the metric-depth step produces for one frame. The aligned map is made when first asked
+    for (fusion needs it at the glass pixels only)."""
 
     alignment: Alignment
-    aligned_depth: np.ndarray  # [H, W] float32 m, NaN invalid
-    fused_depth: np.ndarray  # [H, W] float32 m, NaN invalid
-    counts: dict = field(default_factory=dict)  # fusion_counts(): kept, replaced, filled, invalidated
-    fusion: str = "replace"
+    fused: FusedDepth  # .metres(): [H, W] float32 m, NaN invalid; .to_units(scale): uint16
+    counts: dict  # fusion_counts(): kept, replaced, filled, invalidated
+    fusion: str
+    pred_disparity: np.ndarray
+
+    @cached_property
+    def aligned_depth(self) -> np.ndarray:
+        """``[H, W]`` float32 m, NaN invalid."""
+        return aligned_depth(self.pred_disparity, self.alignment)
+
+    @property
+    def fused_depth(self) -> np.ndarray:
+        """``[H, W]`` float32 m, NaN invalid."""
+        return self.fused.metres()
 
 
 def recover_glass_depth(
     pred_disparity: np.ndarray,
     mask: Optional[np.ndarray],
-    sensor_depth: np.ndarray,
+    sensor_depth: SensorDepth,
     *,
     use_mask_filter: bool = True,
     min_points: int = DEFAULT_MIN_POINTS,
@@ -375,8 +399,9 @@ def recover_glass_depth(
     exclude = mask if (use_mask_filter and mask is not None) else None
     valid = valid_depth(sensor_depth)  # once, for the fit and the fusion
     al = fit_scale_shift(pred_disparity, sensor_depth, exclude, min_points=min_points, space=space, valid=valid)
-    a = aligned_depth(pred_disparity, al)
-    # a refused fit leaves `a` all NaN: glass pixels then stay invalid rather than keep the
-    # sensor's wrong readings
-    fused, counts = _fuse(sensor_depth, a, mask, fusion, valid)
-    return GlassDepth(al, a, fused, counts, fusion)
+    pred = np.asarray(pred_disparity)
+    flat = pred.reshape(-1)
+    # a refused fit gives NaN everywhere: glass pixels then stay invalid rather than keep the sensor's
+    # wrong readings
+    fused, counts = _fuse(sensor_depth, lambda idx: aligned_depth(flat[idx], al), mask, fusion, valid)
+    return GlassDepth(al, fused, counts, fusion, pred)

@@ -48,6 +48,7 @@ import numpy as np
 import orjson
 
 from silica_core.errors import CodecError, InputError
+from silica_core.maths.units import FusedDepth, UnitDepth
 from silica_core.wire import codecs
 
 RESULT_MAGIC = b"SLC1"
@@ -98,9 +99,9 @@ def check_format(output: str, fmt: str | None) -> None:
                          code="bad_format")
 
 
-#: depth as integer millimetres: the encoders and decoders of each encoding
-_DEPTH_UNIT_ENCODERS = {"u16.zst": codecs.encode_depth_u16zst, "png16": codecs.encode_depth_png16,
-                        "jxl16": codecs.encode_depth_jxl}
+#: depth as integer millimetres: the encoders (of the uint16 units) and decoders of each encoding
+_DEPTH_UNIT_ENCODERS = {"u16.zst": lambda u: codecs.encode_npy(u, compress=True, level=1),
+                        "png16": codecs.encode_units_png16, "jxl16": codecs.encode_units_jxl}
 _DEPTH_UNIT_DECODERS = {"u16.zst": codecs.decode_depth_u16zst, "png16": codecs.decode_depth_png16,
                         "jxl16": codecs.decode_depth_jxl}
 
@@ -109,11 +110,14 @@ _DEPTH_UNIT_DECODERS = {"u16.zst": codecs.decode_depth_u16zst, "png16": codecs.d
 _MAP_SCALES = {"u16.zst": 65535, "jxl16": 65535, "jxl12": 4095}
 
 
-def encode_output(output: str, array: np.ndarray, fmt: str | None = None) -> tuple[dict, bytes]:
-    """Encode one output array; returns ``(metadata, blob)``."""
+def encode_output(output: str, array, fmt: str | None = None) -> tuple[dict, bytes]:
+    """Encode one output array; returns ``(metadata, blob)``. A depth may also be a
+    :class:`~silica_core.maths.units.FusedDepth` or :class:`~silica_core.maths.units.UnitDepth`: the
+    millimetre encodings then take its integer units as they are kept, without making float metres."""
     fmt = fmt or default_format(output)
     check_format(output, fmt)
-    a = np.asarray(array)
+    unit_depth = fmt in _DEPTH_UNIT_ENCODERS and output in METRIC_OUTPUTS
+    a = array if unit_depth and isinstance(array, (FusedDepth, UnitDepth)) else np.asarray(array)
     meta: dict[str, Any] = {"encoding": fmt, "shape": list(a.shape), "units": _UNITS[output]}
     if fmt == "png1":
         blob, meta["dtype"] = codecs.encode_mask_png1(a), "bool"
@@ -122,8 +126,9 @@ def encode_output(output: str, array: np.ndarray, fmt: str | None = None) -> tup
         blob, meta["dtype"], meta["size"] = rle["counts"].encode("ascii"), "bool", rle["size"]
     elif fmt == "png8":
         blob, meta["dtype"], meta["scale"] = codecs.encode_prob_png8(a), "uint8", 255
-    elif fmt in _DEPTH_UNIT_ENCODERS and output in METRIC_OUTPUTS:
-        blob, meta["dtype"], meta["scale"], meta["units"] = _DEPTH_UNIT_ENCODERS[fmt](a, 1000.0), "uint16", 1000, "mm"
+    elif unit_depth:
+        mm = a.to_units(1000.0) if isinstance(a, (FusedDepth, UnitDepth)) else codecs.depth_to_units(a, 1000.0)
+        blob, meta["dtype"], meta["scale"], meta["units"] = _DEPTH_UNIT_ENCODERS[fmt](mm), "uint16", 1000, "mm"
     elif fmt in _MAP_SCALES:  # a [0, 1] map in 16 (or 12) bits
         top = _MAP_SCALES[fmt]
         q = np.rint(np.clip(np.nan_to_num(np.asarray(a, np.float32)), 0.0, 1.0) * np.float32(top)).astype(np.uint16)

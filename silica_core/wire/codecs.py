@@ -27,6 +27,7 @@ import numpy as np
 from PIL import ExifTags, Image, ImageOps
 
 from silica_core.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError, depth_size_mismatch
+from silica_core.maths import units as depth_units
 
 try:  # zstandard is a hard dependency of the package; keep import errors readable
     import zstandard
@@ -159,7 +160,7 @@ def encode_jpeg(arr: np.ndarray, quality: int = 90) -> bytes:
 
 def depth_to_units(depth_m: np.ndarray, scale: float = 1000.0) -> np.ndarray:
     """Float metres ``[H, W]`` (NaN/<=0 = invalid) -> uint16 ``round(depth * scale)``, 0 where invalid or
-    where the value does not fit in 16 bits.
+    where the value does not fit in 16 bits (:func:`silica_core.maths.units.depth_to_units` for a 2-D map).
 
     >>> depth_to_units(np.array([[1.2344, np.nan, 0.0, 70.0]], np.float32)).tolist()
     [[1234, 0, 0, 0]]
@@ -167,25 +168,10 @@ def depth_to_units(depth_m: np.ndarray, scale: float = 1000.0) -> np.ndarray:
     d = np.asarray(depth_m)
     if d.ndim != 2:
         raise InputError(f"depth must be 2-D [H, W], got shape {d.shape}")
-    units = np.multiply(d, scale, dtype=np.float64)  # float64: exact rounding for every float32 depth
-    np.rint(units, out=units)  # NaN and inf stay NaN and inf
-    with np.errstate(invalid="ignore"):
-        units[~((units >= 1) & (units <= 65535))] = 0  # NaN compares False: invalid too
-    return units.astype(np.uint16)
+    return depth_units.depth_to_units(d, scale)
 
 
-def _units_to_metres(units: np.ndarray, scale: float) -> np.ndarray:
-    """uint16 (or 8-bit) units -> float32 metres, NaN where 0; refuses a scale that overflows float32."""
-    if not (scale > 0 and np.isfinite(scale)):
-        raise InputError(f"depth_scale must be a positive number, got {scale}")
-    top = int(units.max(initial=0))
-    if top / scale > float(np.finfo(np.float32).max):  # a scale like 1e-300 overflows
-        raise InputError(f"depth_scale {scale:g} turns the readings into infinite metres: wrong depth_scale?",
-                         code="bad_depth")
-    out = np.divide(units, scale, dtype=np.float32) if scale <= float(np.finfo(np.float32).max) else \
-        (units / scale).astype(np.float32)
-    out[units == 0] = np.nan
-    return out
+_units_to_metres = depth_units.units_to_metres  # uint16 (or 8-bit) units -> float32 metres, NaN where 0
 
 
 def encode_depth_png16(depth_m: np.ndarray, scale: float = 1000.0) -> bytes:
@@ -235,6 +221,13 @@ def decode_depth_png16(data: bytes, scale: float = 1000.0, *, max_pixels: int = 
     if not (scale > 0 and np.isfinite(scale)):
         raise InputError(f"depth_scale must be a positive number, got {scale}")
     return _units_to_metres(_png_units(data, max_pixels), scale)
+
+
+def decode_units_png16(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """16-bit (or 8-bit) greyscale PNG -> its integer units ``[H, W]`` (uint16, or uint8 for an 8-bit PNG)."""
+    if not data.startswith(PNG_MAGIC):
+        raise UnsupportedFormatError("depth PNG payload does not start with the PNG signature")
+    return _png_units(data, max_pixels)
 
 
 def encode_depth_u16zst(depth_m: np.ndarray, scale: float = 1000.0) -> bytes:
@@ -602,10 +595,11 @@ def _depth_header_check(shape_hw, kinds: str = "fui"):
 
 
 def decode_depth_npy(data: bytes, *, shape=None, max_bytes: int = 1 << 30,
-                     scale: float = 1000.0) -> np.ndarray:
+                     scale: float = 1000.0, keep_units: bool = False):
     """``.npy`` depth (optionally zstd-compressed) -> float32 metres, NaN invalid. A float array is metres
     (NaN, 0 or negative = invalid); an integer array is ``scale`` units per metre (0 = invalid), as
-    :func:`encode_depth_u16zst` writes them.
+    :func:`encode_depth_u16zst` writes them; ``keep_units``: an 8/16-bit one comes back as a
+    :class:`~silica_core.maths.units.UnitDepth`.
 
     ``shape``: the ``(H, W)`` the depth must have (or a callable that refuses a header's ``(H, W)``);
     checked from the header, before inflating.
@@ -616,6 +610,8 @@ def decode_depth_npy(data: bytes, *, shape=None, max_bytes: int = 1 << 30,
     if arr.dtype.kind in "ui":
         if arr.dtype.kind == "i" and arr.min(initial=0) < 0:
             raise CodecError("integer depth has negative values (use 0 for invalid pixels)", code="bad_depth")
+        if keep_units and arr.dtype in (np.uint8, np.uint16):
+            return depth_units.UnitDepth(arr, scale)
         return _units_to_metres(arr, scale)
     d = arr.astype(np.float32)
     d[~np.isfinite(d) | (d <= 0)] = np.nan

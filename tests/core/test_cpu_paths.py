@@ -194,7 +194,8 @@ def test_fusion_counts_from_the_fusion_equal_counting_the_result_afterwards(rng,
         aligned[rng.random(aligned.shape) < 0.2] = np.nan
         aligned[:2] = sensor[:2]  # some written pixels equal the reading: kept, not replaced
         mask = rng.random(sensor.shape) < 0.4
-        fused, counts = g._fuse(sensor, aligned, mask, mode)
+        lazy, counts = g._fuse(sensor, lambda idx: aligned.reshape(-1)[idx], mask, mode)
+        fused = lazy.metres()
         np.testing.assert_array_equal(fused, g.fuse_depth(sensor, aligned, mask, mode=mode))
         assert counts == g.fusion_counts(sensor, fused)
         expect = np.where(mask if mode == "replace" else mask & np.isnan(sensor), aligned, sensor)

@@ -1,0 +1,151 @@
+"""Depth kept as integer units (silica_core/maths/units.py): every conversion it skips gives what the float
+path gives, bit for bit, and every check it makes refuses what the float path refuses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from silica_core.errors import InputError
+from silica_core.maths import geometry as g
+from silica_core.maths.frame import check_sensor_depth, process_frame
+from silica_core.maths.units import FusedDepth, UnitDepth, depth_to_units, units_to_metres
+from silica_core.wire import codecs, decode_output, encode_output
+
+ALL_UNITS = np.arange(65536, dtype=np.uint16).reshape(256, 256)
+
+
+@pytest.mark.parametrize("scale", [1000.0, 5000.0, 4000.0, 1000.1, 1.0, 256.0, 65535.0])
+def test_every_16_bit_reading_comes_back_from_its_float32_metres(scale):
+    # the kept pixels of a fused frame are written back as the sensor's own units: that is only right if
+    # rounding the float32 metres gives the units back, for every value and every scale
+    metres = units_to_metres(ALL_UNITS, scale)
+    np.testing.assert_array_equal(depth_to_units(metres, scale), ALL_UNITS)
+
+
+def test_unit_depth_metres_and_validity_are_the_float_paths():
+    d = UnitDepth(ALL_UNITS, 5000.0)
+    m = d.metres()
+    assert m.dtype == np.float32 and np.isnan(m[0, 0]) and not np.isnan(m.reshape(-1)[1:]).any()
+    np.testing.assert_array_equal(m, codecs.decode_depth_png16(codecs.encode_units_png16(ALL_UNITS), 5000.0))
+    np.testing.assert_array_equal(d.valid(), g.valid_depth(m))
+    np.testing.assert_array_equal(g.valid_depth(d), g.valid_depth(m))
+    idx = np.array([0, 1, 7, 65535])
+    np.testing.assert_array_equal(d.metres_at(idx), m.reshape(-1)[idx])  # before and after metres() exist
+    sel = ALL_UNITS % 3 == 0
+    np.testing.assert_array_equal(UnitDepth(ALL_UNITS, 5000.0).metres_at(sel), m[sel])
+    np.testing.assert_array_equal(d.metres_at(sel), m[sel])
+    np.testing.assert_array_equal(np.asarray(d), m)
+    assert d.to_units(5000.0) is d.raw and d.shape == (256, 256)
+    np.testing.assert_array_equal(d.to_units(1000.0), depth_to_units(m, 1000.0))
+
+
+def test_unit_depth_takes_8_and_16_bit_frames_only_and_a_usable_scale():
+    assert UnitDepth(np.array([[0, 200]], np.uint8), 100.0).raw.dtype == np.uint16
+    for bad in (np.zeros((2, 2), np.int32), np.zeros((2, 2), np.float32), np.zeros(4, np.uint16),
+                np.zeros((2, 2), np.uint32)):
+        with pytest.raises(InputError, match="uint8 or uint16"):
+            UnitDepth(bad, 1000.0)
+    for scale in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(InputError, match="positive"):
+            UnitDepth(ALL_UNITS, scale)
+    with pytest.raises(InputError, match="infinite metres") as e:
+        UnitDepth(ALL_UNITS, 1e-300)
+    assert e.value.code == "bad_depth"
+
+
+@pytest.mark.parametrize("top, scale", [(65535, 1000.0), (60000, 5000.0), (5, 1000.0), (20000, 100.0),
+                                        (65535, 1e300), (0, 1000.0), (10000, 100.0), (10001, 100.0)])
+def test_checking_a_unit_frame_refuses_what_checking_its_metres_refuses(top, scale):
+    raw = np.zeros((4, 5), np.uint16)
+    raw[1, 2], raw[3, 4] = top, max(top // 2, 0)
+
+    def outcome(depth):
+        try:
+            out = check_sensor_depth(depth, (4, 5))
+        except InputError as exc:
+            return exc.code, str(exc)
+        return "ok", None if isinstance(out, UnitDepth) else out.shape
+
+    float_path = outcome(units_to_metres(raw, scale)) if scale < 1e300 else ("bad_depth", None)
+    unit_path = outcome(UnitDepth(raw, scale))
+    assert unit_path[0] == float_path[0]
+    if float_path[1] is not None and float_path[0] != "ok":
+        assert unit_path[1] == float_path[1]
+    with pytest.raises(InputError) as e:
+        check_sensor_depth(UnitDepth(raw, 1000.0), (5, 4))
+    assert e.value.code == "shape_mismatch"
+
+
+def _scene(rng, h=48, w=64):
+    truth = rng.uniform(0.5, 4.0, (h, w)).astype(np.float32)
+    units = depth_to_units(truth)
+    units[rng.random((h, w)) < 0.2] = 0  # holes
+    pred = np.clip(1.0 / truth / 2.2 + rng.normal(0, 0.01, (h, w)), 0, 1).astype(np.float32)
+    mask = np.zeros((h, w), bool)
+    mask[10:30, 20:50] = True
+    return units, pred, mask
+
+
+@pytest.mark.parametrize("fusion", ["replace", "fill"])
+@pytest.mark.parametrize("with_mask", [True, False])
+def test_a_unit_frame_fuses_to_what_its_float_metres_fuse_to(rng, fusion, with_mask):
+    for _ in range(10):
+        units, pred, mask = _scene(rng)
+        mask = mask if with_mask else None
+        metres = units_to_metres(units, 1000.0)
+        a = process_frame(pred, mask, UnitDepth(units, 1000.0), fusion=fusion, want_points=False)
+        b = process_frame(pred, mask, metres, fusion=fusion, want_points=False)
+        assert a.alignment == b.alignment and a.fusion == b.fusion
+        np.testing.assert_array_equal(a.fused_depth, b.fused_depth)
+        np.testing.assert_array_equal(a.aligned_depth, b.aligned_depth)
+        # the millimetres from the kept units are those of the whole float frame
+        np.testing.assert_array_equal(a.fused.to_units(1000.0), depth_to_units(b.fused_depth, 1000.0))
+        np.testing.assert_array_equal(b.fused.to_units(1000.0), depth_to_units(b.fused_depth, 1000.0))
+        # and what fusion wrote is the aligned depth there, the rest the sensor's
+        if mask is None:  # a depth-only model: the holes only, whatever was asked
+            written = units == 0
+        else:
+            written = mask if fusion == "replace" else mask & (units == 0)
+        np.testing.assert_array_equal(b.fused_depth[written], b.aligned_depth[written])
+        keep = ~written & (units != 0)
+        np.testing.assert_array_equal(b.fused_depth[keep], metres[keep])
+
+
+def test_the_kept_units_are_used_only_at_their_own_scale(rng):
+    units, pred, mask = _scene(rng)
+    for scale in (5000.0, 1000.0):
+        res = process_frame(pred, mask, UnitDepth(units, scale), want_points=False)
+        np.testing.assert_array_equal(res.fused.to_units(1000.0), depth_to_units(res.fused_depth, 1000.0))
+        np.testing.assert_array_equal(res.fused.to_units(scale), depth_to_units(res.fused_depth, scale))
+
+
+def test_the_aligned_map_is_made_only_when_asked_and_equals_aligning_the_whole_map(rng):
+    units, pred, mask = _scene(rng)
+    gd = g.recover_glass_depth(pred, mask, UnitDepth(units, 1000.0))
+    assert "aligned_depth" not in gd.__dict__  # not made by fusion
+    np.testing.assert_array_equal(gd.aligned_depth, g.aligned_depth(pred, gd.alignment))
+    assert gd.aligned_depth is gd.aligned_depth  # made once
+
+
+@pytest.mark.parametrize("fmt", ["u16.zst", "png16", "jxl16"])
+def test_a_fused_frame_encodes_to_the_millimetres_of_its_metres(rng, fmt):
+    pytest.importorskip("imagecodecs")
+    units, pred, mask = _scene(rng)
+    res = process_frame(pred, mask, UnitDepth(units, 1000.0), want_points=False)
+    lazy_meta, lazy_blob = encode_output("fused_depth", res.fused, fmt)
+    meta, blob = encode_output("fused_depth", res.fused_depth.copy(), fmt)
+    assert lazy_meta == meta
+    np.testing.assert_array_equal(decode_output("fused_depth", lazy_meta, lazy_blob),
+                                  decode_output("fused_depth", meta, blob))
+    f32_meta, f32_blob = encode_output("fused_depth", res.fused, "f32.zst")  # a float encoding: the metres
+    np.testing.assert_array_equal(decode_output("fused_depth", f32_meta, f32_blob), res.fused_depth)
+
+
+def test_a_fused_frame_over_float_metres_makes_nan_where_the_sensor_is_invalid():
+    sensor = np.array([[0.0, -1.0, np.inf, 2.0]], np.float32)
+    fused = FusedDepth(sensor, g.valid_depth(sensor), np.array([3]), np.array([1.5], np.float32))
+    np.testing.assert_array_equal(fused.metres(), [[np.nan, np.nan, np.nan, 1.5]])
+    assert fused.metres() is fused.metres() and fused.shape == (1, 4)
+    np.testing.assert_array_equal(fused.to_units(1000.0), [[0, 0, 0, 1500]])
+    np.testing.assert_array_equal(np.asarray(fused, dtype=np.float64), fused.metres().astype(np.float64))
