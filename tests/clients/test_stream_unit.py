@@ -1157,3 +1157,15 @@ async def test_ping_waits_5_s_for_its_pong_and_close_5_s_for_the_connection_to_e
     await s.close()
     monkeypatch.undo()
     assert ("Future", 5.0) in bounds and ("silica-stream", 5.0) in bounds
+
+
+async def test_results_and_statuses_keep_the_connection(service):
+    service.script = ["result", "expired", "result", "result"]
+    async with AsyncStream(service.url) as s:
+        kinds = []
+        for i in range(4):
+            s.send(RGB, frame_id=f"k{i}")
+            kinds.append((await next_event(s)).kind)
+        assert kinds == ["result", "expired", "result", "result"]
+        assert s.connects == 1 and s.connected
+    assert service.connections == 1 and s.stats["lost"] == 0
