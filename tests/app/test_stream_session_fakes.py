@@ -141,6 +141,7 @@ class FakeService:
 
     def done(self, ticket):
         self.done_calls.append(ticket)
+        self._raise("done")
 
     async def decode(self, image, depth, options):  # noqa: ARG002 (the service's signature)
         self.decoding.append(image)
@@ -285,6 +286,24 @@ async def test_a_deadline_passing_while_waiting_for_room_or_the_queue_is_expired
         await until(lambda: len(ws.sent) == 1)
         assert ws.sent == [status("expired", 3)]
         assert svc.done_calls == ([] if stage == "admit" else [("ticket", 1)])  # no ticket was taken: none back
+
+
+async def test_a_failure_after_a_frame_was_answered_sends_it_no_second_reply(caplog):
+    """Frame 1 is answered expired, then giving its pixels back fails: the failure is logged, the robot
+    gets no second reply for that frame, and the session goes on."""
+    async with session() as (ws, svc, rt, s):
+        svc.raise_in["submit"] = DeadlineExceeded("too late")
+        svc.raise_in["done"] = RuntimeError("pixel accounting broke")
+        with caplog.at_level(logging.ERROR, logger="app.errors"):
+            ws.push_frame(1)
+            await until(lambda: svc.done_calls and not s._pending, "frame 1 settled")
+        ws.push_frame(2)
+        await until(lambda: len(svc.jobs) == 1)
+        svc.compute(b"img")
+        await until(lambda: len(ws.sent) == 2)
+        assert ws.sent == [status("expired", 1), ("result", {"type": "result", "frame": tags(2), **tags(2)})]
+        assert rt.count('silica_stream_frames_total{outcome="error"}') == 0
+    assert [r.getMessage() for r in caplog.records] == [f"request {s.id} failed: RuntimeError: pixel accounting broke"]
 
 
 async def test_overloaded_at_admission_is_the_services_own_error():
