@@ -7,6 +7,7 @@ they apply. The round trips and the bomb defences are tests/core/test_codecs.py.
 from __future__ import annotations
 
 import io
+import math
 import struct
 
 import numpy as np
@@ -682,3 +683,195 @@ def test_mask_and_probability_png_edges():
     Image.new("L", (4, 4)).save(grey_jpeg, format="JPEG")
     e = refused(lambda: codecs.decode_prob_png8(grey_jpeg.getvalue()), UnsupportedFormatError)
     assert str(e) == "bytes are not an image of an accepted format (PNG)"
+
+
+# ----------------------------------------------------------------------------------------------
+# what the mutation run (issue 17) showed no test pinned
+
+
+def zlib_level(png_bytes: bytes) -> int:
+    """FLEVEL of a PNG's zlib stream (RFC 1950: 0 = the fastest compressor, 1 = fast, 2 = default, 3 = best),
+    read from the first IDAT chunk's header."""
+    pos = 8
+    while pos < len(png_bytes):
+        n, kind = struct.unpack(">I4s", png_bytes[pos:pos + 8])
+        if kind == b"IDAT":
+            cmf, flg = png_bytes[pos + 8], png_bytes[pos + 9]
+            assert cmf & 0x0F == 8 and (cmf * 256 + flg) % 31 == 0  # deflate, a valid header
+            return flg >> 6
+        pos += 12 + n
+    raise AssertionError("no IDAT chunk")
+
+
+def test_every_png_encoder_uses_the_fastest_zlib_level(monkeypatch):
+    """PNGs are written at zlib level 1 (the slowest thing per frame even then: docs/benchmarks.md); a level
+    left at its default (6) or raised costs CPU on every frame for a few per cent of size."""
+    rng = np.random.default_rng(3)
+    units = rng.integers(0, 4000, (40, 50)).astype(np.uint16)
+    pngs = {"png16": codecs.encode_units_png16(units), "depth png16": codecs.encode_depth_png16(units / 1000.0),
+            "rgb": codecs.encode_png_rgb(rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)),
+            "mask": codecs.encode_mask_png1(rng.random((40, 50)) > 0.5),
+            "prob": codecs.encode_prob_png8(rng.random((40, 50)))}
+    monkeypatch.setattr(codecs, "imagecodecs", None)  # a client install: Pillow writes the 16-bit PNG
+    pngs["png16 by Pillow"] = codecs.encode_units_png16(units)
+    assert {k: zlib_level(v) for k, v in pngs.items()} == {k: 0 for k in pngs}
+    # and the levels read back as written (zlib's own mapping, checked on both encoders)
+    buf = io.BytesIO()
+    Image.fromarray(units).save(buf, format="PNG", compress_level=6)
+    assert zlib_level(buf.getvalue()) == 2
+
+
+def test_u16_zst_is_zstd_level_1_of_the_units_npy():
+    """``u16.zst`` is, byte for byte, zstd at level 1 of the little-endian uint16 ``.npy`` of the rounded
+    millimetres (level 1: about 10x faster than PNG; the default level 3 is slower for little size)."""
+    import zstandard
+
+    d = np.array([[0.0015, np.nan, 1.2344, -1.0], [65.535, 65.536, 0.0004, 2.0]], np.float32)
+    mm = np.array([[2, 0, 1234, 0], [65535, 0, 0, 2000]], "<u2")  # worked out: round(d * 1000), 0 = invalid
+    raw = io.BytesIO()
+    np.save(raw, mm, allow_pickle=False)
+    assert codecs.encode_depth_u16zst(d) == zstandard.ZstdCompressor(level=1).compress(raw.getvalue())
+    np.testing.assert_array_equal(codecs.decode_npy(codecs.encode_depth_u16zst(d)), mm)
+
+
+@needs_imagecodecs
+def test_jxl16_is_lossless_at_effort_1():
+    """JPEG XL depth is written losslessly at effort 1 (a few ms; libjxl's default effort 7 takes tens of
+    ms per frame): the bytes are libjxl's at those settings, and every unit comes back."""
+    rng = np.random.default_rng(4)
+    units = rng.integers(0, 65535, (33, 47)).astype(np.uint16)
+    assert codecs.encode_units_jxl(units) == ic.jpegxl_encode(units, lossless=True, effort=1)
+    assert codecs.encode_units_jxl(units, effort=3) == ic.jpegxl_encode(units, lossless=True, effort=3)
+    d = units.astype(np.float64) / 1000.0
+    assert codecs.encode_depth_jxl(d) == ic.jpegxl_encode(units, lossless=True, effort=1)
+    assert codecs.encode_depth_jxl(d, 500.0) == ic.jpegxl_encode(np.rint(d * 500).astype(np.uint16), lossless=True,
+                                                                effort=1)
+    np.testing.assert_array_equal(codecs.decode_units_jxl(codecs.encode_depth_jxl(d)), units)
+
+
+def test_npy_never_pickles_even_inside_a_structured_dtype():
+    rec = np.array([(1, "a")], dtype=[("n", "<i4"), ("o", object)])  # kind "V", an object field inside
+    with pytest.raises(ValueError, match="allow_pickle=False"):
+        codecs.encode_npy(rec)
+    with pytest.raises(ValueError, match="allow_pickle=False"):
+        codecs.encode_npy(rec, compress=False)
+
+
+def test_an_rgb_png_is_only_written_from_three_channels():
+    """encode_png_rgb writes an RGB PNG or nothing: a grey or RGBA array is refused, not written as an L or
+    RGBA PNG that a reader would take for something else."""
+    for shape in ((4, 5), (4, 5, 4)):
+        with pytest.raises((ValueError, TypeError)):
+            codecs.encode_png_rgb(np.zeros(shape, np.uint8))
+    assert Image.open(io.BytesIO(codecs.encode_png_rgb(np.zeros((4, 5, 3), np.uint8)))).mode == "RGB"
+
+
+def test_a_float64_probability_map_encodes_like_its_float32_copy():
+    """The maps are float32 (the model's, the SDK's): a float64 map is quantised from its float32 value, so
+    both give the same PNG (here 0.8686274010155344 * 255 = 221.4999... in float64, 221.5 in float32)."""
+    p = np.array([[0.8686274010155344, 0.7666666612262355, 0.6843137426534533, 0.25]])
+    assert codecs.encode_prob_png8(p) == codecs.encode_prob_png8(p.astype(np.float32))
+    np.testing.assert_array_equal(codecs.decode_prob_png8(codecs.encode_prob_png8(p)) * 255,
+                                  np.rint(p.astype(np.float32) * np.float32(255)))
+
+
+def test_negative_and_float_pixels_are_scaled_exactly():
+    """Mode I below 0 is black and above the 16-bit range white; mode F is scaled from [min(0, lo),
+    max(1, hi)] in float64: 2.3823528 of [0, 3] is 202.99999 + 0.5 -> 202 (float32 arithmetic would give 203)."""
+    from fractions import Fraction
+
+    i = Image.fromarray(np.array([[-65535, -1000, -1, 70000]], np.int32), "I")
+    np.testing.assert_array_equal(codecs.pil_to_rgb_array(i)[..., 0], [[0, 0, 0, 255]])
+    v = np.float32(2.382352828979492)
+    f = Image.fromarray(np.array([[0.0, 3.0, v]], np.float32), "F")
+    want = math.floor(Fraction(float(v)) / 3 * 255 + Fraction(1, 2))
+    assert want == 202
+    np.testing.assert_array_equal(codecs.pil_to_rgb_array(f)[0, :, 0], [0, 255, want])
+
+
+@needs_imagecodecs
+@pytest.mark.parametrize("h,w", [(64, 40), (8, 256), (256, 8), (40, 64), (136, 248)])
+def test_jpeg_xl_sizes_in_eighths(h, w):
+    """Both sides multiples of 8 up to 256 and no standard ratio: the header's short form for both."""
+    units = (np.arange(h * w, dtype=np.uint32).reshape(h, w) % 65521).astype(np.uint16)
+    data = codecs.encode_units_jxl(units)
+    assert codecs._jxl_size(data) == (w, h)
+    np.testing.assert_array_equal(codecs.decode_units_jxl(data), units)
+
+
+def test_jpeg_xl_codestream_boxes_after_a_long_box():
+    """A codestream box after other boxes (here 100 bytes of 'free') is read at its own offset, a jxlc's and
+    a jxlp's (after its 4-byte index) alike; a 64-bit box size is all 8 bytes of it."""
+    sig, code = codecs.JXL_MAGICS[1], jxl_header(21, 35)
+    pad = box(b"free", b"\x00" * 100)
+    for data in (sig + pad + box(b"jxlc", code), sig + pad + box(b"jxlp", b"\x80\x00\x00\x00" + code),
+                 sig + pad + pad + box(b"jxlc", code, wide=True)):
+        assert codecs._jxl_size(data) == (21, 35)
+    # a 64-bit size whose top byte is set runs past the end: no codestream box, though one follows the
+    # box's first 2**56 - 1 bytes' worth of size
+    inner = box(b"jxlc", code)
+    huge = struct.pack(">I", 1) + b"free" + struct.pack(">Q", (1 << 56) + 16) + inner
+    e = refused(lambda: codecs._jxl_size(sig + huge), CodecError)
+    assert str(e) == "the JPEG XL container has no codestream box"
+
+
+def test_a_depth_of_the_wrong_size_is_told_in_two_dimensions():
+    data = codecs.encode_npy(np.ones((4, 5, 1), np.float32))
+    e = refused(lambda: codecs.decode_depth_npy(data, shape=(5, 4)))
+    assert e.code == "shape_mismatch"
+    assert str(e) == "depth is 5x4 but the image is 4x5; send depth registered to the image at the same size"
+
+
+def test_a_broken_png_is_refused_as_not_a_png():
+    """Bytes with the PNG signature that Pillow cannot open: the refusal names PNG as the accepted format."""
+    broken = codecs.PNG_MAGIC + b"\x00\x00\x00\x0dIHDR" + b"\x00" * 17
+    for decode in (codecs.decode_depth_png16, codecs.decode_mask_png, codecs.decode_prob_png8):
+        e = refused(lambda: decode(broken), UnsupportedFormatError)  # noqa: B023 - called at once
+        assert str(e) == "bytes are not an image of an accepted format (PNG)"
+
+
+def test_a_short_size_header_ends_where_its_fields_end():
+    """The SizeHeader's 5-bit width (both sides in eighths) is followed by other fields: a set bit right
+    after it is not part of the width."""
+    for w, h in ((40, 16), (8, 256), (256, 64)):
+        bits = int.from_bytes(jxl_header(w, h, div8=True)[2:], "little") | 1 << 14  # div8 1 + 5 + ratio 3 + 5
+        assert codecs._jxl_size(codecs.JXL_MAGICS[0] + bits.to_bytes(6, "little")) == (w, h)
+
+
+@needs_imagecodecs
+def test_jxl16_depth_takes_its_effort():
+    units = np.random.default_rng(5).integers(1, 9000, (21, 30)).astype(np.uint16)
+    assert codecs.encode_depth_jxl(units / 1000.0, effort=3) == ic.jpegxl_encode(units, lossless=True, effort=3)
+
+
+def test_integer_depth_can_stay_in_its_units():
+    """``keep_units``: an 8/16-bit payload comes back as the very units with their scale (the service fuses
+    on them); wider or signed integers and floats come back as metres as before."""
+    from silica_core.maths.units import UnitDepth
+
+    mm = np.array([[0, 1500, 65535]], np.uint16)
+    for arr in (mm, mm.astype(np.uint8), mm.reshape(1, 3, 1)):
+        got = codecs.decode_depth_npy(codecs.encode_npy(arr), keep_units=True, scale=500.0)
+        assert isinstance(got, UnitDepth) and got.scale == 500.0 and got.raw.dtype == np.uint16
+        np.testing.assert_array_equal(got.raw, arr.reshape(1, 3))
+        np.testing.assert_array_equal(got.metres(), codecs.decode_depth_npy(codecs.encode_npy(arr), scale=500.0))
+    for arr in (mm.astype(np.uint32), mm.astype(np.int32), mm / 1000.0):
+        got = codecs.decode_depth_npy(codecs.encode_npy(arr), keep_units=True)
+        assert isinstance(got, np.ndarray) and got.dtype == np.float32
+        np.testing.assert_allclose(got, [[np.nan, 1.5, 65.535]], rtol=1e-7)
+    assert isinstance(codecs.decode_depth_npy(codecs.encode_npy(mm)), np.ndarray)  # metres unless asked
+
+
+def test_16_bit_pngs_as_units():
+    units = np.array([[0, 1, 65535], [7, 300, 2]], np.uint16)
+    got = codecs.decode_units_png16(codecs.encode_units_png16(units))
+    assert got.dtype == np.uint16
+    np.testing.assert_array_equal(got, units)
+    grey = np.asarray(codecs.decode_units_png16(png(Image.fromarray(units.astype(np.uint8), "L"))))
+    assert grey.dtype == np.uint8 and grey.tolist() == units.astype(np.uint8).tolist()
+    e = refused(lambda: codecs.decode_units_png16(b"GIF89a"), UnsupportedFormatError)
+    assert str(e) == "depth PNG payload does not start with the PNG signature"
+    data = codecs.encode_units_png16(units)
+    e = refused(lambda: codecs.decode_units_png16(data, max_pixels=5), TooLargeError)
+    assert str(e) == "image is 3x2 = 6 pixels, above the limit of 5"
+    assert codecs.decode_units_png16(data, max_pixels=6).shape == (2, 3)

@@ -401,3 +401,166 @@ def test_recover_returns_the_aligned_map_it_fused():
     g = recover_glass_depth(d, mask, sensor)
     np.testing.assert_array_equal(g.aligned_depth, aligned_depth(d, g.alignment))
     np.testing.assert_array_equal(g.fused_depth, fuse_depth(sensor, g.aligned_depth, mask))
+
+
+# ----------------------------------------------------------------------------------------------
+# what the mutation run (issue 17) showed no test pinned
+
+
+def test_float64_maps_are_taken_as_float32():
+    """Maps are float32: a float64 value that float32 cannot hold is what float32 makes of it (1e-50 is 0:
+    invalid, never an infinite disparity; 1e39 is inf: invalid)."""
+    d = np.array([[1e-50, 2.0, 1e39, 4.0]])
+    with np.errstate(over="ignore"):
+        np.testing.assert_array_equal(depth_to_disparity(d), [[np.nan, 0.5, np.nan, 0.25]])
+        np.testing.assert_array_equal(disparity_to_depth(d), [[np.nan, 0.5, np.nan, 0.25]])
+        np.testing.assert_array_equal(backproject(d, Intrinsics(1, 1, 0, 0)), [[1 * 2.0, 0, 2.0], [3 * 4.0, 0, 4.0]])
+
+
+def test_float64_inputs_give_what_their_float32_copies_give():
+    """The alignment and the point cloud of float64 arrays are those of their float32 copies, to the bit
+    (the service's maps are float32; a caller's float64 arrays must not fit or project differently)."""
+    rng = np.random.default_rng(11)
+    pred = rng.random((30, 40))
+    sensor = 1.0 / (0.7 * pred + 0.2 + rng.normal(0, 0.01, pred.shape))
+    mask = np.zeros(pred.shape, bool)
+    mask[5:15, 10:30] = True
+    for space in ("disparity", "depth"):
+        for exclude in (None, mask):
+            a = fit_scale_shift(pred, sensor, exclude, space=space)
+            b = fit_scale_shift(pred.astype(np.float32), sensor.astype(np.float32), exclude, space=space)
+            assert a == b and np.isfinite(a.scale) and a.residual_rms > 0  # (in depth space: a negative scale)
+    k = Intrinsics(51.3, 47.9, 19.7, 14.2)
+    np.testing.assert_array_equal(backproject(sensor, k), backproject(sensor.astype(np.float32), k))
+    np.testing.assert_array_equal(depth_to_disparity(sensor), depth_to_disparity(sensor.astype(np.float32)))
+    np.testing.assert_array_equal(disparity_to_depth(pred), disparity_to_depth(pred.astype(np.float32)))
+
+
+def test_a_prediction_whose_spread_is_exactly_at_the_degenerate_bound_is_refused():
+    """``sum((x - mean)^2) <= 1e-12 * n`` is degenerate, the bound included: 817 values (408 opposite pairs
+    and a zero) whose squares sum, exactly, to the float64 ``1e-12 * 817``."""
+    from fractions import Fraction
+
+    n = 817
+    bound = 1e-12 * n
+    m, e = math.frexp(bound)
+    mant, exp = int(m * 2**53), e - 53  # bound = mant * 2**exp exactly
+    while mant % 2 == 0:
+        mant, exp = mant // 2, exp + 1
+    if (exp - 1) % 2:  # bound = 2 * h**2 * s with h a power of two and s an integer
+        mant, exp = mant * 2, exp - 1
+    h, s = 2.0 ** ((exp - 1) // 2), mant
+    terms = []
+    while s:  # s as a sum of squares (each < 2**24: the values are exact in float32)
+        a = math.isqrt(s)
+        terms.append(a)
+        s -= a * a
+    assert len(terms) <= 408 and max(terms) < 2**24
+    vals = [a * h for a in terms] + [-a * h for a in terms]
+    x = np.zeros(n, np.float32)
+    x[:len(vals)] = vals
+    assert sum(Fraction(float(v)) ** 2 for v in x) == Fraction(bound) and sum(map(Fraction, map(float, x))) == 0
+    al = fit_scale_shift(x.reshape(1, n), np.ones((1, n), np.float32))
+    assert not al.ok and al.reason == "degenerate fit: prediction is constant over the valid points"
+    wider = x.copy()
+    wider[len(vals)] = np.float32(h)  # a little more spread (and a mean off zero): fitted
+    assert fit_scale_shift(wider.reshape(1, n), 1.0 / (2.0 * wider.reshape(1, n) + 1.0)).ok
+
+
+def _exact_scene(sensor_mm: np.ndarray):
+    """A prediction that is exactly the sensor's float32 disparity on the background, so the fit is exactly
+    s = 1, t = 0; inside the glass mask (the right half) the prediction is the disparity of twice the
+    reading except on the top row, where it is the reading's own (those pixels come out as the sensor had
+    them: kept, not replaced)."""
+    metres = np.divide(sensor_mm, 1000.0, dtype=np.float32)
+    metres[sensor_mm == 0] = np.nan
+    pred = np.float32(1.0) / metres
+    mask = np.zeros(sensor_mm.shape, bool)
+    mask[:, sensor_mm.shape[1] // 2:] = True
+    pred[1:][mask[1:]] = np.float32(1.0) / (2 * metres[1:][mask[1:]])
+    return metres, np.nan_to_num(pred, nan=0.25), mask
+
+
+def test_a_sensor_frame_in_units_fits_fuses_and_counts_like_its_metres():
+    from silica_core.maths.units import UnitDepth
+
+    rng = np.random.default_rng(12)
+    h, w = 16, 24
+    mm = rng.choice(np.array([500, 1000, 2000, 4000, 1250, 3000], np.uint16), (h, w))
+    mm[0, w // 2:] = np.resize([1000, 2000, 4000, 500], w // 2)  # glass whose disparity round-trips exactly
+    mm[5, 2], mm[7, w - 2] = 0, 0  # no reading: one on the background, one behind glass
+    metres, pred, mask = _exact_scene(mm)
+    for fusion in FUSION_MODES:
+        by_units = recover_glass_depth(pred, mask, UnitDepth(mm, 1000.0), fusion=fusion)
+        by_metres = recover_glass_depth(pred, mask, metres, fusion=fusion)
+        assert by_units.alignment == by_metres.alignment
+        assert (by_metres.alignment.scale, by_metres.alignment.shift) == (1.0, 0.0)
+        assert fit_scale_shift(pred, UnitDepth(mm, 1000.0), mask) == by_metres.alignment
+        np.testing.assert_array_equal(by_units.fused_depth, by_metres.fused_depth)
+        # the counts are those of the arrays, recounted by fusion_counts
+        assert by_units.counts == by_metres.counts == fusion_counts(metres, by_metres.fused_depth)
+        if fusion == "replace":
+            assert by_metres.counts == {"kept": h * w // 2 - 1 + w // 2, "replaced": (h - 1) * w // 2 - 1,
+                                        "filled": 1, "invalidated": 0}
+        # integer units: the frame's own where it was kept, round(metres * 1000) where written, 0 invalid
+        fused = by_metres.fused_depth
+        want = np.where(np.isfinite(fused), np.rint(np.nan_to_num(fused) * 1000.0), 0).astype(np.uint16)
+        np.testing.assert_array_equal(by_units.fused.to_units(1000.0), want)
+        np.testing.assert_array_equal(by_metres.fused.to_units(1000.0), want)
+    refused_fit = recover_glass_depth(pred, mask, UnitDepth(mm, 1000.0), min_points=10**6)
+    assert not refused_fit.alignment.ok
+    units = refused_fit.fused.to_units(1000.0)
+    assert (units[mask] == 0).all() and (units[~mask] == mm[~mask]).all()
+
+
+def test_a_float64_sensor_frame_counts_like_its_float32_copy():
+    """Readings that float32 rounds (1.3 m is not a float32): the fusion compares the model's float32 depth
+    with the reading as float32, so a pixel that comes out as its float32 reading is kept."""
+    values = [v for v in (1.3, 0.7, 2.2, 1.1, 0.3, 2.9, 1.7, 0.9) if np.float32(1) / (np.float32(1) / np.float32(v))
+              == np.float32(v) and float(np.float32(v)) != v]
+    assert len(values) >= 3
+    mm = np.resize(np.array([round(v * 1000) for v in values], np.uint16), (16, 24))
+    metres, pred, mask = _exact_scene(mm)
+    m64 = mm / 1000.0  # float64 readings, not float32-exact
+    assert (m64.astype(np.float32) == metres).all() and (m64 != metres).any()
+    for fusion in FUSION_MODES:
+        a = recover_glass_depth(pred, mask, m64, fusion=fusion)
+        b = recover_glass_depth(pred, mask, metres, fusion=fusion)
+        assert a.alignment == b.alignment and a.counts == b.counts
+        np.testing.assert_array_equal(a.fused_depth, b.fused_depth)
+        if fusion == "replace":  # the background and the top row of the glass (its readings, exactly)
+            assert b.counts == {"kept": 16 * 12 + 12, "replaced": 15 * 12, "filled": 0, "invalidated": 0}
+
+
+def test_numeric_masks_mean_non_zero():
+    """A mask or an exclusion given as numbers means 'non-zero': 2 and 0.5 are glass like True."""
+    d, sensor = plane()
+    sensor = sensor.copy()
+    sensor[0, :4] = np.nan
+    glass = np.zeros(d.shape, bool)
+    glass[:4, :6] = True
+    for weight in (2, 0.5):
+        numeric = glass * weight
+        assert fit_scale_shift(d, sensor, numeric) == fit_scale_shift(d, sensor, glass)
+        aligned = np.full(d.shape, 7.0, np.float32)
+        for mode in FUSION_MODES:
+            np.testing.assert_array_equal(fuse_depth(sensor, aligned, numeric, mode=mode),
+                                          fuse_depth(sensor, aligned, glass, mode=mode))
+        g, h = recover_glass_depth(d, numeric, sensor, fusion="fill"), recover_glass_depth(d, glass, sensor,
+                                                                                           fusion="fill")
+        assert g.counts == h.counts and g.alignment == h.alignment
+
+
+def test_a_mask_of_another_size_is_refused_even_when_not_used_for_the_fit():
+    d, sensor = plane()
+    e = refused(lambda: recover_glass_depth(d, np.zeros((3, 3), bool), sensor, use_mask_filter=False))
+    assert e.code == "shape_mismatch" and "mask=(3, 3)" in str(e)
+
+
+def test_a_tiny_positive_fit_warns_of_nothing():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = aligned_depth(np.array([[1e-40, 0.5]], np.float32), Alignment(1.0, 0.0, 9, 0.0, True))
+    assert out[0, 1] == 2.0
