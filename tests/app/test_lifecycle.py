@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import asyncio
 import os
+import re
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import httpx
@@ -156,12 +158,38 @@ def _serve(*args, env=None):
                             env=full_env, text=True)
 
 
+def _serve_on_port_0(*args, env=None, timeout: float = 180.0):
+    """``silica serve --port 0``: the kernel picks a free port when the server binds (a port picked first and
+    bound later could be taken by another process in between); the port is read from uvicorn's start-up
+    line. Returns ``(proc, url, output, pump)``: ``output`` is the list of the process's lines so far, the
+    ``pump`` thread adds to it until the process ends."""
+    proc = _serve("--port", "0", *args, env=env)
+    output: list[str] = []
+    port: list[int] = []
+    started = threading.Event()
+
+    def pump():
+        for line in proc.stdout:
+            output.append(line)
+            m = re.search(r"Uvicorn running on http://127\.0\.0\.1:(\d+)", line)
+            if m and not port:
+                port.append(int(m.group(1)))
+                started.set()
+        started.set()  # the process ended (or closed its output)
+
+    thread = threading.Thread(target=pump, daemon=True)
+    thread.start()
+    if not started.wait(timeout) or not port:
+        proc.kill()
+        thread.join(10)
+        raise AssertionError("silica serve never said where it listens:\n" + "".join(output)[-3000:])
+    return proc, f"http://127.0.0.1:{port[0]}", output, thread
+
+
 @pytest.mark.slow
 def test_sigterm_drains_then_exits_zero(small_jpeg):
-    port = free_port()
-    proc = _serve("--port", str(port), env={"SILICA_MAX_BATCH_SIZE": "1", "SILICA_DRAIN_TIMEOUT_S": "20",
-                                            "SILICA_WARMUP": "false"})
-    url = f"http://127.0.0.1:{port}"
+    proc, url, output, pump = _serve_on_port_0(env={"SILICA_MAX_BATCH_SIZE": "1", "SILICA_DRAIN_TIMEOUT_S": "20",
+                                                    "SILICA_WARMUP": "false"})
     try:
         with SilicaClient(url, timeout=1) as c:
             c.wait_ready(180, 0.1, process=proc)  # a clear failure if it dies or never gets ready
@@ -193,7 +221,8 @@ def test_sigterm_drains_then_exits_zero(small_jpeg):
     finally:
         if proc.poll() is None:
             proc.kill()
-    out = proc.stdout.read()
+    pump.join(30)
+    out = "".join(output)
     assert [r.status_code for r in done] == [200] * 6, out
     assert in_flight_at_signal >= 1  # the drain had work to finish
     assert ready.status_code == 503 and ready.json()["status"] == "draining" and refused.status_code == 503

@@ -167,14 +167,13 @@ def test_retry_sends_only_what_is_left_of_the_deadline(server):
 
 
 def test_connection_refused_is_retried_then_reported():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()  # nothing listens there now
-    sleeps = []
-    with SilicaClient(f"http://127.0.0.1:{port}", retry=2, sleep=sleeps.append) as c:
-        with pytest.raises(ConnectionFailed):
-            c.predict(IMG)
+    with socket.socket() as s:  # bound, never listening: connections are refused, and no other test can take it
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        sleeps = []
+        with SilicaClient(f"http://127.0.0.1:{port}", retry=2, sleep=sleeps.append) as c:
+            with pytest.raises(ConnectionFailed):
+                c.predict(IMG)
     assert len(sleeps) == 2
 
 
@@ -226,14 +225,15 @@ def test_wait_ready_stops_when_the_server_process_exits():
     import subprocess
     import sys
 
-    from app.testing.loopback import free_port
     from silica_client import SilicaClient, SilicaClientError
 
     proc = subprocess.Popen([sys.executable, "-c", "import sys; sys.exit(3)"])
     t0 = time.monotonic()
-    with SilicaClient(f"http://127.0.0.1:{free_port()}", timeout=1) as c:
-        with pytest.raises(SilicaClientError, match="exited with 3"):
-            c.wait_ready(60, 0.05, process=proc)
+    with socket.socket() as s:  # a port bound and never listening: nothing else can answer on it meanwhile
+        s.bind(("127.0.0.1", 0))
+        with SilicaClient(f"http://127.0.0.1:{s.getsockname()[1]}", timeout=1) as c:
+            with pytest.raises(SilicaClientError, match="exited with 3"):
+                c.wait_ready(60, 0.05, process=proc)
     assert time.monotonic() - t0 < 20  # not the 60 s timeout
 
 
