@@ -922,6 +922,8 @@ async def test_an_error_for_a_frame_not_in_flight_carries_the_services_error(ser
 async def test_the_socket_limits_and_keepalive_asked_of_websockets(service, monkeypatch):
     """64 MiB messages at most, the handshake bounded by connect_timeout, a WebSocket ping every 10 s and
     the link declared dead 20 s without its pong."""
+    import inspect
+
     import websockets.asyncio.client as wsc
 
     real, asked = wsc.connect, []
@@ -933,8 +935,13 @@ async def test_the_socket_limits_and_keepalive_asked_of_websockets(service, monk
     monkeypatch.setattr(wsc, "connect", connect)
     async with AsyncStream(service.url, connect_timeout=3.5, api_key="k2") as s:
         pass
-    assert asked == [(s.url, {"additional_headers": {"Authorization": "Bearer k2", "X-API-Key": "k2"},
-                              "max_size": 64 << 20, "open_timeout": 3.5, "ping_interval": 10, "ping_timeout": 20})]
+    defaults = {k: p.default for k, p in inspect.signature(real).parameters.items() if p.default is not p.empty}
+    ((url, kw),) = asked
+    used = {**defaults, **kw}  # what websockets works with: a value left out is its default
+    headers = {k.lower(): v for k, v in used.pop("additional_headers").items()}  # (names are case-insensitive)
+    assert url == s.url and headers == {"authorization": "Bearer k2", "x-api-key": "k2"}
+    assert (used["max_size"], used["open_timeout"], used["ping_interval"], used["ping_timeout"]) == (
+        64 << 20, 3.5, 10, 20)
 
 
 async def test_a_message_over_64_mib_drops_the_link_and_the_stream_reconnects(service):
