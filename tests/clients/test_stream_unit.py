@@ -1176,3 +1176,44 @@ async def test_results_and_statuses_keep_the_connection(service):
         assert kinds == ["result", "expired", "result", "result"]
         assert s.connects == 1 and s.connected
     assert service.connections == 1 and s.stats["lost"] == 0
+
+
+@pytest.fixture
+def sync_bounds(monkeypatch):
+    """What the thread-based Stream waits with: (what, timeout) of every Future.result and Thread.join call
+    (the robot's thread must never wait unbounded on the stream's)."""
+    import concurrent.futures
+
+    calls, robot = [], threading.current_thread()  # only the calling thread's waits (not asyncio's own)
+    real_result, real_join = concurrent.futures.Future.result, threading.Thread.join
+
+    def result(self, timeout=None):
+        if threading.current_thread() is robot:
+            calls.append(("result", timeout))
+        return real_result(self, timeout)
+
+    def join(self, timeout=None):
+        if threading.current_thread() is robot:
+            calls.append((f"join {self.name}", timeout))
+        return real_join(self, timeout)
+
+    monkeypatch.setattr(concurrent.futures.Future, "result", result)
+    monkeypatch.setattr(threading.Thread, "join", join)
+    return calls
+
+
+def test_sync_start_and_close_wait_bounded(service, sync_bounds):
+    s = Stream(service.url, connect_timeout=2.0)
+    s.start()
+    assert sync_bounds == [("result", 7.0)]  # the session's connect timeout + 5 s
+    sync_bounds.clear()
+    s.close(drain=0.5)
+    assert sync_bounds == [("result", 10.5), ("join silica-stream", 5)]  # drain + 10 s, then the thread 5 s
+
+
+def test_a_refused_sync_start_cleans_up_with_bounded_waits(service, sync_bounds):
+    service.hellos = [{"type": "error", "error": {"code": "unauthorized", "message": "key", "retryable": False}}]
+    s = Stream(service.url, connect_timeout=1.0)
+    with pytest.raises(StreamConfigError):
+        s.start()
+    assert sync_bounds == [("result", 6.0), ("result", 10), ("join silica-stream", 5)]
