@@ -1217,3 +1217,44 @@ def test_a_refused_sync_start_cleans_up_with_bounded_waits(service, sync_bounds)
     with pytest.raises(StreamConfigError):
         s.start()
     assert sync_bounds == [("result", 6.0), ("result", 10), ("join silica-stream", 5)]
+
+
+async def test_close_cancels_a_connection_that_does_not_end_in_5_s_and_reports_its_frames_lost(service, monkeypatch):
+    """A reply still being decoded (on a worker thread) when close() gives up waiting: the connection task is
+    cancelled and every frame still in flight is reported lost, once; then the stream ends."""
+    from silica_client import stream as stream_mod
+
+    service.script = ["result", "hold"]
+    decoding, go = threading.Event(), threading.Event()
+    real_from_document = stream_mod.PredictResult.from_document
+
+    def slow_from_document(*a, **kw):
+        decoding.set()
+        go.wait(BOUND_S)
+        return real_from_document(*a, **kw)
+
+    real_wait_for = asyncio.wait_for
+
+    def impatient_wait_for(aw, timeout):
+        if getattr(aw, "get_name", lambda: "")() == "silica-stream":
+            raise asyncio.TimeoutError  # as if its 5 s had passed
+        return real_wait_for(aw, timeout)
+
+    s = AsyncStream(service.url)
+    await s.start()
+    monkeypatch.setattr(stream_mod.PredictResult, "from_document", slow_from_document)
+    try:
+        s.send(RGB, frame_id="a")
+        await until(lambda: len(service.frames) == 1)
+        s.send(RGB, frame_id="b")
+        await until(lambda: len(service.frames) == 2 and decoding.is_set(), "a's reply decoding, b in flight")
+        monkeypatch.setattr("silica_client.stream.asyncio.wait_for", impatient_wait_for)
+        await s.close()
+        lost = [await next_event(s), await next_event(s)]
+        assert sorted((e.kind, e.seq, e.frame_id) for e in lost) == [("lost", 0, "a"), ("lost", 1, "b")]
+        assert await s.next_event(timeout=BOUND_S) is None and s.stats["lost"] == 2 and s.in_flight == 0
+    finally:
+        go.set()
+        monkeypatch.undo()
+    await until(lambda: s._task.done(), "the connection task cancelled")
+    assert s.stats["lost"] == 2 and s.stats["result"] == 0  # (reported once: not again by the task's own teardown)
