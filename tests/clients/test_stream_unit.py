@@ -46,6 +46,7 @@ class FakeService:
     def __init__(self):
         self.info: dict | None = None  # GET /v1/info answers this (404 when None)
         self.http_headers: list[dict] = []
+        self.info_headers: list[dict] = []  # those of the GET /v1/info requests
         self.pong = True
         self.hellos: list[dict] = []
         self.script: list[str] = []
@@ -97,6 +98,7 @@ class FakeService:
         """Plain HTTP on the same port: ``/v1/info`` (what edge fusion asks first)."""
         self.http_headers.append({k.lower(): v for k, v in request.headers.raw_items()})
         if request.path == "/v1/info":
+            self.info_headers.append(self.http_headers[-1])
             if self.info is None:
                 return connection.respond(404, "no info here")
             return connection.respond(200, orjson.dumps(self.info).decode())
@@ -1258,3 +1260,30 @@ async def test_close_cancels_a_connection_that_does_not_end_in_5_s_and_reports_i
         monkeypatch.undo()
     await until(lambda: s._task.done(), "the connection task cancelled")
     assert s.stats["lost"] == 2 and s.stats["result"] == 0  # (reported once: not again by the task's own teardown)
+
+
+async def test_edge_fusion_asks_the_info_with_the_api_key(service):
+    service.info = {"outputs": {"glass_prob": {}, "depth_map": {}}}
+    async with AsyncStream(service.url, edge_fusion=True, depth_units="m", api_key="k7"):
+        pass
+    assert len(service.info_headers) == 1
+    assert service.info_headers[0]["authorization"] == "Bearer k7" and service.info_headers[0]["x-api-key"] == "k7"
+
+
+@pytest.mark.parametrize("how", ["png", "npy-units", "jxl"])
+async def test_edge_fusion_reads_depth_files_in_the_streams_own_scale(service, how):
+    """A TUM-style depth file (5000 units per metre) given to send(): the fused depth is in metres."""
+    if how == "jxl" and codecs.imagecodecs is None:
+        pytest.skip("imagecodecs is not installed")
+    service.info = {"outputs": {"glass_prob": {}, "depth_map": {}}}
+    service.script = ["edge"]
+    depth_m = np.linspace(0.5, 3.0, 24 * 32, dtype=np.float32).reshape(24, 32)
+    units = np.rint(depth_m * 5000).astype(np.uint16)
+    given = {"png": lambda: codecs.encode_depth_png16(depth_m, 5000.0),
+             "npy-units": lambda: codecs.encode_npy(units),
+             "jxl": lambda: codecs.encode_depth_jxl(depth_m, 5000.0)}[how]()
+    async with AsyncStream(service.url, edge_fusion=True, depth_scale=5000) as s:
+        s.send(RGB, given)
+        ev = await next_event(s)
+    assert ev.kind == "result", ev.error
+    np.testing.assert_allclose(ev.result.fused_depth, units / 5000.0, atol=1e-6)  # no glass: the sensor's own
