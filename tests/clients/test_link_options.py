@@ -73,6 +73,9 @@ def _window_run(srv, frame, window, n=12):
                 seen = max(seen, s.in_flight)
                 assert len(proxy.calls) == entered + 1  # nothing else reached the model meanwhile
                 proxy.release()
+                # the held frame's and the newest frame's results, before closing: close(drain) does not wait for
+                # a frame that is being encoded (it is neither queued nor in flight then; see the xfail below)
+                await async_wait_until(lambda: s.stats["result"] == 2, "both results")
                 await s.close(drain=BOUND_S)
         finally:
             proxy.release()
@@ -210,3 +213,36 @@ def test_silica_load_sends_the_depth_re_encoded(served, shared_data, transport):
     rep = asyncio.run(run_once(cfg))
     ok = rep["status_counts"].get("200" if transport == "http" else "result", 0)
     assert ok >= 1 and ok == rep["completed"], rep["status_counts"]
+
+
+@pytest.mark.xfail(strict=True, reason="bug in clients/silica_client/stream.py: a frame being encoded is neither in "
+                   "the outbox nor in flight, so close(drain) does not wait for it, and the sender is cancelled under "
+                   "it: the frame gets no event at all")
+def test_close_accounts_for_a_frame_that_is_being_encoded(gated, frame):
+    """Every frame sent gets exactly one event, also the one being encoded when the stream is closed (here its
+    encoding is held until close has returned)."""
+    rgb, mm = frame
+
+    async def run():
+        events = []
+        encoding, go = threading.Event(), threading.Event()
+        s = AsyncStream(gated.url, outputs=["mask"], depth_units="mm", deadline_ms=60000, on_event=events.append)
+        await s.start()
+        real = s._encode
+
+        def held_encode(p):
+            encoding.set()
+            go.wait(BOUND_S)
+            return real(p)
+
+        s._encode = held_encode
+        try:
+            s.send(rgb, mm)
+            await asyncio.to_thread(encoding.wait, BOUND_S)
+            await s.close(drain=BOUND_S)
+        finally:
+            go.set()
+        return [e.kind for e in events]
+
+    kinds = asyncio.run(run())
+    assert len(kinds) == 1 and kinds[0] in ("result", "lost", "dropped"), kinds
