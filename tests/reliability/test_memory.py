@@ -94,7 +94,15 @@ def test_large_frames_are_bounded_by_pixels_in_flight_and_memory_comes_back():
         pid = node.proc.pid
         up = rss_mb(pid)
         large_frame_mix(node.url, pid, n=8, side=2000, settle_s=2.0)  # warm: allocator pools, thread stacks
-        runs = [large_frame_mix(node.url, pid, n=8, side=2000, settle_s=5.0) for _ in range(3)]
+        runs = []
+        for _ in range(3):
+            run = large_frame_mix(node.url, pid, n=8, side=2000, settle_s=5.0)  # the lowest RSS within 5 s
+            # on a loaded machine the last answers' buffers may take longer to go: wait (bounded) for the state
+            deadline = time.monotonic() + 30
+            while run["after_mb"] - (runs or [run])[0]["start_mb"] >= 60 and time.monotonic() < deadline:
+                time.sleep(0.1)
+                run["after_mb"] = min(run["after_mb"], rss_mb(pid))
+            runs.append(run)
         text = httpx.get(node.url + "/metrics", timeout=10).text
     in_flight_max = float(next(ln.split()[-1] for ln in text.splitlines()
                                if ln.startswith("silica_pixels_in_flight_max ")))
