@@ -378,6 +378,7 @@ def uvicorn_config(app, settings, **overrides):
         host=settings.host, port=settings.port, log_level=settings.log_level.lower(),
         access_log=settings.access_log, lifespan="on", ws_max_size=settings.max_upload_bytes,
         ws_ping_interval=settings.ws_ping_interval_s, ws_ping_timeout=settings.ws_ping_timeout_s,
+        ws_per_message_deflate=settings.ws_deflate,
         server_header=False, proxy_headers=True, forwarded_allow_ips=settings.forwarded_allow_ips,
         timeout_keep_alive=settings.keepalive_timeout_s,
         http=protocol_class(settings.http_parser, limits_from(settings, metrics)),

@@ -252,7 +252,7 @@ class Service:
         draft = getattr(self.pipe, "draft_size", None) if self.settings.jpeg_draft else None
         if draft is not None:  # only the model looks at the RGB: a JPEG needs no more than its input size
             rgb, (H, W) = decode_image_at_least(image, draft, max_pixels=self.settings.max_pixels,
-                                                formats=self.settings.image_formats)
+                                                formats=self.settings.image_formats, keep_pil=True)
         else:
             rgb = decode_image(image, max_pixels=self.settings.max_pixels, formats=self.settings.image_formats)
             H, W = rgb.shape[:2]
@@ -265,7 +265,8 @@ class Service:
             sensor = check_sensor_depth(sensor, (H, W), copy=False)
         if options.intrinsics is not None:
             options.intrinsics.check_image(H, W)
-        prepared = self.pipe.prepare(rgb) if rgb.shape[:2] == (H, W) else self.pipe.prepare(rgb, original_size=(H, W))
+        # the maps come back at (H, W): the image's, or the depth's when the image was sent (or decoded) smaller
+        prepared = self.pipe.prepare(rgb, original_size=(H, W))
         dt = time.perf_counter() - t0
         self.metrics.observe_stage("decode", dt)
         return Decoded(prepared, H, W, sensor, outputs, options, dt)
@@ -309,7 +310,7 @@ class Service:
             "image": {"height": decoded.height, "width": decoded.width},
             "alignment": res.alignment.to_dict() if res.alignment is not None else None,
             "fusion": res.fusion,
-            "glass_fraction": float(np.mean(pred.mask)) if pred.mask is not None else None,
+            "glass_fraction": np.count_nonzero(pred.mask) / pred.mask.size if pred.mask is not None else None,
             "depth_kind": pred.depth_kind,
             "batch_size": job.batch_size,
             "timings_ms": {k: round(v, 3) for k, v in timings.items()},

@@ -74,6 +74,9 @@ class Settings(BaseSettings):
     stream_config_timeout_s: float = Field(10.0, gt=0, description="time a new socket has to send its config")
     ws_ping_interval_s: float = Field(20.0, gt=0, description="WebSocket protocol ping interval")
     ws_ping_timeout_s: float = Field(20.0, gt=0, description="close a socket whose pong is this late")
+    ws_deflate: bool = Field(False, description="accept permessage-deflate: off, since frames and results are "
+                             "compressed already (JPEG, PNG, zstd) and deflating them again costs both ends CPU "
+                             "for a few bytes")
 
     # --- connections (app/protocol.py: answered before the app runs)
     http_parser: Literal["auto", "httptools", "h11"] = Field(

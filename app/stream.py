@@ -194,13 +194,15 @@ class StreamSession:
         if not frame.image:
             await self._status(frame, "error", ServiceError("bad_frame", "the frame has no 'image' blob"))
             return
-        # latest wins: anything of this stream still waiting is stale now
+        # latest wins: anything of this stream still waiting is stale now. The lane is cancelled before the
+        # superseded reply is sent: while a slow socket takes that reply, the decoder may take this frame and
+        # queue it, and a cancel after the send would drop the newest frame itself.
         older, self._waiting = self._waiting, frame
+        self.service.cancel_lane(self.id, "superseded")
+        self._wake.set()
         if older is not None:
             self.metrics.on_drop("superseded")
             await self._status(older, "superseded")
-        self.service.cancel_lane(self.id, "superseded")
-        self._wake.set()
 
     async def _decode_loop(self) -> None:
         while True:

@@ -336,27 +336,29 @@ def fine_stages(svc, pipe, jpeg, png, opts, decoded, raw, cpu_ms) -> dict:
     """The service's decode and finish steps one function at a time (this tree's functions)."""
     from silica_core import wire
     from silica_core.maths.frame import check_sensor_depth, process_frame
-    from silica_core.wire.codecs import decode_image
+    from silica_core.wire.codecs import decode_image_at_least
 
-    rgb = decode_image(jpeg)
-    H, W = rgb.shape[:2]
+    def decode_image():  # as the service decodes it (SILICA_JPEG_DRAFT on)
+        return decode_image_at_least(jpeg, pipe.draft_size, keep_pil=True)
+
+    rgb, (H, W) = decode_image()
     sensor = check_sensor_depth(svc._decode_depth(png, opts.depth_scale, (H, W)), (H, W))
     pred = pipe.finish(decoded.prepared, raw)
     res = process_frame(pred.depth_map, pred.mask, sensor, opts.intrinsics, want_points=False)
-    arrays = {"mask": pred.mask, "fused_depth": res.fused_depth}
+    arrays = {"mask": pred.mask, "fused_depth": res.fused}
     metas, blobs = {}, {}
     for n in arrays:
         metas[n], blobs[n] = wire.encode_output(n, arrays[n])
     return {
-        "decode_image": cpu_ms(lambda: decode_image(jpeg)),
+        "decode_image": cpu_ms(decode_image),
         "decode_depth": cpu_ms(lambda: svc._decode_depth(png, opts.depth_scale, (H, W))),
         "check_depth": cpu_ms(lambda: check_sensor_depth(sensor, (H, W))),
-        "prepare": cpu_ms(lambda: pipe.prepare(rgb)),
+        "prepare": cpu_ms(lambda: pipe.prepare(rgb, original_size=(H, W))),
         "finish": cpu_ms(lambda: pipe.finish(decoded.prepared, raw)),
         "geometry": cpu_ms(lambda: process_frame(pred.depth_map, pred.mask, sensor, opts.intrinsics,
                                                  want_points=False)),
         "encode_mask": cpu_ms(lambda: wire.encode_output("mask", pred.mask)),
-        "encode_fused_depth": cpu_ms(lambda: wire.encode_output("fused_depth", res.fused_depth)),
+        "encode_fused_depth": cpu_ms(lambda: wire.encode_output("fused_depth", res.fused)),
         "pack": cpu_ms(lambda: wire.encode_result({"model": "x"}, metas, blobs, "binary")),
     }
 

@@ -63,7 +63,12 @@ def main() -> None:
     settings = Settings(host=a.host, port=a.port, cpu_workers=a.cpu_workers, max_batch_size=a.max_batch_size,
                         log_level="warning", access_log=False)
     app = create_app(settings, pipeline=pipe)
-    uvicorn.run(app, host=a.host, port=a.port, log_level="warning", access_log=False, lifespan="on")
+    try:  # the service's own uvicorn config (its HTTP protocol, WebSocket settings), where the tree has one
+        from app.protocol import uvicorn_config
+    except ImportError:
+        uvicorn.run(app, host=a.host, port=a.port, log_level="warning", access_log=False, lifespan="on")
+        return
+    uvicorn.Server(uvicorn_config(app, settings)).run()
 
 
 if __name__ == "__main__":

@@ -83,13 +83,14 @@ class SilicaRGBDLitAPI(SilicaLitAPI):
     def decode_request(self, request):
         from silica_core.maths.frame import check_sensor_depth
         from silica_core.maths.geometry import Intrinsics
+        from silica_core.maths.units import UnitDepth
 
-        rgb = codecs.decode_image(_file_bytes(request["image"]))
-        hw = rgb.shape[:2]
-        sensor = check_sensor_depth(codecs.decode_depth_png16(_file_bytes(request["depth"]), 1000.0), hw)
+        # the service's own per-frame steps (app/service.py Service._decode), so that only the framework differs
+        rgb, hw = codecs.decode_image_at_least(_file_bytes(request["image"]), self.pipe.draft_size, keep_pil=True)
+        sensor = check_sensor_depth(UnitDepth(codecs.decode_units_png16(_file_bytes(request["depth"])), 1000.0), hw)
         k = Intrinsics.parse(request["intrinsics"])
         k.check_image(*hw)
-        return (self.pipe.prepare(rgb), sensor, k), 0.0
+        return (self.pipe.prepare(rgb, original_size=hw), sensor, k), 0.0
 
     def predict(self, batch):
         raw = self.pipe.forward([p for (p, _, _), _ in batch])
@@ -103,7 +104,7 @@ class SilicaRGBDLitAPI(SilicaLitAPI):
         pred, sensor, k = output
         res = process_frame(pred.depth_map, pred.mask, sensor, k, want_points=False)
         metas, blobs = {}, {}
-        for name, arr in (("mask", pred.mask), ("fused_depth", res.fused_depth)):
+        for name, arr in (("mask", pred.mask), ("fused_depth", res.fused)):
             metas[name], blobs[name] = wire.encode_output(name, arr)
         h, w = pred.mask.shape
         doc = {"model": "silica-litserve", "image": {"height": h, "width": w},

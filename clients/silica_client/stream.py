@@ -363,9 +363,13 @@ class AsyncStream:
         attempt = 0
         while not self._closing:
             try:
-                async with connect(self.url, additional_headers=self._headers, max_size=64 << 20,
+                # no permessage-deflate: the frames are JPEG / PNG / zstd already
+                async with connect(self.url, additional_headers=self._headers, max_size=64 << 20, compression=None,
                                    open_timeout=self.connect_timeout, ping_interval=10, ping_timeout=20) as ws:
-                    await ws.send(orjson.dumps(self.config).decode())
+                    try:
+                        await ws.send(orjson.dumps(self.config).decode())
+                    except websockets.exceptions.ConnectionClosed:
+                        pass  # refused before the config arrived (a wrong API key, not ready): the reason comes next
                     hello = orjson.loads(await asyncio.wait_for(ws.recv(), self.connect_timeout))
                     if hello.get("type") != "ready":
                         err = hello.get("error") or {"code": "unexpected", "message": str(hello)}

@@ -26,7 +26,7 @@ from typing import Iterable, Optional, Sequence, Union
 import numpy as np
 import torch
 import torch.nn.functional as F
-from PIL import Image, ImageOps
+from PIL import ExifTags, Image, ImageOps
 
 from silica_core.errors import InputError, ModelLoadError, SilicaError
 from silica_core.model.checkpoint import DEFAULT_MODEL_DIR, check_modules, resolve_source, weight_variant
@@ -397,13 +397,21 @@ class SilicaPipeline:
         if processing_resolution is not None and int(processing_resolution) < 0:
             raise InputError("processing_resolution must be >= 0", code="bad_request")
         p = self.profile
-        rgb = to_rgb_array(image)  # [H, W, 3] uint8
-        H, W = rgb.shape[:2] if original_size is None else (int(original_size[0]), int(original_size[1]))
+        # a decoded RGB picture (EXIF orientation applied, as the service's decoder leaves it) is resized as it
+        # is: no array in between
+        pil = p.resize_input == "pil-bilinear" and isinstance(image, Image.Image) and image.mode == "RGB" and \
+            image.getexif().get(ExifTags.Base.Orientation, 1) == 1
+        rgb = image if pil else to_rgb_array(image)  # [H, W, 3] uint8
+        size = (image.height, image.width) if pil else rgb.shape[:2]
+        H, W = size if original_size is None else (int(original_size[0]), int(original_size[1]))
         h, w = self.processed_size(H, W, processing_resolution)
         Hp, Wp = self.padded_size(H, W, processing_resolution)
         if p.resize_input == "pil-bilinear":
-            if (h, w) != rgb.shape[:2]:
-                rgb = np.asarray(Image.fromarray(rgb).resize((w, h), Image.BILINEAR, reducing_gap=None))
+            if (h, w) != size:
+                rgb = np.asarray((image if pil else Image.fromarray(rgb)).resize((w, h), Image.BILINEAR,
+                                                                                 reducing_gap=None))
+            elif pil:
+                rgb = np.asarray(image)
             if (Hp, Wp) != (h, w):
                 rgb = np.pad(rgb, ((0, Hp - h), (0, Wp - w), (0, 0)), mode="edge")
             t = torch.from_numpy(np.require(rgb, requirements=["C", "W"])).permute(2, 0, 1).float()

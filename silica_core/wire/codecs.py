@@ -99,10 +99,14 @@ def decode_image_at_least(
     *,
     max_pixels: int = DEFAULT_MAX_PIXELS,
     formats: Iterable[str] | None = IMAGE_FORMATS,
-) -> tuple[np.ndarray, tuple[int, int]]:
+    keep_pil: bool = False,
+):
     """:func:`decode_image`, but a JPEG may be decoded at a reduced scale (libjpeg's 1/2, 1/4, 1/8: less
     work, done in the DCT) as long as it stays at least ``min_size(H, W) -> (h, w)``; returns the array
-    and the image's full ``(H, W)``. Images with an EXIF orientation and other formats decode in full."""
+    and the image's full ``(H, W)``. Images with an EXIF orientation and other formats decode in full.
+
+    ``keep_pil``: an RGB picture comes back as the decoded PIL image (its EXIF orientation applied), for a
+    consumer that resizes it with PIL anyway; other modes still come back as arrays."""
     img = _open_image(data, max_pixels=max_pixels, formats=formats)
     full = (img.height, img.width)
     drafted = False
@@ -114,12 +118,16 @@ def decode_image_at_least(
                 img.draft(img.mode, (w, h))
                 drafted = img.size != (full[1], full[0])
         ImageOps.exif_transpose(img, in_place=True)
-        rgb = pil_to_rgb_array(img)
+        if keep_pil and img.mode == "RGB":
+            img.load()  # truncated files fail here, at decode time
+            rgb = img
+        else:
+            rgb = pil_to_rgb_array(img)
     except InputError:
         raise
     except Exception as exc:  # truncated files fail here, at decode time
         raise CodecError(f"cannot decode image: {exc}") from exc
-    return rgb, (full if drafted else rgb.shape[:2])
+    return rgb, (full if drafted else (img.height, img.width))
 
 
 def pil_to_rgb_array(img: Image.Image) -> np.ndarray:

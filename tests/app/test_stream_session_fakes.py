@@ -384,10 +384,9 @@ async def test_the_decoder_goes_on_after_a_wake_up_that_finds_no_frame():
         assert ws.replies(4)[0][0] == "result" and ws.replies(2) == [status("superseded", 2)]
 
 
-@pytest.mark.xfail(strict=True, reason="app/stream.py _on_frame: the lane is cancelled after the superseded reply "
-                   "of the older waiting frame is sent; if that send is slow, the decoder has meanwhile taken the new "
-                   "frame and queued it, and the cancel drops the newest frame itself (answered superseded)")
 async def test_the_newest_frame_is_not_superseded_by_its_own_arrival_on_a_slow_socket():
+    # app/stream.py _on_frame once cancelled the lane after the superseded reply of the older waiting frame was
+    # sent; while that send was slow the decoder took the new frame and queued it, and the cancel dropped it
     async with session() as (ws, svc, rt, s):
         svc.hold_decode(b"one")
         ws.push_frame(1, b"one")

@@ -11,6 +11,7 @@ import io
 import imagecodecs  # a server dependency: the fast paths are the service's
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from silica_core import wire
@@ -252,3 +253,31 @@ def test_prepare_from_a_smaller_decode_gives_maps_at_the_full_size(small_pipelin
     h, w = small_pipeline.draft_size(720, 1280)
     ph, pw = small_pipeline.processed_size(720, 1280)
     assert (h, w) == (min(720, 2 * ph), min(1280, 2 * pw))
+
+
+def test_a_decoded_rgb_picture_can_stay_a_pil_image_and_prepares_to_the_same_tensor(small_pipeline):
+    data = _jpeg(240, 320)
+    img, full = codecs.decode_image_at_least(data, lambda H, W: (H, W), keep_pil=True)
+    assert isinstance(img, Image.Image) and img.mode == "RGB" and full == (240, 320)
+    arr = codecs.decode_image(data)
+    np.testing.assert_array_equal(np.asarray(img), arr)
+    for size in (None, (480, 640)):
+        kw = {} if size is None else {"original_size": size}
+        a, b = small_pipeline.prepare(img, **kw), small_pipeline.prepare(arr, **kw)
+        assert torch.equal(a.tensor, b.tensor) and a.original_size == b.original_size
+    same = small_pipeline.processed_size(240, 320)  # already the model's size: no resize, the same pixels
+    img2, _ = codecs.decode_image_at_least(_jpeg(*same), lambda H, W: (H, W), keep_pil=True)
+    assert torch.equal(small_pipeline.prepare(img2).tensor, small_pipeline.prepare(np.asarray(img2)).tensor)
+    grey = io.BytesIO()
+    Image.new("L", (32, 24), 7).save(grey, format="PNG")
+    arr, _ = codecs.decode_image_at_least(grey.getvalue(), lambda H, W: (H, W), keep_pil=True)
+    assert isinstance(arr, np.ndarray) and arr.shape == (24, 32, 3)  # other modes: the RGB array
+
+
+def test_a_pil_image_with_an_exif_rotation_is_prepared_upright(small_pipeline):
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    img = Image.open(io.BytesIO(_jpeg(240, 320, exif=exif)))
+    a = small_pipeline.prepare(img)
+    assert a.original_size == (320, 240)
+    assert torch.equal(a.tensor, small_pipeline.prepare(codecs.decode_image(_jpeg(240, 320, exif=exif))).tensor)
