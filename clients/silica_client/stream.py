@@ -166,6 +166,7 @@ class AsyncStream:
         self._seq = itertools.count()
         self._outbox: deque[_Pending] = deque()
         self._inflight: dict[int, _Pending] = {}
+        self._encoding: Optional[_Pending] = None  # taken from the outbox, not sent yet
         self._events: asyncio.Queue = asyncio.Queue()
         self._wake = asyncio.Event()
         self._connected = asyncio.Event()
@@ -220,7 +221,8 @@ class AsyncStream:
     async def close(self, drain: float = 0.0) -> None:
         """Stop; with ``drain`` seconds wait that long for replies to frames in flight first."""
         end = time.monotonic() + drain
-        while drain and (self._inflight or self._outbox) and time.monotonic() < end and self._fatal is None:
+        while drain and (self._inflight or self._outbox or self._encoding) and time.monotonic() < end and \
+                self._fatal is None:
             await asyncio.sleep(0.01)
         self._closing = True
         self._wake.set()
@@ -398,6 +400,9 @@ class AsyncStream:
             finally:
                 self._connected.clear()
                 self._ws = None
+                if self._encoding is not None:  # never sent: first in line for the next connection (or dropped)
+                    self._outbox.appendleft(self._encoding)
+                    self._encoding = None
                 for p in list(self._inflight.values()):  # their replies died with the socket
                     self._emit("lost", p)
                 self._inflight.clear()
@@ -426,12 +431,16 @@ class AsyncStream:
                 await self._wake.wait()
                 if self._closing:
                     return
-            p = self._outbox.popleft()
+            p = self._encoding = self._outbox.popleft()
             try:
                 msg = await asyncio.to_thread(self._encode, p)
+            except asyncio.CancelledError:
+                raise  # still self._encoding: the connection's teardown puts it back in the outbox
             except Exception as exc:
+                self._encoding = None
                 self._emit("error", p, error={"code": "client_encode_error", "message": str(exc)})
                 continue
+            self._encoding = None
             self._inflight[p.seq] = p  # if the send fails, the connection teardown reports it as lost
             await ws.send(msg)
             self.stats["sent"] += 1

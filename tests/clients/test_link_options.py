@@ -76,7 +76,7 @@ def _window_run(srv, frame, window, n=12):
                 # the held frame's and the newest frame's results, before closing: close(drain) does not wait for
                 # a frame that is being encoded (it is neither queued nor in flight then; see the xfail below)
                 await async_wait_until(lambda: s.stats["result"] == 2, "both results")
-                await s.close(drain=BOUND_S)
+                await s.close(drain=0.5)
         finally:
             proxy.release()
         async for ev in s:
@@ -215,12 +215,10 @@ def test_silica_load_sends_the_depth_re_encoded(served, shared_data, transport):
     assert ok >= 1 and ok == rep["completed"], rep["status_counts"]
 
 
-@pytest.mark.xfail(strict=True, reason="bug in clients/silica_client/stream.py: a frame being encoded is neither in "
-                   "the outbox nor in flight, so close(drain) does not wait for it, and the sender is cancelled under "
-                   "it: the frame gets no event at all")
 def test_close_accounts_for_a_frame_that_is_being_encoded(gated, frame):
     """Every frame sent gets exactly one event, also the one being encoded when the stream is closed (here its
-    encoding is held until close has returned)."""
+    encoding is held until close has returned, past a short drain). A frame being encoded was once neither in
+    the outbox nor in flight: close did not wait for it, the sender was cancelled under it, and it got no event."""
     rgb, mm = frame
 
     async def run():
@@ -239,7 +237,7 @@ def test_close_accounts_for_a_frame_that_is_being_encoded(gated, frame):
         try:
             s.send(rgb, mm)
             await asyncio.to_thread(encoding.wait, BOUND_S)
-            await s.close(drain=BOUND_S)
+            await s.close(drain=0.5)
         finally:
             go.set()
         return [e.kind for e in events]
