@@ -464,9 +464,11 @@ def decode_mask_rle(rle: dict) -> np.ndarray:
         raise CodecError("RLE must be a mapping with 'size': [h, w] and 'counts'") from exc
     if h < 0 or w < 0:
         raise CodecError("RLE size must be non-negative")
-    if isinstance(counts, bytes):
-        counts = counts.decode("ascii", errors="replace")
-    if isinstance(counts, str):
+    if isinstance(counts, (bytes, str)):
+        if isinstance(counts, bytes):
+            counts = counts.decode("latin-1")  # any byte: the check below tells what is not ASCII
+        if not counts.isascii():
+            raise CodecError("RLE counts must be an ASCII string (COCO's compressed counts)")
         counts = _string_to_counts(counts)
     counts = np.asarray(counts, dtype=np.int64)
     if (counts < 0).any() or int(counts.sum()) != h * w:

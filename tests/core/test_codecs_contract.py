@@ -877,10 +877,8 @@ def test_16_bit_pngs_as_units():
     assert codecs.decode_units_png16(data, max_pixels=6).shape == (2, 3)
 
 
-@pytest.mark.xfail(strict=True, raises=UnicodeError, reason="bug: non-ASCII RLE counts raise UnicodeEncodeError, "
-                   "not CodecError (decode_mask_rle decodes bytes with errors='replace', then _string_to_counts "
-                   "encodes to ASCII strictly); silica_core/ is not this session's to change")
 @pytest.mark.parametrize("counts", [b"\xff0", "\u00e90", b"\xc3\xa90"])
 def test_non_ascii_rle_counts_are_a_codec_error(counts):
-    with pytest.raises(CodecError):
+    # they once raised UnicodeEncodeError (bytes decoded with errors='replace', then encoded to ASCII strictly)
+    with pytest.raises(CodecError, match="ASCII"):
         codecs.decode_mask_rle({"size": [1, 1], "counts": counts})
