@@ -73,8 +73,8 @@ def _window_run(srv, frame, window, n=12):
                 seen = max(seen, s.in_flight)
                 assert len(proxy.calls) == entered + 1  # nothing else reached the model meanwhile
                 proxy.release()
-                # the held frame's and the newest frame's results, before closing: close(drain) does not wait for
-                # a frame that is being encoded (it is neither queued nor in flight then; see the xfail below)
+                # the held frame's and the newest frame's results, before closing (close(drain) once missed a frame
+                # being encoded: test_close_accounts_for_a_frame_that_is_being_encoded)
                 await async_wait_until(lambda: s.stats["result"] == 2, "both results")
                 await s.close(drain=0.5)
         finally:
