@@ -94,6 +94,15 @@ class FakeService:
 
         asyncio.run_coroutine_threadsafe(go(), self._loop).result(BOUND_S)
 
+    def drop_held(self) -> None:
+        """The link of every held frame dies now (no close frame), their replies with it."""
+        async def go():
+            for ws, _, _ in self.held:
+                ws.transport.abort()
+            self.held.clear()
+
+        asyncio.run_coroutine_threadsafe(go(), self._loop).result(BOUND_S)
+
     def _http(self, connection, request):
         """Plain HTTP on the same port: ``/v1/info`` (what edge fusion asks first)."""
         self.http_headers.append({k.lower(): v for k, v in request.headers.raw_items()})
@@ -1287,3 +1296,107 @@ async def test_edge_fusion_reads_depth_files_in_the_streams_own_scale(service, h
         ev = await next_event(s)
     assert ev.kind == "result", ev.error
     np.testing.assert_allclose(ev.result.fused_depth, units / 5000.0, atol=1e-6)  # no glass: the sensor's own
+
+
+def held_encoding(s: AsyncStream, frame_id: str):
+    """Make the stream's encoding of the frame ``frame_id`` wait (on its worker thread) for the returned
+    ``go`` event, the first time only; ``encoding`` is set once it waits."""
+    encoding, go, real = threading.Event(), threading.Event(), s._encode
+    held = []
+
+    def encode(p):
+        if p.frame_id == frame_id and not held:
+            held.append(p)
+            encoding.set()
+            go.wait(BOUND_S)
+        return real(p)
+
+    s._encode = encode
+    return encoding, go
+
+
+async def test_a_frame_being_encoded_when_the_link_drops_is_sent_on_the_next_connection(service):
+    service.script = ["hold"]
+    s = AsyncStream(service.url)
+    await s.start()
+    encoding, go = held_encoding(s, "b")
+    try:
+        s.send(RGB, frame_id="a")
+        await until(lambda: len(service.frames) == 1, "a sent")
+        s.send(RGB, frame_id="b")
+        await until(encoding.is_set, "b being encoded")
+        await asyncio.to_thread(service.drop_held)
+        lost = await next_event(s)
+        assert (lost.kind, lost.frame_id) == ("lost", "a")
+        await until(lambda: s.connects == 2, "reconnected")
+        ev = await next_event(s)
+        assert (ev.kind, ev.frame_id) == ("result", "b")  # taken off the outbox, put back first in line
+        assert [h["frame_id"] for h, _ in service.frames] == ["a", "b"] and s.stats["dropped"] == 0
+    finally:
+        go.set()
+        await s.close()
+
+
+async def test_close_with_drain_waits_for_a_frame_being_encoded(service):
+    s = AsyncStream(service.url)
+    await s.start()
+    encoding, go = held_encoding(s, "c")
+    s.send(RGB, frame_id="c")
+    await until(encoding.is_set, "c being encoded")
+    assert s.in_flight == 0  # neither in flight nor in the outbox: being encoded
+    closing = asyncio.create_task(s.close(drain=BOUND_S))
+    done, _ = await asyncio.wait({closing}, timeout=0.3)
+    assert not done  # waiting for it (it cannot be sent while its encoding is held)
+    go.set()
+    await asyncio.wait_for(closing, BOUND_S)
+    ev = await next_event(s)
+    assert (ev.kind, ev.frame_id) == ("result", "c") and s.stats["sent"] == 1
+
+
+async def test_closing_while_a_frame_is_encoded_reports_it_dropped(service):
+    s = AsyncStream(service.url)
+    await s.start()
+    encoding, go = held_encoding(s, "d")
+    s.send(RGB, frame_id="d")
+    await until(encoding.is_set, "d being encoded")
+    try:
+        await s.close()  # no drain: it is never sent
+        ev = await next_event(s)
+        assert (ev.kind, ev.frame_id) == ("dropped", "d") and s.stats["sent"] == 0
+        assert await s.next_event(timeout=BOUND_S) is None
+    finally:
+        go.set()
+
+
+async def test_the_frame_put_back_goes_before_a_newer_one_and_a_lost_frame_is_not_sent_again(service):
+    """a in flight, b being encoded, c in the outbox when the link drops: a is lost (never sent again), and
+    the next connection gets b, then c."""
+    service.script = ["hold"]
+    s = AsyncStream(service.url)
+    await s.start()
+    encoding, go = held_encoding(s, "b")
+    try:
+        s.send(RGB, frame_id="a")
+        await until(lambda: len(service.frames) == 1, "a sent")
+        s.send(RGB, frame_id="b")
+        await until(encoding.is_set, "b being encoded")
+        s.send(RGB, frame_id="c")  # waits in the outbox (b is not there to be replaced)
+        await asyncio.to_thread(service.drop_held)
+        assert (await next_event(s)).frame_id == "a"
+        got = [await next_event(s), await next_event(s)]
+        assert [(e.kind, e.frame_id) for e in got] == [("result", "b"), ("result", "c")]
+        assert [h["frame_id"] for h, _ in service.frames] == ["a", "b", "c"]
+    finally:
+        go.set()
+        await s.close()
+
+
+async def test_a_frame_lost_with_the_link_is_not_sent_again_on_the_next(service):
+    service.script = ["drop"]
+    async with AsyncStream(service.url) as s:
+        s.send(RGB, frame_id="gone")
+        assert (await next_event(s)).kind == "lost"
+        await until(lambda: s.connects == 2, "reconnected")
+        s.send(RGB, frame_id="next")
+        assert (await next_event(s)).frame_id == "next"
+    assert [h["frame_id"] for h, _ in service.frames] == ["gone", "next"]
