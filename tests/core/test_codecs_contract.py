@@ -880,5 +880,5 @@ def test_16_bit_pngs_as_units():
 @pytest.mark.parametrize("counts", [b"\xff0", "\u00e90", b"\xc3\xa90"])
 def test_non_ascii_rle_counts_are_a_codec_error(counts):
     # they once raised UnicodeEncodeError (bytes decoded with errors='replace', then encoded to ASCII strictly)
-    with pytest.raises(CodecError, match="ASCII"):
-        codecs.decode_mask_rle({"size": [1, 1], "counts": counts})
+    e = refused(lambda: codecs.decode_mask_rle({"size": [1, 1], "counts": counts}), CodecError)
+    assert str(e) == "RLE counts must be an ASCII string (COCO's compressed counts)"
