@@ -953,6 +953,7 @@ async def test_the_socket_limits_and_keepalive_asked_of_websockets(service, monk
     assert url == s.url and headers == {"authorization": "Bearer k2", "x-api-key": "k2"}
     assert (used["max_size"], used["open_timeout"], used["ping_interval"], used["ping_timeout"]) == (
         64 << 20, 3.5, 10, 20)
+    assert used["compression"] is None  # no permessage-deflate offered: frames are JPEG / PNG / zstd already
 
 
 async def test_a_message_over_64_mib_drops_the_link_and_the_stream_reconnects(service):
