@@ -1401,3 +1401,11 @@ async def test_a_frame_lost_with_the_link_is_not_sent_again_on_the_next(service)
         s.send(RGB, frame_id="next")
         assert (await next_event(s)).frame_id == "next"
     assert [h["frame_id"] for h, _ in service.frames] == ["gone", "next"]
+
+
+async def test_a_frame_that_cannot_be_encoded_leaves_nothing_to_put_back_or_drop(service):
+    async with AsyncStream(service.url) as s:  # no depth units: the array cannot be encoded
+        s.send(RGB, np.ones((24, 32), np.float32), frame_id="bad")
+        assert (await next_event(s)).kind == "error"
+    assert await s.next_event(timeout=BOUND_S) is None  # closed cleanly: no "dropped" for it, nothing else
+    assert s.stats["error"] == 1 and s.stats["dropped"] == 0 and s.stats["sent"] == 0
