@@ -439,6 +439,10 @@ def table(report: dict) -> str:
     c = report["cores_per_gpu_at_floor"]
     out.append(f"\nRatios: {report['ratios']}; cores needed per H100 at the FLOP floor ({c['frames_per_s_h100_floor']} "
                f"frames/s): {c['cores']}.")
+    m = report["machine"]
+    if "load_average_at_start" in m:
+        out.append(f"\nLoad average (1, 5, 15 min) at the start: {m['load_average_at_start']}, at the end: "
+                   f"{m.get('load_average_at_end')}.")
     return "\n".join(out)
 
 
@@ -479,7 +483,8 @@ def main() -> None:
 
     jpeg, png = frame_bytes()
     request = multipart(jpeg, png)
-    report = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
+    report = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                          "load_average_at_start": [round(v, 2) for v in os.getloadavg()]},
               "request": {"image": "TUM 640x480 JPEG q90", "image_bytes": len(jpeg), "depth": "16-bit PNG mm",
                           "depth_bytes": len(png), "outputs": OUTPUTS, "accept": "application/x-silica",
                           "concurrency": args.concurrency},
@@ -522,6 +527,7 @@ def main() -> None:
     report["cores_per_gpu_at_floor"] = {
         "frames_per_s_h100_floor": 87, "note": "full-size model, 480x640, at the FLOP floor (bench/flops.py)",
         "cores": round(87 * main_run["server_cpu_ms_per_frame"] / 1e3, 2)}
+    report["machine"]["load_average_at_end"] = [round(v, 2) for v in os.getloadavg()]
     out = Path(args.out)
     out.write_text(json.dumps(report, indent=2) + "\n")
     plot(report, out.with_suffix(".png"))

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import threading
 import time
+from pathlib import Path
 
 
 class InstantPipeline:
@@ -63,11 +64,14 @@ def main() -> None:
     settings = Settings(host=a.host, port=a.port, cpu_workers=a.cpu_workers, max_batch_size=a.max_batch_size,
                         log_level="warning", access_log=False)
     app = create_app(settings, pipeline=pipe)
-    try:  # the service's own uvicorn config (its HTTP protocol, WebSocket settings), where the tree has one
-        from app.protocol import uvicorn_config
-    except ImportError:
+    import app as served
+
+    # the service's own uvicorn config (its HTTP protocol, WebSocket settings), where the tree served has one
+    if not (Path(served.__file__).parent / "protocol.py").exists():
         uvicorn.run(app, host=a.host, port=a.port, log_level="warning", access_log=False, lifespan="on")
         return
+    from app.protocol import uvicorn_config
+
     uvicorn.Server(uvicorn_config(app, settings)).run()
 
 
