@@ -149,3 +149,31 @@ def test_a_fused_frame_over_float_metres_makes_nan_where_the_sensor_is_invalid()
     assert fused.metres() is fused.metres() and fused.shape == (1, 4)
     np.testing.assert_array_equal(fused.to_units(1000.0), [[0, 0, 0, 1500]])
     np.testing.assert_array_equal(np.asarray(fused, dtype=np.float64), fused.metres().astype(np.float64))
+
+
+@pytest.mark.parametrize("top, scale", [(65531, 655.31), (65522, 655.22)])
+def test_the_range_of_a_unit_frame_is_judged_on_its_float32_metres(top, scale):
+    # at the 100 m bound float32 and float64 disagree: 65531 / 655.31 is 100.0 in float32 but above it in
+    # float64, 65522 / 655.22 the other way round; the unit frame decides as its metres would
+    raw = np.array([[0, top]], np.uint16)
+    metres = units_to_metres(raw, scale)
+
+    def refused(depth):
+        try:
+            check_sensor_depth(depth, (1, 2))
+        except InputError:
+            return True
+        return False
+
+    assert refused(UnitDepth(raw, scale)) == refused(metres) == (float(metres[0, 1]) > 100.0)
+
+
+def test_a_scale_that_makes_the_readings_vanish_is_refused_as_too_close_without_a_warning():
+    import warnings
+
+    raw = np.array([[0, 65535]], np.uint16)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the float32 overflow of such a scale is expected, not a warning
+        with pytest.raises(InputError, match="closer than 1 cm") as e:
+            check_sensor_depth(UnitDepth(raw, 1e300), (1, 2))
+    assert e.value.code == "bad_depth"
