@@ -177,3 +177,13 @@ def test_a_scale_that_makes_the_readings_vanish_is_refused_as_too_close_without_
         with pytest.raises(InputError, match="closer than 1 cm") as e:
             check_sensor_depth(UnitDepth(raw, 1e300), (1, 2))
     assert e.value.code == "bad_depth"
+
+
+@pytest.mark.parametrize("output, fmt, value", [("mask", "png1", True), ("mask", "rle", True),
+                                               ("fused_depth", "u16.zst", 1.5), ("fused_depth", "png16", 1.5),
+                                               ("aligned_depth", "f32.zst", 1.5), ("glass_prob", "u16.zst", 1.0)])
+def test_outputs_may_be_any_array_like(output, fmt, value):
+    nested = [[value, value], [value, value]]
+    meta, blob = encode_output(output, nested, fmt)
+    assert meta["shape"] == [2, 2]
+    np.testing.assert_array_equal(decode_output(output, meta, blob), np.full((2, 2), value))
