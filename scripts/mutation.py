@@ -247,6 +247,8 @@ def main(argv=None) -> int:
         except FileNotFoundError:
             print(f"  mutmut failed (exit {rc}); see {work / 'mutmut.log'}")
             return 1
+        if args.module and out.exists():  # the other modules' rows as they are now: a run beside this one may
+            rows = {r["path"]: r for r in json.loads(out.read_text()).get("modules", [])}  # have written its own
         rows[m["path"]] = row
         print(f"  {row['killed']}/{row['mutants']} killed, {row['survived']} survived, {row['not_covered']} not covered,"
               f" {row['equivalent']} equivalent: {row['score_pct']} % in {wall / 60:.1f} min", flush=True)
