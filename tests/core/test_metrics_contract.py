@@ -193,3 +193,29 @@ def test_segmentation_accumulator_without_negatives_or_without_glass():
                            "negatives_clean": pytest.approx(2 / 3), "pooled_glass_iou": 0.0}
     assert set(SegScores(0.0, 0.0, 0).to_dict()) == {"glass_iou", "miou", "n_images", "glass_iou_glass_images",
                                                       "n_glass_images", "negatives_clean", "pooled_glass_iou"}
+
+
+def test_align_affine_fits_over_ground_truth_closer_than_a_metre():
+    # every valid ground truth is used by default: depths between 0 and 1 m too (a table-top scene)
+    from silica_core.maths.metrics import align_affine
+
+    gt = np.array([[0.4, 0.5, 0.8, 2.0]])
+    pred = 1.0 / gt * 0.5 + 0.1  # an exact affine disparity
+    np.testing.assert_allclose(align_affine(pred, gt), gt, rtol=1e-5)
+    pred32 = pred.astype(np.float32)  # a float32 prediction is fitted in float64, as its float64 copy is
+    np.testing.assert_array_equal(align_affine(pred32, gt), align_affine(pred32.astype(np.float64), gt))
+
+
+def test_negatives_clean_counts_the_glass_free_images_predicted_glass_free():
+    from silica_core.maths.metrics import SegmentationAccumulator
+
+    acc = SegmentationAccumulator()
+    empty = np.zeros((4, 4), bool)
+    spot = empty.copy()
+    spot[0, 0] = True
+    acc.update(empty, empty)  # a clean negative
+    acc.update(spot, empty)  # a false alarm on a glass-free image
+    acc.update(empty, empty)  # clean again
+    acc.update(spot, spot)  # a glass image: not counted
+    scores = acc.compute()
+    assert scores.negatives_clean == pytest.approx(2 / 3) and scores.n_glass_images == 1
