@@ -277,7 +277,11 @@ def test_a_decoded_rgb_picture_can_stay_a_pil_image_and_prepares_to_the_same_ten
 def test_a_pil_image_with_an_exif_rotation_is_prepared_upright(small_pipeline):
     exif = Image.Exif()
     exif[0x0112] = 6
-    img = Image.open(io.BytesIO(_jpeg(240, 320, exif=exif)))
-    a = small_pipeline.prepare(img)
-    assert a.original_size == (320, 240)
-    assert torch.equal(a.tensor, small_pipeline.prepare(codecs.decode_image(_jpeg(240, 320, exif=exif))).tensor)
+    data = _jpeg(240, 320, exif=exif)
+    upright = small_pipeline.prepare(codecs.decode_image(data)).tensor
+    a = small_pipeline.prepare(Image.open(io.BytesIO(data)))  # as a user hands it over: rotated in prepare
+    assert a.original_size == (320, 240) and torch.equal(a.tensor, upright)
+    # as the service decodes it: rotated in the decoder, and not a second time in prepare
+    img, full = codecs.decode_image_at_least(data, lambda H, W: (H, W), keep_pil=True)
+    b = small_pipeline.prepare(img, original_size=full)
+    assert full == (320, 240) and torch.equal(b.tensor, upright)
