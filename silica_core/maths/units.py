@@ -16,6 +16,7 @@ import numpy as np
 from silica_core.errors import InputError
 
 _F32_MAX = float(np.finfo(np.float32).max)
+_F32_TINY = float(np.finfo(np.float32).smallest_subnormal)
 
 
 def depth_to_units(depth_m: np.ndarray, scale: float = 1000.0) -> np.ndarray:
@@ -40,7 +41,10 @@ def units_to_metres(units: np.ndarray, scale: float) -> np.ndarray:
     [nan, 1.5]
     """
     _check_scale(scale, int(units.max(initial=0)))
-    out = np.divide(units, scale, dtype=np.float32) if scale <= _F32_MAX else (units / scale).astype(np.float32)
+    # float32 division where the scale is a float32 (a scale below float32's range, allowed only for a frame with
+    # no reading, would divide by 0)
+    out = np.divide(units, scale, dtype=np.float32) if _F32_TINY <= scale <= _F32_MAX else \
+        (units / scale).astype(np.float32)
     out[units == 0] = np.nan
     return out
 
@@ -91,7 +95,7 @@ class UnitDepth:
         u = self.raw[where] if where.dtype == bool else self.raw.reshape(-1)[where]
         if self._metres is not None:
             return self._metres[where] if where.dtype == bool else self._metres.reshape(-1)[where]
-        out = np.divide(u, self.scale, dtype=np.float32) if self.scale <= _F32_MAX else \
+        out = np.divide(u, self.scale, dtype=np.float32) if _F32_TINY <= self.scale <= _F32_MAX else \
             (u / self.scale).astype(np.float32)
         out[u == 0] = np.nan
         return out

@@ -119,7 +119,7 @@ def test_large_frames_are_bounded_by_pixels_in_flight_and_memory_comes_back():
     # two 4 Mpx frames in flight take about 200 MB; 8 at once (unbounded) would be four times that
     assert max(peaks) < 450, peaks
     # handed back after each burst, not kept: at most half of a burst's rise stays (the allocator's arenas keep
-    # some free pages between bursts: +20 to +76 MB measured against peaks of +140 to +180 MB on this machine)
+    # some free pages between bursts: +20 to +76 MB seen, while a burst rises +100 to +180 MB on this machine)
     assert max(afters) < max(60.0, 0.5 * max(peaks)), (afters, peaks)
     assert afters[-1] < max(afters[0], 0.0) + 60, afters  # and nothing grows burst after burst
     print(f"\nlarge frames: 3 x 8 concurrent 2000x2000 PNG (budget {budget / 1e6:g} Mpx in flight, most seen "
