@@ -358,24 +358,30 @@ async def test_a_newer_arrival_supersedes_the_waiting_and_the_queued_frame_at_on
         assert ws.replies(4)[0][0] == "result"
 
 
+async def _frame_3_overtakes_frame_2s_slow_reply(ws, svc, s) -> None:
+    """Frame 3 supersedes the waiting frame 2 while the socket holds frame 2's reply; the decoder, done with
+    frame 1 (then in the model), takes frame 3 meanwhile; then the socket lets the reply go."""
+    svc.hold_decode(b"one")
+    ws.push_frame(1, b"one")
+    await until(lambda: svc.decoding == [b"one"], "frame 1 decoding")
+    ws.push_frame(2, b"two")
+    await until(lambda: s._waiting is not None, "frame 2 waiting")
+    ws.hold()
+    ws.push_frame(3, b"three")
+    await until(lambda: ws.waiting_to_send == 1, "frame 2's superseded reply waiting for the socket")
+    svc.let_decode(b"one")
+    await until(lambda: b"three" in svc.decoding and len(svc.jobs) == 2, "frame 3 decoded by the decoder")
+    svc.jobs[0].state = "running"  # frame 1 in the model
+    ws.let_go()
+    await until(lambda: ws.replies(2), "frame 2 answered")
+
+
 async def test_the_decoder_goes_on_after_a_wake_up_that_finds_no_frame():
     """Frame 3's arrival supersedes frame 2 and waits to send that reply (a slow socket); meanwhile the
     decoder, done with frame 1, takes frame 3 itself. Its wake-up then finds nothing waiting; frame 4,
     later, is still decoded and answered."""
     async with session() as (ws, svc, rt, s):
-        svc.hold_decode(b"one")
-        ws.push_frame(1, b"one")
-        await until(lambda: svc.decoding == [b"one"], "frame 1 decoding")
-        ws.push_frame(2, b"two")
-        await until(lambda: s._waiting is not None, "frame 2 waiting")
-        ws.hold()
-        ws.push_frame(3, b"three")
-        await until(lambda: ws.waiting_to_send == 1, "frame 2's superseded reply waiting for the socket")
-        svc.let_decode(b"one")
-        await until(lambda: b"three" in svc.decoding and len(svc.jobs) == 2, "frame 3 decoded by the decoder")
-        svc.jobs[0].state = "running"  # frame 1 in the model
-        ws.let_go()
-        await until(lambda: ws.replies(2), "frame 2 answered")
+        await _frame_3_overtakes_frame_2s_slow_reply(ws, svc, s)
         await until(lambda: s._waiting is None and not s._wake.is_set(), "the decoder idle again")
         ws.push_frame(4, b"four")
         await until(lambda: b"four" in svc.decoding and len(svc.jobs) == 3, "frame 4 decoded")
@@ -388,19 +394,7 @@ async def test_the_newest_frame_is_not_superseded_by_its_own_arrival_on_a_slow_s
     # app/stream.py _on_frame once cancelled the lane after the superseded reply of the older waiting frame was
     # sent; while that send was slow the decoder took the new frame and queued it, and the cancel dropped it
     async with session() as (ws, svc, rt, s):
-        svc.hold_decode(b"one")
-        ws.push_frame(1, b"one")
-        await until(lambda: svc.decoding == [b"one"], "frame 1 decoding")
-        ws.push_frame(2, b"two")
-        await until(lambda: s._waiting is not None, "frame 2 waiting")
-        ws.hold()
-        ws.push_frame(3, b"three")
-        await until(lambda: ws.waiting_to_send == 1, "frame 2's superseded reply waiting for the socket")
-        svc.let_decode(b"one")
-        await until(lambda: b"three" in svc.decoding and len(svc.jobs) == 2, "frame 3 decoded by the decoder")
-        svc.jobs[0].state = "running"  # frame 1 in the model
-        ws.let_go()
-        await until(lambda: ws.replies(2), "frame 2 answered")
+        await _frame_3_overtakes_frame_2s_slow_reply(ws, svc, s)
         svc.jobs[0].future.set_result("raw")
         with contextlib.suppress(StopIteration):
             svc.compute(b"three")

@@ -847,7 +847,8 @@ async def test_edge_fusion_uses_the_depth_given_to_send_in_any_form(service, tmp
     assert service.http_headers[-1]["authorization"] == "Bearer k9"  # /v1/info asked with the key
 
 
-async def test_edge_fusion_asks_the_info_of_the_streams_own_origin(monkeypatch):
+def _info_answers_busy(monkeypatch) -> list:
+    """Every /v1/info the SDK asks for is answered 503 "busy"; returns the URLs asked."""
     import httpx
 
     asked = []
@@ -857,6 +858,11 @@ async def test_edge_fusion_asks_the_info_of_the_streams_own_origin(monkeypatch):
         return httpx.Response(503, text="busy")
 
     monkeypatch.setattr(httpx.AsyncClient, "get", get)
+    return asked
+
+
+async def test_edge_fusion_asks_the_info_of_the_streams_own_origin(monkeypatch):
+    asked = _info_answers_busy(monkeypatch)
     for base in ("https://robot.example:8443", "http://10.0.0.2:8000"):
         with pytest.raises(SilicaClientError, match="^edge fusion needs .*: 503 busy$"):
             await AsyncStream(base, edge_fusion=True, depth_units="m").start()
@@ -1030,15 +1036,7 @@ async def test_edge_fusion_quotes_at_most_200_characters_of_a_refusal(monkeypatc
 
 async def test_edge_fusion_rewrites_only_the_scheme_of_the_streams_url(monkeypatch):
     """A path that itself holds a ws:// or wss:// text (a relay's) is kept as it is."""
-    import httpx
-
-    asked = []
-
-    async def get(self, url, **kw):  # noqa: ARG001 (httpx's signature)
-        asked.append(url)
-        return httpx.Response(503, text="busy")
-
-    monkeypatch.setattr(httpx.AsyncClient, "get", get)
+    asked = _info_answers_busy(monkeypatch)
     for base in ("http://gw/relay/ws://inner/ws://x", "https://gw/relay/wss://inner/wss://x"):
         with pytest.raises(SilicaClientError):
             await AsyncStream(base, edge_fusion=True, depth_units="m").start()
