@@ -52,11 +52,10 @@ def expected_meta(output: str, fmt: str, shape) -> dict:
 
 @pytest.mark.parametrize("output,fmt", [(o, f) for o, fs in wire.OUTPUTS.items() for f in fs])
 def test_the_metadata_of_every_output_in_every_encoding(rng, output, fmt):
+    if fmt.startswith("jxl") and codecs.imagecodecs is None:
+        pytest.skip("JPEG XL needs imagecodecs, which a client-only install may lack")
     a = sample(output, rng)
-    try:
-        meta, blob = wire.encode_output(output, a, fmt)
-    except InputError as exc:  # JPEG XL needs imagecodecs, which a client install may lack
-        pytest.skip(str(exc))
+    meta, blob = wire.encode_output(output, a, fmt)
     assert meta == expected_meta(output, fmt, a.shape)
     back = wire.decode_output(output, meta, blob)
     assert back.shape == a.shape and back.dtype == (bool if output == "mask" else np.float32)
