@@ -41,8 +41,12 @@ def units_to_metres(units: np.ndarray, scale: float) -> np.ndarray:
     [nan, 1.5]
     """
     _check_scale(scale, int(units.max(initial=0)))
-    # float32 division where the scale is a float32 (a scale below float32's range, allowed only for a frame with
-    # no reading, would divide by 0)
+    return _metres(units, scale)
+
+
+def _metres(units: np.ndarray, scale: float) -> np.ndarray:
+    """float32 ``units / scale``, NaN where 0, for a checked scale. Divided in float32 where the scale is a
+    float32 (one below float32's range, allowed only for a frame with no reading, would divide by 0)."""
     out = np.divide(units, scale, dtype=np.float32) if _F32_TINY <= scale <= _F32_MAX else \
         (units / scale).astype(np.float32)
     out[units == 0] = np.nan
@@ -92,13 +96,9 @@ class UnitDepth:
     def metres_at(self, where: np.ndarray) -> np.ndarray:
         """The metres of some pixels only: ``where`` a boolean ``[H, W]`` or flat indices; each value exactly
         what :meth:`metres` has there."""
-        u = self.raw[where] if where.dtype == bool else self.raw.reshape(-1)[where]
         if self._metres is not None:
             return self._metres[where] if where.dtype == bool else self._metres.reshape(-1)[where]
-        out = np.divide(u, self.scale, dtype=np.float32) if _F32_TINY <= self.scale <= _F32_MAX else \
-            (u / self.scale).astype(np.float32)
-        out[u == 0] = np.nan
-        return out
+        return _metres(self.raw[where] if where.dtype == bool else self.raw.reshape(-1)[where], self.scale)
 
     def to_units(self, scale: float = 1000.0) -> np.ndarray:
         """uint16 units at ``scale``: the frame itself when that is its own scale."""
