@@ -251,7 +251,9 @@ class Service:
         outputs = options.resolve_outputs(depth is not None, *self.outputs)
         draft = getattr(self.pipe, "draft_size", None) if self.settings.jpeg_draft else None
         if draft is not None:  # only the model looks at the RGB: a JPEG needs no more than its input size
-            rgb, (H, W) = decode_image_at_least(image, draft, max_pixels=self.settings.max_pixels,
+            margin = self.settings.jpeg_draft_margin
+            rgb, (H, W) = decode_image_at_least(image, lambda h, w: draft(h, w, margin),
+                                                max_pixels=self.settings.max_pixels,
                                                 formats=self.settings.image_formats, keep_pil=True)
         else:
             rgb = decode_image(image, max_pixels=self.settings.max_pixels, formats=self.settings.image_formats)

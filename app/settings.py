@@ -59,8 +59,11 @@ class Settings(BaseSettings):
     retry_after_s: int = Field(1, ge=0, description="Retry-After seconds on 503")
     cpu_workers: int = Field(0, ge=0, description="threads for decode / geometry / encode; 0 = min(4, cores)")
     jpeg_draft: bool = Field(
-        True, description="decode a JPEG at 1/2, 1/4 or 1/8 scale when that still leaves twice the model's "
-                          "processing size (less CPU; the model's input differs by about a JPEG quality step)")
+        True, description="decode a JPEG at 1/2, 1/4 or 1/8 scale when that still leaves `SILICA_JPEG_DRAFT_MARGIN` "
+                          "times the model's processing size (less CPU; the model's input differs by under a grey level)")
+    jpeg_draft_margin: float = Field(
+        1.25, ge=1.0, description="how much larger than the model's processing size a drafted JPEG stays, at least "
+                                  "(bench/results/jpeg_draft.json: 1.25 keeps the masks within the accuracy tolerance)")
     http_fairness: Literal["client", "shared"] = Field(
         "client", description="`client`: each HTTP client (its API key, else its address) is its own round-robin "
                               "lane, so one client's backlog cannot delay another's frames; `shared`: one lane for all HTTP")

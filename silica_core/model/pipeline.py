@@ -41,6 +41,12 @@ log = logging.getLogger(__name__)
 
 ImageLike = Union[np.ndarray, Image.Image]
 
+#: How much larger than the model's processing size a JPEG is decoded, at least, when it may be decoded at a
+#: reduced scale (:meth:`SilicaPipeline.draft_size`). At 1.25 the decoded picture changes the model's input
+#: by at most 0.8 grey levels (mean absolute) on the shared frames, the masks by an IoU of 0.988 at worst:
+#: inside ``bench/accuracy.TOLERANCE``; at 1.0 one frame falls outside it (``bench/jpeg_draft.py``).
+DRAFT_MARGIN = 1.25
+
 
 class ResourceExhaustedError(SilicaError):
     """The device ran out of memory even for a batch of one."""
@@ -426,10 +432,12 @@ class SilicaPipeline:
             t = F.pad(t, (0, Wp - w, 0, Hp - h), mode="replicate")
         return PreparedImage(t[0].contiguous(), (H, W), (h, w))
 
-    def draft_size(self, height: int, width: int, margin: float = 2.0) -> tuple[int, int]:
+    def draft_size(self, height: int, width: int, margin: float = DRAFT_MARGIN) -> tuple[int, int]:
         """The smallest ``(h, w)`` a ``height x width`` image may be decoded at for this model: ``margin``
         times the processing size (the final resize then still averages ``margin``-fold), never more than
         the image itself. A JPEG decoder's reduced-scale decoding (1/2, 1/4, 1/8) stays at or above it."""
+        if not margin >= 1.0:
+            raise InputError(f"the draft margin must be at least 1, got {margin}", code="bad_parameter")
         h, w = self.processed_size(height, width)
         return min(height, math.ceil(h * margin)), min(width, math.ceil(w * margin))
 

@@ -7,6 +7,7 @@ the rounding formula, Pillow as an independent PNG reader), on the shared real f
 from __future__ import annotations
 
 import io
+import math
 
 import imagecodecs  # a server dependency: the fast paths are the service's
 import numpy as np
@@ -250,9 +251,10 @@ def test_prepare_from_a_smaller_decode_gives_maps_at_the_full_size(small_pipelin
     assert prepared.batch_key == small_pipeline.prepare(np.zeros((240, 320, 3), np.uint8)).batch_key
     pred = small_pipeline.finish(prepared, small_pipeline.forward([prepared])[0])
     assert pred.depth_map.shape == (240, 320)
-    h, w = small_pipeline.draft_size(720, 1280)
     ph, pw = small_pipeline.processed_size(720, 1280)
-    assert (h, w) == (min(720, 2 * ph), min(1280, 2 * pw))
+    assert small_pipeline.draft_size(720, 1280, 2.0) == (min(720, 2 * ph), min(1280, 2 * pw))
+    assert small_pipeline.draft_size(720, 1280) == (math.ceil(1.25 * ph), math.ceil(1.25 * pw))  # the default margin
+    assert small_pipeline.draft_size(40, 50, 2.0) == (40, 50)  # never more than the image
 
 
 def test_a_decoded_rgb_picture_can_stay_a_pil_image_and_prepares_to_the_same_tensor(small_pipeline):
