@@ -22,7 +22,7 @@ from typing import Callable, Optional, Union
 import numpy as np
 
 from silica_core.errors import InputError
-from silica_core.maths.units import FusedDepth, UnitDepth
+from silica_core.maths.units import FusedDepth, UnitDepth, unit_metres
 
 #: sensor depth: float metres (NaN/0 = invalid) or the sensor's integer frame
 SensorDepth = Union[np.ndarray, UnitDepth]
@@ -179,9 +179,11 @@ def fit_scale_shift(
         constant over them, or when the fitted scale is not positive.
 
     One pass over the frame picks the pixels used; everything after works on those pixels only: the
-    prediction and the float32 target (``1 / D`` in float32, as ever) in float64, centred on their means,
-    with sums of products (no BLAS: a BLAS library's threads would spin on the server's cores). ``s`` and
-    ``t`` are float64 least squares' (``tests/core/test_cpu_paths.py``).
+    prediction and the target (``1 / D`` in float32, as ever; for a :class:`UnitDepth` looked up per unit) in
+    float64, shifted by their first values, with sums of products (no BLAS: a BLAS library's threads would
+    spin on the server's cores). The shift keeps the sums exact where the values sit far from 0 with a small
+    spread, as centring does, without a pass for the means first; ``s`` and ``t`` are float64 least squares'
+    (``tests/core/test_cpu_paths.py``).
     """
     _check_same_shape(pred_disparity=pred_disparity, sensor_depth=sensor_depth, exclude=exclude)
     _check_space(space)
@@ -190,29 +192,32 @@ def fit_scale_shift(
     if exclude is not None:
         use = np.greater(use, np.asarray(exclude, dtype=bool))  # use & ~exclude, in one pass
     x = d_hat[use].astype(np.float32, copy=False)
-    raw_used = sensor_depth.metres_at(use) if isinstance(sensor_depth, UnitDepth) else \
-        np.asarray(sensor_depth)[use].astype(np.float32, copy=False)
+    if isinstance(sensor_depth, UnitDepth):
+        y = sensor_depth.target_at(use, space)
+    else:
+        raw_used = np.asarray(sensor_depth)[use].astype(np.float32, copy=False)
+        y = (np.float32(1.0) / raw_used if space == "disparity" else raw_used).astype(np.float64)  # 1 / D in float32
     finite = np.isfinite(x)
     if not finite.all():
-        x, raw_used = x[finite], raw_used[finite]
-    y = np.float32(1.0) / raw_used if space == "disparity" else raw_used  # 1 / D in float32, as ever
+        x, y = x[finite], y[finite]
     n = int(x.size)
     nan = float("nan")
     if n < max(int(min_points), 2):
         return Alignment(nan, nan, n, nan, False, f"too few valid background points ({n} < {min_points})", space)
-    xc, yc = x.astype(np.float64), y.astype(np.float64)
-    xm, ym = float(xc.sum()) / n, float(yc.sum()) / n
-    xc -= xm
-    yc -= ym
-    sxx = float(np.einsum("i,i->", xc, xc))
+    kx, ky = float(x[0]), float(y[0])
+    xs = np.subtract(x, kx, dtype=np.float64)
+    ys = y
+    ys -= ky  # y is this function's own array
+    mx, my = float(xs.sum()) / n, float(ys.sum()) / n
+    sxx = float(np.einsum("i,i->", xs, xs)) - n * mx * mx  # sums of centred products, from the shifted ones
     if sxx <= 1e-12 * n:
         return Alignment(nan, nan, n, nan, False, "degenerate fit: prediction is constant over the valid points",
                          space)
-    s = float(np.einsum("i,i->", xc, yc)) / sxx
-    t = ym - s * xm
-    xc *= s
-    xc -= yc  # the residuals s * x + t - y
-    resid = float(np.sqrt(np.einsum("i,i->", xc, xc) / n))
+    sxy = float(np.einsum("i,i->", xs, ys)) - n * mx * my
+    syy = float(np.einsum("i,i->", ys, ys)) - n * my * my
+    s = sxy / sxx
+    t = (ky + my) - s * (kx + mx)
+    resid = float(np.sqrt(max(syy - s * sxy, 0.0) / n))
     if not s > 0:
         return Alignment(s, t, n, resid, False, f"degenerate fit: non-positive scale ({s:.4g})", space)
     return Alignment(s, t, n, resid, True, None, space)
@@ -272,10 +277,12 @@ def _fuse(sensor_depth: SensorDepth, aligned_at: Callable[[np.ndarray], np.ndarr
     idx = np.flatnonzero(m)
     a = np.asarray(aligned_at(idx), dtype=np.float32)
     if isinstance(sensor_depth, UnitDepth):
-        sensor_at = sensor_depth.metres_at(idx)
+        units = sensor_depth.units_at(idx)
+        had = units != 0  # written pixels that had a reading
+        sensor_at = sensor_depth.metres_at(idx) if sensor_depth.has_metres else unit_metres(units, sensor_depth.scale)
     else:
         sensor_at = np.asarray(sensor_depth, dtype=np.float32).reshape(-1)[idx]
-    had = valid.reshape(-1)[idx]  # written pixels that had a reading
+        had = valid.reshape(-1)[idx]
     good = valid_depth(a)  # written pixels that got a depth
     had_good = had & good
     same = int(np.count_nonzero(had_good & (a == sensor_at)))

@@ -9,6 +9,7 @@ encoded millimetres are bitwise those of converting the whole float frame (``tes
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Optional
 
 import numpy as np
@@ -53,6 +54,23 @@ def _metres(units: np.ndarray, scale: float) -> np.ndarray:
     return out
 
 
+@lru_cache(maxsize=8)
+def _unit_tables(scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every 16-bit unit's float32 metres (NaN at 0) and float64 disparity ``float32(1) / metres``, for a
+    checked scale: a lookup is then one gather per pixel, and the values are exactly :func:`_metres`'s."""
+    with np.errstate(over="ignore"):  # units above the frame's own top may overflow a tiny scale: never looked up
+        metres = _metres(np.arange(65536, dtype=np.uint16), scale)
+    with np.errstate(divide="ignore"):
+        disparity = (np.float32(1.0) / metres).astype(np.float64)
+    metres.flags.writeable = disparity.flags.writeable = False
+    return metres, disparity
+
+
+def unit_metres(units: np.ndarray, scale: float) -> np.ndarray:
+    """float32 metres of uint16 units at a checked scale (NaN at 0), by table: exactly :func:`units_to_metres`'s."""
+    return _unit_tables(scale)[0].take(units)
+
+
 def _check_scale(scale: float, top: int) -> None:
     if not (scale > 0 and np.isfinite(scale)):
         raise InputError(f"depth_scale must be a positive number, got {scale}")
@@ -93,12 +111,28 @@ class UnitDepth:
             self._metres = units_to_metres(self.raw, self.scale)
         return self._metres
 
+    @property
+    def has_metres(self) -> bool:
+        """Whether :meth:`metres` has been made (then :meth:`metres_at` reads it)."""
+        return self._metres is not None
+
+    def units_at(self, where: np.ndarray) -> np.ndarray:
+        """The units of some pixels: ``where`` a boolean ``[H, W]`` or flat indices."""
+        return self.raw[where] if where.dtype == bool else self.raw.reshape(-1)[where]
+
     def metres_at(self, where: np.ndarray) -> np.ndarray:
         """The metres of some pixels only: ``where`` a boolean ``[H, W]`` or flat indices; each value exactly
         what :meth:`metres` has there."""
         if self._metres is not None:
             return self._metres[where] if where.dtype == bool else self._metres.reshape(-1)[where]
-        return _metres(self.raw[where] if where.dtype == bool else self.raw.reshape(-1)[where], self.scale)
+        return unit_metres(self.units_at(where), self.scale)
+
+    def target_at(self, where: np.ndarray, space: str) -> np.ndarray:
+        """What a fit targets at some pixels, in float64: ``float32(1) / metres`` (``space="disparity"``) or the
+        metres (``"depth"``), each exactly the float32 value :meth:`metres` gives."""
+        metres, disparity = _unit_tables(self.scale)
+        table = disparity if space == "disparity" else metres
+        return table.take(self.units_at(where)).astype(np.float64, copy=False)
 
     def to_units(self, scale: float = 1000.0) -> np.ndarray:
         """uint16 units at ``scale``: the frame itself when that is its own scale."""

@@ -9,7 +9,7 @@ import pytest
 from silica_core.errors import InputError
 from silica_core.maths import geometry as g
 from silica_core.maths.frame import check_sensor_depth, process_frame
-from silica_core.maths.units import FusedDepth, UnitDepth, depth_to_units, units_to_metres
+from silica_core.maths.units import FusedDepth, UnitDepth, depth_to_units, unit_metres, units_to_metres
 from silica_core.wire import codecs, decode_output, encode_output
 
 ALL_UNITS = np.arange(65536, dtype=np.uint16).reshape(256, 256)
@@ -21,6 +21,14 @@ def test_every_16_bit_reading_comes_back_from_its_float32_metres(scale):
     # rounding the float32 metres gives the units back, for every value and every scale
     metres = units_to_metres(ALL_UNITS, scale)
     np.testing.assert_array_equal(depth_to_units(metres, scale), ALL_UNITS)
+    # and the tables the fit and fusion look units up in hold exactly those metres and their float32 1 / D
+    d = UnitDepth(ALL_UNITS, scale)
+    np.testing.assert_array_equal(unit_metres(ALL_UNITS, scale), metres)
+    every = np.ones(ALL_UNITS.shape, bool)
+    for space, want in (("disparity", np.float32(1.0) / metres[every]), ("depth", metres[every])):
+        got = d.target_at(every, space)
+        assert got.dtype == np.float64
+        np.testing.assert_array_equal(got, want.astype(np.float64))
 
 
 def test_unit_depth_metres_and_validity_are_the_float_paths():
