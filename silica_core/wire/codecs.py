@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import io
 import math
+import struct
+import zlib
 from typing import Iterable
 
 import numpy as np
@@ -348,14 +350,28 @@ def _jxl_size(data: bytes) -> tuple[int, int]:
 # masks and probabilities as PNG
 
 
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+
 def encode_mask_png1(mask: np.ndarray) -> bytes:
-    """Boolean ``[H, W]`` -> 1-bit PNG."""
+    """Boolean ``[H, W]`` -> 1-bit greyscale PNG (1 = glass).
+
+    Written directly: each row's bits packed by numpy behind PNG's "no filter" byte, deflated at level 1.
+    Pillow packed the bits itself and tried every filter, ten times slower for a larger file; Pillow and
+    libpng read this one back (``tests/core/test_codecs.py``)."""
     m = np.asarray(mask)
     if m.ndim != 2:
         raise InputError(f"mask must be 2-D [H, W], got shape {m.shape}")
-    buf = io.BytesIO()
-    Image.fromarray(m.astype(bool, copy=False)).save(buf, format="PNG", compress_level=1)
-    return buf.getvalue()
+    H, W = m.shape
+    if H == 0 or W == 0:
+        raise InputError(f"cannot encode an empty mask ({H}x{W})")
+    rows = np.empty((H, 1 + (W + 7) // 8), np.uint8)
+    rows[:, 0] = 0  # filter type None
+    rows[:, 1:] = np.packbits(m.astype(bool, copy=False), axis=1)  # MSB first, the last byte zero-padded
+    ihdr = struct.pack(">IIBBBBB", W, H, 1, 0, 0, 0, 0)  # 1-bit greyscale, deflate, adaptive filters, no interlace
+    return (PNG_MAGIC + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", zlib.compress(rows.tobytes(), 1))
+            + _png_chunk(b"IEND", b""))
 
 
 def decode_mask_png(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:

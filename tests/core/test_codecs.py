@@ -53,6 +53,23 @@ def test_mask_png1_roundtrip(rng):
     np.testing.assert_array_equal(codecs.decode_mask_png(data), m)
 
 
+@pytest.mark.parametrize("shape", [(1, 1), (1, 8), (2, 9), (7, 15), (16, 16), (3, 17), (480, 640), (5, 1001)])
+def test_the_mask_png_is_read_back_by_pillow_and_by_libpng(rng, shape):
+    """The 1-bit PNG is written by hand: two readers nobody here wrote must see the very mask, at every width
+    (the last byte of a row padded), for full, empty and random masks, and check its CRCs and adler32."""
+    import imagecodecs
+
+    for m in (rng.random(shape) > 0.5, np.ones(shape, bool), np.zeros(shape, bool)):
+        data = codecs.encode_mask_png1(m)
+        img = Image.open(io.BytesIO(data))
+        img.load()
+        assert img.mode == "1" and img.size == (shape[1], shape[0])
+        np.testing.assert_array_equal(np.asarray(img), m)
+        np.testing.assert_array_equal(imagecodecs.png_decode(data).astype(bool), m)
+    with pytest.raises(InputError, match="empty"):
+        codecs.encode_mask_png1(np.zeros((0, 4), bool))
+
+
 def test_prob_png8_roundtrip(rng):
     p = rng.random((12, 13)).astype(np.float32)
     out = codecs.decode_prob_png8(codecs.encode_prob_png8(p))
