@@ -383,6 +383,47 @@ def baseline_tree(ref: str, where: Path) -> Path:
     return path
 
 
+#: one answer of each tree measured (the bare HTTP stack's floor answers with the main tree's)
+ANSWERS: dict[str, bytes] = {}
+
+
+async def one_answer(port: int, request: bytes) -> bytes:
+    c = Conn(port)
+    try:
+        status, body = await c.post(request)
+    finally:
+        c.close()
+    check_result(status, body)
+    return body
+
+
+def measure_floor(tree: Path, args, request: bytes, answer: bytes, tmp: Path, stages: dict) -> dict:
+    """The least this request can cost here without replacing the HTTP server or the codecs it names: the
+    bare HTTP stack (``instant.py --floor``: the service's uvicorn config and connection layer around an ASGI
+    app that reads the body and sends a same-size answer, no framework), plus the codecs' own stage CPU."""
+    path = tmp / "answer.bin"
+    path.write_bytes(answer)
+    port = free_port()
+    srv = Server([sys.executable, str(REPO / "bench" / "instant.py"), "--port", str(port), "--floor", str(path)],
+                 port, str(tree))
+    try:
+        srv.wait_ready()
+        asyncio.run(closed_loop(srv.port, http_request(srv.port, request), args.concurrency, 2.0, srv.cpu))
+        run = asyncio.run(closed_loop(srv.port, http_request(srv.port, request), args.concurrency, args.seconds,
+                                      srv.cpu))
+    finally:
+        srv.stop()
+    codecs = {k: stages[k] for k in CODEC_STAGES}
+    http = run["server_cpu_ms_per_frame"]
+    print(f"  bare HTTP stack: {run}", flush=True)
+    return {"http_stack": run, "codecs_cpu_ms": codecs,
+            "floor_cpu_ms_per_frame": round(http + sum(codecs.values()), 2)}
+
+
+#: the stages that are the request's own codecs: the JPEG and 16-bit PNG it sends, the mask PNG and u16.zst back
+CODEC_STAGES = ("decode_image", "decode_depth", "encode_mask", "encode_fused_depth")
+
+
 def measure_tree(name: str, tree: Path, args, request: bytes, jpeg: bytes, png: bytes, paths) -> dict:
     res: dict = {"tree": name, "stages_cpu_ms": stage_cpu(tree, *paths, args.reps, fine=tree == REPO)}
     res["closed_loop"] = []
@@ -390,6 +431,9 @@ def measure_tree(name: str, tree: Path, args, request: bytes, jpeg: bytes, png: 
         srv = serve_instant(tree, workers)
         try:
             asyncio.run(closed_loop(srv.port, http_request(srv.port, request), args.concurrency, 2.0, srv.cpu))  # warm
+            if workers == args.cpu_workers[0]:
+                ANSWERS[name] = asyncio.run(one_answer(srv.port, http_request(srv.port, request)))
+                res["answer_bytes"] = len(ANSWERS[name])
             run = asyncio.run(closed_loop(srv.port, http_request(srv.port, request), args.concurrency, args.seconds,
                                           srv.cpu))
             run["cpu_workers"] = workers
@@ -436,6 +480,13 @@ def table(report: dict) -> str:
             w = t["ws_closed_loop"]
             out.append(f"\nWebSocket, {t['tree']}: {w['frames_per_s']} frames/s, {w['server_cpu_ms_per_frame']} ms "
                        "server CPU per frame.")
+    if report.get("floor"):
+        f = report["floor"]
+        codecs = ", ".join(f"{k} {v}" for k, v in f["codecs_cpu_ms"].items())
+        out.append(f"\nFloor (no framework, no work but the request's codecs): the bare HTTP stack "
+                   f"{f['http_stack']['server_cpu_ms_per_frame']} ms server CPU per request "
+                   f"({f['http_stack']['requests_per_s']} requests/s) + the codecs {codecs} = "
+                   f"{f['floor_cpu_ms_per_frame']} ms per frame.")
     c = report["cores_per_gpu_at_floor"]
     out.append(f"\nRatios: {report['ratios']}; cores needed per H100 at the FLOP floor ({c['frames_per_s_h100_floor']} "
                f"frames/s): {c['cores']}.")
@@ -501,6 +552,9 @@ def main() -> None:
             for name, tree in trees:
                 print(f"{name}: {tree}", flush=True)
                 report["trees"].append(measure_tree(name, tree, args, request, jpeg, png, paths))
+            main_tree = report["trees"][0]
+            report["floor"] = measure_floor(REPO, args, request, ANSWERS[main_tree["tree"]], tmp,
+                                            main_tree["stages_cpu_ms"])
             if args.litserve:
                 srv = serve_litserve(REPO)
                 try:

@@ -57,11 +57,48 @@ def test_the_raw_client_frames_a_valid_multipart_request():
     assert set(head["outputs"]) == {"mask", "fused_depth"} and head["outputs"]["fused_depth"]["shape"] == [480, 640]
 
 
-def bench_instant(pipe):
+def _instant():
     spec = importlib.util.spec_from_file_location("instant_bench", ROOT / "bench" / "instant.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    inst = mod.InstantPipeline(pipe)
+    return mod
+
+
+def test_the_floor_app_reads_the_whole_body_and_answers_with_its_file():
+    """The bare HTTP stack's floor: the request's body is read to its end (in several chunks) and every POST
+    gets the given answer, so the floor moves the same bytes as the service does."""
+    import asyncio
+
+    bench = _bench()
+    jpeg, png = bench.frame_bytes()
+    body = bench.multipart(jpeg, png)
+    answer = b"SLC1" + bytes(range(256)) * 300
+    app = _instant().floor_app(answer)
+    chunks = [body[:50000], body[50000:100000], body[100000:]]
+    events: list = []
+
+    async def receive():
+        i = sum(e == "read" for e in events)
+        events.append("read")
+        return {"type": "http.request", "body": chunks[i], "more_body": i < len(chunks) - 1}
+
+    async def send(msg):
+        events.append(msg)
+
+    asyncio.run(app({"type": "http", "method": "POST", "path": "/v1/predict", "headers": []}, receive, send))
+    assert events[:3] == ["read"] * 3 and len(events) == 5  # the whole body, then the answer
+    start, sent = events[3], events[4]
+    assert start["status"] == 200 and (b"content-type", b"application/x-silica") in start["headers"]
+    assert (b"content-length", str(len(answer)).encode()) in start["headers"] and sent["body"] == answer
+    report = json.loads((ROOT / "bench" / "results" / "ceiling.json").read_text())
+    f = report["floor"]
+    assert f["floor_cpu_ms_per_frame"] == pytest.approx(
+        f["http_stack"]["server_cpu_ms_per_frame"] + sum(f["codecs_cpu_ms"].values()), abs=0.01)
+    assert set(f["codecs_cpu_ms"]) == set(bench.CODEC_STAGES)
+
+
+def bench_instant(pipe):
+    inst = _instant().InstantPipeline(pipe)
     first = inst.forward([pipe.prepare(__import__("numpy").zeros((480, 640, 3), "uint8"))])
     again = inst.forward([pipe.prepare(__import__("numpy").zeros((480, 640, 3), "uint8"))] * 2)
     assert inst.calls == 2 and again[0] is first[0] and len(again) == 2  # cached: one real forward per size
