@@ -5,13 +5,15 @@
 2. end to end: a real ``silica serve`` process on loopback, driven at saturation by ``--concurrency``
    httpx clients posting the same 640x480 frame + 16-bit depth (outputs mask + fused_depth, binary
    response) for ``--seconds``; frames per second and latency percentiles;
+   (``--rounds N``: 1 and 2 alternate N times, and the round with the median ratio is reported: on a
+   machine whose speed drifts, one model-only run a minute before the HTTP run says little);
 3. response encoding for that frame with mask + fused_depth: JSON (base64) versus the binary
    ``application/x-silica`` container, bytes and encode time (codecs + base64 / packing).
 
 Frame: the TUM RGB-D frame from ../shared/data/rgbd (640x480, real Kinect depth). Writes
 bench/results/serve_overhead.json and prints a table.
 
-    python bench/serve_overhead.py [--batch 4] [--concurrency 8] [--seconds 25] [--warm-seconds 30]
+    python bench/serve_overhead.py [--batch 4] [--concurrency 8] [--seconds 25] [--warm-seconds 30] [--rounds 1]
                                    [--model PATH] [--device D]
 """
 
@@ -236,6 +238,8 @@ def main(argv=None) -> int:
     ap.add_argument("--model-seconds", type=float, default=10.0)
     ap.add_argument("--warm-seconds", type=float, default=30.0, help="unmeasured warm-up of each part")
     ap.add_argument("--reps", type=int, default=30)
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="model-only and HTTP runs, alternating; the round with the median ratio is reported")
     ap.add_argument("--model", default=None)
     ap.add_argument("--device", default=None)
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "serve_overhead.json"))
@@ -256,32 +260,40 @@ def main(argv=None) -> int:
     pipe = SilicaPipeline.from_pretrained(args.model, device=args.device)
     info = pipe.info()
     print(f"model {info['name']} on {info['device']} ({info['dtype']}), processing {info['processing_resolution']} px")
-    model = model_in_subprocess(args)
-    print(f"model only   : forward {model['forward_fps']:.2f} frames/s, prepare+forward+finish "
-          f"{model['prepare_forward_finish_fps']:.2f} frames/s (batch {args.batch})")
     enc = bench_encoding(pipe, rgb, depth_m, args.reps)
     print(f"encoding     : JSON {enc['json']['bytes']} B in {enc['json']['encode_ms_median']} ms "
           f"(base64 + orjson {enc['json']['container_ms_median']} ms), binary {enc['binary']['bytes']} B in "
           f"{enc['binary']['encode_ms_median']} ms (pack {enc['binary']['container_ms_median']} ms); "
           f"JSON is x{enc['json_over_binary_bytes']} the bytes")
     del pipe  # the server process loads its own copy
-    http = bench_http(args, jpeg, depth_png)
-
-    print(f"end to end   : {http['fps']:.2f} frames/s at concurrency {args.concurrency} "
-          f"(p50 {http['latency_ms']['p50']} ms, p95 {http['latency_ms']['p95']} ms, mean batch "
-          f"{http['mean_batch_size']}), statuses {http['statuses']}")
-    ratio = http["fps"] / model["forward_fps"] if model["forward_fps"] else float("nan")
-    print(f"HTTP / model : {ratio:.1%} of the model-only loop; "
-          f"model busy {http['model_busy_fraction']:.1%} of the HTTP run, whose own model calls ran at "
-          f"{http['model_fps_inside_server']} frames/s")
+    rounds = []
+    for i in range(args.rounds):  # model-only and HTTP alternate, so a drift of the machine's speed shows
+        model = model_in_subprocess(args)
+        print(f"model only   : forward {model['forward_fps']:.2f} frames/s, prepare+forward+finish "
+              f"{model['prepare_forward_finish_fps']:.2f} frames/s (batch {args.batch})")
+        http = bench_http(args, jpeg, depth_png)
+        print(f"end to end   : {http['fps']:.2f} frames/s at concurrency {args.concurrency} "
+              f"(p50 {http['latency_ms']['p50']} ms, p95 {http['latency_ms']['p95']} ms, mean batch "
+              f"{http['mean_batch_size']}), statuses {http['statuses']}")
+        r = http["fps"] / model["forward_fps"] if model["forward_fps"] else float("nan")
+        print(f"HTTP / model : {r:.1%} of the model-only loop; "
+              f"model busy {http['model_busy_fraction']:.1%} of the HTTP run, whose own model calls ran at "
+              f"{http['model_fps_inside_server']} frames/s  (round {i + 1} of {args.rounds})", flush=True)
+        rounds.append({"model_only": model, "end_to_end_http": http, "http_over_model_forward": round(r, 4)})
+    median = sorted(rounds, key=lambda x: x["http_over_model_forward"])[(len(rounds) - 1) // 2]
+    model, http, ratio = median["model_only"], median["end_to_end_http"], median["http_over_model_forward"]
     result = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__,
                     "loadavg_1m_before_after": [round(load_before[0], 2), round(os.getloadavg()[0], 2)],
                     "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None},
         "model": info, "frame": {"source": "rgbd/tum_color.png + tum_depth_x5000.png", "width": 640, "height": 480,
                                  "jpeg_bytes": len(jpeg), "depth_png_bytes": len(depth_png)},
-        "model_only": model, "end_to_end_http": http,
+        "model_only": model, "end_to_end_http": http,  # the round with the median ratio
         "http_over_model_forward": round(ratio, 4),
+        "rounds": [{"model_forward_fps": x["model_only"]["forward_fps"], "http_fps": x["end_to_end_http"]["fps"],
+                    "http_over_model_forward": x["http_over_model_forward"],
+                    "model_busy_fraction": x["end_to_end_http"]["model_busy_fraction"],
+                    "model_fps_inside_server": x["end_to_end_http"]["model_fps_inside_server"]} for x in rounds],
         "http_over_model_inside_server": http["model_busy_fraction"],
         "note": "on shared CPU cores (see loadavg): timing loops run at different moments drift, so "
                 "model_busy_fraction (model time / wall time inside the server during the HTTP run) is the "
