@@ -41,7 +41,7 @@ def jpeg_bytes(path: Path) -> bytes:
 
 
 def measure(pipe, data: bytes, reps: int) -> list[dict]:
-    from accuracy import TOLERANCE, output_error
+    from accuracy import output_error
 
     from silica_core.wire.codecs import decode_image_at_least
 
@@ -71,7 +71,6 @@ def measure(pipe, data: bytes, reps: int) -> list[dict]:
                      "input_change": round(float((p.tensor - ref.tensor).abs().mean()) * 127.5, 3),
                      "mask_iou": round(err["mask_iou"], 4), "disparity_rel_l2": round(err["disparity_rel_l2"], 4),
                      "within_tolerance": bool(err["within_tolerance"]), "cpu_ms": cpu_ms(margin)})
-    assert set(TOLERANCE) == {"mask_iou_min", "disparity_rel_l2_max"}
     return rows
 
 

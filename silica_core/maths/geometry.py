@@ -279,7 +279,7 @@ def _fuse(sensor_depth: SensorDepth, aligned_at: Callable[[np.ndarray], np.ndarr
     if isinstance(sensor_depth, UnitDepth):
         units = sensor_depth.units_at(idx)
         had = units != 0  # written pixels that had a reading
-        sensor_at = sensor_depth.metres_at(idx) if sensor_depth.has_metres else unit_metres(units, sensor_depth.scale)
+        sensor_at = unit_metres(units, sensor_depth.scale)  # exactly what its metres() has there
     else:
         sensor_at = np.asarray(sensor_depth, dtype=np.float32).reshape(-1)[idx]
         had = valid.reshape(-1)[idx]

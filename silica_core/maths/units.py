@@ -111,11 +111,6 @@ class UnitDepth:
             self._metres = units_to_metres(self.raw, self.scale)
         return self._metres
 
-    @property
-    def has_metres(self) -> bool:
-        """Whether :meth:`metres` has been made (then :meth:`metres_at` reads it)."""
-        return self._metres is not None
-
     def units_at(self, where: np.ndarray) -> np.ndarray:
         """The units of some pixels: ``where`` a boolean ``[H, W]`` or flat indices."""
         return self.raw[where] if where.dtype == bool else self.raw.reshape(-1)[where]

@@ -43,8 +43,9 @@ ImageLike = Union[np.ndarray, Image.Image]
 
 #: How much larger than the model's processing size a JPEG is decoded, at least, when it may be decoded at a
 #: reduced scale (:meth:`SilicaPipeline.draft_size`). At 1.25 the decoded picture changes the model's input
-#: by at most 0.8 grey levels (mean absolute) on the shared frames, the masks by an IoU of 0.988 at worst:
-#: inside ``bench/accuracy.TOLERANCE``; at 1.0 one frame falls outside it (``bench/jpeg_draft.py``).
+#: by at most 0.86 grey levels (mean absolute) on the shared frames, as the old margin of 2 already did, and the
+#: masks by an IoU of 0.988 at worst: inside ``bench/accuracy.TOLERANCE``; at 1.0 two frames fall outside it
+#: (``bench/jpeg_draft.py``, ``bench/results/jpeg_draft.json``).
 DRAFT_MARGIN = 1.25
 
 
