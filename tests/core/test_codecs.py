@@ -66,6 +66,9 @@ def test_the_mask_png_is_read_back_by_pillow_and_by_libpng(rng, shape):
         assert img.mode == "1" and img.size == (shape[1], shape[0])
         np.testing.assert_array_equal(np.asarray(img), m)
         np.testing.assert_array_equal(imagecodecs.png_decode(data).astype(bool), m)
+        # and it is a whole PNG: the readers stop after the pixels, the format ends with an empty IEND chunk
+        assert data.startswith(b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR")
+        assert data.endswith(b"\x00\x00\x00\x00IEND\xaeB`\x82")
     with pytest.raises(InputError, match="empty"):
         codecs.encode_mask_png1(np.zeros((0, 4), bool))
 
