@@ -3,7 +3,7 @@ saves in CPU, per draft margin: the shared frames (JPEG q90 where they are not J
 and at each margin, then ``prepare`` and the shipped model, compared against the full decode with
 ``bench/accuracy.output_error`` and its tolerance. ``SILICA_JPEG_DRAFT_MARGIN``'s default comes from it::
 
-    python bench/jpeg_draft.py [--reps 30] [--out bench/results/jpeg_draft.json]
+    python bench/jpeg_draft.py [--reps 30] [--model DIR] [--out bench/results/jpeg_draft.json]
 
 Per frame and margin: the decoded size, the mean absolute change of the model's input (grey levels of 255),
 the mask IoU and disparity relative L2 against the full decode, and the median thread CPU of decode +
@@ -90,6 +90,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=30)
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "jpeg_draft.json"))
+    ap.add_argument("--model", default=None, help="a checkpoint (hub id or path) instead of the embedded default")
     a = ap.parse_args()
     import torch
     from accuracy import TOLERANCE
@@ -97,14 +98,14 @@ def main() -> None:
     from silica_core.model.pipeline import DRAFT_MARGIN, SilicaPipeline
 
     torch.set_num_threads(1)
-    pipe = SilicaPipeline.from_pretrained(device="cpu")
+    pipe = SilicaPipeline.from_pretrained(a.model, device="cpu")
     frames = []
     for name in FRAMES:
         data = jpeg_bytes(DATA / name)
         rows = measure(pipe, data, a.reps)
         frames.append({"frame": name, "size": rows[0]["decoded"], "jpeg_bytes": len(data), "rows": rows})
         print(name, [(r["margin"], r["decoded"], r["mask_iou"], r["cpu_ms"]) for r in rows], flush=True)
-    report = {"model": "shipped default (embedded toy)", "processing_resolution": pipe.profile.processing_resolution,
+    report = {"model": a.model or "shipped default (embedded toy)", "processing_resolution": pipe.profile.processing_resolution,
               "tolerance": TOLERANCE, "default_margin": DRAFT_MARGIN, "frames": frames}
     Path(a.out).write_text(json.dumps(report, indent=1) + "\n")
     print(table(report))
