@@ -17,7 +17,7 @@ import numpy as np
 from silica_core.errors import InputError
 
 _F32_MAX = float(np.finfo(np.float32).max)
-_F32_TINY = float(np.finfo(np.float32).smallest_subnormal)
+_F32_NORMAL_MIN = float(np.finfo(np.float32).tiny)  # the smallest normal float32
 
 
 def depth_to_units(depth_m: np.ndarray, scale: float = 1000.0) -> np.ndarray:
@@ -47,8 +47,9 @@ def units_to_metres(units: np.ndarray, scale: float) -> np.ndarray:
 
 def _metres(units: np.ndarray, scale: float) -> np.ndarray:
     """float32 ``units / scale``, NaN where 0, for a checked scale. Divided in float32 where the scale is a
-    float32 (one below float32's range, allowed only for a frame with no reading, would divide by 0)."""
-    out = np.divide(units, scale, dtype=np.float32) if _F32_TINY <= scale <= _F32_MAX else \
+    normal float32; a scale outside that range is divided in float64 and the quotient rounded once (in float32
+    a subnormal scale loses its precision, and 1 unit at a scale of 1 / float32-max came out infinite)."""
+    out = np.divide(units, scale, dtype=np.float32) if _F32_NORMAL_MIN <= scale <= _F32_MAX else \
         (units / scale).astype(np.float32)
     out[units == 0] = np.nan
     return out

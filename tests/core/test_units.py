@@ -195,3 +195,63 @@ def test_outputs_may_be_any_array_like(output, fmt, value):
     meta, blob = encode_output(output, nested, fmt)
     assert meta["shape"] == [2, 2]
     np.testing.assert_array_equal(decode_output(output, meta, blob), np.full((2, 2), value))
+
+
+# edge cases the mutation run of units.py found untested (docs/testing.md)
+
+
+def test_the_depth_frames_are_arrays_to_numpy_without_copies_unless_asked():
+    units = np.array([[0, 1500], [2000, 0]], np.uint16)
+    for d in (UnitDepth(units, 1000.0), g._fuse(UnitDepth(units, 1000.0), lambda idx: np.full(idx.size, 3.0, np.float32),
+                                                 np.array([[False, True], [False, False]]), "replace")[0]):
+        m = d.metres()
+        assert np.asarray(d) is m and np.asarray(d, dtype=np.float32) is m  # the kept metres themselves
+        wider = np.asarray(d, dtype=np.float64)
+        assert wider.dtype == np.float64 and np.array_equal(wider, m, equal_nan=True)
+        copied = np.array(d)  # numpy asks for a copy
+        assert copied is not m and copied.dtype == np.float32 and np.array_equal(copied, m, equal_nan=True)
+
+
+def test_units_to_metres_at_the_edges_of_float32():
+    top = float(np.finfo(np.float32).max)
+    # a scale that puts the largest reading exactly at float32's maximum is finite, so it is taken
+    assert units_to_metres(np.array([0, 1], np.uint16), 1 / top).tolist()[1] == top
+    # a scale beyond float32's range (divided in float64) and one below it (only an empty frame passes)
+    far = units_to_metres(np.array([0, 5000], np.uint16), 1e39)
+    assert far.dtype == np.float32 and np.isnan(far[0]) and far[1] == np.float32(5e-36)
+    near = units_to_metres(np.zeros(3, np.uint16), 1e-300)
+    assert near.dtype == np.float32 and np.isnan(near).all()
+    empty = units_to_metres(np.zeros((0, 4), np.uint16), 1000.0)
+    assert empty.shape == (0, 4) and empty.dtype == np.float32
+    assert UnitDepth(np.zeros((0, 4), np.uint16), 1000.0).top == 0
+
+
+def test_depth_to_units_refuses_what_does_not_fit_without_a_warning():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a cast of NaN or of 65536 to uint16 warns (and is undefined)
+        got = depth_to_units(np.array([np.nan, np.inf, -1.0, 0.0, 65.535, 65.5357, 65.536, 70.0], np.float32))
+    assert got.tolist() == [0, 0, 0, 0, 65535, 0, 0, 0]
+
+
+def test_units_at_other_scales_and_the_default_scale():
+    units = np.array([[0, 1500], [2001, 7]], np.uint16)
+    d = UnitDepth(units, 5000.0)
+    np.testing.assert_array_equal(d.to_units(), d.to_units(1000.0))
+    np.testing.assert_array_equal(d.to_units(2000.0), depth_to_units(d.metres(), 2000.0))
+    fused = g._fuse(d, lambda idx: np.full(idx.size, 1.25, np.float32), units == 7, "replace")[0]
+    np.testing.assert_array_equal(fused.to_units(), fused.to_units(1000.0))
+    np.testing.assert_array_equal(fused.to_units(2000.0), depth_to_units(fused.metres(), 2000.0))
+    # a fused frame over float64 metres is float32 metres too
+    over_floats = g._fuse(units_to_metres(units, 1000.0).astype(np.float64), lambda idx: np.ones(idx.size, np.float32),
+                          units == 7, "replace")[0]
+    assert over_floats.metres().dtype == np.float32
+
+
+@pytest.mark.parametrize("raw", [np.zeros((2, 2, 2), np.uint16), np.zeros((2, 2), np.int16),
+                                 np.zeros((2, 2), np.uint32), np.zeros((2, 2), np.float32)])
+def test_unit_depth_refuses_other_frames_as_bad_depth(raw):
+    with pytest.raises(InputError) as e:
+        UnitDepth(raw, 1000.0)
+    assert e.value.code == "bad_depth" and "2-D uint8 or uint16" in str(e.value)
