@@ -18,7 +18,8 @@ from silica_core.errors import CodecError, InputError, TooLargeError, Unsupporte
 from silica_core.wire import codecs
 
 ic = codecs.imagecodecs
-needs_imagecodecs = pytest.mark.skipif(ic is None, reason="imagecodecs is not installed")
+needs_imagecodecs = pytest.mark.skipif(
+    ic is None, reason="needs imagecodecs, the optional `codecs` extra of a client-only install (the server always has it)")
 
 
 def png(img: Image.Image, **kw) -> bytes:
