@@ -1314,16 +1314,23 @@ def held_encoding(s: AsyncStream, frame_id: str):
     return encoding, go
 
 
-async def test_a_frame_being_encoded_when_the_link_drops_is_sent_on_the_next_connection(service):
+async def a_in_flight_b_being_encoded(service):
+    """A started stream whose frame "a" is held by the service and whose frame "b" is held in its encoding;
+    returns the stream and the event that lets b's encoding go on."""
     service.script = ["hold"]
     s = AsyncStream(service.url)
     await s.start()
     encoding, go = held_encoding(s, "b")
+    s.send(RGB, frame_id="a")
+    await until(lambda: len(service.frames) == 1, "a sent")
+    s.send(RGB, frame_id="b")
+    await until(encoding.is_set, "b being encoded")
+    return s, go
+
+
+async def test_a_frame_being_encoded_when_the_link_drops_is_sent_on_the_next_connection(service):
+    s, go = await a_in_flight_b_being_encoded(service)
     try:
-        s.send(RGB, frame_id="a")
-        await until(lambda: len(service.frames) == 1, "a sent")
-        s.send(RGB, frame_id="b")
-        await until(encoding.is_set, "b being encoded")
         await asyncio.to_thread(service.drop_held)
         lost = await next_event(s)
         assert (lost.kind, lost.frame_id) == ("lost", "a")
@@ -1370,15 +1377,8 @@ async def test_closing_while_a_frame_is_encoded_reports_it_dropped(service):
 async def test_the_frame_put_back_goes_before_a_newer_one_and_a_lost_frame_is_not_sent_again(service):
     """a in flight, b being encoded, c in the outbox when the link drops: a is lost (never sent again), and
     the next connection gets b, then c."""
-    service.script = ["hold"]
-    s = AsyncStream(service.url)
-    await s.start()
-    encoding, go = held_encoding(s, "b")
+    s, go = await a_in_flight_b_being_encoded(service)
     try:
-        s.send(RGB, frame_id="a")
-        await until(lambda: len(service.frames) == 1, "a sent")
-        s.send(RGB, frame_id="b")
-        await until(encoding.is_set, "b being encoded")
         s.send(RGB, frame_id="c")  # waits in the outbox (b is not there to be replaced)
         await asyncio.to_thread(service.drop_held)
         assert (await next_event(s)).frame_id == "a"
