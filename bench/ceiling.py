@@ -383,10 +383,6 @@ def baseline_tree(ref: str, where: Path) -> Path:
     return path
 
 
-#: one answer of each tree measured (the bare HTTP stack's floor answers with the main tree's)
-ANSWERS: dict[str, bytes] = {}
-
-
 async def one_answer(port: int, request: bytes) -> bytes:
     c = Conn(port)
     try:
@@ -424,7 +420,9 @@ def measure_floor(tree: Path, args, request: bytes, answer: bytes, tmp: Path, st
 CODEC_STAGES = ("decode_image", "decode_depth", "encode_mask", "encode_fused_depth")
 
 
-def measure_tree(name: str, tree: Path, args, request: bytes, jpeg: bytes, png: bytes, paths) -> dict:
+def measure_tree(name: str, tree: Path, args, request: bytes, jpeg: bytes, png: bytes, paths) -> tuple[dict, bytes]:
+    """The tree's figures, and one of its answers to the request."""
+    answer = b""
     res: dict = {"tree": name, "stages_cpu_ms": stage_cpu(tree, *paths, args.reps, fine=tree == REPO)}
     res["closed_loop"] = []
     for workers in args.cpu_workers:
@@ -432,8 +430,8 @@ def measure_tree(name: str, tree: Path, args, request: bytes, jpeg: bytes, png: 
         try:
             asyncio.run(closed_loop(srv.port, http_request(srv.port, request), args.concurrency, 2.0, srv.cpu))  # warm
             if workers == args.cpu_workers[0]:
-                ANSWERS[name] = asyncio.run(one_answer(srv.port, http_request(srv.port, request)))
-                res["answer_bytes"] = len(ANSWERS[name])
+                answer = asyncio.run(one_answer(srv.port, http_request(srv.port, request)))
+                res["answer_bytes"] = len(answer)
             run = asyncio.run(closed_loop(srv.port, http_request(srv.port, request), args.concurrency, args.seconds,
                                           srv.cpu))
             run["cpu_workers"] = workers
@@ -452,7 +450,7 @@ def measure_tree(name: str, tree: Path, args, request: bytes, jpeg: bytes, png: 
                     print(f"  {name} ws: {res['ws_closed_loop']}", flush=True)
         finally:
             srv.stop()
-    return res
+    return res, answer
 
 
 def table(report: dict) -> str:
@@ -549,12 +547,14 @@ def main() -> None:
         if args.baseline:
             trees.append((f"baseline {args.baseline}", baseline_tree(args.baseline, tmp)))
         try:
+            answers = []
             for name, tree in trees:
                 print(f"{name}: {tree}", flush=True)
-                report["trees"].append(measure_tree(name, tree, args, request, jpeg, png, paths))
-            main_tree = report["trees"][0]
-            report["floor"] = measure_floor(REPO, args, request, ANSWERS[main_tree["tree"]], tmp,
-                                            main_tree["stages_cpu_ms"])
+                res, answer = measure_tree(name, tree, args, request, jpeg, png, paths)
+                report["trees"].append(res)
+                answers.append(answer)
+            # the bare HTTP stack answers with the main tree's answer: the same bytes back as the service sends
+            report["floor"] = measure_floor(REPO, args, request, answers[0], tmp, report["trees"][0]["stages_cpu_ms"])
             if args.litserve:
                 srv = serve_litserve(REPO)
                 try:
