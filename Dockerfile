@@ -48,6 +48,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     HF_HOME=/home/silica/.cache/huggingface \
+    NUMBA_CACHE_DIR=/home/silica/.cache/numba \
     SILICA_HOST=0.0.0.0 \
     SILICA_PORT=8000
 # SILICA_MODEL unset = the embedded tiny default model (random weights, for smoke tests only);

@@ -30,6 +30,7 @@ from PIL import ExifTags, Image, ImageOps
 
 from silica_core.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError, depth_size_mismatch
 from silica_core.maths import units as depth_units
+from silica_core.wire import png_grey
 
 try:  # zstandard is a hard dependency of the package; keep import errors readable
     import zstandard
@@ -204,6 +205,16 @@ def encode_units_png16(units: np.ndarray) -> bytes:
 
 def _png_units(data: bytes, max_pixels: int) -> np.ndarray:
     """A single-channel 8/16-bit PNG -> its integer units (the pixel limit checked from the header)."""
+    if not data:
+        raise CodecError("empty image payload", code="empty_payload")
+    try:
+        units = png_grey.read_grey(data, max_pixels=max_pixels)  # libdeflate + a compiled unfilter, when it can
+    except TooLargeError:
+        raise
+    except CodecError as exc:
+        raise CodecError(f"cannot decode depth PNG: {exc}") from exc
+    if units is not None:
+        return units
     img = _open_image(data, max_pixels=max_pixels, formats=("PNG",))
     if img.mode not in ("I;16", "I;16B", "I;16L", "I", "L"):
         raise CodecError(f"depth PNG must be single-channel 16-bit (or 8-bit), got mode {img.mode}",
