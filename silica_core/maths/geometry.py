@@ -21,6 +21,7 @@ from typing import Callable, Optional, Union
 
 import numpy as np
 
+from silica_core import jit
 from silica_core.errors import InputError
 from silica_core.maths.units import FusedDepth, UnitDepth, unit_metres
 
@@ -188,6 +189,13 @@ def fit_scale_shift(
     _check_same_shape(pred_disparity=pred_disparity, sensor_depth=sensor_depth, exclude=exclude)
     _check_space(space)
     d_hat = np.asarray(pred_disparity)
+    nan = float("nan")
+    sums = _compiled_sums(d_hat, sensor_depth, exclude, space, valid)
+    if sums is not None:  # one compiled pass over the frame
+        n, kx, ky, sx, sy, sxx_s, sxy_s, syy_s = sums
+        if n < max(int(min_points), 2):
+            return Alignment(nan, nan, n, nan, False, f"too few valid background points ({n} < {min_points})", space)
+        return _solve(n, kx, ky, sx / n, sy / n, sxx_s, sxy_s, syy_s, space)
     use = valid_depth(sensor_depth) if valid is None else valid
     if exclude is not None:
         use = np.greater(use, np.asarray(exclude, dtype=bool))  # use & ~exclude, in one pass
@@ -201,26 +209,114 @@ def fit_scale_shift(
     if not finite.all():
         x, y = x[finite], y[finite]
     n = int(x.size)
-    nan = float("nan")
     if n < max(int(min_points), 2):
         return Alignment(nan, nan, n, nan, False, f"too few valid background points ({n} < {min_points})", space)
     kx, ky = float(x[0]), float(y[0])
     xs = np.subtract(x, kx, dtype=np.float64)
     ys = y
     ys -= ky  # y is this function's own array
-    mx, my = float(xs.sum()) / n, float(ys.sum()) / n
-    sxx = float(np.einsum("i,i->", xs, xs)) - n * mx * mx  # sums of centred products, from the shifted ones
+    return _solve(n, kx, ky, float(xs.sum()) / n, float(ys.sum()) / n, float(np.einsum("i,i->", xs, xs)),
+                  float(np.einsum("i,i->", xs, ys)), float(np.einsum("i,i->", ys, ys)), space)
+
+
+def _solve(n: int, kx: float, ky: float, mx: float, my: float, sxx_s: float, sxy_s: float, syy_s: float,
+           space: str) -> Alignment:
+    """The fit from the sums over ``n`` points of values shifted by ``(kx, ky)``: their means ``mx, my`` and
+    the sums of their products ``sxx_s, sxy_s, syy_s``."""
+    nan = float("nan")
+    sxx = sxx_s - n * mx * mx  # sums of centred products, from the shifted ones
     if sxx <= 1e-12 * n:
         return Alignment(nan, nan, n, nan, False, "degenerate fit: prediction is constant over the valid points",
                          space)
-    sxy = float(np.einsum("i,i->", xs, ys)) - n * mx * my
-    syy = float(np.einsum("i,i->", ys, ys)) - n * my * my
+    sxy = sxy_s - n * mx * my
+    syy = syy_s - n * my * my
     s = sxy / sxx
     t = (ky + my) - s * (kx + mx)
     resid = float(np.sqrt(max(syy - s * sxy, 0.0) / n))
     if not s > 0:
         return Alignment(s, t, n, resid, False, f"degenerate fit: non-positive scale ({s:.4g})", space)
     return Alignment(s, t, n, resid, True, None, space)
+
+
+_NO_PIXELS = np.zeros(0, dtype=bool)
+_NO_INDICES = np.zeros(0, dtype=np.int64)
+_NO_VALUES = np.zeros(0, dtype=np.float32)
+
+
+def _fit_sums_units(d, raw, exclude, targets):  # pragma: no cover - compiled by numba (tested through it)
+    """:func:`fit_scale_shift`'s sums for a 16-bit frame, in one pass: over the pixels with a reading
+    (``raw != 0``), not excluded (``exclude`` empty: none is) and with a finite prediction, the count, the
+    first point ``(kx, ky)`` and the sums of ``x - kx``, ``y - ky`` and their products, ``y`` being
+    ``targets[raw]`` (float64)."""
+    n = 0
+    kx = ky = sx = sy = sxx = sxy = syy = 0.0
+    masked = exclude.size > 0
+    for i in range(d.size):
+        u = raw[i]
+        if u == 0 or (masked and exclude[i]):
+            continue
+        x = np.float64(d[i])
+        if not np.isfinite(x):
+            continue
+        y = np.float64(targets[u])
+        if n == 0:
+            kx, ky = x, y
+        xs = x - kx
+        ys = y - ky
+        sx += xs
+        sy += ys
+        sxx += xs * xs
+        sxy += xs * ys
+        syy += ys * ys
+        n += 1
+    return n, kx, ky, sx, sy, sxx, sxy, syy
+
+
+def _fit_sums_float(d, depth, exclude, disparity):  # pragma: no cover - compiled by numba (tested through it)
+    """:func:`_fit_sums_units` for float32 metres: a reading is finite and positive, ``y`` is
+    ``float32(1) / depth`` (``disparity``) or the depth, as float64."""
+    n = 0
+    kx = ky = sx = sy = sxx = sxy = syy = 0.0
+    masked = exclude.size > 0
+    for i in range(d.size):
+        z = depth[i]
+        if not (z > 0 and z < np.inf) or (masked and exclude[i]):
+            continue
+        x = np.float64(d[i])
+        if not np.isfinite(x):
+            continue
+        y = np.float64(np.float32(1.0) / z) if disparity else np.float64(z)
+        if n == 0:
+            kx, ky = x, y
+        xs = x - kx
+        ys = y - ky
+        sx += xs
+        sy += ys
+        sxx += xs * xs
+        sxy += xs * ys
+        syy += ys * ys
+        n += 1
+    return n, kx, ky, sx, sy, sxx, sxy, syy
+
+
+_sums_units = jit.compiled(_fit_sums_units)
+_sums_float = jit.compiled(_fit_sums_float)
+
+
+def _compiled_sums(d_hat: np.ndarray, sensor: SensorDepth, exclude: Optional[np.ndarray], space: str,
+                   valid: Optional[np.ndarray]):
+    """The fit's sums by a compiled pass (None without numba: numpy's path). Float metres are summed as their
+    float32 copies, as numpy's path fits them. The sums run in pixel order rather than numpy's pairwise order:
+    on a real frame the two fits agree to 1e-11 relative (``tests/core/test_cpu_paths.py``)."""
+    if not jit.AVAILABLE:
+        return None
+    d = np.ascontiguousarray(d_hat, dtype=np.float32).reshape(-1)
+    ex = _NO_PIXELS if exclude is None else np.ascontiguousarray(exclude, dtype=bool).reshape(-1)
+    if valid is not None:  # a caller's own choice of readings: the others are left out too
+        ex = ~np.asarray(valid, dtype=bool).reshape(-1) if exclude is None else ex | ~np.asarray(valid, bool).reshape(-1)
+    if isinstance(sensor, UnitDepth):
+        return _sums_units(d, np.ascontiguousarray(sensor.raw).reshape(-1), ex, sensor.targets(space))
+    return _sums_float(d, np.ascontiguousarray(sensor, dtype=np.float32).reshape(-1), ex, space == "disparity")
 
 
 def aligned_depth(pred_disparity: np.ndarray, alignment: Alignment) -> np.ndarray:
@@ -404,11 +500,71 @@ def recover_glass_depth(
     ``mask=None`` (a depth-only model): the fit uses every valid pixel and fusion only fills holes.
     """
     exclude = mask if (use_mask_filter and mask is not None) else None
-    valid = valid_depth(sensor_depth)  # once, for the fit and the fusion
-    al = fit_scale_shift(pred_disparity, sensor_depth, exclude, min_points=min_points, space=space, valid=valid)
     pred = np.asarray(pred_disparity)
+    if jit.AVAILABLE and isinstance(sensor_depth, UnitDepth):  # the compiled passes find the readings themselves
+        al = fit_scale_shift(pred, sensor_depth, exclude, min_points=min_points, space=space)
+        fused, counts = _fuse_units(sensor_depth, pred, mask, fusion, al)
+        return GlassDepth(al, fused, counts, fusion, pred)
+    valid = valid_depth(sensor_depth)  # once, for the fit and the fusion
+    al = fit_scale_shift(pred, sensor_depth, exclude, min_points=min_points, space=space, valid=valid)
     flat = pred.reshape(-1)
     # a refused fit gives NaN everywhere: glass pixels then stay invalid rather than keep the sensor's
     # wrong readings
     fused, counts = _fuse(sensor_depth, lambda idx: aligned_depth(flat[idx], al), mask, fusion, valid)
     return GlassDepth(al, fused, counts, fusion, pred)
+
+
+def _fuse_pass(d, raw, mask, fill, ok, scale, shift, disparity, metres, idx, values):  # pragma: no cover - numba
+    """:func:`_fuse` for a 16-bit frame in one pass (a second fills ``idx`` / ``values``, sized by the first):
+    the written pixels are the mask's (``mask`` empty: the sensor's holes), in ``fill`` mode those without a
+    reading; each gets :func:`aligned_depth`'s float32 value (NaN where it has none or the fit was refused).
+    Returns how many pixels are written and the readings, and the counts of :func:`fusion_counts`."""
+    masked = mask.size > 0
+    n_valid = n_written = n_had = n_had_good = n_good = same = 0
+    for i in range(d.size):
+        u = raw[i]
+        has = u != 0
+        n_valid += has
+        m = mask[i] if masked else not has
+        if not m or (fill and has):
+            continue
+        if idx.size:
+            a = np.float32(np.nan)
+            if ok:
+                fitted = scale * d[i] + shift  # float32, as numpy computes it
+                if fitted > 0 and fitted < np.inf:
+                    a = np.float32(1.0) / fitted if disparity else fitted
+            good = a > 0 and a < np.inf
+            idx[n_written] = i
+            values[n_written] = a if good else np.float32(np.nan)
+            n_good += good
+            if has:
+                n_had += 1
+                if good:
+                    n_had_good += 1
+                    same += a == metres[u]
+        n_written += 1
+    return n_written, n_valid, n_had, n_had_good, n_good, same
+
+
+_fuse_kernel = jit.compiled(_fuse_pass)
+
+
+def _fuse_units(sensor: UnitDepth, pred: np.ndarray, mask: Optional[np.ndarray], mode: str,
+                al: Alignment) -> tuple[FusedDepth, dict[str, int]]:
+    """:func:`_fuse` of a 16-bit frame with :func:`aligned_depth` at the written pixels, by two compiled passes
+    (the same values and counts: ``tests/core/test_units.py``)."""
+    if mode not in FUSION_MODES:
+        raise InputError(f"fusion must be one of {', '.join(FUSION_MODES)}, got {mode!r}", code="bad_parameter")
+    _check_same_shape(sensor_depth=sensor, mask=mask)
+    d = np.ascontiguousarray(pred, dtype=np.float32).reshape(-1)
+    raw = np.ascontiguousarray(sensor.raw).reshape(-1)
+    m = _NO_PIXELS if mask is None else np.ascontiguousarray(mask, dtype=bool).reshape(-1)
+    args = (mode == "fill", bool(al.ok), np.float32(al.scale), np.float32(al.shift), al.space != "depth",
+            sensor.targets("depth"))  # each unit's float32 metres
+    n = _fuse_kernel(d, raw, m, *args, _NO_INDICES, _NO_VALUES)[0]
+    idx, values = np.empty(n, np.int64), np.empty(n, np.float32)
+    _, n_valid, n_had, n_had_good, n_good, same = _fuse_kernel(d, raw, m, *args, idx, values)
+    counts = {"kept": n_valid - n_had + same, "replaced": n_had_good - same, "filled": n_good - n_had_good,
+              "invalidated": n_had - n_had_good}
+    return FusedDepth(sensor, None, idx, values), counts

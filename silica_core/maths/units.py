@@ -14,6 +14,7 @@ from typing import Optional
 
 import numpy as np
 
+from silica_core import jit
 from silica_core.errors import InputError
 
 _F32_MAX = float(np.finfo(np.float32).max)
@@ -126,9 +127,13 @@ class UnitDepth:
     def target_at(self, where: np.ndarray, space: str) -> np.ndarray:
         """What a fit targets at some pixels, in float64: ``float32(1) / metres`` (``space="disparity"``) or the
         metres (``"depth"``), each exactly the float32 value :meth:`metres` gives."""
+        return self.targets(space).take(self.units_at(where)).astype(np.float64, copy=False)
+
+    def targets(self, space: str) -> np.ndarray:
+        """What a fit targets for every unit, indexed by unit (:meth:`target_at`'s table): float64 disparity, or
+        (``space="depth"``) the float32 metres :meth:`metres` has."""
         metres, disparity = _unit_tables(self.scale)
-        table = disparity if space == "disparity" else metres
-        return table.take(self.units_at(where)).astype(np.float64, copy=False)
+        return disparity if space == "disparity" else metres
 
     def to_units(self, scale: float = 1000.0) -> np.ndarray:
         """uint16 units at ``scale``: the frame itself when that is its own scale."""
@@ -144,13 +149,14 @@ class FusedDepth:
     float metres (:meth:`metres`) or integer units (:meth:`to_units`) when asked.
     """
 
-    def __init__(self, sensor, valid: np.ndarray, idx: np.ndarray, values: np.ndarray):
+    def __init__(self, sensor, valid: Optional[np.ndarray], idx: np.ndarray, values: np.ndarray):
+        # ``valid``: the sensor's readings (``valid_depth``); for a UnitDepth it may be None (its units say it)
         self.sensor, self.valid, self.idx, self.values = sensor, valid, idx, values
         self._metres: Optional[np.ndarray] = None
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.valid.shape  # type: ignore[return-value]
+        return tuple(self.sensor.shape)  # type: ignore[return-value]
 
     def metres(self) -> np.ndarray:
         """Float32 ``[H, W]``: the sensor where valid, NaN where not, the written pixels' values (made once)."""
@@ -168,12 +174,25 @@ class FusedDepth:
         ``scale`` (only the written pixels converted), else from :meth:`metres`."""
         if isinstance(self.sensor, UnitDepth) and self.sensor.scale == scale:
             out = self.sensor.raw.copy()
-            out.reshape(-1)[self.idx] = depth_to_units(self.values, scale)
+            if jit.AVAILABLE and out.dtype == np.uint16:
+                _write_units(out.reshape(-1), self.idx, self.values, float(scale))
+            else:
+                out.reshape(-1)[self.idx] = depth_to_units(self.values, scale)
             return out
         return depth_to_units(self.metres(), scale)
 
     def __array__(self, dtype=None, copy=None):  # np.asarray(d): the metres
         return _as_array(self.metres(), dtype, copy)
+
+
+def _units_at(out, idx, values, scale):  # pragma: no cover - compiled by numba (tested through it)
+    """``out[idx] = depth_to_units(values, scale)`` in one pass (the same float64 rounding and range)."""
+    for k in range(idx.size):
+        u = np.rint(np.float64(values[k]) * scale)
+        out[idx[k]] = np.uint16(u) if (u >= 1.0 and u <= 65535.0) else np.uint16(0)
+
+
+_write_units = jit.compiled(_units_at)
 
 
 def _as_array(m: np.ndarray, dtype, copy) -> np.ndarray:

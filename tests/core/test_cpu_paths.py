@@ -19,7 +19,10 @@ from silica_core import wire
 from silica_core.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError
 from silica_core.maths import geometry as g
 from silica_core.maths.frame import check_sensor_depth
+from silica_core.maths.units import UnitDepth
 from silica_core.wire import codecs
+
+pytestmark = pytest.mark.usefixtures("cpu_path")  # each test on the compiled loops and on numpy's
 
 
 def _tum_depth(data) -> np.ndarray:
@@ -287,3 +290,24 @@ def test_a_pil_image_with_an_exif_rotation_is_prepared_upright(small_pipeline):
     img, full = codecs.decode_image_at_least(data, lambda H, W: (H, W), keep_pil=True)
     b = small_pipeline.prepare(img, original_size=full)
     assert full == (320, 240) and torch.equal(b.tensor, upright)
+
+
+@pytest.mark.skipif(not g.jit.AVAILABLE, reason="numba is not installed (a client-only install)")
+@pytest.mark.parametrize("space", ["disparity", "depth"])
+def test_the_compiled_fit_is_numpys_to_the_rounding_of_its_sums(rng, space, shared_data, monkeypatch):
+    metres = _tum_depth(shared_data)
+    units = UnitDepth(codecs.decode_units_png16((shared_data / "rgbd" / "tum_depth_x5000.png").read_bytes()), 5000.0)
+    base = 1.0 / np.where(np.isnan(metres), 2.0, metres) if space == "disparity" else np.nan_to_num(metres, nan=2.0)
+    pred = np.clip(base / base.max() + rng.normal(0, 0.02, metres.shape), 0, 1).astype(np.float32)
+    pred[::7, ::5] = np.nan  # no prediction there
+    exclude = np.zeros(metres.shape, bool)
+    exclude[100:300, 200:420] = True
+    for sensor in (units, metres, metres.astype(np.float64)):
+        fits = {}
+        for compiled in (True, False):
+            monkeypatch.setattr(g.jit, "AVAILABLE", compiled)
+            fits[compiled] = g.fit_scale_shift(pred, sensor, exclude, space=space)
+        a, b = fits[True], fits[False]
+        assert (a.ok, a.points_used, a.space) == (b.ok, b.points_used, b.space) and a.ok
+        assert a.scale == pytest.approx(b.scale, rel=1e-10) and a.shift == pytest.approx(b.shift, rel=1e-10)
+        assert a.residual_rms == pytest.approx(b.residual_rms, rel=1e-9)

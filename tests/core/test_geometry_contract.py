@@ -30,6 +30,8 @@ from silica_core.maths.geometry import (
     write_ply,
 )
 
+pytestmark = pytest.mark.usefixtures("cpu_path")  # each test on the compiled loops and on numpy's
+
 
 def refused(call) -> InputError:
     with pytest.raises(InputError) as ei:

@@ -12,6 +12,8 @@ from silica_core.maths.frame import check_sensor_depth, process_frame
 from silica_core.maths.units import FusedDepth, UnitDepth, depth_to_units, unit_metres, units_to_metres
 from silica_core.wire import codecs, decode_output, encode_output
 
+pytestmark = pytest.mark.usefixtures("cpu_path")  # each test on the compiled loops and on numpy's
+
 ALL_UNITS = np.arange(65536, dtype=np.uint16).reshape(256, 256)
 
 

@@ -1,0 +1,17 @@
+"""Fixtures of the core tests."""
+
+from __future__ import annotations
+
+import pytest
+
+from silica_core import jit
+
+
+@pytest.fixture(params=["compiled", "numpy"])
+def cpu_path(request, monkeypatch):
+    """The per-pixel loops compiled (the service's, with numba: the fit's sums, fusion, the units written back)
+    and numpy's (an install without numba): the tests that use this fixture hold for both."""
+    if request.param == "compiled" and not jit.AVAILABLE:
+        pytest.skip("numba is not installed (a client-only install): only numpy's path exists there")
+    monkeypatch.setattr(jit, "AVAILABLE", request.param == "compiled")
+    return request.param
