@@ -515,10 +515,10 @@ def recover_glass_depth(
 
 
 def _fuse_pass(d, raw, mask, fill, ok, scale, shift, disparity, metres, idx, values):  # pragma: no cover - numba
-    """:func:`_fuse` for a 16-bit frame in one pass (a second fills ``idx`` / ``values``, sized by the first):
-    the written pixels are the mask's (``mask`` empty: the sensor's holes), in ``fill`` mode those without a
-    reading; each gets :func:`aligned_depth`'s float32 value (NaN where it has none or the fit was refused).
-    Returns how many pixels are written and the readings, and the counts of :func:`fusion_counts`."""
+    """:func:`_fuse` for a 16-bit frame in one pass, into ``idx`` / ``values`` (sized by the caller: one per
+    written pixel): the written pixels are the mask's (``mask`` empty: the sensor's holes), in ``fill`` mode
+    those without a reading; each gets :func:`aligned_depth`'s float32 value (NaN where it has none or the fit
+    was refused). Returns how many pixels are written and the readings, and the counts of :func:`fusion_counts`."""
     masked = mask.size > 0
     n_valid = n_written = n_had = n_had_good = n_good = same = 0
     for i in range(d.size):
@@ -528,21 +528,20 @@ def _fuse_pass(d, raw, mask, fill, ok, scale, shift, disparity, metres, idx, val
         m = mask[i] if masked else not has
         if not m or (fill and has):
             continue
-        if idx.size:
-            a = np.float32(np.nan)
-            if ok:
-                fitted = scale * d[i] + shift  # float32, as numpy computes it
-                if fitted > 0 and fitted < np.inf:
-                    a = np.float32(1.0) / fitted if disparity else fitted
-            good = a > 0 and a < np.inf
-            idx[n_written] = i
-            values[n_written] = a if good else np.float32(np.nan)
-            n_good += good
-            if has:
-                n_had += 1
-                if good:
-                    n_had_good += 1
-                    same += a == metres[u]
+        a = np.float32(np.nan)
+        if ok:
+            fitted = scale * d[i] + shift  # float32, as numpy computes it
+            if fitted > 0 and fitted < np.inf:
+                a = np.float32(1.0) / fitted if disparity else fitted
+        good = a > 0 and a < np.inf
+        idx[n_written] = i
+        values[n_written] = a if good else np.float32(np.nan)
+        n_good += good
+        if has:
+            n_had += 1
+            if good:
+                n_had_good += 1
+                same += a == metres[u]
         n_written += 1
     return n_written, n_valid, n_had, n_had_good, n_good, same
 
@@ -552,7 +551,7 @@ _fuse_kernel = jit.compiled(_fuse_pass)
 
 def _fuse_units(sensor: UnitDepth, pred: np.ndarray, mask: Optional[np.ndarray], mode: str,
                 al: Alignment) -> tuple[FusedDepth, dict[str, int]]:
-    """:func:`_fuse` of a 16-bit frame with :func:`aligned_depth` at the written pixels, by two compiled passes
+    """:func:`_fuse` of a 16-bit frame with :func:`aligned_depth` at the written pixels, by one compiled pass
     (the same values and counts: ``tests/core/test_units.py``)."""
     if mode not in FUSION_MODES:
         raise InputError(f"fusion must be one of {', '.join(FUSION_MODES)}, got {mode!r}", code="bad_parameter")
@@ -562,7 +561,8 @@ def _fuse_units(sensor: UnitDepth, pred: np.ndarray, mask: Optional[np.ndarray],
     m = _NO_PIXELS if mask is None else np.ascontiguousarray(mask, dtype=bool).reshape(-1)
     args = (mode == "fill", bool(al.ok), np.float32(al.scale), np.float32(al.shift), al.space != "depth",
             sensor.targets("depth"))  # each unit's float32 metres
-    n = _fuse_kernel(d, raw, m, *args, _NO_INDICES, _NO_VALUES)[0]
+    holes = None if mask is not None and mode == "replace" else raw == 0
+    n = np.count_nonzero(m if holes is None else (holes if mask is None else np.logical_and(m, holes)))
     idx, values = np.empty(n, np.int64), np.empty(n, np.float32)
     _, n_valid, n_had, n_had_good, n_good, same = _fuse_kernel(d, raw, m, *args, idx, values)
     counts = {"kept": n_valid - n_had + same, "replaced": n_had_good - same, "filled": n_good - n_had_good,
