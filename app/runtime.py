@@ -10,6 +10,7 @@ import asyncio
 import contextlib
 import ctypes
 import ctypes.util
+import gc
 import logging
 import time
 from typing import Annotated, Callable, Optional
@@ -120,6 +121,7 @@ class Runtime:
         self.service: Optional[Service] = None
         self.model_info: dict = {}
         self.warmup_s: Optional[float] = None
+        self._frozen = False  # gc.freeze() was called once the model was ready
         self.sessions: set = set()
         self.inflight = 0
         self.started_at = time.time()
@@ -218,6 +220,11 @@ class Runtime:
                 self.phase = "warming"
                 self.warmup_s = await self.service.warmup()
                 log.info("warm-up took %.2f s", self.warmup_s)
+            if self.settings.gc_freeze and not self._frozen:
+                # the model, the modules and the app live as long as the process: out of the collector's sight
+                await asyncio.to_thread(gc.collect)
+                gc.freeze()
+                self._frozen = True
             if self.phase == "warming" or self.phase == "loading":
                 self.phase = "ready"
                 self.metrics.ready.set(1)
@@ -294,6 +301,9 @@ class Runtime:
             self._load_task.cancel()
         if self.service is not None:
             await self.service.stop()
+        if self._frozen:  # what this runtime held may be collected again (several apps in one test process)
+            gc.unfreeze()
+            self._frozen = False
         self.phase = "stopped"
         self.metrics.ready.set(0)
 

@@ -58,6 +58,10 @@ class Settings(BaseSettings):
     max_timeout_ms: int = Field(300_000, ge=1, description="largest timeout_ms / deadline_ms accepted")
     retry_after_s: int = Field(1, ge=0, description="Retry-After seconds on 503")
     cpu_workers: int = Field(0, ge=0, description="threads for decode / geometry / encode; 0 = min(4, cores)")
+    gc_freeze: bool = Field(
+        True, description="once the model is loaded and warm, move everything alive into Python's permanent GC "
+                          "generation (`gc.freeze`): a full collection then walks only what requests allocated, "
+                          "instead of the model's half a million objects (0.38 s, on one request's time, here)")
     jpeg_draft: bool = Field(
         True, description="decode a JPEG at 1/2, 1/4 or 1/8 scale when that still leaves `SILICA_JPEG_DRAFT_MARGIN` "
                           "times the model's processing size (less CPU; the model's input differs by under a grey level)")

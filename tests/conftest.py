@@ -12,6 +12,11 @@ from model_cache import default_pipeline
 
 REPO = Path(__file__).resolve().parents[1]
 
+# The hundreds of apps the tests start in this process (and the servers they spawn) leave the collector
+# alone: gc.freeze's full collection at start-up takes a few hundred ms with the test session's heap.
+# tests/app/test_gc_freeze.py turns it on and checks it.
+os.environ.setdefault("SILICA_GC_FREEZE", "false")
+
 
 def _shared_data() -> Path:
     env = os.environ.get("SILICA_SHARED_DATA")
