@@ -243,22 +243,26 @@ _NO_INDICES = np.zeros(0, dtype=np.int64)
 _NO_VALUES = np.zeros(0, dtype=np.float32)
 
 
-def _fit_sums_units(d, raw, exclude, targets):  # pragma: no cover - compiled by numba (tested through it)
-    """:func:`fit_scale_shift`'s sums for a 16-bit frame, in one pass: over the pixels with a reading
-    (``raw != 0``), not excluded (``exclude`` empty: none is) and with a finite prediction, the count, the
-    first point ``(kx, ky)`` and the sums of ``x - kx``, ``y - ky`` and their products, ``y`` being
-    ``targets[raw]`` (float64)."""
+def _fit_sums_pass(d, readings, exclude, targets, kind):  # pragma: no cover - compiled by numba (tested through it)
+    """:func:`fit_scale_shift`'s sums in one pass over the frame: over the pixels with a reading, not excluded
+    (``exclude`` empty: none is) and with a finite prediction, the count, the first point ``(kx, ky)`` and the
+    sums of ``x - kx``, ``y - ky`` and their products, in float64. ``kind`` 0: ``readings`` are 16-bit units
+    (0 = none) and ``y = targets[unit]``; 1 / 2: float32 metres (a reading is finite and positive) and ``y`` is
+    ``float32(1) / depth`` / the depth."""
     n = 0
     kx = ky = sx = sy = sxx = sxy = syy = 0.0
     masked = exclude.size > 0
     for i in range(d.size):
-        u = raw[i]
-        if u == 0 or (masked and exclude[i]):
+        r = readings[i]
+        if (r == 0 if kind == 0 else not (r > 0 and r < np.inf)) or (masked and exclude[i]):
             continue
         x = np.float64(d[i])
         if not np.isfinite(x):
             continue
-        y = np.float64(targets[u])
+        if kind == 0:
+            y = np.float64(targets[np.int64(r)])
+        else:
+            y = np.float64(np.float32(1.0) / np.float32(r)) if kind == 1 else np.float64(r)
         if n == 0:
             kx, ky = x, y
         xs = x - kx
@@ -272,35 +276,7 @@ def _fit_sums_units(d, raw, exclude, targets):  # pragma: no cover - compiled by
     return n, kx, ky, sx, sy, sxx, sxy, syy
 
 
-def _fit_sums_float(d, depth, exclude, disparity):  # pragma: no cover - compiled by numba (tested through it)
-    """:func:`_fit_sums_units` for float32 metres: a reading is finite and positive, ``y`` is
-    ``float32(1) / depth`` (``disparity``) or the depth, as float64."""
-    n = 0
-    kx = ky = sx = sy = sxx = sxy = syy = 0.0
-    masked = exclude.size > 0
-    for i in range(d.size):
-        z = depth[i]
-        if not (z > 0 and z < np.inf) or (masked and exclude[i]):
-            continue
-        x = np.float64(d[i])
-        if not np.isfinite(x):
-            continue
-        y = np.float64(np.float32(1.0) / z) if disparity else np.float64(z)
-        if n == 0:
-            kx, ky = x, y
-        xs = x - kx
-        ys = y - ky
-        sx += xs
-        sy += ys
-        sxx += xs * xs
-        sxy += xs * ys
-        syy += ys * ys
-        n += 1
-    return n, kx, ky, sx, sy, sxx, sxy, syy
-
-
-_sums_units = jit.compiled(_fit_sums_units)
-_sums_float = jit.compiled(_fit_sums_float)
+_fit_sums = jit.compiled(_fit_sums_pass)
 
 
 def _compiled_sums(d_hat: np.ndarray, sensor: SensorDepth, exclude: Optional[np.ndarray], space: str,
@@ -315,8 +291,9 @@ def _compiled_sums(d_hat: np.ndarray, sensor: SensorDepth, exclude: Optional[np.
     if valid is not None:  # a caller's own choice of readings: the others are left out too
         ex = ~np.asarray(valid, dtype=bool).reshape(-1) if exclude is None else ex | ~np.asarray(valid, bool).reshape(-1)
     if isinstance(sensor, UnitDepth):
-        return _sums_units(d, np.ascontiguousarray(sensor.raw).reshape(-1), ex, sensor.targets(space))
-    return _sums_float(d, np.ascontiguousarray(sensor, dtype=np.float32).reshape(-1), ex, space == "disparity")
+        return _fit_sums(d, np.ascontiguousarray(sensor.raw).reshape(-1), ex, sensor.targets(space), 0)
+    metres = np.ascontiguousarray(sensor, dtype=np.float32).reshape(-1)
+    return _fit_sums(d, metres, ex, _NO_VALUES, 1 if space == "disparity" else 2)
 
 
 def aligned_depth(pred_disparity: np.ndarray, alignment: Alignment) -> np.ndarray:
