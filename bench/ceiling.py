@@ -453,6 +453,33 @@ def measure_tree(name: str, tree: Path, args, request: bytes, jpeg: bytes, png: 
     return res, answer
 
 
+def alternate(servers: dict, request: bytes, args) -> dict:
+    """Each server's closed loop in turn, ``args.rounds`` times (this machine's speed drifts by a fifth from one
+    minute to the next, so figures measured minutes apart compare badly); per round and the medians."""
+    runs: dict = {name: [] for name in servers}
+    for _ in range(args.rounds):
+        for name, srv in servers.items():
+            run = asyncio.run(closed_loop(srv.port, http_request(srv.port, request), args.concurrency, args.seconds,
+                                          srv.cpu))
+            runs[name].append({k: run[k] for k in ("requests_per_s", "server_cpu_ms_per_frame")})
+            print(f"  alternating, {name}: {runs[name][-1]}", flush=True)
+    return {name: {"rounds": r, **{f"median_{k}": round(statistics.median(x[k] for x in r), 2)
+                                   for k in ("requests_per_s", "server_cpu_ms_per_frame")}}
+            for name, r in runs.items()}
+
+
+def alternating_ratios(alt: dict) -> dict:
+    main, base, lit = alt.get("main"), alt.get("baseline"), alt.get("litserve")
+    out = {}
+    if main and base:
+        out["ceiling_vs_baseline"] = round(main["median_requests_per_s"] / base["median_requests_per_s"], 2)
+        out["cpu_per_frame_baseline_over_main"] = round(base["median_server_cpu_ms_per_frame"]
+                                                        / main["median_server_cpu_ms_per_frame"], 2)
+    if main and lit:
+        out["requests_per_s_vs_litserve"] = round(main["median_requests_per_s"] / lit["median_requests_per_s"], 2)
+    return out
+
+
 def table(report: dict) -> str:
     """The Markdown tables of a report (docs/benchmarks.md shows exactly this; tests/bench checks it)."""
     out = ["| server | cpu_workers | requests/s | server CPU ms / frame | server cores | p50 ms |",
@@ -485,6 +512,13 @@ def table(report: dict) -> str:
                    f"{f['http_stack']['server_cpu_ms_per_frame']} ms server CPU per request "
                    f"({f['http_stack']['requests_per_s']} requests/s) + the codecs {codecs} = "
                    f"{f['floor_cpu_ms_per_frame']} ms per frame.")
+    if report.get("alternating"):
+        a = report["alternating"]
+        per = "; ".join(f"{name}: {v['median_server_cpu_ms_per_frame']} ms, {v['median_requests_per_s']} requests/s "
+                        f"(rounds: {', '.join(str(r['server_cpu_ms_per_frame']) for r in v['rounds'])} ms)"
+                        for name, v in a["servers"].items())
+        out.append(f"\nAlternating rounds ({a['rounds']} x {a['seconds']} s each, cpu_workers {a['cpu_workers']}, "
+                   f"medians): {per}. Ratios of the medians: {a['ratios']}.")
     c = report["cores_per_gpu_at_floor"]
     out.append(f"\nRatios: {report['ratios']}; cores needed per H100 at the FLOP floor ({c['frames_per_s_h100_floor']} "
                f"frames/s): {c['cores']}.")
@@ -527,6 +561,8 @@ def main() -> None:
     ap.add_argument("--baseline", default=None, help="a commit to measure the same way (a git worktree of it)")
     ap.add_argument("--litserve", action="store_true", help="also LitServe 0.2.19 around the same null model")
     ap.add_argument("--ws", action="store_true", help="also a WebSocket closed loop")
+    ap.add_argument("--rounds", type=int, default=0,
+                    help="then this many alternating rounds of this tree, the baseline and LitServe (medians reported)")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "ceiling.json"))
     args = ap.parse_args()
 
@@ -564,6 +600,23 @@ def main() -> None:
                     print(f"  LitServe: {report['litserve']}", flush=True)
                 finally:
                     srv.stop()
+            if args.rounds:
+                servers = {"main": serve_instant(REPO, args.cpu_workers[0])}
+                if args.baseline:
+                    servers["baseline"] = serve_instant(trees[1][1], args.cpu_workers[0])
+                if args.litserve:
+                    servers["litserve"] = serve_litserve(REPO)
+                try:
+                    for srv in servers.values():  # warm
+                        asyncio.run(closed_loop(srv.port, http_request(srv.port, request), args.concurrency, 2.0,
+                                                srv.cpu))
+                    alt = alternate(servers, request, args)
+                finally:
+                    for srv in servers.values():
+                        srv.stop()
+                report["alternating"] = {"rounds": args.rounds, "seconds": args.seconds,
+                                         "cpu_workers": args.cpu_workers[0], "servers": alt,
+                                         "ratios": alternating_ratios(alt)}
         finally:
             if args.baseline:
                 subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(trees[1][1])],
@@ -585,7 +638,8 @@ def main() -> None:
     out = Path(args.out)
     out.write_text(json.dumps(report, indent=2) + "\n")
     plot(report, out.with_suffix(".png"))
-    print(json.dumps({"ratios": ratios, "cores_per_gpu_at_floor": report["cores_per_gpu_at_floor"]}, indent=2))
+    print(json.dumps({"ratios": ratios, "alternating": report.get("alternating", {}).get("ratios"),
+                      "cores_per_gpu_at_floor": report["cores_per_gpu_at_floor"]}, indent=2))
 
 
 if __name__ == "__main__":

@@ -179,7 +179,8 @@ def fit_scale_shift(
         :class:`Alignment`; refused (``ok=False``) when too few points, when the prediction is
         constant over them, or when the fitted scale is not positive.
 
-    One pass over the frame picks the pixels used; everything after works on those pixels only: the
+    With numba installed (the service) the sums come from one compiled pass over the frame (:func:`_compiled_sums`).
+    numpy's path: one pass over the frame picks the pixels used; everything after works on those pixels only: the
     prediction and the target (``1 / D`` in float32, as ever; for a :class:`UnitDepth` looked up per unit) in
     float64, shifted by their first values, with sums of products (no BLAS: a BLAS library's threads would
     spin on the server's cores). The shift keeps the sums exact where the values sit far from 0 with a small
@@ -239,7 +240,6 @@ def _solve(n: int, kx: float, ky: float, mx: float, my: float, sxx_s: float, sxy
 
 
 _NO_PIXELS = np.zeros(0, dtype=bool)
-_NO_INDICES = np.zeros(0, dtype=np.int64)
 _NO_VALUES = np.zeros(0, dtype=np.float32)
 
 

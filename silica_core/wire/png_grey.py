@@ -4,12 +4,12 @@ libpng inflates with zlib and then unfilters; for a 640x480 16-bit depth frame t
 inflating and 1.3 ms of unfiltering. Here the chunks are walked and CRC-checked in Python, the IDAT
 stream is inflated by libdeflate (``imagecodecs.deflate_decode``, which checks the zlib stream's adler32;
 about 5x zlib's speed), and the rows are unfiltered by a numba kernel that writes the native-endian
-units directly: about 1.6 ms in all (``bench/ceiling.py``).
+units directly: about 1.6 ms in all against libpng's 2.5 here (alternating runs; docs/benchmarks.md).
 
 :func:`read_grey` returns ``None`` for anything it does not take (colour, palette, 1/2/4-bit, interlaced,
-a transparent value, no numba or imagecodecs installed): the caller then decodes with libpng or Pillow, as before. What it
-takes it reads exactly as libpng does (``tests/core/test_png_grey.py``), and every malformed stream is a
-:class:`~silica_core.errors.CodecError`.
+a transparent value, an odd header; no numba or imagecodecs installed): the caller then decodes with libpng or
+Pillow, as before. What it takes it reads exactly as libpng does (``tests/core/test_png_grey.py``), and
+every malformed stream is a :class:`~silica_core.errors.CodecError`.
 """
 
 from __future__ import annotations
@@ -122,7 +122,7 @@ def read_grey(data: bytes, *, max_pixels: int) -> Optional[np.ndarray]:
     """A non-interlaced 8/16-bit greyscale PNG -> ``[H, W]`` uint8 / uint16 (native byte order), or None
     when the fast path does not take it (see the module's docstring). The pixel limit is checked from the
     header, before inflating."""
-    if not AVAILABLE or not data.startswith(PNG_MAGIC) or len(data) < 33 or data[12:16] != b"IHDR":
+    if not AVAILABLE or not data.startswith(PNG_MAGIC) or len(data) < 33 or data[8:16] != b"\0\0\0\x0dIHDR":
         return None
     width, height, bits, colour, compression, filtering, interlace = struct.unpack_from(">IIBBBBB", data, 16)
     if colour != 0 or bits not in (8, 16) or interlace != 0:
