@@ -1,19 +1,17 @@
 """Compiled loops (numba) for the per-pixel work numpy has no vector form for, compiled on first use.
 
 numba is a server dependency (the ``server`` extra); a client-only install has none, and every caller keeps
-its numpy (or libpng) path for that case: :data:`AVAILABLE` says which one runs.
+its numpy (or libpng) path for that case: :data:`AVAILABLE` says which one runs. numba itself is imported
+only when a kernel first runs, so importing the package costs nothing more.
 """
 
 from __future__ import annotations
 
+import importlib.util
 from typing import Callable
 
-try:
-    import numba
-except ImportError:  # pragma: no cover - depends on the install
-    numba = None
-
-AVAILABLE = numba is not None
+#: numba is installed: callers take their compiled paths
+AVAILABLE = importlib.util.find_spec("numba") is not None
 
 
 def compiled(fn: Callable) -> Callable:
@@ -25,6 +23,8 @@ def compiled(fn: Callable) -> Callable:
     def call(*args):
         nonlocal kernel
         if kernel is None:
+            import numba
+
             try:
                 kernel = numba.njit(cache=True, nogil=True, boundscheck=False)(fn)
             except RuntimeError:  # no writable cache directory: compiled in each process
