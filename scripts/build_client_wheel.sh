@@ -11,7 +11,7 @@ trap 'rm -rf "$STAGE"' EXIT
 cp "$ROOT/clients/pyproject.toml" "$STAGE/"
 cp -r "$ROOT/clients/silica_client" "$STAGE/"
 mkdir -p "$STAGE/silica_core"
-cp "$ROOT/silica_core/__init__.py" "$ROOT/silica_core/errors.py" "$STAGE/silica_core/"
+cp "$ROOT/silica_core/__init__.py" "$ROOT/silica_core/errors.py" "$ROOT/silica_core/jit.py" "$STAGE/silica_core/"
 cp -r "$ROOT/silica_core/wire" "$ROOT/silica_core/maths" "$ROOT/silica_core/ros" "$STAGE/silica_core/"
 find "$STAGE" -name __pycache__ -prune -exec rm -rf {} +
 "$PYTHON" -m pip wheel -q --no-deps -w "$OUT" "$STAGE"
