@@ -289,7 +289,8 @@ def _compiled_sums(d_hat: np.ndarray, sensor: SensorDepth, exclude: Optional[np.
     d = np.ascontiguousarray(d_hat, dtype=np.float32).reshape(-1)
     ex = _NO_PIXELS if exclude is None else np.ascontiguousarray(exclude, dtype=bool).reshape(-1)
     if valid is not None:  # a caller's own choice of readings: the others are left out too
-        ex = ~np.asarray(valid, dtype=bool).reshape(-1) if exclude is None else ex | ~np.asarray(valid, bool).reshape(-1)
+        unread = ~np.asarray(valid, dtype=bool).reshape(-1)
+        ex = unread if exclude is None else ex | unread
     if isinstance(sensor, UnitDepth):
         return _fit_sums(d, np.ascontiguousarray(sensor.raw).reshape(-1), ex, sensor.targets(space), 0)
     metres = np.ascontiguousarray(sensor, dtype=np.float32).reshape(-1)
@@ -334,14 +335,18 @@ def fuse_depth(sensor_depth: SensorDepth, aligned: np.ndarray, mask: Optional[np
     return _fuse(sensor_depth, lambda idx: a[idx], mask, mode)[0].metres()
 
 
+def _check_fusion(sensor_depth: SensorDepth, mask: Optional[np.ndarray], mode: str) -> None:
+    if mode not in FUSION_MODES:
+        raise InputError(f"fusion must be one of {', '.join(FUSION_MODES)}, got {mode!r}", code="bad_parameter")
+    _check_same_shape(sensor_depth=sensor_depth, mask=mask)
+
+
 def _fuse(sensor_depth: SensorDepth, aligned_at: Callable[[np.ndarray], np.ndarray], mask: Optional[np.ndarray],
           mode: str, valid: Optional[np.ndarray] = None) -> tuple[FusedDepth, dict[str, int]]:
     """:func:`fuse_depth` and its :func:`fusion_counts`, with the aligned depth asked for at the written
     pixels only (``aligned_at(flat indices)`` -> float32 metres): the other pixels are the sensor's, kept as
     they are until metres or units are asked of the :class:`FusedDepth`. ``valid``: ``valid_depth(sensor)``."""
-    if mode not in FUSION_MODES:
-        raise InputError(f"fusion must be one of {', '.join(FUSION_MODES)}, got {mode!r}", code="bad_parameter")
-    _check_same_shape(sensor_depth=sensor_depth, mask=mask)
+    _check_fusion(sensor_depth, mask, mode)
     if valid is None:
         valid = valid_depth(sensor_depth)
     m = ~valid if mask is None else np.asarray(mask, dtype=bool)
@@ -530,16 +535,17 @@ def _fuse_units(sensor: UnitDepth, pred: np.ndarray, mask: Optional[np.ndarray],
                 al: Alignment) -> tuple[FusedDepth, dict[str, int]]:
     """:func:`_fuse` of a 16-bit frame with :func:`aligned_depth` at the written pixels, by one compiled pass
     (the same values and counts: ``tests/core/test_units.py``)."""
-    if mode not in FUSION_MODES:
-        raise InputError(f"fusion must be one of {', '.join(FUSION_MODES)}, got {mode!r}", code="bad_parameter")
-    _check_same_shape(sensor_depth=sensor, mask=mask)
+    _check_fusion(sensor, mask, mode)
     d = np.ascontiguousarray(pred, dtype=np.float32).reshape(-1)
     raw = np.ascontiguousarray(sensor.raw).reshape(-1)
     m = _NO_PIXELS if mask is None else np.ascontiguousarray(mask, dtype=bool).reshape(-1)
     args = (mode == "fill", bool(al.ok), np.float32(al.scale), np.float32(al.shift), al.space != "depth",
             sensor.targets("depth"))  # each unit's float32 metres
-    holes = None if mask is not None and mode == "replace" else raw == 0
-    n = np.count_nonzero(m if holes is None else (holes if mask is None else np.logical_and(m, holes)))
+    # the pixels the pass writes (its own rule, counted first to size its outputs)
+    if mask is None:
+        n = raw.size - np.count_nonzero(raw)  # the sensor's holes
+    else:
+        n = np.count_nonzero(np.logical_and(m, raw == 0) if mode == "fill" else m)
     idx, values = np.empty(n, np.int64), np.empty(n, np.float32)
     _, n_valid, n_had, n_had_good, n_good, same = _fuse_kernel(d, raw, m, *args, idx, values)
     counts = {"kept": n_valid - n_had + same, "replaced": n_had_good - same, "filled": n_good - n_had_good,

@@ -205,13 +205,9 @@ def encode_units_png16(units: np.ndarray) -> bytes:
 
 def _png_units(data: bytes, max_pixels: int) -> np.ndarray:
     """A single-channel 8/16-bit PNG -> its integer units (the pixel limit checked from the header)."""
-    if not data:
-        raise CodecError("empty image payload", code="empty_payload")
-    try:
+    try:  # empty or not a PNG: None, and _open_image says what is wrong
         units = png_grey.read_grey(data, max_pixels=max_pixels)  # libdeflate + a compiled unfilter, when it can
-    except TooLargeError:
-        raise
-    except CodecError as exc:
+    except CodecError as exc:  # (TooLargeError is not one: it passes as it is)
         raise CodecError(f"cannot decode depth PNG: {exc}") from exc
     if units is not None:
         return units
