@@ -6,7 +6,7 @@ from __future__ import annotations
 import gc
 
 from fastapi.testclient import TestClient
-from service_helpers import make_settings
+from service_helpers import make_settings, wait_ready
 
 from app.main import create_app
 
@@ -15,7 +15,7 @@ def test_the_ready_service_freezes_what_is_alive_and_unfreezes_at_shutdown(small
     assert gc.get_freeze_count() == 0
     objects = len(gc.get_objects())
     with TestClient(create_app(make_settings(gc_freeze=True), pipeline=small_pipeline)) as client:
-        assert client.get("/readyz").status_code == 200
+        wait_ready(client)  # the load, the warm-up and the collection run in the background
         frozen = gc.get_freeze_count()
         assert frozen >= objects * 0.9  # the test session's objects, the model's and the app's
         walked = len(gc.get_objects())  # what a full collection still walks: what came after
@@ -27,5 +27,5 @@ def test_the_ready_service_freezes_what_is_alive_and_unfreezes_at_shutdown(small
 
 def test_off_leaves_the_collector_as_it_is(small_pipeline):
     with TestClient(create_app(make_settings(gc_freeze=False), pipeline=small_pipeline)) as client:
-        assert client.get("/readyz").status_code == 200
+        wait_ready(client)
         assert gc.get_freeze_count() == 0
