@@ -28,7 +28,9 @@ import torch
 import torch.nn.functional as F
 from PIL import ExifTags, Image, ImageOps
 
+from silica_core import jit
 from silica_core.errors import InputError, ModelLoadError, SilicaError
+from silica_core.maths.resize import enlarge
 from silica_core.model.checkpoint import DEFAULT_MODEL_DIR, check_modules, resolve_source, weight_variant
 from silica_core.model.config import SilicaConfig
 from silica_core.model.profile import CheckpointProfile, resolve_profile
@@ -421,8 +423,13 @@ class SilicaPipeline:
                 rgb = np.asarray(image)
             if (Hp, Wp) != (h, w):
                 rgb = np.pad(rgb, ((0, Hp - h), (0, Wp - w), (0, 0)), mode="edge")
-            t = torch.from_numpy(np.require(rgb, requirements=["C", "W"])).permute(2, 0, 1).float()
-            return PreparedImage(t.div_(127.5).sub_(1.0), (H, W), (h, w))
+            # numpy, not torch: the same correctly rounded float32 ops, and no OpenMP region on a service thread
+            # (a torch op this size starts one, whose idle worker then spins for milliseconds on a core the
+            # model needs)
+            t = np.empty((3, Hp, Wp), np.float32)
+            np.divide(np.moveaxis(rgb, 2, 0), np.float32(127.5), out=t)
+            np.subtract(t, np.float32(1.0), out=t)
+            return PreparedImage(torch.from_numpy(t), (H, W), (h, w))
         # float resizing, as diffusers' Marigold image processor and Lotus do it
         t = torch.from_numpy(np.require(rgb, requirements=["C", "W"])).permute(2, 0, 1)[None].float()  # [1, 3, H, W]
         t = t / 127.5 - 1.0 if p.normalize == "div127.5" else (t / 255.0) * 2.0 - 1.0
@@ -548,10 +555,16 @@ class SilicaPipeline:
         clamp and the mask threshold, gives what ``at="input"`` gives (within 1e-5)."""
         planes = [raw.depth] if raw.glass is None else [raw.glass, raw.depth]
         maps = torch.from_numpy(np.stack(planes))[None]
-        small = self._unpad(maps, prepared) if at == "model" else None
+        small = self._unpad(maps, prepared)
         H, W = prepared.original_size
-        if small is not None and small.shape[-2] <= H and small.shape[-1] <= W:
-            both = small[0].clamp(0.0, 1.0).numpy()
+        enlarging = small.shape[-2] <= H and small.shape[-1] <= W
+        if at == "model" and enlarging:
+            both = np.clip(small[0].numpy(), 0.0, 1.0)
+        elif enlarging and small.dtype == torch.float32 and (jit.AVAILABLE or self.map_resize == "nearest-exact"):
+            # torch's values without a torch kernel on a service thread (silica_core.maths.resize): bilinear by
+            # the compiled pass, at a quarter of torch's CPU; nearest-exact by numpy's indexing
+            both = enlarge(small[0].numpy(), (H, W), self.map_resize)
+            np.clip(both, 0.0, 1.0, out=both)
         else:
             both = self._resize_back(maps, prepared)[0].clamp_(0.0, 1.0).numpy()
         depth = np.ascontiguousarray(both[-1], dtype=np.float32)
