@@ -69,7 +69,8 @@ def enlarge(maps: np.ndarray, size: tuple[int, int], mode: str = "bilinear") -> 
         out = a[:, _nearest_exact_index(h, H)][:, :, _nearest_exact_index(w, W)]
     elif jit.AVAILABLE:
         out = np.empty((a.shape[0], H, W), np.float32)
-        _enlarge_kernel(a, *_bilinear_taps(h, H), *_bilinear_taps(w, W), out)
+        # contiguous: one compiled signature for every map (an unpadded view would be a second one)
+        _enlarge_kernel(np.ascontiguousarray(a), *_bilinear_taps(h, H), *_bilinear_taps(w, W), out)
     else:
         r0, r1, rw0, rw1 = _bilinear_taps(h, H)
         c0, c1, cw0, cw1 = _bilinear_taps(w, W)
