@@ -187,7 +187,10 @@ class Service:
         has_mask, kind = getattr(pipeline, "has_mask", True), getattr(pipeline, "depth_kind", "disparity")
         #: what this model can give, and its default outputs before depth-dependent ones
         self.outputs = (wire.model_outputs(has_mask, kind), wire.base_outputs(has_mask, kind))
-        self.cpu = ThreadPoolExecutor(max_workers=settings.cpu_threads, thread_name_prefix="silica-cpu")
+        # each pool thread runs torch kernels on itself alone (SilicaPipeline.init_cpu_thread): the model's
+        # threads keep the cores
+        self.cpu = ThreadPoolExecutor(max_workers=settings.cpu_threads, thread_name_prefix="silica-cpu",
+                                      initializer=getattr(pipeline, "init_cpu_thread", None))
         self.scheduler = BatchScheduler(
             pipeline.forward,
             max_batch_size=settings.max_batch_size,

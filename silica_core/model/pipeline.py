@@ -288,6 +288,8 @@ class SilicaPipeline:
         self.device = device
         self.dtype = dtype
         self.source = source
+        #: torch's threads for the model: :meth:`forward` keeps its thread at this count (see :meth:`init_cpu_thread`)
+        self.torch_threads = torch.get_num_threads()
         self.vae_scale = 2 ** (len(vae.config.block_out_channels) - 1)
         self.scaling_factor = float(getattr(vae.config, "scaling_factor", 1.0) or 1.0)
         self.latent_channels = int(vae.config.latent_channels)
@@ -501,6 +503,8 @@ class SilicaPipeline:
         keys = {p.batch_key for p in batch}
         if len(keys) != 1:
             raise InputError(f"one forward batch needs one padded size, got {sorted(keys)}")
+        if torch.get_num_threads() != self.torch_threads:  # a thread started after a CPU thread set its own to 1
+            torch.set_num_threads(self.torch_threads)
         try:
             maps = self._forward_tensor(torch.stack([p.tensor for p in batch]))
         except Exception as exc:
@@ -521,6 +525,17 @@ class SilicaPipeline:
 
     # ------------------------------------------------------------------------------------------
     # 3. finish
+
+    def init_cpu_thread(self) -> None:
+        """Set up a thread that runs :meth:`prepare` and :meth:`finish` beside the model (the service's CPU
+        pool calls it in each of its threads): torch kernels there run on that thread alone.
+
+        A torch kernel on a frame-sized tensor opens an OpenMP region, and its idle workers then spin for
+        milliseconds on the cores the model's own threads need (the Marigold and Lotus-D layouts' float resize:
+        16 ms of process CPU with two threads for 8.6 ms of work); the per-frame work is parallel across frames
+        already. torch keeps the setting per thread (its OpenMP and MKL counts); it also becomes the default
+        of threads started later, so :meth:`forward` sets its own thread back to :attr:`torch_threads`."""
+        torch.set_num_threads(1)
 
     def _unpad(self, maps: torch.Tensor, prepared: PreparedImage) -> torch.Tensor:
         if self.profile.pad_mode == "none":  # nothing to unpad: the whole decoded map is resized (Lotus)
