@@ -10,6 +10,7 @@ import io
 import re
 import time
 
+import numpy as np
 import orjson
 import pytest
 from fastapi.testclient import TestClient
@@ -144,10 +145,15 @@ def test_a_failed_batch_is_an_internal_error_for_its_frame(c):
     assert sid in got["error"]["message"] and "poison" not in got["error"]["message"]  # details stay in the log
 
 
-def test_a_frame_past_its_deadline_before_decoding_is_expired(c, small_jpeg):
+def test_a_frame_past_its_deadline_before_it_is_queued_is_expired(c):
+    # decoding a 1600x1200 noise PNG alone takes tens of milliseconds (no draft decoding for a PNG): the 1 ms
+    # deadline is over before the frame can be queued (a small JPEG now decodes and prepares within it)
+    noise = np.random.default_rng(9).integers(0, 256, (1200, 1600, 3), dtype=np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(noise).save(buf, format="PNG", compress_level=1)
     with c.websocket_connect("/v1/stream") as ws:
-        start(ws, deadline_ms=1)  # over before it could be decoded and queued
-        ws.send_bytes(frame(9, small_jpeg))
+        start(ws, deadline_ms=1)
+        ws.send_bytes(frame(9, buf.getvalue()))
         got = receive(ws)
     assert got == {"type": "expired", "frame": {"seq": 9, "frame_id": "f9", "stamp": 1009.0}, "seq": 9,
                    "frame_id": "f9", "stamp": 1009.0}

@@ -3,11 +3,13 @@ config errors, ping, and reconnect with the session config re-sent."""
 
 from __future__ import annotations
 
+import io
 import time
 
 import numpy as np
 import pytest
 from client_helpers import make_app
+from PIL import Image
 
 from app.testing.loopback import LoopbackServer, free_port
 from silica_client import AsyncSilicaClient, SilicaClient
@@ -59,10 +61,14 @@ async def test_latest_wins_every_frame_gets_exactly_one_event(served, frame):
     assert set(kinds.values()) <= {"result", "superseded", "dropped"}
 
 
-async def test_expired_frames_are_reported(served, frame):
-    rgb, _ = frame
+async def test_expired_frames_are_reported(served):
+    # a 1600x1200 noise PNG takes tens of milliseconds to decode alone: over its 1 ms deadline before it
+    # can be queued, however fast the rest is
+    noise = np.random.default_rng(3).integers(0, 256, (1200, 1600, 3), dtype=np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(noise).save(buf, format="PNG", compress_level=1)
     async with AsyncSilicaClient(served.url).stream(outputs=["mask"], deadline_ms=1) as s:
-        s.send(rgb)
+        s.send(buf.getvalue())
         ev = await s.next_event(timeout=10)
     assert ev.kind == "expired" and ev.seq == 0
 
