@@ -16,6 +16,10 @@ log = logging.getLogger("app.cli")
 
 #: seconds uvicorn waits for open connections after the drain
 GRACE_AFTER_DRAIN_S = 3.0
+#: seconds the drained server still answers (503 shutting_down, ``Connection: close``) before it closes its
+#: connections: a proxy that sent a request on a kept-alive connection just as it closed would see the replica
+#: die under it (nginx does not re-send a POST), and by then it has seen a 503 and stopped choosing it
+LINGER_AFTER_DRAIN_S = 0.5
 
 
 def configure(p) -> None:
@@ -65,7 +69,10 @@ def _server_class():
 
         def _start_drain(self) -> None:
             task = self.runtime.begin_drain()
-            task.add_done_callback(lambda _t: setattr(self, "should_exit", True))
+            task.add_done_callback(lambda _t: self._loop.call_later(LINGER_AFTER_DRAIN_S, self._exit))
+
+        def _exit(self) -> None:
+            self.should_exit = True
 
     return SilicaServer
 

@@ -82,5 +82,6 @@ def create_app(settings: Optional[Settings] = None, *, pipeline=None) -> FastAPI
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
                            allow_headers=["Authorization", "X-API-Key", "Content-Type", "Accept", "X-Request-ID"],
                            expose_headers=["X-Request-ID", "Retry-After"], max_age=600)
-    app.add_middleware(EdgeMiddleware, metrics=metrics, max_body=settings.max_upload_bytes)
+    app.add_middleware(EdgeMiddleware, metrics=metrics, max_body=settings.max_upload_bytes,
+                       draining=lambda: runtime.phase in ("draining", "stopped"))
     return app

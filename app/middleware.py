@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from typing import Callable
 
 from silica_core.errors import TooLargeError
 
@@ -12,12 +13,15 @@ from .metrics import Metrics
 
 class EdgeMiddleware:
     """Gives each request an ``X-Request-ID``, refuses bodies over ``max_body`` with 413 (from
-    ``Content-Length`` at once, or while streaming), and counts requests by route template and status."""
+    ``Content-Length`` at once, or while streaming), counts requests by route template and status, and while
+    the service drains (``draining()``) answers with ``Connection: close``, so a proxy does not keep the
+    connection for another request the replica would not be there to read."""
 
-    def __init__(self, app, *, metrics: Metrics, max_body: int):
+    def __init__(self, app, *, metrics: Metrics, max_body: int, draining: Callable[[], bool] = lambda: False):
         self.app = app
         self.metrics = metrics
         self.max_body = max_body
+        self.draining = draining
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -36,6 +40,8 @@ class EdgeMiddleware:
                 hdrs = list(message.get("headers", []))
                 if not any(k.lower() == b"x-request-id" for k, _ in hdrs):
                     hdrs.append(rid_header)
+                if self.draining() and not any(k.lower() == b"connection" for k, _ in hdrs):
+                    hdrs.append((b"connection", b"close"))
                 message = {**message, "headers": hdrs}
             await send(message)
 
