@@ -214,7 +214,8 @@ def test_sigterm_drains_then_exits_zero(small_jpeg):
                 while (ready := await c.get("/readyz")).status_code == 200:  # the signal handled: draining
                     assert time.monotonic() < t0 + 20, "still ready after SIGTERM"
                     await asyncio.sleep(0.01)
-                refused = await c.post("/v1/predict", content=small_jpeg, headers=RAW)
+                async with httpx.AsyncClient(base_url=url, timeout=60) as fresh:  # no idle pooled connection
+                    refused = await fresh.post("/v1/predict", content=small_jpeg, headers=RAW)
                 return await asyncio.gather(*inflight), ready, refused, t0, n[0]
 
         done, ready, refused, t0, in_flight_at_signal = asyncio.run(go())

@@ -51,7 +51,10 @@ def test_sigterm_answers_every_accepted_request_then_exits():
                 while (ready := await http.get("/readyz")).status_code == 200:  # until the signal is handled
                     assert time.monotonic() < t_sig + 20, "still ready 20 s after SIGTERM"
                     await asyncio.sleep(0.01)
-                late = await http.post("/v1/predict", files={"image": ("a.jpg", image, "image/jpeg")})
+                # a new connection: the pool's idle ones may be at the server's keep-alive timeout, and while
+                # draining every answer closes its connection, so the one /readyz used is gone
+                async with httpx.AsyncClient(base_url=node.url, timeout=60) as fresh:
+                    late = await fresh.post("/v1/predict", files={"image": ("a.jpg", image, "image/jpeg")})
                 answers = await asyncio.gather(*work)
                 return t_sig, queued, ready, late, answers
 
