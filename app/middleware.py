@@ -15,7 +15,9 @@ class EdgeMiddleware:
     """Gives each request an ``X-Request-ID``, refuses bodies over ``max_body`` with 413 (from
     ``Content-Length`` at once, or while streaming), counts requests by route template and status, and while
     the service drains (``draining()``) answers with ``Connection: close``, so a proxy does not keep the
-    connection for another request the replica would not be there to read."""
+    connection for another request the replica would not be there to read. Not where the request's body was
+    not read to its end (a POST refused at the door): closing then would reset the connection under the
+    client's upload, before it reads the answer; that connection stays as it is."""
 
     def __init__(self, app, *, metrics: Metrics, max_body: int, draining: Callable[[], bool] = lambda: False):
         self.app = app
@@ -33,6 +35,8 @@ class EdgeMiddleware:
         rid_header = (b"x-request-id", rid.encode("latin-1"))
         status = {"code": 500}
         t0 = time.perf_counter()
+        # read to its end (or none to read): only then may a draining answer close the connection
+        body_read = {"done": "transfer-encoding" not in headers and headers.get("content-length", "0") == "0"}
 
         async def send_with_id(message):
             if message["type"] == "http.response.start":
@@ -40,7 +44,7 @@ class EdgeMiddleware:
                 hdrs = list(message.get("headers", []))
                 if not any(k.lower() == b"x-request-id" for k, _ in hdrs):
                     hdrs.append(rid_header)
-                if self.draining() and not any(k.lower() == b"connection" for k, _ in hdrs):
+                if self.draining() and body_read["done"] and not any(k.lower() == b"connection" for k, _ in hdrs):
                     hdrs.append((b"connection", b"close"))
                 message = {**message, "headers": hdrs}
             await send(message)
@@ -69,6 +73,7 @@ class EdgeMiddleware:
                     received += len(message.get("body", b""))
                     if received > limit:
                         raise TooLargeError(f"request body exceeds the limit of {limit} bytes")
+                    body_read["done"] = body_read["done"] or not message.get("more_body", False)
                 return message
 
             await self.app(scope, limited_receive, send_with_id)

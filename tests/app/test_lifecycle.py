@@ -135,8 +135,10 @@ def test_in_process_drain_answers_queued_work_and_refuses_new(small_pipeline, sm
     assert [r.status_code for r in done] == [200] * 4
     assert ready.status_code == 503 and ready.json()["status"] == "draining"
     assert refused.status_code == 503 and refused.json()["error"]["code"] == "shutting_down"
-    # while draining every answer closes its connection: a proxy keeps none for a request nobody would read
-    assert all(r.headers["connection"] == "close" for r in (*done, ready, refused))
+    # while draining an answer closes its connection (a proxy keeps none for a request nobody would read)
+    assert all(r.headers["connection"] == "close" for r in (*done, ready))
+    # but not a POST refused before its body was read: closing would reset the connection under the upload
+    assert "close" not in refused.headers.get("connection", "")
 
 
 def _server_loop(srv):
@@ -229,7 +231,7 @@ def test_sigterm_drains_then_exits_zero(small_jpeg):
     assert [r.status_code for r in done] == [200] * 6, out
     assert in_flight_at_signal >= 1  # the drain had work to finish
     assert ready.status_code == 503 and ready.json()["status"] == "draining" and refused.status_code == 503
-    assert refused.json()["error"]["code"] == "shutting_down" and refused.headers["connection"] == "close"
+    assert refused.json()["error"]["code"] == "shutting_down"
     assert code == 0, out
     assert elapsed < 20 + 5, elapsed
     assert "drained (clean)" in out
