@@ -16,9 +16,10 @@ log = logging.getLogger("app.cli")
 
 #: seconds uvicorn waits for open connections after the drain
 GRACE_AFTER_DRAIN_S = 3.0
-#: seconds the drained server still answers (503 shutting_down, ``Connection: close``) before it closes its
-#: connections: a proxy that sent a request on a kept-alive connection just as it closed would see the replica
-#: die under it (nginx does not re-send a POST), and by then it has seen a 503 and stopped choosing it
+#: seconds the drained server still answers (503 shutting_down; app/middleware.py's draining ``Connection:
+#: close``) before it closes its connections: a proxy that sent a request on a kept-alive connection just as it
+#: closed would see the replica die under it (nginx does not re-send a POST); by then it has seen a 503 and
+#: stopped choosing the replica
 LINGER_AFTER_DRAIN_S = 0.5
 
 
