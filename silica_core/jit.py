@@ -1,17 +1,36 @@
-"""Compiled loops (numba) for the per-pixel work numpy has no vector form for, compiled on first use.
+"""Compiled loops (numba) for the per-pixel work numpy has no vector form for or does in several passes
+(PNG's row filters, the fit's sums, fusion, the maps' enlargement), compiled on first use.
 
 numba is a server dependency (the ``server`` extra); a client-only install has none, and every caller keeps
-its numpy (or libpng) path for that case: :data:`AVAILABLE` says which one runs. numba itself is imported
-only when a kernel first runs, so importing the package costs nothing more.
+its numpy (or libpng) path for that case: :data:`AVAILABLE` says which one runs. It is decided when first
+read, by importing numba (so importing the package costs nothing more): an installed numba that does not
+import, as one built for another numpy refuses to, counts as none.
 """
 
 from __future__ import annotations
 
+import functools
 import importlib.util
+import threading
 from typing import Callable
 
-#: numba is installed: callers take their compiled paths
-AVAILABLE = importlib.util.find_spec("numba") is not None
+_lock = threading.RLock()
+
+
+def __getattr__(name: str):
+    """``AVAILABLE``: numba is installed and imports (read once; tests set it to pick a path)."""
+    if name != "AVAILABLE":
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    with _lock:
+        if "AVAILABLE" not in globals():
+            ok = importlib.util.find_spec("numba") is not None
+            if ok:
+                try:
+                    import numba  # noqa: F401
+                except Exception:  # installed but unusable (an ImportError, or numba's own version check)
+                    ok = False
+            globals()["AVAILABLE"] = ok
+    return globals()["AVAILABLE"]
 
 
 def fma(a, b, c):
@@ -54,18 +73,19 @@ def compiled(fn: Callable) -> Callable:
     is released while it runs."""
     kernel = None
 
+    @functools.wraps(fn)
     def call(*args):
         nonlocal kernel
         if kernel is None:
-            import numba
+            with _lock:  # two pool threads' first frames: one dispatcher, and numba taught fma once
+                if kernel is None:
+                    import numba
 
-            _register()
-            try:
-                kernel = numba.njit(cache=True, nogil=True, boundscheck=False)(fn)
-            except RuntimeError:  # no writable cache directory: compiled in each process
-                kernel = numba.njit(cache=False, nogil=True, boundscheck=False)(fn)
+                    _register()
+                    try:
+                        kernel = numba.njit(cache=True, nogil=True, boundscheck=False)(fn)
+                    except RuntimeError:  # no writable cache directory: compiled in each process
+                        kernel = numba.njit(cache=False, nogil=True, boundscheck=False)(fn)
         return kernel(*args)
 
-    call.__wrapped__ = fn
-    call.__doc__ = fn.__doc__
     return call

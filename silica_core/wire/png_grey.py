@@ -7,9 +7,11 @@ about 5x zlib's speed), and the rows are unfiltered by a numba kernel that write
 units directly: about 1.6 ms in all against libpng's 2.5 here (alternating runs; docs/benchmarks.md).
 
 :func:`read_grey` returns ``None`` for anything it does not take (colour, palette, 1/2/4-bit, interlaced,
-a transparent value, an odd header; no numba or imagecodecs installed): the caller then decodes with libpng or
-Pillow, as before. What it takes it reads exactly as libpng does (``tests/core/test_png_grey.py``), and
-every malformed stream is a :class:`~silica_core.errors.CodecError`.
+a transparent value, an odd header or chunk order; no numba or imagecodecs installed), and for the damage
+libpng reads past (extra bytes after the rows, a bad CRC in an ancillary chunk): the caller then decodes
+with libpng or Pillow, as before. What it takes it reads exactly as libpng does, and what it refuses
+(a :class:`~silica_core.errors.CodecError`, with what is wrong) libpng refuses too
+(``tests/core/test_png_grey.py``).
 """
 
 from __future__ import annotations
@@ -30,8 +32,17 @@ except ImportError:  # pragma: no cover - depends on the install
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
-#: what the fast path needs; without it :func:`read_grey` returns None
-AVAILABLE = jit.AVAILABLE and imagecodecs is not None and hasattr(imagecodecs, "deflate_decode")
+_DEFLATE = imagecodecs is not None and hasattr(imagecodecs, "deflate_decode")
+
+
+class _ForLibpng(Exception):
+    """A stream the fast path leaves to libpng (:func:`read_grey` returns None)."""
+
+
+def available() -> bool:
+    """What the fast path needs (libdeflate through imagecodecs, and numba); without it :func:`read_grey`
+    returns None."""
+    return _DEFLATE and jit.AVAILABLE
 
 
 def _unfilter_rows(buf, h, stride, bpp, rows, out16):  # pragma: no cover - compiled by numba (tested through it)
@@ -111,6 +122,8 @@ def _chunks(data: bytes):
         body = view[i + 8:end]
         (crc,) = struct.unpack_from(">I", data, end)
         if zlib.crc32(body, zlib.crc32(kind)) != crc:
+            if kind[0] & 0x20:  # an ancillary chunk: libpng warns and drops it
+                raise _ForLibpng
             raise CodecError(f"PNG chunk {kind!r} fails its CRC")
         yield kind, body
         if kind == b"IEND":
@@ -122,7 +135,7 @@ def read_grey(data: bytes, *, max_pixels: int) -> Optional[np.ndarray]:
     """A non-interlaced 8/16-bit greyscale PNG -> ``[H, W]`` uint8 / uint16 (native byte order), or None
     when the fast path does not take it (see the module's docstring). The pixel limit is checked from the
     header, before inflating."""
-    if not AVAILABLE or not data.startswith(PNG_MAGIC) or len(data) < 33 or data[8:16] != b"\0\0\0\x0dIHDR":
+    if not available() or not data.startswith(PNG_MAGIC) or len(data) < 33 or data[8:16] != b"\0\0\0\x0dIHDR":
         return None
     width, height, bits, colour, compression, filtering, interlace = struct.unpack_from(">IIBBBBB", data, 16)
     if colour != 0 or bits not in (8, 16) or interlace != 0:
@@ -133,20 +146,36 @@ def read_grey(data: bytes, *, max_pixels: int) -> Optional[np.ndarray]:
         raise CodecError("PNG has zero size")
     if width * height > max_pixels:
         raise TooLargeError(f"image is {width}x{height} = {width * height} pixels, above the limit of {max_pixels}")
-    idat = []
-    for kind, body in _chunks(data):
+    try:
+        return _read(data, width, height, bits // 8)
+    except _ForLibpng:
+        return None
+
+
+def _read(data: bytes, width: int, height: int, bpp: int) -> np.ndarray:
+    idat, after_idat = [], False
+    for n, (kind, body) in enumerate(_chunks(data)):
+        if kind == b"IHDR" and n:
+            raise _ForLibpng  # a second header
         if kind == b"IDAT":
+            if after_idat:  # IDAT chunks must follow one another
+                raise _ForLibpng
             idat.append(body)
-        elif kind == b"tRNS":  # libpng adds an alpha channel, which depth may not have: its refusal stands
-            return None
+            continue
+        after_idat = bool(idat)
+        if kind == b"tRNS" or (not kind[0] & 0x20 and kind not in (b"IHDR", b"IEND")):
+            # a transparent value (libpng adds an alpha channel, which depth may not have), or a critical
+            # chunk greyscale has no use for (PLTE, or one unknown): libpng's verdict stands
+            raise _ForLibpng
     if not idat:
         raise CodecError("PNG has no image data (IDAT)")
-    bpp = bits // 8
     stride = width * bpp
     size = height * (stride + 1)
     try:
         raw = imagecodecs.deflate_decode(b"".join(idat), out=size)
     except Exception as exc:
+        if "INSUFFICIENT_SPACE" in str(exc):  # more data than the rows: libpng warns and reads the rows
+            raise _ForLibpng from exc
         raise CodecError(f"cannot inflate the PNG's image data: {exc}") from exc
     if len(raw) != size:
         raise CodecError(f"the PNG's image data holds {len(raw)} bytes, not the {size} its header says")

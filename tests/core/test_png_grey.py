@@ -19,7 +19,7 @@ from PIL import Image
 from silica_core.errors import CodecError, TooLargeError
 from silica_core.wire import codecs, png_grey
 
-pytestmark = pytest.mark.skipif(not png_grey.AVAILABLE, reason="the fast path needs numba and imagecodecs, "
+pytestmark = pytest.mark.skipif(not png_grey.available(), reason="the fast path needs numba and imagecodecs, "
                                 "which the server extra always installs")
 
 
@@ -144,6 +144,12 @@ def test_what_the_fast_path_leaves_to_libpng():
     Image.new("1", (5, 4)).save(buf, format="PNG")  # 1-bit
     assert png_grey.read_grey(buf.getvalue(), max_pixels=100) is None
     assert png_grey.read_grey(b"GIF89a" + bytes(40), max_pixels=100) is None
+    # a transparent value: libpng gives the frame an alpha channel, and the service refuses a depth with two
+    units = np.arange(20, dtype=np.uint16).reshape(4, 5)
+    trns = _png(units, [0], extra=_chunk(b"tRNS", b"\x00\x07"))
+    assert png_grey.read_grey(trns, max_pixels=100) is None
+    np.testing.assert_array_equal(png_grey.read_grey(_png(units, [0]), max_pixels=100), units)
+    assert refused_by_service(trns).code == "bad_depth"
 
 
 def _good() -> tuple[np.ndarray, bytes]:
@@ -163,7 +169,7 @@ def refused_by_service(data: bytes) -> CodecError:
     return e.value
 
 
-def test_malformed_streams_are_codec_errors():
+def test_malformed_streams_are_codec_errors_as_libpng_refuses_them():
     units, png = _good()
     ihdr_end = 8 + 12 + 13
     idat = zlib.decompress(png[ihdr_end + 8:png.index(b"IEND") - 8])
@@ -174,19 +180,16 @@ def test_malformed_streams_are_codec_errors():
         "not zlib": _with_idat(png, b"\x00" * 40),
         "adler32": _with_idat(png, zlib.compress(idat)[:-1] + b"\x00"),
         "short data": _with_idat(png, zlib.compress(idat[:-5])),
-        "long data": _with_idat(png, zlib.compress(idat + b"\x00" * 11)),
         "filter 5": _with_idat(png, zlib.compress(idat[:21] + b"\x05" + idat[22:])),
         "no IDAT": png[:ihdr_end] + _chunk(b"IEND", b""),
         "huge chunk": png[:ihdr_end] + struct.pack(">I", 0xFFFFFFF0) + b"IDAT" + bytes(20),
     }
-    stricter = {"long data"}  # libpng warns of the extra data and reads the rows its header says
     for name, bad in cases.items():
         with pytest.raises(CodecError) as e:
             png_grey.read_grey(bad, max_pixels=10 ** 6)
         assert e.value.code == "decode_error", name
-        if name not in stricter:
-            with pytest.raises(Exception):  # libpng refuses each too (its error types vary)
-                imagecodecs.png_decode(bad)
+        with pytest.raises(Exception):  # libpng refuses each too (its error types vary)
+            imagecodecs.png_decode(bad)
         e = refused_by_service(bad)
         assert str(e).startswith("cannot decode depth PNG: ") and e.code == "decode_error", name
     with pytest.raises(CodecError, match="row 1 has an unknown filter type 5"):
@@ -194,6 +197,34 @@ def test_malformed_streams_are_codec_errors():
     np.testing.assert_array_equal(png_grey.read_grey(png, max_pixels=10 ** 6), units)
     # what libpng reads, this reads: data that ends without its IEND chunk
     np.testing.assert_array_equal(png_grey.read_grey(png[:-12], max_pixels=10 ** 6), imagecodecs.png_decode(png[:-12]))
+
+
+def test_what_libpng_reads_past_or_refuses_by_its_chunk_rules_is_left_to_it():
+    """The fast path returns None, and the service answers as libpng does: reads the frame, or refuses it."""
+    units, png = _good()
+    ihdr_end = 8 + 12 + 13
+    idat = zlib.decompress(png[ihdr_end + 8:png.index(b"IEND") - 8])
+    z = zlib.compress(idat)
+    iend = png.index(b"IEND") - 4
+    read = {  # libpng warns and reads the rows its header says
+        "long data": _with_idat(png, zlib.compress(idat + b"\x00" * 11)),
+        "an ancillary chunk's CRC": png[:iend] + _chunk(b"tEXt", b"k\x00v", crc=1) + png[iend:],
+    }
+    refused = {  # libpng's chunk-order and critical-chunk rules
+        "IDATs apart": png[:ihdr_end] + _chunk(b"IDAT", z[:9]) + _chunk(b"tEXt", b"k\x00v") + _chunk(b"IDAT", z[9:])
+        + _chunk(b"IEND", b""),
+        "an unknown critical chunk": png[:ihdr_end] + _chunk(b"ABCD", b"x") + png[ihdr_end:],
+        "a second header": png[:ihdr_end] + png[8:ihdr_end] + png[ihdr_end:],
+    }
+    for name, data in {**read, **refused}.items():
+        assert png_grey.read_grey(data, max_pixels=10 ** 6) is None, name
+    for name, data in read.items():
+        np.testing.assert_array_equal(imagecodecs.png_decode(data), units, err_msg=name)
+        np.testing.assert_array_equal(codecs.decode_units_png16(data), units, err_msg=name)
+    for name, data in refused.items():
+        with pytest.raises(Exception):
+            imagecodecs.png_decode(data)
+        assert isinstance(refused_by_service(data), CodecError), name
 
 
 def test_the_pixel_limit_is_checked_before_inflating():
