@@ -187,7 +187,7 @@ def fit_scale_shift(
     spread, as centring does, without a pass for the means first; ``s`` and ``t`` are float64 least squares'
     (``tests/core/test_cpu_paths.py``).
     """
-    _check_same_shape(pred_disparity=pred_disparity, sensor_depth=sensor_depth, exclude=exclude)
+    _check_same_shape(pred_disparity=pred_disparity, sensor_depth=sensor_depth, exclude=exclude, valid=valid)
     _check_space(space)
     d_hat = np.asarray(pred_disparity)
     nan = float("nan")
@@ -500,7 +500,8 @@ def _fuse_pass(d, raw, mask, fill, ok, scale, shift, disparity, metres, idx, val
     """:func:`_fuse` for a 16-bit frame in one pass, into ``idx`` / ``values`` (sized by the caller: one per
     written pixel): the written pixels are the mask's (``mask`` empty: the sensor's holes), in ``fill`` mode
     those without a reading; each gets :func:`aligned_depth`'s float32 value (NaN where it has none or the fit
-    was refused). Returns how many pixels are written and the readings, and the counts of :func:`fusion_counts`."""
+    was refused). Returns the number of pixels it wrote (or would have written, beyond the outputs' size), the
+    number of readings, and the counts :func:`fusion_counts` is made of."""
     masked = mask.size > 0
     n_valid = n_written = n_had = n_had_good = n_good = same = 0
     for i in range(d.size):
@@ -516,8 +517,9 @@ def _fuse_pass(d, raw, mask, fill, ok, scale, shift, disparity, metres, idx, val
             if fitted > 0 and fitted < np.inf:
                 a = np.float32(1.0) / fitted if disparity else fitted
         good = a > 0 and a < np.inf
-        idx[n_written] = i
-        values[n_written] = a if good else np.float32(np.nan)
+        if n_written < idx.size:  # (sized by the caller's count of the same rule: checked after the pass)
+            idx[n_written] = i
+            values[n_written] = a if good else np.float32(np.nan)
         n_good += good
         if has:
             n_had += 1
@@ -547,7 +549,9 @@ def _fuse_units(sensor: UnitDepth, pred: np.ndarray, mask: Optional[np.ndarray],
     else:
         n = np.count_nonzero(np.logical_and(m, raw == 0) if mode == "fill" else m)
     idx, values = np.empty(n, np.int64), np.empty(n, np.float32)
-    _, n_valid, n_had, n_had_good, n_good, same = _fuse_kernel(d, raw, m, *args, idx, values)
+    written, n_valid, n_had, n_had_good, n_good, same = _fuse_kernel(d, raw, m, *args, idx, values)
+    if written != n:  # the two statements of the rule disagree: a bug here, never the request's
+        raise RuntimeError(f"fusion wrote {written} pixels where {n} were counted")
     counts = {"kept": n_valid - n_had + same, "replaced": n_had_good - same, "filled": n_good - n_had_good,
               "invalidated": n_had - n_had_good}
     return FusedDepth(sensor, None, idx, values), counts

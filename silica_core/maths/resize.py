@@ -65,6 +65,8 @@ def enlarge(maps: np.ndarray, size: tuple[int, int], mode: str = "bilinear") -> 
     h, w = a.shape[1:]
     if H < h or W < w:
         raise InputError(f"enlarge() only enlarges: {h}x{w} -> {H}x{W}")
+    if h == 0 or w == 0:
+        raise InputError(f"maps of {h}x{w} pixels have nothing to enlarge")
     if mode == "nearest-exact":
         out = a[:, _nearest_exact_index(h, H)][:, :, _nearest_exact_index(w, W)]
     elif jit.AVAILABLE:

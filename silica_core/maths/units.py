@@ -174,7 +174,7 @@ class FusedDepth:
         ``scale`` (only the written pixels converted), else from :meth:`metres`."""
         if isinstance(self.sensor, UnitDepth) and self.sensor.scale == scale:
             out = self.sensor.raw.copy()
-            if jit.AVAILABLE and out.dtype == np.uint16:
+            if jit.AVAILABLE:  # (raw is uint16: UnitDepth makes it so)
                 _write_units(out.reshape(-1), self.idx, self.values, float(scale))
             else:
                 out.reshape(-1)[self.idx] = depth_to_units(self.values, scale)

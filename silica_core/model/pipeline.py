@@ -288,7 +288,9 @@ class SilicaPipeline:
         self.device = device
         self.dtype = dtype
         self.source = source
-        #: torch's threads for the model: :meth:`forward` keeps its thread at this count (see :meth:`init_cpu_thread`)
+        #: torch's threads for the model: :meth:`forward` sets its thread to this count (see :meth:`init_cpu_thread`),
+        #: so a caller who wants another count sets this attribute (``torch.set_num_threads`` alone lasts until
+        #: the next forward)
         self.torch_threads = torch.get_num_threads()
         self.vae_scale = 2 ** (len(vae.config.block_out_channels) - 1)
         self.scaling_factor = float(getattr(vae.config, "scaling_factor", 1.0) or 1.0)

@@ -292,7 +292,7 @@ def test_a_pil_image_with_an_exif_rotation_is_prepared_upright(small_pipeline):
     assert full == (320, 240) and torch.equal(b.tensor, upright)
 
 
-@pytest.mark.skipif(not g.jit.AVAILABLE, reason="numba is not installed (a client-only install)")
+@pytest.mark.parametrize("cpu_path", ["compiled"], indirect=True)  # (it switches the paths itself)
 @pytest.mark.parametrize("space", ["disparity", "depth"])
 def test_the_compiled_fit_is_numpys_to_the_rounding_of_its_sums(rng, space, shared_data, monkeypatch):
     metres = _tum_depth(shared_data)
@@ -311,3 +311,14 @@ def test_the_compiled_fit_is_numpys_to_the_rounding_of_its_sums(rng, space, shar
         assert (a.ok, a.points_used, a.space) == (b.ok, b.points_used, b.space) and a.ok
         assert a.scale == pytest.approx(b.scale, rel=1e-10) and a.shift == pytest.approx(b.shift, rel=1e-10)
         assert a.residual_rms == pytest.approx(b.residual_rms, rel=1e-9)
+
+
+@pytest.mark.parametrize("cpu_path", ["compiled"], indirect=True)
+def test_the_compiled_fusion_never_writes_past_its_outputs():
+    """The pass writes one pixel per slot its caller counted; given fewer slots it stops writing there and
+    still reports every pixel, which the caller then refuses as its own bug."""
+    d, raw, mask = np.ones(6, np.float32), np.zeros(6, np.uint16), np.ones(6, bool)
+    metres = np.zeros(65536, np.float32)
+    idx, values = np.full(5, -1, np.int64), np.full(5, -2.0, np.float32)
+    out = g._fuse_kernel(d, raw, mask, False, True, np.float32(1), np.float32(0), True, metres, idx[:3], values[:3])
+    assert out[0] == 6 and idx.tolist() == [0, 1, 2, -1, -1] and values.tolist() == [1, 1, 1, -2, -2]

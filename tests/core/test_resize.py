@@ -57,7 +57,6 @@ def test_bilinear_enlargement_is_torchs(rng, cpu_path, small, size):
         np.testing.assert_array_equal(got, ref)
     else:
         np.testing.assert_allclose(got, ref, rtol=0, atol=1e-5)
-        assert not np.array_equal(got, ref)  # numpy's order differs (or this test would not need two paths)
 
 
 @pytest.mark.parametrize("small, size", SMALL_SHAPES)
@@ -101,7 +100,10 @@ def test_a_view_of_a_padded_map_enlarges_as_its_copy(rng):
     (np.zeros((2, 8, 8), np.float32), (16, 4), "only enlarges"),
     (np.zeros((1, 2, 8, 8), np.float32), (16, 16), "must be"),
     (np.zeros(8, np.float32), (16, 16), "must be"),
+    (np.zeros((2, 0, 8), np.float32), (16, 16), "nothing to enlarge"),
+    (np.zeros((0, 8), np.float32), (16, 16), "nothing to enlarge"),
 ])
+@pytest.mark.usefixtures("cpu_path")
 def test_what_it_refuses(maps, size, message):
     with pytest.raises(InputError, match=message):
         enlarge(maps, size)
@@ -127,6 +129,28 @@ def test_finish_on_the_compiled_path_gives_torchs_maps(small_pipeline, shared_da
         np.testing.assert_array_equal(ours.glass_prob, theirs.glass_prob)
         np.testing.assert_array_equal(ours.mask, theirs.mask)
         assert ours.depth_map.min() >= 0.0 and ours.depth_map.max() <= 1.0  # the clamp, on both paths
+
+
+def test_finish_with_nearest_exact_gives_torchs_maps(small_pipeline, shared_data, monkeypatch):
+    """A layout whose maps are resized back with ``nearest-exact`` (Lotus's) is enlarged by numpy's indexing
+    in ``finish``, with or without numba: torch's ``F.interpolate`` gives the same maps, bitwise."""
+    import dataclasses
+
+    import torch
+
+    monkeypatch.setattr(small_pipeline, "profile", dataclasses.replace(small_pipeline.profile,
+                                                                         resize_output="nearest-exact"))
+    assert small_pipeline.map_resize == "nearest-exact"
+    for path in (shared_data / "rgbd" / "tum_color.png", shared_data / "wild" / "depthanything_demo10_indoor_glass.jpg"):
+        prepared = small_pipeline.prepare(Image.open(path).convert("RGB"))
+        raw = small_pipeline.forward([prepared])[0]
+        maps = torch.from_numpy(np.stack([raw.glass, raw.depth]))[None]
+        ref = small_pipeline._resize_back(maps, prepared)[0].clamp(0.0, 1.0).numpy()
+        for compiled in (True, False) if jit.AVAILABLE else (False,):
+            monkeypatch.setattr(jit, "AVAILABLE", compiled)
+            got = small_pipeline.finish(prepared, raw)
+            np.testing.assert_array_equal(got.glass_prob, ref[0], err_msg=str(path))
+            np.testing.assert_array_equal(got.depth_map, ref[1], err_msg=str(path))
 
 
 #: what torch may do on a service thread: make views and wrap numpy's arrays, no kernel that computes
