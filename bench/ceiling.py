@@ -278,20 +278,28 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def _started(s: Server, path: str = "/readyz") -> Server:
+    try:
+        s.wait_ready(path)
+    except BaseException:
+        try:
+            s.stop()
+        except Exception:  # psutil: it exited already
+            pass
+        raise
+    return s
+
+
 def serve_instant(tree: Path, cpu_workers: int) -> Server:
     port = free_port()
-    s = Server([sys.executable, str(REPO / "bench" / "instant.py"), "--port", str(port), "--cpu-workers",
-                str(cpu_workers)], port, str(tree))
-    s.wait_ready()
-    return s
+    return _started(Server([sys.executable, str(REPO / "bench" / "instant.py"), "--port", str(port), "--cpu-workers",
+                            str(cpu_workers)], port, str(tree)))
 
 
 def serve_litserve(tree: Path) -> Server:
     port = free_port()
-    s = Server([sys.executable, str(REPO / "bench" / "litserve_app.py"), "--port", str(port), "--instant", "--rgbd"],
-               port, str(tree))
-    s.wait_ready("/readyz")
-    return s
+    return _started(Server([sys.executable, str(REPO / "bench" / "litserve_app.py"), "--port", str(port), "--instant",
+                            "--rgbd"], port, str(tree)))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -601,12 +609,13 @@ def main() -> None:
                 finally:
                     srv.stop()
             if args.rounds:
-                servers = {"main": serve_instant(REPO, args.cpu_workers[0])}
-                if args.baseline:
-                    servers["baseline"] = serve_instant(trees[1][1], args.cpu_workers[0])
-                if args.litserve:
-                    servers["litserve"] = serve_litserve(REPO)
-                try:
+                servers = {}
+                try:  # started inside: one that fails to start leaves none of the others running
+                    servers["main"] = serve_instant(REPO, args.cpu_workers[0])
+                    if args.baseline:
+                        servers["baseline"] = serve_instant(trees[1][1], args.cpu_workers[0])
+                    if args.litserve:
+                        servers["litserve"] = serve_litserve(REPO)
                     for srv in servers.values():  # warm
                         asyncio.run(closed_loop(srv.port, http_request(srv.port, request), args.concurrency, 2.0,
                                                 srv.cpu))
