@@ -822,8 +822,6 @@ async def test_unknown_messages_are_logged_at_debug(service, caplog):
 @pytest.mark.parametrize("how", ["array", "png", "npy", "path", "jxl"])
 async def test_edge_fusion_uses_the_depth_given_to_send_in_any_form(service, tmp_path, how):
     """The fused depth outside glass is the robot's own depth, whichever way it was handed to send()."""
-    if how == "jxl" and codecs.imagecodecs is None:
-        pytest.skip("JPEG XL needs imagecodecs, the optional `codecs` extra of a client-only install (the server always has it)")
     service.info = {"outputs": {"glass_prob": {}, "depth_map": {}}}
     service.script = ["edge"]
     depth_m = np.linspace(0.5, 3.0, 24 * 32, dtype=np.float32).reshape(24, 32)
@@ -1281,8 +1279,6 @@ async def test_edge_fusion_asks_the_info_with_the_api_key(service):
 @pytest.mark.parametrize("how", ["png", "npy-units", "jxl"])
 async def test_edge_fusion_reads_depth_files_in_the_streams_own_scale(service, how):
     """A TUM-style depth file (5000 units per metre) given to send(): the fused depth is in metres."""
-    if how == "jxl" and codecs.imagecodecs is None:
-        pytest.skip("JPEG XL needs imagecodecs, the optional `codecs` extra of a client-only install (the server always has it)")
     service.info = {"outputs": {"glass_prob": {}, "depth_map": {}}}
     service.script = ["edge"]
     depth_m = np.linspace(0.5, 3.0, 24 * 32, dtype=np.float32).reshape(24, 32)

@@ -11,7 +11,7 @@ from silica_core import jit
 def cpu_path(request, monkeypatch):
     """The per-pixel loops compiled (the service's, with numba: the fit's sums, fusion, the units written back)
     and numpy's (an install without numba): the tests that use this fixture hold for both."""
-    if request.param == "compiled" and not jit.AVAILABLE:
-        pytest.skip("numba is not installed (a client-only install): only numpy's path exists there")
+    if request.param == "compiled" and not jit.AVAILABLE:  # the tests run on the server extra, which has it
+        pytest.fail("numba does not import here: the tests need the server extra (make install-test)")
     monkeypatch.setattr(jit, "AVAILABLE", request.param == "compiled")
     return request.param

@@ -17,9 +17,7 @@ from PIL import Image
 from silica_core.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError
 from silica_core.wire import codecs
 
-ic = codecs.imagecodecs
-needs_imagecodecs = pytest.mark.skipif(
-    ic is None, reason="needs imagecodecs, the optional `codecs` extra of a client-only install (the server always has it)")
+ic = codecs.imagecodecs  # the server extra's libpng / libjxl (the tests run on it)
 
 
 def png(img: Image.Image, **kw) -> bytes:
@@ -202,7 +200,6 @@ def test_the_png_path_without_imagecodecs_gives_the_same(monkeypatch):
 # JPEG XL
 
 
-@needs_imagecodecs
 @pytest.mark.parametrize("h,w", [(77, 123), (64, 64), (90, 160), (100, 120), (60, 80), (40, 60), (80, 100),
                                  (30, 60), (1, 1), (600, 5), (9000, 2), (2, 9000), (16, 24)])
 def test_jpeg_xl_size_is_read_from_the_header(h, w):
@@ -231,7 +228,6 @@ def codestream(container: bytes) -> bytes:
         pos += size
 
 
-@needs_imagecodecs
 def test_jpeg_xl_size_from_the_iso_container():
     units = np.arange(35 * 21, dtype=np.uint16).reshape(35, 21)
     written = codecs.encode_units_jxl(units)
@@ -254,7 +250,6 @@ def test_jpeg_xl_size_from_the_iso_container():
         "cannot read the JPEG XL header: no codestream signature"
 
 
-@needs_imagecodecs
 def test_jpeg_xl_depth_and_its_refusals():
     d = np.array([[1.25, 0.0, 2.0]], np.float32)
     data = codecs.encode_depth_jxl(d)
@@ -512,7 +507,6 @@ def test_the_png_path_without_imagecodecs_takes_any_integer_array(monkeypatch):
     assert str(e) == "JPEG XL needs the 'imagecodecs' package (pip install 'silica[codecs]')"
 
 
-@needs_imagecodecs
 def test_depth_png_refusals_of_libpng():
     buf = io.BytesIO()
     Image.fromarray(np.array([[0, 5, 9]], np.uint16)).save(buf, format="PNG", transparency=5)
@@ -600,7 +594,6 @@ def test_jpeg_xl_container_boxes_by_hand():
     assert str(e) == "cannot read the JPEG XL header: no codestream signature"
 
 
-@needs_imagecodecs
 def test_jpeg_xl_whose_pixels_disagree_with_its_header(monkeypatch):
     data = codecs.encode_units_jxl(np.zeros((3, 5), np.uint16))
     real = ic.jpegxl_decode
@@ -735,7 +728,6 @@ def test_u16_zst_is_zstd_level_1_of_the_units_npy():
     np.testing.assert_array_equal(codecs.decode_npy(codecs.encode_depth_u16zst(d)), mm)
 
 
-@needs_imagecodecs
 def test_jxl16_is_lossless_at_effort_1():
     """JPEG XL depth is written losslessly at effort 1 (a few ms; libjxl's default effort 7 takes tens of
     ms per frame): the bytes are libjxl's at those settings, and every unit comes back."""
@@ -790,7 +782,6 @@ def test_negative_and_float_pixels_are_scaled_exactly():
     np.testing.assert_array_equal(codecs.pil_to_rgb_array(f)[0, :, 0], [0, 255, want])
 
 
-@needs_imagecodecs
 @pytest.mark.parametrize("h,w", [(64, 40), (8, 256), (256, 8), (40, 64), (136, 248)])
 def test_jpeg_xl_sizes_in_eighths(h, w):
     """Both sides multiples of 8 up to 256 and no standard ratio: the header's short form for both."""
@@ -839,7 +830,6 @@ def test_a_short_size_header_ends_where_its_fields_end():
         assert codecs._jxl_size(codecs.JXL_MAGICS[0] + bits.to_bytes(6, "little")) == (w, h)
 
 
-@needs_imagecodecs
 def test_jxl16_depth_takes_its_effort():
     units = np.random.default_rng(5).integers(1, 9000, (21, 30)).astype(np.uint16)
     assert codecs.encode_depth_jxl(units / 1000.0, effort=3) == ic.jpegxl_encode(units, lossless=True, effort=3)

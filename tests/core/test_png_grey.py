@@ -19,9 +19,6 @@ from PIL import Image
 from silica_core.errors import CodecError, TooLargeError
 from silica_core.wire import codecs, png_grey
 
-pytestmark = pytest.mark.skipif(not png_grey.available(), reason="the fast path needs numba and imagecodecs, "
-                                "which the server extra always installs")
-
 
 def _paeth(a: int, b: int, c: int) -> int:
     p = a + b - c

@@ -38,7 +38,6 @@ def _fma_of(a, b, c):  # a kernel of one fused multiply-add
     return jit.fma(a, b, c)
 
 
-@pytest.mark.skipif(not jit.AVAILABLE, reason="numba is not installed (a client-only install): no compiled path")
 def test_the_compiled_fma_rounds_once():
     a = np.float32(1 + 2.0 ** -12)
     c = -np.float32(1 + 2.0 ** -11)
@@ -111,7 +110,6 @@ def test_what_it_refuses(maps, size, message):
         enlarge(np.zeros((8, 8), np.float32), (16, 16), "bicubic")
 
 
-@pytest.mark.skipif(not jit.AVAILABLE, reason="numba is not installed (a client-only install): no compiled path")
 def test_finish_on_the_compiled_path_gives_torchs_maps(small_pipeline, shared_data, monkeypatch):
     """The pipeline's ``finish`` on every shared RGB frame: the compiled enlargement and torch's give the same
     maps and mask, bitwise (and an image smaller than the model's input is shrunk by torch on both paths)."""
@@ -158,7 +156,6 @@ VIEWS_ONLY = {"aten::alias", "aten::as_strided", "aten::detach", "detach", "aten
               "aten::resolve_neg", "aten::select", "aten::slice", "aten::to", "aten::unsqueeze", "aten::view"}
 
 
-@pytest.mark.skipif(not jit.AVAILABLE, reason="numba is not installed (a client-only install): no compiled path")
 def test_prepare_and_finish_run_no_torch_kernel_on_the_service_threads(small_pipeline):
     """A torch kernel on a frame this size starts an OpenMP region, whose idle worker then spins for
     milliseconds on a core the model needs (8 ms of process CPU for a 1.2 ms prepare, measured): the service's

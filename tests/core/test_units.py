@@ -140,8 +140,6 @@ def test_the_aligned_map_is_made_only_when_asked_and_equals_aligning_the_whole_m
 
 @pytest.mark.parametrize("fmt", ["u16.zst", "png16", "jxl16"])
 def test_a_fused_frame_encodes_to_the_millimetres_of_its_metres(rng, fmt):
-    if fmt == "jxl16" and codecs.imagecodecs is None:
-        pytest.skip("JPEG XL needs imagecodecs, the optional `codecs` extra of a client-only install (the server always has it)")
     units, pred, mask = _scene(rng)
     res = process_frame(pred, mask, UnitDepth(units, 1000.0), want_points=False)
     lazy_meta, lazy_blob = encode_output("fused_depth", res.fused, fmt)

@@ -52,8 +52,6 @@ def expected_meta(output: str, fmt: str, shape) -> dict:
 
 @pytest.mark.parametrize("output,fmt", [(o, f) for o, fs in wire.OUTPUTS.items() for f in fs])
 def test_the_metadata_of_every_output_in_every_encoding(rng, output, fmt):
-    if fmt.startswith("jxl") and codecs.imagecodecs is None:
-        pytest.skip("JPEG XL needs imagecodecs, the optional `codecs` extra of a client-only install (the server always has it)")
     a = sample(output, rng)
     meta, blob = wire.encode_output(output, a, fmt)
     assert meta == expected_meta(output, fmt, a.shape)
