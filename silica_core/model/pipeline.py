@@ -551,10 +551,10 @@ class SilicaPipeline:
         return "nearest-exact" if self.profile.resize_output == "nearest-exact" else "bilinear"
 
     def _resize_back(self, maps: torch.Tensor, prepared: PreparedImage) -> torch.Tensor:
-        """``[1, C, Hd, Wd]`` decoded maps -> ``[1, C, H, W]`` at the input size, as the profile says."""
+        """``[1, C, h, w]`` unpadded maps (:meth:`_unpad`) -> ``[1, C, H, W]`` at the input size, as the profile
+        says."""
         p = self.profile
         H, W = prepared.original_size
-        maps = self._unpad(maps, prepared)
         if p.resize_output == "nearest-exact":
             return F.interpolate(maps, size=(H, W), mode="nearest-exact")
         if p.resize_output == "bilinear":  # Marigold: always, without antialias
@@ -583,7 +583,7 @@ class SilicaPipeline:
             both = enlarge(small[0].numpy(), (H, W), self.map_resize)
             np.clip(both, 0.0, 1.0, out=both)
         else:
-            both = self._resize_back(maps, prepared)[0].clamp_(0.0, 1.0).numpy()
+            both = self._resize_back(small, prepared)[0].clamp_(0.0, 1.0).numpy()
         depth = np.ascontiguousarray(both[-1], dtype=np.float32)
         if raw.glass is None:
             return Prediction(None, None, depth, self.depth_kind)

@@ -154,6 +154,13 @@ def _good() -> tuple[np.ndarray, bytes]:
     return units, _png(units, [4, 1, 2])
 
 
+def _good_parts() -> tuple[np.ndarray, bytes, int, bytes]:
+    """:func:`_good`, where its header ends, and its rows as they were filtered (inflated)."""
+    units, png = _good()
+    ihdr_end = 8 + 12 + 13
+    return units, png, ihdr_end, zlib.decompress(png[ihdr_end + 8:png.index(b"IEND") - 8])
+
+
 def _with_idat(png: bytes, body: bytes, crc: int | None = None) -> bytes:
     i = png.index(b"IDAT") - 4
     n = struct.unpack(">I", png[i:i + 4])[0]
@@ -167,9 +174,7 @@ def refused_by_service(data: bytes) -> CodecError:
 
 
 def test_malformed_streams_are_codec_errors_as_libpng_refuses_them():
-    units, png = _good()
-    ihdr_end = 8 + 12 + 13
-    idat = zlib.decompress(png[ihdr_end + 8:png.index(b"IEND") - 8])
+    units, png, ihdr_end, idat = _good_parts()
     cases = {
         "truncated": png[:-20],
         "a chunk CRC": png[:ihdr_end - 1] + bytes([png[ihdr_end - 1] ^ 1]) + png[ihdr_end:],
@@ -198,9 +203,7 @@ def test_malformed_streams_are_codec_errors_as_libpng_refuses_them():
 
 def test_what_libpng_reads_past_or_refuses_by_its_chunk_rules_is_left_to_it():
     """The fast path returns None, and the service answers as libpng does: reads the frame, or refuses it."""
-    units, png = _good()
-    ihdr_end = 8 + 12 + 13
-    idat = zlib.decompress(png[ihdr_end + 8:png.index(b"IEND") - 8])
+    units, png, ihdr_end, idat = _good_parts()
     z = zlib.compress(idat)
     iend = png.index(b"IEND") - 4
     read = {  # libpng warns and reads the rows its header says

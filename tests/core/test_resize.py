@@ -143,7 +143,7 @@ def test_finish_with_nearest_exact_gives_torchs_maps(small_pipeline, shared_data
         prepared = small_pipeline.prepare(Image.open(path).convert("RGB"))
         raw = small_pipeline.forward([prepared])[0]
         maps = torch.from_numpy(np.stack([raw.glass, raw.depth]))[None]
-        ref = small_pipeline._resize_back(maps, prepared)[0].clamp(0.0, 1.0).numpy()
+        ref = small_pipeline._resize_back(small_pipeline._unpad(maps, prepared), prepared)[0].clamp(0.0, 1.0).numpy()
         for compiled in (True, False) if jit.AVAILABLE else (False,):
             monkeypatch.setattr(jit, "AVAILABLE", compiled)
             got = small_pipeline.finish(prepared, raw)
