@@ -564,12 +564,16 @@ class SilicaPipeline:
             return maps
         return F.interpolate(maps, size=(H, W), mode="bilinear", align_corners=False, antialias=(H < h or W < w))
 
-    def finish(self, prepared: PreparedImage, raw: RawMaps, *, at: str = "input") -> Prediction:
+    def finish(self, prepared: PreparedImage, raw: RawMaps, *, at: str = "input",
+               mask_threshold: Optional[float] = None) -> Prediction:
         """Unpad and resize raw maps back to the input size (CPU, thread-safe).
 
         ``at="model"``: the maps at the model's resolution (unpadded, not resized) when that is no larger
         than the input; ``silica_core.maths.resize.enlarge(maps, input size, self.map_resize)``, then the
-        clamp and the mask threshold, gives what ``at="input"`` gives (within 1e-5)."""
+        clamp and the mask threshold, gives what ``at="input"`` gives (within 1e-5).
+        ``mask_threshold``: glass where ``glass_prob > mask_threshold``, in (0, 1); None = the checkpoint's
+        (:attr:`CheckpointProfile.mask_threshold`)."""
+        threshold = self.resolve_mask_threshold(mask_threshold)
         planes = [raw.depth] if raw.glass is None else [raw.glass, raw.depth]
         maps = torch.from_numpy(np.stack(planes))[None]
         small = self._unpad(maps, prepared)
@@ -588,7 +592,16 @@ class SilicaPipeline:
         if raw.glass is None:
             return Prediction(None, None, depth, self.depth_kind)
         glass = np.ascontiguousarray(both[0], dtype=np.float32)
-        return Prediction(glass, glass > self.profile.mask_threshold, depth, self.depth_kind)
+        return Prediction(glass, glass > threshold, depth, self.depth_kind)
+
+    def resolve_mask_threshold(self, requested: Optional[float] = None) -> float:
+        """The threshold a mask is cut at: ``requested`` (checked to lie in (0, 1)), else the checkpoint's."""
+        if requested is None:
+            return float(self.profile.mask_threshold)
+        t = float(requested)
+        if not 0.0 < t < 1.0:
+            raise InputError(f"mask_threshold must lie in (0, 1), got {requested!r}", code="bad_parameter")
+        return t
 
     # ------------------------------------------------------------------------------------------
 

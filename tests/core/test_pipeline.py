@@ -182,3 +182,20 @@ def test_check_load_args_fails_fast_before_loading(tmp_path):
     if not torch.cuda.is_available():
         with pytest.raises(ModelLoadError, match="CUDA is not available"):
             check_load_args(None, "cuda")
+
+
+def test_finish_takes_a_per_call_mask_threshold(small_pipeline, rng):
+    img = rng.integers(0, 255, (60, 80, 3), dtype=np.uint8)
+    prepared = small_pipeline.prepare(img)
+    raw = small_pipeline.forward([prepared])[0]
+    default = small_pipeline.finish(prepared, raw)
+    np.testing.assert_array_equal(default.mask, default.glass_prob > small_pipeline.profile.mask_threshold)
+    t = float(np.quantile(default.glass_prob, 0.3))  # a cut that surely changes the mask
+    low = small_pipeline.finish(prepared, raw, mask_threshold=t)
+    np.testing.assert_array_equal(low.glass_prob, default.glass_prob)
+    np.testing.assert_array_equal(low.mask, default.glass_prob > t)
+    assert low.mask.sum() != default.mask.sum()
+    for bad in (0.0, 1.0, -0.1, float("nan")):
+        with pytest.raises(InputError, match="mask_threshold") as err:
+            small_pipeline.finish(prepared, raw, mask_threshold=bad)
+        assert err.value.code == "bad_parameter"
