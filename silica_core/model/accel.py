@@ -217,7 +217,7 @@ class AcceleratedForward:
             z = torch.cat([z, torch.zeros_like(z)], dim=1)  # [2N, 8, h, w]
         pred = p.unet(z, t, encoder_hidden_states=cond, class_labels=labels, return_dict=False)[0]
         img = p.vae.decode(pred / p.scaling_factor, return_dict=False)[0]  # [2N, 3, Hp, Wp], one decode
-        return img.float().clamp_(-1.0, 1.0).mean(dim=1).add_(1.0).mul_(0.5)  # [2N, Hp, Wp]
+        return p.reduce_decoded(img)  # [P*N, Hp, Wp]: the profile's planes
 
     def _upload(self, x: torch.Tensor, into: torch.Tensor | None = None) -> torch.Tensor:
         """Host batch -> device tensor in the compute dtype and memory format."""
@@ -316,8 +316,8 @@ class AcceleratedForward:
             b.warmup_s = time.perf_counter() - t0
             self.first_call_s[f"{m}x{h}x{w}"] = round(b.warmup_s, 4)
         b.calls += 1
-        if m != n:
-            out = torch.cat([out[:n], out[m:m + n]], dim=0)
+        if m != n:  # the padded bucket's rows dropped from each plane
+            out = out.view(-1, m, *out.shape[1:])[:, :n].reshape(-1, *out.shape[1:])
         return out
 
     def warmup(self, batch: int, height: int, width: int) -> float:

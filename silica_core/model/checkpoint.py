@@ -91,10 +91,15 @@ def _hub_download(repo_id: str) -> Path:
             path = Path(snapshot_download(repo_id, allow_patterns=[f"{m}/*.bin" for m in bare]))
         return path
     except Exception as exc:
+        from silica_core.model.profile import RELEASE_HUB_IDS
+
+        what = " (the paper authors' SILICA release)" if repo_id in RELEASE_HUB_IDS else ""
+        local = f"/models/{repo_id.split('/')[-1]}"
         raise ModelLoadError(
-            f"cannot fetch {repo_id!r} from the Hugging Face hub ({type(exc).__name__}: {exc}). "
-            "Download the checkpoint elsewhere and pass its local directory instead, e.g. "
-            "`silica serve --model /models/silica` or SILICA_MODEL=/models/silica") from exc
+            f"cannot fetch {repo_id!r}{what} from the Hugging Face hub ({type(exc).__name__}: {exc}), and it is not "
+            f"in the local hub cache. Download the checkpoint on a machine with access (e.g. `hf download {repo_id} "
+            f"--local-dir {local}`) and pass its local directory instead: `silica serve --model {local}` or "
+            f"SILICA_MODEL={local}") from exc
 
 
 def resolve_source(source: str | os.PathLike | None) -> Path:

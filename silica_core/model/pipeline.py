@@ -84,10 +84,15 @@ class PreparedImage:
 @dataclass
 class RawMaps:
     """Forward output for one image at decoded size, float32 in [0, 1]: ``glass`` (None for a
-    depth-only model) and ``depth`` (the depth head's map: disparity or depth, as the profile says)."""
+    depth-only model) and ``depth`` (the depth head's map: disparity or depth, as the profile says).
+
+    ``glass_lo``: with the profile's ``glass_reduce == "minmax-max"`` (the release), ``glass`` is the decoded
+    glass channels' maximum and ``glass_lo`` their minimum, per pixel: :meth:`SilicaPipeline.finish` min-max
+    normalises over the pixels the output keeps."""
 
     glass: Optional[np.ndarray]
     depth: np.ndarray
+    glass_lo: Optional[np.ndarray] = None
 
     @property
     def disparity(self) -> np.ndarray:  # the name before depth-only checkpoints were served
@@ -182,6 +187,20 @@ def to_rgb_array(image: ImageLike) -> np.ndarray:
     elif arr.shape[2] == 4:
         arr = arr[..., :3]
     return np.ascontiguousarray(arr)
+
+
+def normalise_glass(glass_max: np.ndarray, glass_min: np.ndarray) -> np.ndarray:
+    """The release's glass map from the per-pixel channel maximum and minimum of its decoded glass output
+    (each channel in [0, 1]), at the size the output is kept at: the whole ``H x W x 3`` output min-max
+    normalised when its range exceeds 0.1, then the channel maximum (min-max normalising is the same increasing
+    map for every channel, so the maximum of the normalised channels is the normalised maximum, bit for bit).
+    Nearest-exact enlargement keeps every pixel, so at the model's size (``at="model"``) the range is the same."""
+    lo, hi = np.float32(glass_min.min()), np.float32(glass_max.max())
+    if not hi - lo > np.float32(0.1):
+        return glass_max
+    out = np.subtract(glass_max, lo, dtype=np.float32)
+    out /= hi - lo
+    return out
 
 
 def _resolve_device(device) -> torch.device:
@@ -302,14 +321,14 @@ class SilicaPipeline:
         self.uses_class_labels = unet.config.class_embed_type is not None
         if self.uses_class_labels and unet.config.class_embed_type != "projection":
             raise ModelLoadError(f"unsupported class_embed_type {unet.config.class_embed_type!r} (projection only)")
-        if self.uses_class_labels != (profile.conditioning == "switcher"):
+        if self.uses_class_labels != profile.uses_switcher:
             raise ModelLoadError(f"the U-Net's class_embed_type={unet.config.class_embed_type!r} contradicts the "
                                  f"profile's conditioning {profile.conditioning!r}")
         self.profile = profile
         # [1, L, C] each; equal L so all tasks run as one batched U-Net call
         self.conditions = {t: conditions[t].to(device=device, dtype=dtype) for t in profile.tasks}
         self.switch_labels = None
-        if profile.conditioning == "switcher":
+        if profile.uses_switcher:
             sw = torch.tensor([profile.switcher[t] for t in profile.tasks], dtype=torch.float32)
             self.switch_labels = torch.cat([torch.sin(sw), torch.cos(sw)], dim=-1).to(device=device, dtype=dtype)
 
@@ -471,10 +490,30 @@ class SilicaPipeline:
             eps = out * ke
         return x0 if ce == 0.0 and cx == 1.0 else cx * x0 + ce * eps
 
+    @property
+    def planes(self) -> int:
+        """Maps per image that :meth:`_forward_tensor` returns: one per task, plus the glass channels' minimum
+        for ``glass_reduce == "minmax-max"``."""
+        return len(self.profile.tasks) + (self.profile.glass_reduce == "minmax-max")
+
+    def reduce_decoded(self, img: torch.Tensor) -> torch.Tensor:
+        """The VAE's decoded images ``[T*N, 3, Hd, Wd]`` (task-major) -> the maps ``[P*N, Hd, Wd]`` float32 in
+        [0, 1], plane-major (:attr:`planes`): each task's channel mean (``decode_reduce``), or for the release's
+        glass head the channels' maximum, then after the depth map their minimum (``glass_reduce``)."""
+        p = self.profile
+        if p.decode_reduce == "mean-clamp":  # Marigold: channel mean, then clamp
+            return (img.mean(dim=1).clamp(-1.0, 1.0).float() + 1.0) / 2.0
+        if p.glass_reduce == "mean":
+            return img.float().clamp_(-1.0, 1.0).mean(dim=1).add_(1.0).mul_(0.5)
+        v = img.float().clamp_(-1.0, 1.0).add_(1.0).mul_(0.5)  # [2N, 3, Hd, Wd]: (x / 2 + 0.5).clamp(0, 1) per channel
+        n = v.shape[0] // 2
+        glass, depth = v[:n], v[n:]
+        return torch.cat([glass.amax(dim=1), depth.mean(dim=1), glass.amin(dim=1)])  # [3N, Hd, Wd]
+
     @torch.inference_mode()
     def _forward_tensor(self, x: torch.Tensor) -> torch.Tensor:
-        """``[N, 3, Hp, Wp]`` in [-1, 1] -> ``[T*N, Hd, Wd]`` float32 in [0, 1], task-major (for the
-        two-task model: N glass, then N depth)."""
+        """``[N, 3, Hp, Wp]`` in [-1, 1] -> ``[P*N, Hd, Wd]`` float32 in [0, 1], plane-major (for the
+        two-task model: N glass, then N depth; :meth:`reduce_decoded`)."""
         n = x.shape[0]
         k = len(self.profile.tasks)
         x = x.to(self.device, dtype=self.dtype, non_blocking=True)
@@ -492,11 +531,7 @@ class SilicaPipeline:
             labels = torch.cat([self.switch_labels[i:i + 1].expand(n, -1) for i in range(k)])  # [kN, 4]
         pred = self.unet(z, t, encoder_hidden_states=cond, class_labels=labels, return_dict=False)[0]
         img = self.vae.decode(self._to_latent(pred) / self.scaling_factor, return_dict=False)[0]  # [kN, 3, Hd, Wd]
-        if self.profile.decode_reduce == "clamp-mean":
-            maps = img.float().clamp_(-1.0, 1.0).mean(dim=1).add_(1.0).mul_(0.5)
-        else:  # Marigold: channel mean, then clamp
-            maps = (img.mean(dim=1).clamp(-1.0, 1.0).float() + 1.0) / 2.0
-        return maps.cpu()
+        return self.reduce_decoded(img).cpu()
 
     def forward(self, batch: Sequence[PreparedImage], *, split_on_oom: bool = True) -> list[RawMaps]:
         """Run the single step on prepared images of one ``batch_key``; splits the batch on OOM."""
@@ -521,6 +556,8 @@ class SilicaPipeline:
             return self.forward(batch[:half]) + self.forward(batch[half:])
         n = len(batch)
         arr = maps.numpy()
+        if self.planes == 3:  # the release's glass head: channel maximum, depth, channel minimum
+            return [RawMaps(arr[i], arr[n + i], arr[2 * n + i]) for i in range(n)]
         if self.profile.has_mask:
             return [RawMaps(arr[i], arr[n + i]) for i in range(n)]
         return [RawMaps(None, arr[i]) for i in range(n)]
@@ -575,6 +612,8 @@ class SilicaPipeline:
         (:attr:`CheckpointProfile.mask_threshold`)."""
         threshold = self.resolve_mask_threshold(mask_threshold)
         planes = [raw.depth] if raw.glass is None else [raw.glass, raw.depth]
+        if raw.glass_lo is not None:
+            planes.append(raw.glass_lo)
         maps = torch.from_numpy(np.stack(planes))[None]
         small = self._unpad(maps, prepared)
         H, W = prepared.original_size
@@ -588,10 +627,12 @@ class SilicaPipeline:
             np.clip(both, 0.0, 1.0, out=both)
         else:
             both = self._resize_back(small, prepared)[0].clamp_(0.0, 1.0).numpy()
-        depth = np.ascontiguousarray(both[-1], dtype=np.float32)
         if raw.glass is None:
-            return Prediction(None, None, depth, self.depth_kind)
+            return Prediction(None, None, np.ascontiguousarray(both[0], dtype=np.float32), self.depth_kind)
+        depth = np.ascontiguousarray(both[1], dtype=np.float32)
         glass = np.ascontiguousarray(both[0], dtype=np.float32)
+        if raw.glass_lo is not None:
+            glass = normalise_glass(glass, both[2])
         return Prediction(glass, glass > threshold, depth, self.depth_kind)
 
     def resolve_mask_threshold(self, requested: Optional[float] = None) -> float:
@@ -641,6 +682,7 @@ class SilicaPipeline:
         return {
             "name": self.profile.name,
             "family": self.profile.family,
+            "layout": self.profile.layout,
             "tasks": list(self.profile.tasks),
             "depth_kind": self.profile.depth_output,
             "source": self.source,

@@ -4,9 +4,12 @@ at load time and written down, never guessed.
 Three families are served (measured against each family's own code; see the README's "Loading real
 weights", docs/models.md and ``tests/core/test_conformance.py``):
 
-- ``silica``: this project's checkpoints and the paper's method (section III): CLIP prompts as Stable
-  Diffusion encodes them (padded to 77 tokens), the U-Net's output at t = T decoded as the clean latent,
-  glass segmentation and disparity from one U-Net call of batch 2N.
+- ``silica``: the paper's method (section III): CLIP prompts as Stable Diffusion encodes them (padded to 77
+  tokens), the U-Net's output at t = T decoded as the clean latent, glass segmentation and disparity from one
+  U-Net call of batch 2N. Two layouts: this project's (a folder with ``silica.json``) and the paper authors'
+  release (``silica-release``: a diffusers pipeline folder whose ``model_index.json`` names ``SILICA``, public
+  GitHub ``rtarun1/Silica``), which also feeds a sin/cos task switcher as ``class_labels``, resizes as Lotus-D,
+  does not pad, and cuts the mask from the min-max normalised channel maximum of the glass output.
 - ``lotus-d``: Lotus-D (its ``pipeline.py`` / ``infer.py``): depth only, the empty prompt unpadded
   (2 tokens), ``class_labels`` = cat(sin, cos) of the one-hot [1, 0] (the depth switch; [0, 1] is RGB
   reconstruction), x0 at t = 999, no padding, the whole decoded map resized back with nearest-exact.
@@ -35,22 +38,33 @@ from silica_core.errors import ModelLoadError
 from silica_core.model.config import DEPTH_PROMPT, SEGMENTATION_PROMPT
 
 FAMILIES = ("silica", "lotus-d", "marigold")
+#: whose folder layout (and so whose conventions) a checkpoint has: the family's own, or, for ``silica``,
+#: this project's (``silica.json``) or the paper authors' release (``model_index.json`` ``_class_name: SILICA``)
+LAYOUTS = ("silica", "silica-release", "lotus-d", "marigold")
 TASKS = ("segmentation", "depth")
+#: ``model_index.json`` ``_class_name`` of the paper authors' release (``rtarun1/Silica``, ``src/silica_core/model.py``)
+RELEASE_CLASS = "SILICA"
+#: the hub ids the release names: ``infer.sh`` / ``config/params.yaml``, and its ROS node's default
+RELEASE_HUB_IDS = ("silica-mirage/silica-v1-0", "rtarun1/silica-v1-0")
 
 #: The positional switcher's one-hot vectors, before the sin/cos encoding (paper eq. 3).
 #: ``silica``: this project's own mapping. ``lotus-d``: [1, 0] is the depth (dense prediction) switch;
 #: Lotus' [0, 1] is RGB reconstruction, which is why a Lotus-D checkpoint has no segmentation task.
+#: ``silica-release``: the release's ``infer.py`` / ROS node: [1, 0] segmentation and [0, 1] depth, always beside
+#: the two text prompts.
 SWITCHERS: dict[str, dict[str, tuple[float, float]]] = {
     "silica": {"segmentation": (0.0, 1.0), "depth": (1.0, 0.0)},
+    "silica-release": {"segmentation": (1.0, 0.0), "depth": (0.0, 1.0)},
     "lotus-d": {"depth": (1.0, 0.0)},
 }
 
 #: Allowed values of the enumerated fields.
 CHOICES: dict[str, tuple[str, ...]] = {
     "family": FAMILIES,
+    "layout": LAYOUTS,
     "depth_output": ("disparity", "depth"),
     "prediction_type": ("sample", "v_prediction", "epsilon"),
-    "conditioning": ("prompt", "switcher"),
+    "conditioning": ("prompt", "switcher", "prompt+switcher"),
     "prompt_padding": ("max_length", "none"),
     "second_latent": ("none", "zeros"),
     "vae_latent": ("mode",),
@@ -59,6 +73,8 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "resize_input": ("pil-bilinear", "bilinear-antialias"),
     "pad_mode": ("edge", "none"),
     "decode_reduce": ("clamp-mean", "mean-clamp"),
+    "glass_reduce": ("mean", "minmax-max"),
+    "fit_select": ("valid", "release"),
     "resize_output": ("bilinear-aa-down", "bilinear", "nearest-exact"),
     "step": ("x0", "ddim"),
 }
@@ -70,6 +86,8 @@ class CheckpointProfile:
 
     Attributes:
         family: ``silica``, ``lotus-d`` or ``marigold``.
+        layout: whose folder layout and conventions: ``silica`` (this project's ``silica.json``),
+            ``silica-release`` (the paper authors' release), ``lotus-d`` or ``marigold``.
         tasks: the heads the model has, in forward order: ``("segmentation", "depth")`` or ``("depth",)``.
         depth_output: what the depth head predicts in [0, 1]: ``disparity`` (larger = nearer) or ``depth``.
         prediction_type: what the U-Net outputs: ``sample`` (x0), ``v_prediction`` or ``epsilon``.
@@ -77,10 +95,11 @@ class CheckpointProfile:
             from the zero latent, as diffusers' scheduler computes it; equals x0 when the final
             alpha is 1).
         timestep: the fixed U-Net timestep.
-        conditioning: ``prompt`` (a text embedding per task) or ``switcher`` (``class_labels``).
+        conditioning: ``prompt`` (a text embedding per task), ``switcher`` (``class_labels``) or
+            ``prompt+switcher`` (both: the release's text prompts and its sin/cos switcher).
         prompts: the prompt text per task.
         prompt_padding: ``max_length`` (77 tokens, as Stable Diffusion) or ``none`` (unpadded).
-        switcher: task -> one-hot before sin/cos, when ``conditioning == "switcher"``.
+        switcher: task -> one-hot before sin/cos, when the conditioning has a switcher.
         second_latent: ``zeros`` when the U-Net takes the image latent plus a (zero) prediction latent.
         vae_latent: ``mode`` (the deterministic mean of the latent distribution).
         normalize: uint8 -> [-1, 1] as ``x / 127.5 - 1`` or ``(x / 255) * 2 - 1``.
@@ -91,6 +110,12 @@ class CheckpointProfile:
         pad_multiple: processed images are padded to a multiple of this (``pad_mode == "edge"``).
         pad_mode: ``edge`` (replicate) or ``none`` (the decoded map is resized whole).
         decode_reduce: ``clamp-mean`` (clamp each channel to [-1, 1], then average) or ``mean-clamp``.
+        glass_reduce: how the glass map comes from the decoded channels: ``mean`` (as the depth map, the
+            paper's III-D) or ``minmax-max`` (the release: each channel clamped to [0, 1], min-max normalised
+            over the whole H x W x 3 output at input size when its range exceeds 0.1, then the channel maximum).
+        fit_select: which pixels the metric fit may use (outside the mask): ``valid`` (every sensor reading
+            > 0 with a finite prediction) or ``release`` (sensor > 1e-3 m and prediction > 1e-3, as the
+            release's ``infer.py`` and ROS node select them).
         resize_output: ``bilinear-aa-down`` (bilinear, antialias when shrinking), ``bilinear`` (no
             antialias) or ``nearest-exact``.
         mask_threshold: glass where ``glass_prob > mask_threshold``.
@@ -100,6 +125,7 @@ class CheckpointProfile:
     """
 
     family: str = "silica"
+    layout: str = "silica"
     name: str = "silica"
     description: str = ""
     tasks: tuple[str, ...] = TASKS
@@ -120,8 +146,10 @@ class CheckpointProfile:
     pad_multiple: int = 64
     pad_mode: str = "edge"
     decode_reduce: str = "clamp-mean"
+    glass_reduce: str = "mean"
     resize_output: str = "bilinear-aa-down"
     mask_threshold: float = 0.5
+    fit_select: str = "valid"
     alpha_t: Optional[float] = None
     alpha_prev: Optional[float] = None
     clip_sample: Optional[float] = None
@@ -131,8 +159,18 @@ class CheckpointProfile:
 
     @property
     def task_switcher(self) -> str:
-        """``clip`` or ``positional`` (the ``silica.json`` name of :attr:`conditioning`)."""
-        return "positional" if self.conditioning == "switcher" else "clip"
+        """``clip``, ``positional`` or ``clip+positional`` (the ``silica.json`` name of :attr:`conditioning`)."""
+        return {"switcher": "positional", "prompt+switcher": "clip+positional"}.get(self.conditioning, "clip")
+
+    @property
+    def uses_switcher(self) -> bool:
+        """The U-Net takes the task switcher as ``class_labels``."""
+        return self.conditioning in ("switcher", "prompt+switcher")
+
+    @property
+    def uses_prompts(self) -> bool:
+        """Each task has its own (non-empty) text prompt."""
+        return self.conditioning in ("prompt", "prompt+switcher")
 
     @property
     def has_mask(self) -> bool:
@@ -204,14 +242,19 @@ class CheckpointProfile:
             raise ModelLoadError(f"{_where(self, 'pad_multiple')}: pad_multiple must be >= 1")
         if not 0 <= int(self.timestep) < 10000:
             raise ModelLoadError(f"{_where(self, 'timestep')}: timestep out of range")
-        if self.conditioning == "prompt":
+        if self.uses_prompts:
             missing = [t for t in self.tasks if t not in (self.prompts or {})]
             if missing:
                 raise ModelLoadError(f"{_where(self, 'prompts')}: prompts needs an entry for {', '.join(missing)}")
-        else:
+        if self.uses_switcher:
             missing = [t for t in self.tasks if t not in (self.switcher or {})]
             if missing:
                 raise ModelLoadError(f"the {self.family} switcher has no vector for {', '.join(missing)}")
+        if self.glass_reduce == "minmax-max" and (self.decode_reduce != "clamp-mean" or
+                                                  self.resize_output != "nearest-exact" or not self.has_mask):
+            raise ModelLoadError(f"{_where(self, 'glass_reduce')}: glass_reduce 'minmax-max' (the release's) needs a "
+                                 "glass head, decode_reduce 'clamp-mean' (each channel clamped first) and "
+                                 "resize_output 'nearest-exact' (which keeps each pixel's channel extremes)")
         return self
 
 
@@ -227,23 +270,41 @@ def _src(sources: dict, name: str) -> str:
 # the families' defaults
 
 _MARIGOLD = dict(
-    tasks=("depth",), depth_output="depth", prediction_type="v_prediction", step="ddim", conditioning="prompt",
+    layout="marigold", tasks=("depth",), depth_output="depth", prediction_type="v_prediction", step="ddim", conditioning="prompt",
     prompts={"depth": ""}, prompt_padding="none", second_latent="zeros", normalize="div255x2",
     processing_resolution=768, size_rounding="floor", resize_input="bilinear-antialias", pad_multiple=8,
     pad_mode="edge", decode_reduce="mean-clamp", resize_output="bilinear",
 )
 _LOTUS_D = dict(
-    tasks=("depth",), depth_output="depth", prediction_type="sample", step="x0", timestep=999,
+    layout="lotus-d", tasks=("depth",), depth_output="depth", prediction_type="sample", step="x0", timestep=999,
     conditioning="switcher", prompts={"depth": ""}, prompt_padding="none", switcher=dict(SWITCHERS["lotus-d"]),
     second_latent="none", normalize="div127.5", processing_resolution=768, size_rounding="trunc",
     resize_input="bilinear-antialias", pad_multiple=1, pad_mode="none", decode_reduce="clamp-mean",
     resize_output="nearest-exact",
 )
-FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {"silica": {}, "lotus-d": _LOTUS_D, "marigold": _MARIGOLD}
+#: The paper authors' release (``rtarun1/Silica``: ``src/silica_core/model.py`` ``SILICA.__call__``,
+#: ``src/silica_core/infer.py``, ``utils/image_utils.py``): docs/models.md has the table, step by step.
+_SILICA_RELEASE = dict(
+    layout="silica-release", tasks=TASKS, depth_output="disparity", prediction_type="sample", step="x0",
+    timestep=999, conditioning="prompt+switcher", prompts={"segmentation": SEGMENTATION_PROMPT, "depth": DEPTH_PROMPT},
+    prompt_padding="max_length", switcher=dict(SWITCHERS["silica-release"]), second_latent="none",
+    normalize="div127.5", processing_resolution=768, size_rounding="trunc", resize_input="bilinear-antialias",
+    pad_multiple=1, pad_mode="none", decode_reduce="clamp-mean", glass_reduce="minmax-max",
+    resize_output="nearest-exact", mask_threshold=0.5, fit_select="release",
+)
+#: each layout's defaults (the ``silica`` layout's are the dataclass defaults)
+LAYOUT_DEFAULTS: dict[str, dict[str, Any]] = {"silica": {}, "silica-release": _SILICA_RELEASE, "lotus-d": _LOTUS_D,
+                                              "marigold": _MARIGOLD}
+#: what a source label says for a layout's defaults
+_DEFAULT_LABEL = {"silica": "silica default", "silica-release": "release default", "lotus-d": "lotus-d default",
+                  "marigold": "marigold default"}
+#: the release's run-time parameters (its ``infer.py`` / ROS node arguments): a ``silica.json`` beside the release's
+#: files may set these; any other field it sets must agree with the release
+RELEASE_PARAMETERS = ("name", "description", "processing_resolution", "mask_threshold", "timestep")
 
 #: Keys of silica.json that are not profile fields but are understood.
 _SILICA_JSON_ALIASES = {"task_switcher"}
-_IGNORED_KEYS = {"sources", "alpha_t", "alpha_prev", "clip_sample"}
+_IGNORED_KEYS = {"sources", "alpha_t", "alpha_prev", "clip_sample", "layout"}
 
 #: model_index.json pipeline classes that are refused, with why.
 _REFUSED_CLASSES = {
@@ -284,12 +345,36 @@ class CheckpointFiles:
                    _read_json(root / "vae" / "config.json"))
 
 
-def _detect_family(files: CheckpointFiles, explicit: Optional[str]) -> tuple[str, str]:
-    """``(family, source)``: the explicit choice, else silica.json, else the checkpoint's own files."""
+def _is_release(files: CheckpointFiles, label: str) -> Optional[str]:
+    """Where the checkpoint says it is the paper authors' release (None: it does not)."""
+    if (files.model_index or {}).get("_class_name") == RELEASE_CLASS:
+        return f"model_index.json _class_name={RELEASE_CLASS!r}"
+    if label in RELEASE_HUB_IDS and files.model_index is None and files.silica is None:
+        return f"hub id {label} (the paper's release)"
+    return None
+
+
+def _detect_layout(files: CheckpointFiles, explicit: Optional[str], label: str = "") -> tuple[str, str, str]:
+    """``(family, layout, source)``: the explicit family, else the release's own files, else silica.json, else
+    the checkpoint's own files."""
+    release = _is_release(files, label)
     if explicit:
         if explicit not in FAMILIES:
             raise ModelLoadError(f"family must be one of {', '.join(FAMILIES)}, got {explicit!r}")
-        return explicit, "argument"
+        layout = "silica-release" if explicit == "silica" and release else explicit
+        return explicit, layout, "argument"
+    if release:
+        fam = (files.silica or {}).get("family", "silica")
+        if fam != "silica":
+            raise ModelLoadError(f"{files.root / 'silica.json'} says family {fam!r}, but {release}: the paper's "
+                                 "release, family 'silica'; remove one of the two")
+        return "silica", "silica-release", release
+    fam, source = _detect_family(files)
+    return fam, fam, source
+
+
+def _detect_family(files: CheckpointFiles) -> tuple[str, str]:
+    """``(family, source)``: silica.json, else the checkpoint's own files."""
     if files.silica is not None:
         fam = files.silica.get("family", "silica")
         if fam not in FAMILIES:
@@ -372,15 +457,41 @@ def _silica_json_fields(files: CheckpointFiles) -> dict[str, tuple[Any, str]]:
     out: dict[str, tuple[Any, str]] = {}
     for key, value in raw.items():
         if key == "task_switcher":
-            if value not in ("clip", "positional"):
-                raise ModelLoadError(f"{files.root / 'silica.json'}: task_switcher must be 'clip' or "
-                                     f"'positional', got {value!r}")
-            out["conditioning"] = ("switcher" if value == "positional" else "prompt", "silica.json task_switcher")
+            conditioning = {"clip": "prompt", "positional": "switcher", "clip+positional": "prompt+switcher"}
+            if value not in conditioning:
+                raise ModelLoadError(f"{files.root / 'silica.json'}: task_switcher must be 'clip', 'positional' or "
+                                     f"'clip+positional', got {value!r}")
+            out["conditioning"] = (conditioning[value], "silica.json task_switcher")
         elif key == "tasks":
             out["tasks"] = (tuple(value), "silica.json")
         elif key in known and key != "family":
             out[key] = (value, "silica.json")
     return out
+
+
+def _check_release_agreement(files: CheckpointFiles, layer: dict[str, tuple[Any, str]]) -> None:
+    """A ``silica.json`` beside the release's files may set the release's run-time parameters; any other field
+    it names must be what the release computes, or loading fails naming both files."""
+    for key, (value, _src) in layer.items():
+        if key in RELEASE_PARAMETERS:
+            continue
+        want = _SILICA_RELEASE.get(key)
+        same = value == want or (isinstance(want, tuple) and tuple(value) == want) or (
+            isinstance(want, dict) and isinstance(value, dict)
+            and {k: tuple(v) if isinstance(v, list) else v for k, v in value.items()} == want)
+        if not same:
+            shown = {"conditioning": "task_switcher"}.get(key, key)
+            raise ModelLoadError(
+                f"{files.root / 'silica.json'} sets {shown}={_shown(key, value)}, but model_index.json names "
+                f"the paper's release ({RELEASE_CLASS}), which computes {shown}={_shown(key, want)}: the two "
+                f"files disagree. Remove silica.json (or keep only {', '.join(RELEASE_PARAMETERS)} in it), or "
+                "remove model_index.json if this is not the release's checkpoint")
+
+
+def _shown(key: str, value: Any) -> str:
+    if key == "conditioning":
+        return json.dumps({"switcher": "positional", "prompt+switcher": "clip+positional"}.get(value, "clip"))
+    return json.dumps(list(value) if isinstance(value, tuple) else value)
 
 
 def _check_against_modules(p: CheckpointProfile, files: CheckpointFiles) -> CheckpointProfile:
@@ -396,7 +507,7 @@ def _check_against_modules(p: CheckpointProfile, files: CheckpointFiles) -> Chec
     sources["second_latent"] = f"unet/config.json in_channels={in_ch}"
     p = replace(p, second_latent=second, sources=sources)
     embed = unet.get("class_embed_type")
-    if p.conditioning == "switcher":
+    if p.uses_switcher:
         if embed != "projection":
             raise ModelLoadError(f"{_where(p, 'conditioning')} asks for the positional switcher, but "
                                  f"unet/config.json has class_embed_type={embed!r} (needs 'projection')")
@@ -408,6 +519,9 @@ def _check_against_modules(p: CheckpointProfile, files: CheckpointFiles) -> Chec
         raise ModelLoadError(f"unet/config.json has class_embed_type={embed!r}, which needs class labels, but "
                              f"{_where(p, 'conditioning')} says prompt conditioning (task_switcher 'clip'); "
                              "set task_switcher to 'positional' in silica.json or fix the U-Net")
+    if p.layout == "silica-release" and second != "none":
+        raise ModelLoadError(f"{files.root / 'unet' / 'config.json'}: in_channels={in_ch}; the release's U-Net takes "
+                             f"the image latent alone ({latent} channels)")
     if p.family == "marigold" and second != "zeros":
         raise ModelLoadError(f"unet/config.json in_channels={in_ch}: a Marigold U-Net takes the image latent "
                              f"plus the prediction latent ({2 * latent} channels)")
@@ -430,16 +544,20 @@ def resolve_profile(root: str | Path, *, family: Optional[str] = None, label: st
         overrides: explicit field values (highest precedence), e.g. ``{"processing_resolution": 512}``.
     """
     files = CheckpointFiles.read(Path(root))
-    fam, fam_source = _detect_family(files, family)
-    values: dict[str, Any] = {"family": fam}
-    sources: dict[str, str] = {"family": fam_source}
-    for key, value in FAMILY_DEFAULTS[fam].items():
-        values[key], sources[key] = value, f"{fam} default"
+    fam, layout, fam_source = _detect_layout(files, family, label)
+    values: dict[str, Any] = {"family": fam, "layout": layout}
+    sources: dict[str, str] = {"family": fam_source, "layout": fam_source}
+    default_label = _DEFAULT_LABEL[layout]
+    for key, value in LAYOUT_DEFAULTS[layout].items():
+        values[key], sources[key] = value, default_label
     if fam == "lotus-d":
         hint = f"{Path(label).name} {Path(root).name}".lower()  # the checkpoint's own name, not its parents
         if "disparity" in hint or "-disp" in hint:
             values["depth_output"], sources["depth_output"] = "disparity", "name (Lotus' v2 '-disparity' checkpoints)"
     layers = [_scheduler_fields(files, fam, family is not None), _silica_json_fields(files)]
+    if layout == "silica-release":
+        _check_release_agreement(files, layers[1])
+        sources["vae_latent"] = "the release samples it (seeded); the mode here: deterministic (docs/models.md)"
     layers.append({k: (v, "argument") for k, v in (overrides or {}).items() if v is not None})
     for layer in layers:
         for key, (value, src) in layer.items():
@@ -451,13 +569,14 @@ def resolve_profile(root: str | Path, *, family: Optional[str] = None, label: st
                              "checkpoints are depth-only: they have no glass head")
     if fam != "silica" and values.get("conditioning") == "switcher" and "switcher" not in values:
         raise ModelLoadError(f"the {fam} family has no positional switcher")
-    if fam == "silica" and values.get("conditioning") == "switcher":  # eq. 3: the switcher carries the task
+    if layout == "silica" and values.get("conditioning") in ("switcher", "prompt+switcher"):  # eq. 3
         values["switcher"], sources["switcher"] = dict(SWITCHERS["silica"]), "silica default"
-        values["prompts"] = {t: "" for t in values.get("tasks", TASKS)}
-        sources["prompts"] = "positional switcher: empty prompts"
+        if values["conditioning"] == "switcher":  # the switcher alone carries the task
+            values["prompts"] = {t: "" for t in values.get("tasks", TASKS)}
+            sources["prompts"] = "positional switcher: empty prompts"
     for f in fields(CheckpointProfile):
         if f.name != "sources":
-            sources.setdefault(f.name, f"{fam} default")
+            sources.setdefault(f.name, default_label)
     if isinstance(values.get("tasks"), list):
         values["tasks"] = tuple(values["tasks"])
     try:
