@@ -295,7 +295,7 @@ class Service:
         want_points = "points" in decoded.outputs
         res = process_frame(pred.depth_map, pred.mask, None if at_model else decoded.sensor, decoded.options.intrinsics,
                             want_points=want_points, point_stride=self.settings.point_stride, space=pred.depth_kind,
-                            fusion=decoded.options.fusion)
+                            fusion=decoded.options.fusion, fit_select=self.pipe.profile.fit_select)
         t1 = time.perf_counter()
         arrays = {"mask": lambda: pred.mask, "glass_prob": lambda: pred.glass_prob, "disparity": lambda: pred.disparity,
                   "depth_map": lambda: pred.depth_map, "aligned_depth": lambda: res.aligned_depth,
@@ -322,7 +322,8 @@ class Service:
         }
         if at_model:  # how the robot brings the maps to the image size (silica_core.maths.resize.enlarge)
             doc["maps"] = {"size": list(pred.depth_map.shape), "for_size": [decoded.height, decoded.width],
-                           "resize": self.pipe.map_resize, "mask_threshold": self.pipe.profile.mask_threshold}
+                           "resize": self.pipe.map_resize, "mask_threshold": self.pipe.profile.mask_threshold,
+                           "fit_select": self.pipe.profile.fit_select}
         return wire.encode_result(doc, metas, blobs, kind)
 
     async def finish(self, decoded: Decoded, raw, job: Job, *, kind: str, head: dict, arrival: float) -> bytes:

@@ -111,18 +111,23 @@ def process_frame(
     min_points: int = DEFAULT_MIN_POINTS,
     space: str = "disparity",
     fusion: str = "replace",
+    fit_select: str = "valid",
+    alignment: str = "checked",
 ) -> FrameResult:
     """Align the prediction to the sensor (background only), fuse, and back-project.
 
     ``disparity`` is the model's map in ``space`` (``"disparity"`` or ``"depth"``); ``mask`` is None for
     a depth-only model. Without sensor depth there is no metric scale: all metric outputs are None.
+    ``fit_select``: which pixels the fit may use (``silica_core.maths.geometry.FIT_SELECTIONS``; the
+    checkpoint profile's ``fit_select``); ``alignment``: ``checked`` (this project's) or ``release`` (the paper
+    authors' release's rule, ``silica_core.maths.geometry.ALIGNMENT_RULES``).
     """
     if sensor_depth is None:
         return FrameResult(None, None, None)
     if intrinsics is not None:
         intrinsics.check_image(*disparity.shape)
     gd = recover_glass_depth(disparity, mask, sensor_depth, use_mask_filter=use_mask_filter, min_points=min_points,
-                             space=space, fusion=fusion)
+                             space=space, fusion=fusion, fit_select=fit_select, alignment=alignment)
     pts = backproject(gd.fused_depth, intrinsics, stride=point_stride) if (intrinsics and want_points) else None
     mode = gd.fusion if mask is not None else "fill"  # without a mask only holes are filled, whatever was asked
     return FrameResult(gd.alignment, gd, pts, {"mode": mode, **gd.counts})

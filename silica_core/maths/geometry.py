@@ -15,7 +15,7 @@ Pure numpy functions. Conventions:
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from functools import cached_property
 from typing import Callable, Optional, Union
 
@@ -30,6 +30,17 @@ SensorDepth = Union[np.ndarray, UnitDepth]
 
 #: Fewer valid background pixels than this and the fit is refused.
 DEFAULT_MIN_POINTS = 100
+
+#: Which pixels the fit may use, besides being outside the glass mask: ``valid`` (every sensor reading, a
+#: finite prediction) or ``release`` (the paper authors' release, ``rtarun1/Silica`` ``infer.py`` and ROS node:
+#: sensor depth > 1e-3 m and prediction > 1e-3, both compared in float32).
+FIT_SELECTIONS = ("valid", "release")
+RELEASE_FIT_MIN = np.float32(1e-3)
+#: What is done with the fit: ``checked`` (this project's: a non-positive scale is refused, and a pixel whose
+#: aligned disparity is not positive has no depth) or ``release`` (the release's: its pixel selection, any fitted
+#: scale used, the aligned disparity clipped at >= 1e-3 before inversion, so every glass pixel gets a depth, up
+#: to 1000 m; disparity models only). docs/models.md says why this project checks.
+ALIGNMENT_RULES = ("checked", "release")
 
 
 @dataclass(frozen=True)
@@ -297,14 +308,18 @@ def _compiled_sums(d_hat: np.ndarray, sensor: SensorDepth, exclude: Optional[np.
     return _fit_sums(d, metres, ex, _NO_VALUES, 1 if space == "disparity" else 2)
 
 
-def aligned_depth(pred_disparity: np.ndarray, alignment: Alignment) -> np.ndarray:
+def aligned_depth(pred_disparity: np.ndarray, alignment: Alignment, *,
+                  clip_disparity: Optional[float] = None) -> np.ndarray:
     """Metres from the model's map and a fit: ``1 / (s * d_hat + t)`` in disparity space, ``s * d_hat + t``
     in depth space; NaN where that is <= 0 or the fit was refused. Any shape; each value depends on its own
-    pixel only, so the values at some pixels are those of the whole map at them."""
+    pixel only, so the values at some pixels are those of the whole map at them. ``clip_disparity`` (the
+    release's rule, ``alignment="release"``): ``s * d_hat + t`` raised to at least this before inversion."""
     d_hat = np.asarray(pred_disparity, dtype=np.float32)
     if not alignment.ok:
         return np.full(d_hat.shape, np.nan, dtype=np.float32)
     fitted = alignment.scale * d_hat + alignment.shift  # float32, one new array
+    if clip_disparity is not None:
+        np.maximum(fitted, np.float32(clip_disparity), out=fitted)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         good = fitted > 0
         good &= fitted < np.inf  # NaN compares False in both
@@ -454,11 +469,12 @@ class GlassDepth:
     counts: dict  # fusion_counts(): kept, replaced, filled, invalidated
     fusion: str
     pred_disparity: np.ndarray
+    clip_disparity: Optional[float] = None  # the release's rule (``alignment="release"``)
 
     @cached_property
     def aligned_depth(self) -> np.ndarray:
         """``[H, W]`` float32 m, NaN invalid."""
-        return aligned_depth(self.pred_disparity, self.alignment)
+        return aligned_depth(self.pred_disparity, self.alignment, clip_disparity=self.clip_disparity)
 
     @property
     def fused_depth(self) -> np.ndarray:
@@ -475,14 +491,28 @@ def recover_glass_depth(
     min_points: int = DEFAULT_MIN_POINTS,
     space: str = "disparity",
     fusion: str = "replace",
+    fit_select: str = "valid",
+    alignment: str = "checked",
 ) -> GlassDepth:
     """The paper's III-C in one call: fit over background (mask excluded), align, fuse (``fusion``:
     ``replace``, the paper's, or ``fill``; see :func:`fuse_depth`), and count what fusion did.
 
     ``mask=None`` (a depth-only model): the fit uses every valid pixel and fusion only fills holes.
+    ``fit_select``: which pixels the fit may use (:data:`FIT_SELECTIONS`); fusion is the same either way.
+    ``alignment``: this project's checks, or the release's rule (:data:`ALIGNMENT_RULES`).
     """
     exclude = mask if (use_mask_filter and mask is not None) else None
     pred = np.asarray(pred_disparity)
+    if alignment == "release":
+        return _recover_as_released(pred, mask, sensor_depth, exclude, min_points, space, fusion)
+    if alignment != "checked":
+        raise InputError(f"alignment must be one of {', '.join(ALIGNMENT_RULES)}, got {alignment!r}",
+                         code="bad_parameter")
+    if fit_select == "release":
+        exclude = release_fit_exclusions(pred, sensor_depth, exclude)
+    elif fit_select != "valid":
+        raise InputError(f"fit_select must be one of {', '.join(FIT_SELECTIONS)}, got {fit_select!r}",
+                         code="bad_parameter")
     if jit.AVAILABLE and isinstance(sensor_depth, UnitDepth):  # the compiled passes find the readings themselves
         al = fit_scale_shift(pred, sensor_depth, exclude, min_points=min_points, space=space)
         fused, counts = _fuse_units(sensor_depth, pred, mask, fusion, al)
@@ -494,6 +524,38 @@ def recover_glass_depth(
     # wrong readings
     fused, counts = _fuse(sensor_depth, lambda idx: aligned_depth(flat[idx], al), mask, fusion, valid)
     return GlassDepth(al, fused, counts, fusion, pred)
+
+
+def _recover_as_released(pred: np.ndarray, mask: Optional[np.ndarray], sensor_depth: SensorDepth,
+                         exclude: Optional[np.ndarray], min_points: int, space: str, fusion: str) -> GlassDepth:
+    """:func:`recover_glass_depth` with the release's rule: its pixel selection, a non-positive scale used as
+    fitted, and the aligned disparity clipped at >= 1e-3 (numpy's fusion path: a compatibility mode)."""
+    if space != "disparity":
+        raise InputError("alignment=release is the release's rule for its disparity map; this model predicts "
+                         f"{space}", code="bad_parameter")
+    valid = valid_depth(sensor_depth)
+    al = fit_scale_shift(pred, sensor_depth, release_fit_exclusions(pred, sensor_depth, exclude),
+                         min_points=min_points, space=space, valid=valid)
+    if not al.ok and np.isfinite(al.scale) and np.isfinite(al.shift):  # the scale check alone refused it
+        al = replace(al, ok=True, reason=f"{al.reason}: used anyway (alignment=release, the release's rule)")
+    flat = pred.reshape(-1)
+    fused, counts = _fuse(sensor_depth, lambda idx: aligned_depth(flat[idx], al, clip_disparity=RELEASE_FIT_MIN),
+                          mask, fusion, valid)
+    return GlassDepth(al, fused, counts, fusion, pred, RELEASE_FIT_MIN)
+
+
+def release_fit_exclusions(pred: np.ndarray, sensor_depth: SensorDepth, exclude: Optional[np.ndarray]) -> np.ndarray:
+    """``exclude`` (or nothing) plus the pixels the release's fit leaves out: a prediction not above 1e-3 and
+    a sensor reading not above 1e-3 m (a 1 mm reading of a 16-bit frame among them: float32(0.001) is not
+    above float32(1e-3))."""
+    with np.errstate(invalid="ignore"):
+        out = ~(np.asarray(pred, dtype=np.float32) > RELEASE_FIT_MIN)
+        metres = sensor_depth.metres() if isinstance(sensor_depth, UnitDepth) else \
+            np.asarray(sensor_depth, dtype=np.float32)
+        out |= metres <= RELEASE_FIT_MIN  # NaN compares False: an invalid reading is left out anyway
+    if exclude is not None:
+        out |= np.asarray(exclude, dtype=bool)
+    return out
 
 
 def _fuse_pass(d, raw, mask, fill, ok, scale, shift, disparity, metres, idx, values):  # pragma: no cover - numba
