@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("silica_core.cli.eval", "evaluate a checkpoint on a folder dataset (paper protocol)"),
     "build-model": ("silica_core.cli.build", "write a randomly initialised checkpoint (tiny or sd2 configs)"),
     "inspect": ("silica_core.cli.inspect", "show the profile a checkpoint would be run with, and its weights"),
+    "export": ("silica_core.cli.export", "write a checkpoint trained here in the paper authors' release layout"),
     "bag": ("silica_core.cli.bag", "glass mask, repaired depth and points for a ROS bag's RGB-D frames (MCAP out)"),
 }
 

@@ -14,6 +14,10 @@ from pathlib import Path
 from silica_core import wire
 from silica_core.cli.model_args import add_model_arguments
 
+#: how ``silica inspect`` names each layout
+LAYOUT_NAMES = {"silica": "this project's layout, silica.json", "silica-release": "the paper authors' release layout",
+                "lotus-d": "Lotus-D's layout", "marigold": "diffusers' Marigold layout"}
+
 
 def configure(p):
     p.add_argument("source", nargs="?", default=None, help="checkpoint directory or hub id (default: embedded model)")
@@ -82,8 +86,9 @@ def run(args) -> int:
         return 0
     p = doc["profile"]
     print(f"{doc['source']}  ->  {doc['path']}")
-    print(f"family {p['family']}, tasks {', '.join(p['tasks'])}, depth head predicts {p['depth_output']}; "
-          f"outputs: {', '.join(doc['outputs'])}\n")
+    layout = LAYOUT_NAMES.get(p["layout"], p["layout"])
+    print(f"family {p['family']} ({layout}), tasks {', '.join(p['tasks'])}, depth head predicts "
+          f"{p['depth_output']}; outputs: {', '.join(doc['outputs'])}\n")
     w = max(len(r["field"]) for r in doc["fields"])
     wv = min(48, max(len(r["value"]) for r in doc["fields"]))
     for r in doc["fields"]:

@@ -279,3 +279,97 @@ def build_lotus_d_checkpoint(out, *, model_index: bool = True, seed: int = 0, ge
             "tokenizer": ["transformers", "CLIPTokenizer"], "unet": ["diffusers", "UNet2DConditionModel"],
             "vae": ["diffusers", "AutoencoderKL"]}))
     return out
+
+
+# ----------------------------------------------------------------------------------------------
+# the paper authors' release (public GitHub rtarun1/Silica): a diffusers pipeline folder named SILICA
+
+#: what the release's ``model_index.json`` lists (``SILICA`` subclasses diffusers' Stable Diffusion pipeline:
+#: its optional safety checker, feature extractor and image encoder are saved as null)
+RELEASE_MODEL_INDEX = {
+    "_class_name": "SILICA", "_diffusers_version": "0.30.0",
+    "feature_extractor": [None, None], "image_encoder": [None, None], "requires_safety_checker": False,
+    "safety_checker": [None, None], "scheduler": ["diffusers", "DDIMScheduler"],
+    "text_encoder": ["transformers", "CLIPTextModel"], "tokenizer": ["transformers", "CLIPTokenizer"],
+    "unet": ["diffusers", "UNet2DConditionModel"], "vae": ["diffusers", "AutoencoderKL"],
+}
+
+
+def _write_release_index(out: Path) -> None:
+    (out / "model_index.json").write_text(json.dumps(RELEASE_MODEL_INDEX, indent=2) + "\n")
+    # what SD2 left behind in the folder: a v-prediction DDIM scheduler that the release's single step ignores
+    from diffusers import DDIMScheduler
+
+    DDIMScheduler(prediction_type="v_prediction", **MARIGOLD_SCHEDULER).save_pretrained(out / "scheduler")
+
+
+def build_release_checkpoint(out, *, seed: int = 0, fp16: bool = True) -> Path:
+    """A tiny random checkpoint in the release's layout: ``model_index.json`` naming ``SILICA`` (safety checker,
+    feature extractor and image encoder null), an SD2-shaped U-Net with 4 input channels and a projection class
+    embedding over the 4-d sin/cos switcher, the VAE, CLIP text encoder and tokenizer, SD2's leftover
+    v-prediction scheduler, and no ``silica.json``. ``fp16``: the weights stored as float16 in the plain files
+    (no variant), as the release's ``from_pretrained(..., torch_dtype=float16)`` reads them."""
+    out = Path(out)
+    tok = build_tokenizer()
+    unet, vae, text = build_modules(tiny_configs(positional_switcher=True, vocab_size=len(tok)), seed=seed)
+    if fp16:
+        unet, vae, text = unet.half(), vae.half(), text.half()
+    out.mkdir(parents=True, exist_ok=True)
+    unet.save_pretrained(out / "unet")
+    vae.save_pretrained(out / "vae")
+    text.save_pretrained(out / "text_encoder")
+    tok.save_pretrained(out / "tokenizer")
+    _write_release_index(out)
+    return out
+
+
+def export_release(source, out) -> Path:
+    """Write a checkpoint trained here (``silica.json``, CLIP task prompts) in the release's layout, so the
+    release's own code and every tool built for it load it: the VAE, text encoder and tokenizer copied byte for
+    byte; the U-Net given the release's projection class embedding, initialised to zero so that it adds exactly
+    nothing (the U-Net computes what it computed before, bit for bit); ``model_index.json`` naming ``SILICA``;
+    and a ``silica.json`` holding only the release's run-time parameters (name, processing resolution, mask
+    threshold, timestep). The release always conditions on its two text prompts with 77 tokens: a checkpoint
+    trained with other prompts, or with the positional switcher, cannot be exported and is refused."""
+    import shutil
+
+    from diffusers import UNet2DConditionModel
+
+    from silica_core.errors import ModelLoadError
+    from silica_core.model.checkpoint import check_modules, resolve_source
+    from silica_core.model.profile import _SILICA_RELEASE, RELEASE_PARAMETERS, resolve_profile
+
+    src = resolve_source(source)
+    profile = resolve_profile(src)
+    check_modules(src)
+    if profile.layout != "silica":
+        raise ModelLoadError(f"{src}: only this project's checkpoints (silica.json) are exported; this one is "
+                             f"layout {profile.layout!r}")
+    if profile.conditioning != "prompt" or profile.prompts != _SILICA_RELEASE["prompts"] or \
+            profile.prompt_padding != "max_length" or profile.tasks != _SILICA_RELEASE["tasks"]:
+        raise ModelLoadError(f"{src}: the release conditions on the prompts {_SILICA_RELEASE['prompts']} padded to 77 "
+                             f"tokens; this checkpoint was trained with {profile.task_switcher} conditioning and "
+                             f"prompts {profile.prompts}, so the release would not compute what it learnt")
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise ModelLoadError(f"{out} exists and is not empty")
+    out.mkdir(parents=True, exist_ok=True)
+    for module in ("vae", "text_encoder", "tokenizer"):
+        shutil.copytree(src / module, out / module)
+    unet = UNet2DConditionModel.from_pretrained(src / "unet")
+    cfg = dict(unet.config)
+    cfg.update(class_embed_type="projection", projection_class_embeddings_input_dim=4)
+    released = UNet2DConditionModel.from_config(cfg)
+    missing, unexpected = released.load_state_dict(unet.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("class_embedding.") for k in missing):
+        raise ModelLoadError(f"{src}: the U-Net's weights do not fit the release's U-Net ({missing}, {unexpected})")
+    with torch.no_grad():
+        for param in released.class_embedding.parameters():
+            param.zero_()  # linear_2 = 0: the switcher's embedding is 0, and emb + 0 == emb exactly
+    if unet.dtype != released.dtype:
+        released = released.to(dtype=unet.dtype)
+    released.save_pretrained(out / "unet")
+    _write_release_index(out)
+    params = {k: getattr(profile, k) for k in RELEASE_PARAMETERS}
+    (out / "silica.json").write_text(json.dumps(params, indent=2) + "\n")
+    return out
