@@ -96,7 +96,7 @@ def test_inspect_prints_the_profile_with_sources_and_refuses_what_it_would_refus
 
     assert main(["inspect"]) == 0
     out = capsys.readouterr().out
-    assert "family silica, tasks segmentation, depth" in out
+    assert "family silica (this project's layout, silica.json), tasks segmentation, depth" in out
     assert "processing_resolution  256" in out and "silica.json" in out
     assert "UNet2DConditionModel" in out and "2.89 M parameters" in out
     path = build_marigold_checkpoint(tmp_path / "m", prediction_type="disparity", scheduler_prediction="v_prediction")
@@ -110,6 +110,23 @@ def test_inspect_prints_the_profile_with_sources_and_refuses_what_it_would_refus
         "F32": doc["modules"]["unet"]["parameters"]}
     assert main(["inspect", str(build_lotus_d_checkpoint(tmp_path / "g", generative=True))]) == 1
     assert "Lotus-G" in capsys.readouterr().err
+
+
+def test_inspect_and_build_model_know_the_papers_release(tmp_path, capsys):
+    """The release's tiny layout from ``build-model``; ``inspect`` names it, with each convention's source."""
+    assert main(["build-model", str(tmp_path / "r"), "--layout", "silica-release"]) == 0
+    capsys.readouterr()
+    assert main(["inspect", str(tmp_path / "r")]) == 0
+    out = capsys.readouterr().out
+    assert "family silica (the paper authors' release layout), tasks segmentation, depth, depth head predicts " \
+           "disparity; outputs: mask, glass_prob" in out
+    lines = {line.split()[0]: line for line in out.splitlines() if line.startswith("  ") and line.split()}
+    assert "model_index.json _class_name='SILICA'" in lines["family"]
+    for field, value in (("conditioning", '"prompt+switcher"'), ("glass_reduce", '"minmax-max"'),
+                         ("processing_resolution", "768"), ("fit_select", '"release"')):
+        assert value in lines[field] and lines[field].endswith("release default"), lines[field]
+    assert "the release samples it" in lines["vae_latent"]
+    assert "F16 100%" in out  # its weights are stored in float16
 
 
 def test_predict_with_a_depth_only_checkpoint(tmp_path, shared_data):

@@ -25,12 +25,14 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from release_reference import release_fusion, release_reference
 
 from silica_core.errors import ModelLoadError
 from silica_core.model.factory import build_lotus_d_checkpoint, build_marigold_checkpoint
@@ -50,8 +52,8 @@ def _record():
         Path(out).write_text(json.dumps(MEASURED, indent=2, sort_keys=True) + "\n")
 
 
-def _measure(case: str, err: float, n: int = 1) -> None:
-    m = MEASURED.setdefault(case, {"max_abs": 0.0, "maps": 0, "tolerance": TOL})
+def _measure(case: str, err: float, n: int = 1, tolerance: float = TOL) -> None:
+    m = MEASURED.setdefault(case, {"max_abs": 0.0, "maps": 0, "tolerance": tolerance})
     m["max_abs"], m["maps"] = max(m["max_abs"], err), m["maps"] + n
 
 
@@ -196,3 +198,289 @@ def test_lotus_g_and_multistep_marigold_are_refused(tmp_path):
         SilicaPipeline.from_pretrained(multi, device="cpu")
     pipe = SilicaPipeline.from_pretrained(multi, device="cpu", family="marigold")  # the user's explicit choice
     assert pipe.profile.sources["family"] == "argument"
+
+
+# ----------------------------------------------------------------------------------------------
+# the paper authors' release (public GitHub rtarun1/Silica): its published steps, restated from the table in
+# docs/models.md in tests/release_reference.py
+
+
+RELEASE_SIZES = [(131, 200), (97, 64), (48, 80), (61, 61)]
+#: native (0), then resolutions that shrink the 200-px frame as 512 shrinks a 640-px one (0.8) and enlarge it as
+#: 768 does (1.2)
+RELEASE_RESOLUTIONS = (0, 160, 240)
+
+
+@pytest.fixture(scope="module")
+def release_dir(tmp_path_factory):
+    from silica_core.model.factory import build_release_checkpoint
+
+    return build_release_checkpoint(tmp_path_factory.mktemp("release") / "silica-v1-0", fp16=True)
+
+
+@pytest.fixture(scope="module")
+def release_pipe(release_dir):
+    return SilicaPipeline.from_pretrained(release_dir, device="cpu")
+
+
+def _release_images(seed: int = 11):
+    rng = np.random.default_rng(seed)
+    out = []
+    for h, w in RELEASE_SIZES:  # smooth structure plus noise: maps with real variation at every size
+        yy, xx = np.mgrid[0:h, 0:w]
+        base = np.stack([128 + 100 * np.sin(xx / 9.0), 128 + 100 * np.cos(yy / 7.0), 255 * xx / w], -1)
+        out.append(np.clip(base + rng.normal(0, 25, (h, w, 3)), 0, 255).astype(np.uint8))
+    return out
+
+
+def test_the_release_is_recognised_with_its_conventions(release_dir, release_pipe):
+    import safetensors
+
+    with safetensors.safe_open(str(release_dir / "unet" / "diffusion_pytorch_model.safetensors"), "pt") as f:
+        assert f.get_tensor(next(iter(f.keys()))).dtype == torch.float16  # fp16 weights in the plain file
+    p = release_pipe.profile
+    assert (p.family, p.layout, p.tasks, p.depth_output) == ("silica", "silica-release", ("segmentation", "depth"),
+                                                            "disparity")
+    assert p.sources["family"] == "model_index.json _class_name='SILICA'"
+    assert (p.conditioning, p.prompt_padding, p.prediction_type, p.step, p.timestep) == \
+        ("prompt+switcher", "max_length", "sample", "x0", 999)
+    assert p.prompts == {"segmentation": "predict glass segmentation", "depth": "predict depth map"}
+    assert p.switcher == {"segmentation": (1.0, 0.0), "depth": (0.0, 1.0)}
+    assert (p.size_rounding, p.resize_input, p.pad_mode, p.resize_output, p.glass_reduce, p.fit_select) == \
+        ("trunc", "bilinear-antialias", "none", "nearest-exact", "minmax-max", "release")
+    assert (p.processing_resolution, p.mask_threshold) == (768, 0.5)
+    assert p.sources["processing_resolution"] == "release default"
+    # the scheduler folder (SD2's v-prediction leftover) is not read: the release decodes x0
+    assert json.loads((release_dir / "scheduler" / "scheduler_config.json").read_text())["prediction_type"] == \
+        "v_prediction"
+    assert release_pipe.info()["layout"] == "silica-release" and release_pipe.info()["mask_threshold"] == 0.5
+
+
+@pytest.mark.parametrize("res", RELEASE_RESOLUTIONS)
+def test_release_matches_its_published_steps(release_dir, release_pipe, res):
+    images = _release_images()
+    out = release_pipe(images, processing_resolution=res, batch_size=4)  # frames of different sizes, one call
+    for img, glass, mask, depth in zip(images, out.glass_prob, out.mask, out.depth_map):
+        ref_glass, ref_mask, ref_depth = release_reference(release_dir, img, res)
+        assert glass.shape == depth.shape == img.shape[:2]
+        e_glass, e_depth = float(np.abs(glass - ref_glass).max()), float(np.abs(depth - ref_depth).max())
+        _measure("silica release: glass map", e_glass)
+        _measure("silica release: depth map", e_depth)
+        assert e_glass <= TOL and e_depth <= TOL, (res, img.shape, e_glass, e_depth)
+        differ = mask != ref_mask
+        assert not (differ & (np.abs(ref_glass - 0.5) > TOL)).any(), (res, img.shape, int(differ.sum()))
+        assert 0 < mask.mean() < 1 or ref_glass.max() - ref_glass.min() < 0.1  # a real cut through the map
+
+
+def _sensor_from(depth_map: np.ndarray, mask: np.ndarray, rng) -> np.ndarray:
+    """A 16-bit millimetre sensor frame whose background follows the map (so the fit is well posed): a hole
+    pattern, and wrong readings (the wall behind) inside the glass."""
+    disp = 0.2 + 1.6 * depth_map  # 1/m: 0.2 .. 1.8 -> 5 m .. 0.56 m
+    mm = np.round(1000.0 / disp * (1 + rng.normal(0, 0.003, disp.shape)))
+    mm[rng.random(disp.shape) < 0.05] = 0  # holes
+    mm[mask] = 6000  # the sensor sees through the glass
+    mm[:3, :3] = 1  # 1 mm readings: the release leaves them out of its fit
+    return mm.astype(np.uint16)
+
+
+@pytest.mark.parametrize("res", (0, 160))
+def test_release_fused_depth_matches_its_published_steps(release_dir, release_pipe, res):
+    from silica_core.maths.frame import process_frame
+    from silica_core.maths.units import UnitDepth
+
+    rng = np.random.default_rng(3)
+    images = _release_images(seed=12)
+    out = release_pipe(images, processing_resolution=res)
+    compared = 0
+    for img, mask, depth in zip(images, out.mask, out.depth_map):
+        _, ref_mask, ref_depth = release_reference(release_dir, img, res)
+        units = _sensor_from(ref_depth, ref_mask, rng)
+        ref_fused, scale, ref_disp = release_fusion(ref_depth, ref_mask, units.astype(np.float32) / 1000.0)
+        assert scale > 0
+        for sensor in (units.astype(np.float32) / 1000.0, UnitDepth(units, 1000.0)):  # both sensor kinds
+            res_ = process_frame(depth, mask, sensor, space=release_pipe.depth_kind, fusion="replace",
+                                 fit_select=release_pipe.profile.fit_select)
+            assert res_.alignment.ok, res_.alignment
+            fused = res_.fused_depth
+            posed = (mask == ref_mask) & (ref_disp > 1e-3)  # the fit is well posed there
+            both = posed & (ref_fused > 0)
+            err = float(np.abs(fused[both] - ref_fused[both]).max())
+            _measure("silica release: fused depth (metres, where the fit is well posed)", err, tolerance=1e-3)
+            assert err <= 1e-3, (res, img.shape, err)
+            assert np.isnan(fused[posed & (ref_fused == 0)]).all()  # no reading: invalid in both
+            compared += int(both.sum())
+    assert compared > 10000
+
+
+@pytest.mark.parametrize("inverted", [False, True])
+def test_the_releases_own_rule_is_available_and_exact(release_dir, release_pipe, inverted):
+    """``alignment="release"``: what the release's infer.py / ROS node write, pixel for pixel (0 = no reading),
+    including a fit with a negative scale (which this project refuses) and the clip that gives 1000 m."""
+    from silica_core.maths.frame import process_frame
+
+    img = _release_images(seed=16)[1]
+    _, ref_mask, ref_depth = release_reference(release_dir, img, 0)
+    pred = release_pipe([img], processing_resolution=0)[0]
+    units = _sensor_from(1.0 - ref_depth if inverted else ref_depth, ref_mask, np.random.default_rng(5))
+    sensor = units.astype(np.float32) / 1000.0
+    ref_fused, scale, ref_disp = release_fusion(ref_depth, ref_mask, sensor)
+    assert (scale < 0) == inverted
+    checked = process_frame(pred.depth_map, pred.mask, sensor, fit_select="release")
+    released = process_frame(pred.depth_map, pred.mask, sensor, alignment="release")
+    assert checked.alignment.ok != inverted and released.alignment.ok
+    got = np.nan_to_num(released.fused_depth)
+    np.testing.assert_allclose(got, ref_fused, rtol=2e-5, atol=0)
+    if inverted:
+        assert "used anyway" in released.alignment.reason
+        assert np.isnan(checked.fused_depth[pred.mask]).all()  # this project: no depth from a nonsense fit
+    clipped = np.clip(ref_disp, -1.0, 0.5)  # a fit whose aligned disparity falls below 1e-3 somewhere: 1000 m there
+    from silica_core.maths.geometry import Alignment, aligned_depth
+
+    low = aligned_depth(clipped - 0.45, Alignment(1.0, 0.0, 100, 0.0, True), clip_disparity=1e-3)
+    assert (low[clipped - 0.45 <= 1e-3] == np.float32(1) / np.float32(1e-3)).all() and (clipped - 0.45 <= 1e-3).any()
+
+
+def test_release_fit_leaves_out_what_the_release_leaves_out(release_pipe):
+    """The fit's pixel rule is the profile's: with this project's rule the 1 mm readings and the far clamped
+    predictions (<= 1e-3) take part and move the fit."""
+    from silica_core.maths.frame import process_frame
+
+    img = _release_images(seed=13)[0]
+    pred = release_pipe([img], processing_resolution=0)[0]
+    depth = pred.depth_map.copy()
+    depth[:20] = 0.0  # a saturated far region
+    units = _sensor_from(depth, pred.mask, np.random.default_rng(4)).astype(np.float32) / 1000.0
+    units[:20] = 20.0  # whose sensor readings do not follow the affine map
+    a = process_frame(depth, pred.mask, units, fit_select="release").alignment
+    b = process_frame(depth, pred.mask, units, fit_select="valid").alignment
+    assert a.points_used < b.points_used and abs(a.scale - b.scale) > 1e-3 * abs(a.scale)
+
+
+@pytest.fixture(scope="module")
+def exported_default(tmp_path_factory):
+    """The shipped (trained) default, exported to the release's layout: real weights, as batching meets them."""
+    from silica_core.model.factory import export_release
+
+    return SilicaPipeline.from_pretrained(export_release(None, tmp_path_factory.mktemp("exp") / "silica"),
+                                          device="cpu")
+
+
+@pytest.mark.parametrize("res", (0, 256))
+def test_release_batching_does_not_change_a_frame(exported_default, shared_data, res):
+    """A frame alone (the release's batch of 2: its two tasks) and batched with two other real photos of its size
+    (a U-Net / decoder batch of 6) agree to 1e-5. (torch's CPU kernels round a float32 ulp differently at another
+    batch size; the random tiny checkpoints of the conformance tests amplify that to 1.5e-5 through their
+    untrained decoder, trained weights to 3e-6.)"""
+    from PIL import Image
+
+    names = ("cleargrasp_080_rgb.jpg", "cleargrasp_130_rgb.jpg", "translab_demo_2.png")
+    frames = [np.asarray(Image.open(p).convert("RGB").resize((160, 120)))
+              for p in [shared_data / "glass_gt" / names[0], shared_data / "glass_gt" / names[1],
+                        shared_data / "glass_wild" / names[2]]]
+    pipe = exported_default
+    alone = pipe([frames[0]], processing_resolution=res)
+    batched = pipe(frames, processing_resolution=res, batch_size=3)
+    for name in ("glass_prob", "depth_map"):
+        err = float(np.abs(getattr(alone, name)[0] - getattr(batched, name)[0]).max())
+        _measure("silica release: a frame in a batch of 3 against alone (trained weights)", err, tolerance=1e-5)
+        assert err <= 1e-5, (name, err)
+    assert np.abs(batched.depth_map[0] - batched.depth_map[1]).max() > 1e-3  # three frames, three answers
+
+
+def test_release_at_model_size_enlarges_to_the_input_answer(release_pipe):
+    from silica_core.maths.resize import enlarge
+
+    img = _release_images(seed=14)[0]
+    prepared = release_pipe.prepare(img, processing_resolution=100)
+    raw = release_pipe.forward([prepared])[0]
+    full = release_pipe.finish(prepared, raw)
+    small = release_pipe.finish(prepared, raw, at="model")
+    assert small.glass_prob.shape[0] < img.shape[0]
+    big = enlarge(small.glass_prob, img.shape[:2], release_pipe.map_resize)
+    np.testing.assert_array_equal(big, full.glass_prob)
+    np.testing.assert_array_equal(big > 0.5, full.mask)
+
+
+def test_a_silica_json_that_disagrees_with_the_release_is_an_error(tmp_path):
+    from silica_core.model.factory import build_release_checkpoint
+    from silica_core.model.profile import resolve_profile
+
+    path = build_release_checkpoint(tmp_path / "r", fp16=False)
+    (path / "silica.json").write_text(json.dumps({"processing_resolution": 512, "mask_threshold": 0.4}))
+    p = resolve_profile(path)  # the release's run-time parameters: agreed
+    assert (p.layout, p.processing_resolution, p.mask_threshold) == ("silica-release", 512, 0.4)
+    assert p.sources["processing_resolution"] == "silica.json"
+    for bad, field in (({"task_switcher": "clip"}, "task_switcher"), ({"pad_multiple": 64}, "pad_multiple"),
+                       ({"prompts": {"segmentation": "glass", "depth": "depth"}}, "prompts"),
+                       ({"family": "lotus-d"}, "family")):
+        (path / "silica.json").write_text(json.dumps(bad))
+        with pytest.raises(ModelLoadError, match=f"{field}.*(disagree|release)"):
+            resolve_profile(path)
+    (path / "silica.json").write_text(json.dumps({"task_switcher": "clip+positional", "pad_mode": "none"}))
+    assert resolve_profile(path).layout == "silica-release"  # what the release computes anyway
+
+
+@pytest.mark.parametrize("repo_id", ["silica-mirage/silica-v1-0", "rtarun1/silica-v1-0"])
+def test_the_release_hub_ids_load_from_the_cache_first_and_say_what_to_do_offline(tmp_path, monkeypatch, repo_id):
+    """The hub ids the release names: a copy in the local hub cache loads with no network (as the hub library
+    lays a download out: refs/main -> snapshots/<commit>/); without one, the message says how to bring it."""
+    import huggingface_hub.constants as hub_constants
+
+    from silica_core.model.factory import build_release_checkpoint
+    from silica_core.model.pipeline import check_load_args
+
+    monkeypatch.setattr(hub_constants, "HF_HUB_CACHE", str(tmp_path / "hub"))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setattr(hub_constants, "HF_HUB_OFFLINE", True)
+    t0 = time.monotonic()
+    with pytest.raises(ModelLoadError, match=f"{repo_id}.*paper authors' SILICA release.*--model /models/silica-v1-0"):
+        check_load_args(repo_id)
+    assert time.monotonic() - t0 < 30
+    repo = tmp_path / "hub" / ("models--" + repo_id.replace("/", "--"))
+    commit = "0" * 40
+    build_release_checkpoint(repo / "snapshots" / commit, fp16=False)
+    (repo / "refs").mkdir(parents=True)
+    (repo / "refs" / "main").write_text(commit)
+    pipe = SilicaPipeline.from_pretrained(repo_id, device="cpu")
+    assert (pipe.profile.family, pipe.profile.layout, pipe.source) == ("silica", "silica-release", repo_id)
+    assert pipe.profile.name == "silica-v1-0"
+
+
+def test_a_checkpoint_trained_here_exports_to_the_release_layout_and_loads_back_bit_identical(tmp_path):
+    from silica_core.cli import main
+    from silica_core.model.checkpoint import DEFAULT_MODEL_DIR
+    from silica_core.model.factory import build_checkpoint, export_release
+    from silica_core.model.pipeline import encode_prompts
+
+    out = tmp_path / "exported"
+    assert main(["export", "default", str(out)]) == 0
+    exported = SilicaPipeline.from_pretrained(out, device="cpu")
+    original = SilicaPipeline.from_pretrained(None, device="cpu")
+    p = exported.profile
+    assert (p.layout, p.name, p.processing_resolution) == ("silica-release", original.profile.name,
+                                                           original.profile.processing_resolution)
+    assert json.loads((out / "model_index.json").read_text())["_class_name"] == "SILICA"
+    for name in ("vae", "unet"):
+        got, want = getattr(exported, name).state_dict(), getattr(original, name).state_dict()
+        extra = {k for k in got if k.startswith("class_embedding.")}
+        assert set(got) - extra == set(want) and (name == "unet") == bool(extra)
+        assert all(torch.equal(got[k], want[k]) for k in want)
+        assert all(not got[k].any() for k in extra if "linear_2" in k)
+    for t in ("segmentation", "depth"):
+        assert torch.equal(exported.conditions[t], original.conditions[t])
+    for f in ("model.safetensors", "config.json"):
+        assert (out / "text_encoder" / f).read_bytes() == (DEFAULT_MODEL_DIR / "text_encoder" / f).read_bytes()
+    # the original's own U-Net (no class embedding) under the release's conventions computes the same, bit for bit
+    import dataclasses
+
+    as_release = SilicaPipeline(original.unet, original.vae, encode_prompts(DEFAULT_MODEL_DIR, p), dataclasses.replace(
+        p, conditioning="prompt", switcher=None), device=original.device, dtype=original.dtype)
+    img = _release_images(seed=15)[0]
+    a, b = exported([img]), as_release([img])
+    assert np.array_equal(a.glass_prob[0], b.glass_prob[0]) and np.array_equal(a.depth_map[0], b.depth_map[0])
+    # what the release would not compute faithfully is refused
+    positional = build_checkpoint(tmp_path / "pos", positional_switcher=True)
+    with pytest.raises(ModelLoadError, match="positional conditioning"):
+        export_release(positional, tmp_path / "no")
+    assert main(["export", str(positional), str(tmp_path / "no2")]) == 1
+    assert main(["export", "default", str(out)]) == 1  # never over a non-empty folder
