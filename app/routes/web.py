@@ -1,4 +1,6 @@
-"""``GET /``: the web demo page (vanilla HTML/JS, no build step); its files are under ``/static``."""
+"""``GET /``: the web demo page (plain HTML and ES modules, no build step). Its files, the vendored three.js and
+js-yaml (``static/vendor/``) and the example frames (``static/examples/``) are under ``/static`` (app/main.py
+mounts ``STATIC_DIR``): the page needs nothing from another host."""
 
 from __future__ import annotations
 
