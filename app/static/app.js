@@ -170,7 +170,7 @@ async function run() {
     form.append("formats", outputs.map((o) => `${o}:${formats[o]}`).join(","));
     const t0 = performance.now();
     const resp = await fetch("/v1/predict", { method: "POST", body: form, headers: headers() });
-    const doc = await resp.json();
+    const doc = await resp.json().catch(() => ({ error: { message: `not a JSON answer (${resp.statusText})` } }));
     if (!resp.ok) {
       const e = doc.error || {};
       throw new Error(`${resp.status} ${e.code || ""}: ${e.message || "request failed"} (request ${e.request_id || "?"})`);

@@ -138,7 +138,13 @@ def save_shot(page, selector: str, name: str, hover: tuple[str, int, int] | None
     page.eval_on_selector(selector, "e => e.scrollIntoView({block: 'center'})")
     if hover:
         hover_pixel(page, *hover)
-    page.screenshot(path=str(d / name), clip=page.locator(selector).bounding_box())
+    from PIL import Image
+
+    png = page.screenshot(clip=page.locator(selector).bounding_box())
+    # 256 colours, dithered: a quarter of the bytes, no difference a reader sees
+    im = Image.open(io.BytesIO(png)).convert("RGB").quantize(256, method=Image.Quantize.FASTOCTREE,
+                                                             dither=Image.Dither.FLOYDSTEINBERG)
+    im.save(d / name, optimize=True)
 
 
 def _service_points(url: str, image: bytes, depth: bytes, scale: float, intrinsics: str) -> np.ndarray:
@@ -241,6 +247,8 @@ def test_an_example_in_one_click_shows_the_repair_in_2d_and_3d(pipeline, loopbac
             page.click("#downloads a[download='fused_points.ply']")
         dl.value.save_as(tmp_path / "fused.ply")
         pts, cols = _read_ply(tmp_path / "fused.ply")
+        # the service's own PLY reader takes it as it is
+        assert np.array_equal(wire.decode_output("points", {"encoding": "ply"}, (tmp_path / "fused.ply").read_bytes()), pts)
         theirs = _service_points(srv.url, image, depth, 5000, "525,525,319.5,239.5")
         assert pts.shape == theirs.shape
         assert np.abs(pts - theirs).max() < 1e-3
@@ -333,12 +341,29 @@ def drop_files(page, selector: str, files: list[tuple[str, str, bytes]]) -> None
 
 
 @pytest.mark.browser
-def test_intrinsics_from_what_people_paste_or_drop(small_pipeline, loopback, data):
+def test_intrinsics_from_what_people_paste_or_drop_and_the_npy_files_the_service_reads(small_pipeline, loopback,
+                                                                                       data):
     """fx,fy,cx,cy, a rosbridge JSON CameraInfo, camera_calibration's YAML for a smaller size (scaled), the
     ClearGrasp camera file dropped as a file (flat fx/fy/cx/cy); another aspect ratio or a zero matrix is
-    refused with a message, and Run says so instead of sending."""
+    refused with a message, and Run says so instead of sending. The page's .npy reader gives numpy's values
+    for the dtypes, byte orders, layouts and shapes the service takes."""
+    import base64
+
     srv = loopback(create_app(make_settings(), pipeline=small_pipeline))
     with browser_page(srv.url) as page:
+        a = np.arange(12, dtype=np.float64).reshape(3, 4) * 0.25 + 0.5
+        for arr in (a.astype(">f8"), np.asfortranarray(a), a.astype(np.float16), a.astype(np.float32),
+                    (a * 1000).astype(np.uint16), (a * 1000).astype(">u2"), (a * 10).astype(np.int16),
+                    (a * 10).astype(np.uint8)[..., None], (a * 1000).astype(np.uint32)):
+            buf = io.BytesIO()
+            np.save(buf, arr)
+            got = page.evaluate("""async (b64) => { const { decodeNpy } = await import('/static/decode.js');
+              const bin = atob(b64), bytes = new Uint8Array(bin.length);
+              for (let i = 0; i < bin.length; i++) bytes[i] = bin.charCodeAt(i);
+              const d = decodeNpy(bytes); return [d.width, d.height, Array.from(d.data)]; }""",
+                                base64.b64encode(buf.getvalue()).decode())
+            assert got[:2] == [4, 3], (arr.dtype, got[:2])
+            assert np.array_equal(np.asarray(got[2]).reshape(3, 4), arr.reshape(3, 4).astype(np.float64)), arr.dtype
         page.set_input_files("#image", str(data / "glass_gt" / "cleargrasp_080_rgb.jpg"))  # 1280x720
         cases = {
             "921 921 642 359": "fx 921.0, fy 921.0, cx 642.0, cy 359.0 (from fx,fy,cx,cy)",
