@@ -1,34 +1,45 @@
 # Two entry points for a fresh machine (Python 3.11): `make run` and `make test`.
-# The CPU build of torch is the default; GPU installs use the Docker image or TORCH_SPEC, e.g.
-#   make run TORCH_SPEC="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu128"
+# torch's CPU build is the default whatever pip's configuration (scripts/install-torch.sh: torch==2.13.0+cpu
+# from PyTorch's CPU index, else from pip's own sources; the install fails if any nvidia-* package lands
+# in the venv). A CUDA build is a choice: make run TORCH_VARIANT=cu128
 PYTHON ?= python3
 VENV ?= .venv
 HOST ?= 127.0.0.1
 PORT ?= 8000
-TORCH_SPEC ?= torch==2.13.0
+TORCH_VARIANT ?= cpu
+TORCH_VERSION ?= 2.13.0
 PYTEST_ARGS ?=
 MUTATION_ARGS ?=
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 
+# TORCH_INDEX_URL (when given; empty = only pip's configured sources) goes to scripts/install-torch.sh
+TORCH_ENV := TORCH_VARIANT=$(TORCH_VARIANT) TORCH_VERSION=$(TORCH_VERSION) \
+  $(if $(filter undefined,$(origin TORCH_INDEX_URL)),,TORCH_INDEX_URL='$(TORCH_INDEX_URL)')
+# the CPU install must hold no nvidia-* package, after torch and after everything else
+NO_CUDA := $(if $(filter cpu,$(TORCH_VARIANT)),$(PY) scripts/check_no_cuda.py,true)
+
 .PHONY: run test lint mutation install install-test system-deps clean
 
-$(VENV)/.installed: pyproject.toml constraints.txt
+$(VENV)/.installed: pyproject.toml constraints.txt scripts/install-torch.sh
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
-	$(PIP) install -q $(TORCH_SPEC)
+	$(TORCH_ENV) bash scripts/install-torch.sh $(PY)
 	$(PIP) install -q -c constraints.txt -e '.[server,client]'
+	$(NO_CUDA)
 	touch $@
 
 $(VENV)/.installed-test: $(VENV)/.installed
 	$(PIP) install -q -c constraints.txt -e '.[server,client,test]'
+	$(NO_CUDA)
 	touch $@
 
 install: $(VENV)/.installed
 
 install-test: $(VENV)/.installed-test
 
-## run the service on the embedded default model (http://$(HOST):$(PORT)/)
+## run the service on the embedded default model (http://$(HOST):$(PORT)/); the `silica` command is
+## $(VENV)/bin/silica (or `source $(VENV)/bin/activate`)
 run: install
 	$(VENV)/bin/silica serve --host $(HOST) --port $(PORT)
 

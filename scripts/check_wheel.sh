@@ -9,7 +9,6 @@
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 PYTHON="${PYTHON:-python3}"
-TORCH_SPEC="${TORCH_SPEC:-torch==2.13.0}"
 PORT="${PORT:-18731}"
 WORK="$(mktemp -d /tmp/silica-wheel.XXXXXX)"
 SERVER_PID=""
@@ -30,8 +29,9 @@ WHEEL="$(ls "$WORK"/dist/silica-*.whl)"
 echo "check_wheel: installing $(basename "$WHEEL") into a fresh venv"
 "$PYTHON" -m venv "$WORK/venv"
 "$WORK/venv/bin/pip" install -q --upgrade pip
-"$WORK/venv/bin/pip" install -q $TORCH_SPEC
+bash "$ROOT/scripts/install-torch.sh" "$WORK/venv/bin/python"  # the CPU build, checked free of nvidia-*
 "$WORK/venv/bin/pip" install -q -c "$ROOT/constraints.txt" "${WHEEL}[server,client]"
+"$WORK/venv/bin/python" "$ROOT/scripts/check_no_cuda.py"
 
 mkdir -p "$WORK/elsewhere"
 cd "$WORK/elsewhere"  # nothing of the checkout is importable from here
