@@ -2,12 +2,14 @@
 # torch's CPU build is the default whatever pip's configuration (scripts/install-torch.sh: torch==2.13.0+cpu
 # from PyTorch's CPU index, else from pip's own sources; the install fails if any nvidia-* package lands
 # in the venv). A CUDA build is a choice: make run TORCH_VARIANT=cu128
+# The service image: `make image` builds it with buildah (no Docker engine needed), `make image-check` runs it.
 PYTHON ?= python3
 VENV ?= .venv
 HOST ?= 127.0.0.1
 PORT ?= 8000
 TORCH_VARIANT ?= cpu
 TORCH_VERSION ?= 2.13.0
+IMAGE ?= localhost/silica:$(TORCH_VARIANT)
 PYTEST_ARGS ?=
 MUTATION_ARGS ?=
 PY := $(VENV)/bin/python
@@ -19,7 +21,7 @@ TORCH_ENV := TORCH_VARIANT=$(TORCH_VARIANT) TORCH_VERSION=$(TORCH_VERSION) \
 # the CPU install must hold no nvidia-* package, after torch and after everything else
 NO_CUDA := $(if $(filter cpu,$(TORCH_VARIANT)),$(PY) scripts/check_no_cuda.py,true)
 
-.PHONY: run test lint mutation install install-test system-deps clean
+.PHONY: run test lint mutation install install-test system-deps image-deps image image-check clean
 
 $(VENV)/.installed: pyproject.toml constraints.txt scripts/install-torch.sh
 	$(PYTHON) -m venv $(VENV)
@@ -59,6 +61,18 @@ lint: install-test
 mutation: install-test
 	$(PIP) install -q -c constraints.txt -e '.[server,client,test,mutation]'
 	$(PY) scripts/mutation.py $(MUTATION_ARGS)
+
+## Debian buildah and mmdebstrap (the image is built and run without a Docker engine)
+image-deps:
+	bash scripts/install-system-deps.sh image
+
+## build the service image from the Dockerfile with buildah on a local Debian base (docs/deployment.md)
+image: image-deps
+	IMAGE=$(IMAGE) TORCH_VARIANT=$(TORCH_VARIANT) bash scripts/build-image.sh
+
+## run the image (buildah run) and check it from outside: config, /readyz, an RGB-D predict, uid, size
+image-check: install image
+	$(PY) scripts/check_image.py --image $(IMAGE) $(if $(IMAGE_REPORT),--report $(IMAGE_REPORT))
 
 clean:
 	rm -rf $(VENV) .pytest_cache
