@@ -1,8 +1,10 @@
 # SILICA behind nginx, N replicas, one command:
 #
 #   SILICA_REPLICAS=2 docker compose up -d --build         # GPU image; http://localhost:8080/
-#   TORCH_VARIANT=cpu SILICA_GPUS=0 docker compose -f docker-compose.yml -f deploy/compose.cpu.yml up -d --build
+#   docker compose -f docker-compose.yml -f deploy/compose.cpu.yml up -d --build   # CPU image, no GPU
 #
+# Every override file in deploy/ is merged with this one and checked in CI (tests/deploy/test_compose.py:
+# podman-compose's merge, the Compose Specification's schema, nginx -t on the rendered nginx config).
 # Replicas are stateless; nginx (deploy/nginx/nginx.conf.template, the same file the reliability
 # suite runs on loopback via scripts/cluster.py) balances them, upgrades WebSockets and caps bodies.
 # Put checkpoints in ./models (or SILICA_MODELS_DIR) and set SILICA_MODEL=/models/<dir>.
