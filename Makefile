@@ -70,8 +70,9 @@ image-deps:
 image: image-deps
 	IMAGE=$(IMAGE) TORCH_VARIANT=$(TORCH_VARIANT) bash scripts/build-image.sh
 
-## run the image (buildah run) and check it from outside: config, /readyz, an RGB-D predict, uid, size
-image-check: install image
+## run the image built by `make image` (buildah run) and check it from outside: config, /readyz, an RGB-D
+## predict, the demo page, uid, size
+image-check: install image-deps
 	$(PY) scripts/check_image.py --image $(IMAGE) $(if $(IMAGE_REPORT),--report $(IMAGE_REPORT))
 
 clean:

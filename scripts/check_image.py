@@ -211,7 +211,10 @@ def main() -> int:
     c = Checks()
     report: dict = {"image": args.image}
 
-    manifest = json.loads(json.loads(buildah("inspect", "--type", "image", args.image))["Manifest"])
+    try:
+        manifest = json.loads(json.loads(buildah("inspect", "--type", "image", args.image))["Manifest"])
+    except RuntimeError as e:
+        sys.exit(f"check_image: no image {args.image} to check ({e}); build it first: make image")
     layers = [int(layer["size"]) for layer in manifest["layers"]]
     report.update(size_bytes=sum(layers), layer_bytes=layers)
     print(f"check_image: {args.image}: {sum(layers) / 1e9:.2f} GB uncompressed, layers "
