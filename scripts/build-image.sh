@@ -13,7 +13,9 @@
 #
 # Settings (environment): IMAGE, TORCH_VARIANT (cpu), BASE_IMAGE, TORCH_INDEX_URL (passed on when set;
 # empty = only pip's configured sources), PYTHON (python3: whose pip configuration is used),
-# BUILDAH_LAYERS (true: layers are cached between builds).
+# BUILDAH_LAYERS (true: layers are cached between builds), IMAGE_STORE_MAX_GB (12: past it, the
+# untagged images earlier builds left are pruned after this one; each change of the source adds about
+# 2.6 GB of layers, so a CI machine's disk would otherwise fill; the next build then redoes its pip steps).
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 IMAGE="${IMAGE:-localhost/silica:cpu}"
@@ -93,4 +95,10 @@ t1=$SECONDS
 buildah bud "${args[@]}" "$ROOT"
 t_build=$((SECONDS - t1))
 size="$(buildah images --format '{{.Size}}' "$IMAGE" | head -1)"
+store="$(buildah info --format '{{.store.GraphRoot}}')"
+store_gb="$(du -s --block-size=1G "$store" 2>/dev/null | cut -f1 || echo 0)"
+if [ "${store_gb:-0}" -gt "${IMAGE_STORE_MAX_GB:-12}" ]; then
+  echo "build-image: $store holds ${store_gb} GB (> ${IMAGE_STORE_MAX_GB:-12}): pruning untagged images"
+  buildah rmi --prune >/dev/null || true
+fi
 echo "build-image: $IMAGE built: base ${t_base} s, build ${t_build} s, total $((SECONDS - t0)) s; size $size"
