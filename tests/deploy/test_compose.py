@@ -51,8 +51,8 @@ def ids(files: tuple[Path, ...]) -> str:
     return "+".join(f.name for f in files)
 
 
-def test_there_is_an_override_to_check():
-    assert [o.name for o in OVERRIDES] == ["compose.cpu.yml"]
+def test_the_overrides_are_found():
+    assert "compose.cpu.yml" in [o.name for o in OVERRIDES]  # every deploy/compose.*.yml is checked below
 
 
 @pytest.mark.parametrize("files", combinations(), ids=ids)
