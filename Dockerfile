@@ -26,11 +26,12 @@ RUN pip install --upgrade pip \
 WORKDIR /src
 # dependency layer: only changes when the pins change
 COPY pyproject.toml constraints.txt README.md ./
+COPY protocol ./protocol
 COPY silica_core ./silica_core
 COPY app ./app
 COPY clients ./clients
-RUN pip install -c constraints.txt ".[server,client]" \
- && python -c "import torch, diffusers, fastapi, app, silica_core; print('torch', torch.__version__, 'cuda', torch.version.cuda)"
+RUN pip install -c constraints.txt ./protocol ./clients ".[server,client]" \
+ && python -c "import torch, diffusers, fastapi, app, silica_core, silica_protocol; print('torch', torch.__version__, 'cuda', torch.version.cuda)"
 
 # ---------------------------------------------------------------------------------------------
 FROM python:${PYTHON_VERSION}-slim AS runtime

@@ -13,15 +13,15 @@ PIP := $(PY) -m pip
 
 .PHONY: run test lint mutation install install-test system-deps clean
 
-$(VENV)/.installed: pyproject.toml constraints.txt
+$(VENV)/.installed: pyproject.toml protocol/pyproject.toml clients/pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 	$(PIP) install -q $(TORCH_SPEC)
-	$(PIP) install -q -c constraints.txt -e '.[server,client]'
+	$(PIP) install -q -c constraints.txt -e ./protocol -e ./clients -e '.[server,client]'
 	touch $@
 
 $(VENV)/.installed-test: $(VENV)/.installed
-	$(PIP) install -q -c constraints.txt -e '.[server,client,test]'
+	$(PIP) install -q -c constraints.txt -e ./protocol -e ./clients -e '.[server,client,test]'
 	touch $@
 
 install: $(VENV)/.installed
@@ -46,7 +46,7 @@ lint: install-test
 ## mutation testing of the core maths, codecs, wire, scheduler, stream session and SDK (docs/testing.md;
 ## about 40 minutes on 2 cores, under nice; not part of CI): bench/results/mutation.json
 mutation: install-test
-	$(PIP) install -q -c constraints.txt -e '.[server,client,test,mutation]'
+	$(PIP) install -q -c constraints.txt -e ./protocol -e ./clients -e '.[server,client,test,mutation]'
 	$(PY) scripts/mutation.py $(MUTATION_ARGS)
 
 clean:

@@ -1,7 +1,7 @@
 """Error codes -> HTTP status, the JSON error body, request ids, and the exception handlers.
 
 Every error a client sees is ``{"error": {"code", "message", "request_id", "retryable"}}`` with a stable ``code``.
-Core code raises typed :mod:`silica_core.errors`; they are mapped here, at the edge.
+Core code raises typed :mod:`silica_protocol.errors`; they are mapped here, at the edge.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from fastapi.exceptions import RequestValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 
-from silica_core.errors import CodecError, InputError, SilicaError, TooLargeError, UnsupportedFormatError
+from silica_protocol.errors import CodecError, InputError, SilicaError, TooLargeError, UnsupportedFormatError
 
 log = logging.getLogger("app.errors")
 

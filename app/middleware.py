@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from typing import Callable
 
-from silica_core.errors import TooLargeError
+from silica_protocol.errors import TooLargeError
 
 from .errors import ServiceError, error_response, new_request_id
 from .metrics import Metrics

@@ -90,13 +90,13 @@ _NUMBER = r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
 
 
 def text_field_constraints() -> dict[str, dict]:
-    """What the predict text fields' parsers (``silica_core.wire.options``) accept, field by field, as
+    """What the predict text fields' parsers (``silica_protocol.wire.options``) accept, field by field, as
     JSON-schema keywords the generated schema lacks: choices of ``Literal`` fields, the comma lists of
     outputs and ``output:encoding`` pairs (from ``wire.OUTPUTS``), four numbers for intrinsics, positive
     numbers. What depends on other fields or on the image (a principal point inside it, metric outputs
     needing depth, ``formats`` naming only requested outputs) is beyond a schema: docs/api.md."""
-    from silica_core import wire
-    from silica_core.wire.options import PredictFields
+    from silica_protocol import wire
+    from silica_protocol.wire.options import PredictFields
 
     out: dict[str, dict] = {}
     for name, f in PredictFields.model_fields.items():

@@ -33,7 +33,7 @@ from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable, Hashable, Optional, Sequence
 
-from silica_core.errors import SilicaError
+from silica_protocol.errors import SilicaError
 
 log = logging.getLogger("app.scheduler")
 

@@ -16,12 +16,12 @@ from typing import Any, Optional
 
 import numpy as np
 
-from silica_core import wire
-from silica_core.errors import CodecError, InputError, UnsupportedFormatError, depth_size_mismatch
-from silica_core.maths.frame import check_sensor_depth, process_frame
-from silica_core.maths.geometry import Intrinsics, SensorDepth
-from silica_core.maths.units import UnitDepth
-from silica_core.wire.codecs import (
+from silica_protocol import wire
+from silica_protocol.errors import CodecError, InputError, UnsupportedFormatError, depth_size_mismatch
+from silica_protocol.maths.frame import check_sensor_depth, process_frame
+from silica_protocol.maths.geometry import Intrinsics, SensorDepth
+from silica_protocol.maths.units import UnitDepth
+from silica_protocol.wire.codecs import (
     JXL_MAGICS,
     NPY_MAGIC,
     PNG_MAGIC,
@@ -32,7 +32,7 @@ from silica_core.wire.codecs import (
     decode_units_jxl,
     decode_units_png16,
 )
-from silica_core.wire.options import FrameFields
+from silica_protocol.wire.options import FrameFields
 
 from .errors import ServiceError
 from .metrics import Metrics
@@ -53,7 +53,7 @@ _ACCEPT_ALIASES = {"application/json": "json", wire.BINARY_MEDIA_TYPE: "binary",
 
 @dataclass(frozen=True)
 class FrameOptions:
-    """What the client asked for, validated (from :mod:`silica_core.wire.options`, where the request fields
+    """What the client asked for, validated (from :mod:`silica_protocol.wire.options`, where the request fields
     are declared). ``outputs=None`` means the default for each frame."""
 
     outputs: Optional[tuple[str, ...]] = None
@@ -320,7 +320,7 @@ class Service:
             "batch_size": job.batch_size,
             "timings_ms": {k: round(v, 3) for k, v in timings.items()},
         }
-        if at_model:  # how the robot brings the maps to the image size (silica_core.maths.resize.enlarge)
+        if at_model:  # how the robot brings the maps to the image size (silica_protocol.maths.resize.enlarge)
             doc["maps"] = {"size": list(pred.depth_map.shape), "for_size": [decoded.height, decoded.width],
                            "resize": self.pipe.map_resize, "mask_threshold": self.pipe.profile.mask_threshold}
         return wire.encode_result(doc, metas, blobs, kind)
@@ -346,7 +346,7 @@ class Service:
         """Synthetic frames (with depth and intrinsics) through the whole path, alone and then as a full
         batch (the first calls of each batch shape set kernels up and are several times slower); returns
         seconds."""
-        from silica_core.wire.codecs import encode_depth_png16, encode_jpeg
+        from silica_protocol.wire.codecs import encode_depth_png16, encode_jpeg
 
         t0 = time.perf_counter()
         yy, xx = np.mgrid[0:height, 0:width]

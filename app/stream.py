@@ -23,9 +23,9 @@ from typing import Any, Optional
 import orjson
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
-from silica_core import wire
-from silica_core.errors import CodecError, InputError, SilicaError
-from silica_core.wire.options import FrameMeta, StreamConfig
+from silica_protocol import wire
+from silica_protocol.errors import CodecError, InputError, SilicaError
+from silica_protocol.wire.options import FrameMeta, StreamConfig
 
 from .errors import ServiceError, error_doc, to_service_error
 from .scheduler import Cancelled, DeadlineExceeded, Job, Superseded
@@ -38,7 +38,7 @@ CLOSE_NORMAL, CLOSE_POLICY, CLOSE_RESTART, CLOSE_TRY_LATER = 1000, 1008, 1012, 1
 
 
 def parse_config(msg: Any, settings, available: Optional[tuple[str, ...]] = None) -> FrameOptions:
-    """The session's first message (:class:`silica_core.wire.options.StreamConfig`) -> :class:`FrameOptions`
+    """The session's first message (:class:`silica_protocol.wire.options.StreamConfig`) -> :class:`FrameOptions`
     (raises InputError ``bad_config``, ``output_unavailable``, ...); ``available``: the model's outputs."""
     options = FrameOptions.from_fields(StreamConfig.parse(msg), settings.stream_deadline_ms, settings.max_timeout_ms)
     options.check(available if available is not None else tuple(wire.OUTPUTS))

@@ -180,7 +180,7 @@ async def ws_closed_loop(port: int, jpeg: bytes, png: bytes, streams: int, secon
     """``streams`` WebSocket streams, one frame in flight each (so nothing is superseded)."""
     import websockets
 
-    from silica_core import wire
+    from silica_protocol import wire
 
     msg = wire.pack({"seq": 0, "frame_id": "cam", "stamp": 0.0}, {"image": jpeg, "depth": png}, magic=wire.FRAME_MAGIC)
     config = json.dumps({"outputs": OUTPUTS.split(","), "intrinsics": INTRINSICS})
@@ -217,6 +217,12 @@ async def ws_closed_loop(port: int, jpeg: bytes, png: bytes, streams: int, secon
 # servers
 
 
+def tree_path(tree: Path) -> str:
+    """``PYTHONPATH`` for a tree's own code: its top (``silica_core``, ``app``), and its ``protocol/`` and
+    ``clients/`` where it has them (the protocol and the SDK are distributions of their own since issue 28)."""
+    return os.pathsep.join(str(p) for p in (tree, tree / "protocol", tree / "clients") if p.is_dir())
+
+
 class Server:
     """A server process (and its children, for LitServe's workers); ``cpu()`` is their CPU seconds."""
 
@@ -225,7 +231,7 @@ class Server:
 
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
         if pythonpath:
-            env["PYTHONPATH"] = pythonpath
+            env["PYTHONPATH"] = tree_path(Path(pythonpath))
         self.port = port
         self.proc = subprocess.Popen(cmd, env=env, cwd=pythonpath or REPO, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.PIPE)
@@ -311,7 +317,7 @@ import numpy as np
 from app.metrics import Metrics
 from app.service import FrameOptions, Service
 from app.settings import Settings
-from silica_core.maths.geometry import Intrinsics
+from silica_protocol.maths.geometry import Intrinsics
 from silica_core.model.pipeline import SilicaPipeline
 from instant import InstantPipeline
 
@@ -342,9 +348,9 @@ print(json.dumps(out))
 
 def fine_stages(svc, pipe, jpeg, png, opts, decoded, raw, cpu_ms) -> dict:
     """The service's decode and finish steps one function at a time (this tree's functions)."""
-    from silica_core import wire
-    from silica_core.maths.frame import check_sensor_depth, process_frame
-    from silica_core.wire.codecs import decode_image_at_least
+    from silica_protocol import wire
+    from silica_protocol.maths.frame import check_sensor_depth, process_frame
+    from silica_protocol.wire.codecs import decode_image_at_least
 
     def decode_image():  # as the service decodes it (SILICA_JPEG_DRAFT on)
         return decode_image_at_least(jpeg, pipe.draft_size, keep_pil=True)
@@ -373,7 +379,7 @@ def fine_stages(svc, pipe, jpeg, png, opts, decoded, raw, cpu_ms) -> dict:
 
 def stage_cpu(tree: Path, jpeg_path: Path, png_path: Path, reps: int, fine: bool) -> dict:
     # the tree's app and silica_core, and this tree's bench/ (instant.py, ceiling.py)
-    env = {**os.environ, "PYTHONPATH": f"{tree}{os.pathsep}{REPO / 'bench'}", "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "PYTHONPATH": f"{tree_path(tree)}{os.pathsep}{REPO / 'bench'}", "OMP_NUM_THREADS": "1"}
     out = subprocess.run([sys.executable, "-c", STAGES_SNIPPET, str(jpeg_path), str(png_path), str(reps),
                           "fine" if fine else "totals"], env=env, cwd=tree, capture_output=True, text=True, check=False)
     if out.returncode:

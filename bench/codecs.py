@@ -70,7 +70,7 @@ def _maps():
 
 
 def measure(reps: int) -> dict:
-    from silica_core import wire
+    from silica_protocol import wire
 
     rows = []
     for frame, d in _frames().items():

@@ -43,7 +43,7 @@ def jpeg_bytes(path: Path) -> bytes:
 def measure(pipe, data: bytes, reps: int) -> list[dict]:
     from accuracy import output_error
 
-    from silica_core.wire.codecs import decode_image_at_least
+    from silica_protocol.wire.codecs import decode_image_at_least
 
     def run(margin):
         size = (lambda H, W: (H, W)) if margin is None else (lambda H, W: pipe.draft_size(H, W, margin))

@@ -130,7 +130,7 @@ def sdk_identity() -> dict:
     params = inspect.signature(AsyncStream.__init__).parameters
     names = ("max_in_flight", "depth_encoding", "image_encoding", "jpeg_quality", "image_size", "edge_fusion")
     git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True)
-    dirty = subprocess.run(["git", "status", "--porcelain", "clients/silica_client", "silica_core/wire"], cwd=REPO,
+    dirty = subprocess.run(["git", "status", "--porcelain", "clients/silica_client", "protocol/silica_protocol/wire"], cwd=REPO,
                            capture_output=True, text=True)
     return {"commit": git.stdout.strip() or None, "sdk_files_modified": bool(dirty.stdout.strip()),
             "async_stream_defaults": {n: params[n].default for n in names if n in params}}

@@ -19,8 +19,8 @@ import time
 
 import litserve as ls
 
-from silica_core import wire
-from silica_core.wire import codecs
+from silica_protocol import wire
+from silica_protocol.wire import codecs
 
 
 def _file_bytes(f) -> bytes:
@@ -81,9 +81,9 @@ class SilicaRGBDLitAPI(SilicaLitAPI):
     """The ceiling's request: RGB-D in, mask + fused depth out, in the service's binary container."""
 
     def decode_request(self, request):
-        from silica_core.maths.frame import check_sensor_depth
-        from silica_core.maths.geometry import Intrinsics
-        from silica_core.maths.units import UnitDepth
+        from silica_protocol.maths.frame import check_sensor_depth
+        from silica_protocol.maths.geometry import Intrinsics
+        from silica_protocol.maths.units import UnitDepth
 
         # the service's own per-frame steps (app/service.py Service._decode), so that only the framework differs
         rgb, hw = codecs.decode_image_at_least(_file_bytes(request["image"]), self.pipe.draft_size, keep_pil=True)
@@ -99,7 +99,7 @@ class SilicaRGBDLitAPI(SilicaLitAPI):
     def encode_response(self, output):
         from starlette.responses import Response
 
-        from silica_core.maths.frame import process_frame
+        from silica_protocol.maths.frame import process_frame
 
         pred, sensor, k = output
         res = process_frame(pred.depth_map, pred.mask, sensor, k, want_points=False)

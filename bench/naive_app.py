@@ -13,7 +13,7 @@ import numpy as np
 import uvicorn
 from fastapi import FastAPI, File, UploadFile
 
-from silica_core.wire import codecs
+from silica_protocol.wire import codecs
 
 
 def create_app() -> FastAPI:

@@ -32,9 +32,9 @@ def _time(fn, repeats):
 
 def bench_one(pipe, h, w, repeats, processing_resolution=None):
     """Stage times for an ``h`` x ``w`` image at ``processing_resolution`` (None = the checkpoint's)."""
-    from silica_core import wire
-    from silica_core.maths.frame import process_frame
-    from silica_core.maths.geometry import Intrinsics
+    from silica_protocol import wire
+    from silica_protocol.maths.frame import process_frame
+    from silica_protocol.maths.geometry import Intrinsics
 
     rng = np.random.default_rng(0)
     img = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)

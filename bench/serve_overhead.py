@@ -36,7 +36,7 @@ DATA = Path(os.environ.get("SILICA_SHARED_DATA", REPO.parent / "shared" / "data"
 
 
 def load_frame():
-    from silica_core.wire import codecs
+    from silica_protocol.wire import codecs
 
     rgb = codecs.decode_image((DATA / "rgbd" / "tum_color.png").read_bytes())
     depth_m = codecs.decode_depth_png16((DATA / "rgbd" / "tum_depth_x5000.png").read_bytes(), 5000.0)
@@ -125,7 +125,7 @@ async def drive(url: str, jpeg: bytes, depth_png: bytes, concurrency: int, secon
     lat: list[float] = []
     statuses: dict[int, int] = {}
     server: dict[str, list[float]] = {"queue": [], "compute": [], "encode": [], "batch_size": []}
-    from silica_core import wire
+    from silica_protocol import wire
 
     async with httpx.AsyncClient(base_url=url, timeout=120, limits=httpx.Limits(max_connections=concurrency)) as c:
         async def warm_worker(until):
@@ -196,8 +196,8 @@ def bench_http(args, jpeg, depth_png) -> dict:
 def bench_encoding(pipe, rgb, depth_m, reps: int) -> dict:
     import orjson
 
-    from silica_core import wire
-    from silica_core.maths.frame import check_sensor_depth, process_frame
+    from silica_protocol import wire
+    from silica_protocol.maths.frame import check_sensor_depth, process_frame
 
     pred = pipe(rgb)[0]
     res = process_frame(pred.disparity, pred.mask, check_sensor_depth(depth_m, rgb.shape[:2]), None)

@@ -94,7 +94,7 @@ async def stream_worker(ws_url: str, k: int, stop: threading.Event, hz: float, o
     from websockets.asyncio.client import connect
 
     from app.testing.corpus import frame, jpeg
-    from silica_core import wire
+    from silica_protocol import wire
 
     image = jpeg(240, 320)
     while not stop.is_set():

@@ -37,9 +37,9 @@ import orjson
 
 from silica_client import SilicaClient
 from silica_client.stream import AsyncStream
-from silica_core import wire
-from silica_core.maths.frame import process_frame
-from silica_core.wire import codecs
+from silica_protocol import wire
+from silica_protocol.maths.frame import process_frame
+from silica_protocol.wire import codecs
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"

@@ -48,15 +48,19 @@ def _modules(folder: Path, skip: tuple[Path, ...] = ()) -> list[Path]:
     return sorted(p for p in folder.rglob("*.py") if not any(p.is_relative_to(s) for s in skip))
 
 
-def _inner_imports(path: Path) -> int:
-    """Import statements inside a function (each counted once, however deep)."""
-    n = 0
+def _inner_imports(path: Path) -> collections.Counter:
+    """Import statements inside a function (each counted once, however deep): ``own`` of the project's own
+    packages (a lazy import of a room that the module could import at the top is a line hidden in code),
+    ``third_party`` of the others (torch, diffusers, optional extras: often right to defer)."""
+    n: collections.Counter = collections.Counter()
 
     def visit(node, inside: bool) -> None:
-        nonlocal n
         for child in ast.iter_child_nodes(node):
             if inside and isinstance(child, (ast.Import, ast.ImportFrom)):
-                n += 1
+                names = [a.name for a in child.names] if isinstance(child, ast.Import) else [child.module or ""]
+                own = child.level > 0 if isinstance(child, ast.ImportFrom) else False
+                own = own or any(name.split(".")[0] in SHIPPED + ("silica_harness",) for name in names)
+                n["own" if own else "third_party"] += 1
             visit(child, inside or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)))
 
     visit(ast.parse(path.read_text()), False)
@@ -134,7 +138,8 @@ def measure(root: Path, options: tuple[str, ...] = ()) -> dict:
     for name, folder in packages.items():
         mods = _modules(folder, tuple(harness))
         lines[name] = sum(len(p.read_text().splitlines()) for p in mods)
-        inner[name] = sum(_inner_imports(p) for p in mods)
+        counts = sum((_inner_imports(p) for p in mods), collections.Counter())
+        inner[name] = {"own": counts["own"], "third_party": counts["third_party"]}
         for p in mods:
             largest.append((len(p.read_text().splitlines()), str(p.relative_to(root))))
             module = _module_name(p, folder, name)
@@ -154,7 +159,8 @@ def measure(root: Path, options: tuple[str, ...] = ()) -> dict:
         "harness_lines": sum(len(p.read_text().splitlines()) for p in harness_mods),
         "harness_in_app": any(h.is_relative_to(root / "app") for h in harness),
         "inner_imports": inner,
-        "inner_imports_total": sum(inner.values()),
+        "inner_imports_total": sum(v["own"] + v["third_party"] for v in inner.values()),
+        "inner_imports_of_own_packages": sum(v["own"] for v in inner.values()),
         "import_names_in_several_distributions": _distributions(root),
         "subpackage_cycles": [list(c) for c in _cycles(graph)],
         "protocol_or_model_modules_importing_the_sdk": sorted(sdk_importers),

@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
-# The Docker image's steps without Docker: build the wheel, install it (not editable) into a fresh venv
+# The Docker image's steps without Docker: build the wheels, install them (not editable) into a fresh venv
 # outside the checkout, start `silica serve` from another directory, and check that it answers one RGB-D
 # request and the demo page. An editable install can hide what a plain `pip install .` lacks (packaged
 # weights, static files, imports that only work next to the source tree); this does not.
 #
 #   bash scripts/check_wheel.sh            (run by .ci/run; about two minutes with a warm pip cache)
-# Then the same for the robot's install: the silica-client wheel alone, in another venv, with no torch.
+# Then the same for the robot's install: the silica-protocol and silica-client wheels alone, in another venv,
+# with no torch. Each wheel is built by pip from its own pyproject.toml (protocol/, clients/, the top), out of
+# a copy of what the Dockerfile copies: no staging script decides what a wheel holds.
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 PYTHON="${PYTHON:-python3}"
@@ -19,24 +21,38 @@ cleanup() {
 }
 trap cleanup EXIT
 
-echo "check_wheel: building the wheel from what the Dockerfile copies"
+echo "check_wheel: building the wheels from what the Dockerfile copies"
 mkdir -p "$WORK/src"
-cp -r "$ROOT/pyproject.toml" "$ROOT/constraints.txt" "$ROOT/README.md" "$ROOT/silica_core" "$ROOT/app" "$ROOT/clients" \
-  "$WORK/src/"
-find "$WORK/src" -name __pycache__ -prune -exec rm -rf {} +
-"$PYTHON" -m pip wheel -q --no-deps -w "$WORK/dist" "$WORK/src"
-WHEEL="$(ls "$WORK"/dist/silica-*.whl)"
+cp -r "$ROOT/pyproject.toml" "$ROOT/constraints.txt" "$ROOT/README.md" "$ROOT/protocol" "$ROOT/silica_core" \
+  "$ROOT/app" "$ROOT/clients" "$WORK/src/"
+find "$WORK/src" \( -name __pycache__ -o -name '*.egg-info' -o -name build \) -prune -exec rm -rf {} +
+"$PYTHON" -m pip wheel -q --no-deps -w "$WORK/dist" "$WORK/src/protocol" "$WORK/src/clients" "$WORK/src"
+WHEEL="$(ls "$WORK"/dist/silica-0*.whl)"
+PROTOCOL_WHEEL="$(ls "$WORK"/dist/silica_protocol-*.whl)"
+CLIENT_WHEEL="$(ls "$WORK"/dist/silica_client-*.whl)"
+# one distribution per import name: each wheel holds its own top-level packages and nothing else
+"$PYTHON" - "$WHEEL" "$PROTOCOL_WHEEL" "$CLIENT_WHEEL" <<'EOF'
+import sys
+import zipfile
 
-echo "check_wheel: installing $(basename "$WHEEL") into a fresh venv"
+expected = [{"app", "silica_core"}, {"silica_protocol"}, {"silica_client"}]
+for wheel, tops in zip(sys.argv[1:], expected):
+    names = {n.split("/")[0] for n in zipfile.ZipFile(wheel).namelist()}
+    names = {n for n in names if not n.endswith(".dist-info")}
+    assert names == tops, f"{wheel} holds {sorted(names)}, not {sorted(tops)}"
+EOF
+
+echo "check_wheel: installing $(basename "$WHEEL") with the protocol and client wheels into a fresh venv"
 "$PYTHON" -m venv "$WORK/venv"
 "$WORK/venv/bin/pip" install -q --upgrade pip
 "$WORK/venv/bin/pip" install -q $TORCH_SPEC
-"$WORK/venv/bin/pip" install -q -c "$ROOT/constraints.txt" "${WHEEL}[server,client]"
+"$WORK/venv/bin/pip" install -q -c "$ROOT/constraints.txt" "$PROTOCOL_WHEEL" "$CLIENT_WHEEL" "${WHEEL}[server,client]"
 
 mkdir -p "$WORK/elsewhere"
 cd "$WORK/elsewhere"  # nothing of the checkout is importable from here
-if "$WORK/venv/bin/python" -c "import silica_core, sys; sys.exit(0 if '$ROOT' in silica_core.__file__ else 1)"; then
-  echo "check_wheel: silica_core was imported from the checkout, not the wheel" >&2
+if "$WORK/venv/bin/python" -c "import sys, silica_core, silica_protocol, silica_client as c
+sys.exit(0 if any('$ROOT' in m.__file__ for m in (silica_core, silica_protocol, c)) else 1)"; then
+  echo "check_wheel: a package was imported from the checkout, not from the wheels" >&2
   exit 1
 fi
 # the SDK installs under its own name; nothing generic like `clients` lands in site-packages
@@ -97,13 +113,12 @@ assert js.status_code == 200 and "v1/predict" in js.text, js.status_code
 print(f"check_wheel: ok: RGB-D request answered ({doc['model']}, alignment ok={doc['alignment']['ok']}), demo page served")
 EOF
 
-# the robot's install: the silica-client wheel alone, in another fresh venv, against the same server
-echo "check_wheel: building and installing the silica-client wheel (no torch, no service)"
-PYTHON="$PYTHON" bash "$ROOT/scripts/build_client_wheel.sh" "$WORK/client-dist" > /dev/null
+# the robot's install: the silica-protocol and silica-client wheels alone, in another fresh venv, against the
+# same server
+echo "check_wheel: installing the silica-protocol and silica-client wheels alone (no torch, no service)"
 "$PYTHON" -m venv "$WORK/client-venv"
 "$WORK/client-venv/bin/pip" install -q --upgrade pip
-CLIENT_WHEEL="$(ls "$WORK"/client-dist/silica_client-*.whl)"
-"$WORK/client-venv/bin/pip" install -q -c "$ROOT/constraints.txt" "${CLIENT_WHEEL}[stream]"
+"$WORK/client-venv/bin/pip" install -q -c "$ROOT/constraints.txt" "$PROTOCOL_WHEEL" "${CLIENT_WHEEL}[stream]"
 "$WORK/client-venv/bin/python" - "$PORT" <<'EOF'
 import importlib.util
 import sys
@@ -111,7 +126,8 @@ import threading
 
 import numpy as np
 
-missing = [m for m in ("torch", "diffusers", "transformers", "fastapi", "app", "clients") if importlib.util.find_spec(m)]
+missing = [m for m in ("torch", "diffusers", "transformers", "fastapi", "app", "clients", "silica_core")
+           if importlib.util.find_spec(m)]
 assert not missing, f"the client install brought {missing}"
 from silica_client import SilicaClient
 
@@ -144,7 +160,7 @@ finally:
     s.close()
 ev = events[0]
 assert ev.ok and ev.result.header.get("edge_fusion") and ev.result.fused_depth.shape == (h, w), ev
-import silica_core.ros.messages  # noqa: F401 (the ROS conversions come with the wheel, numpy-only)
+import silica_protocol.ros.messages  # noqa: F401 (the ROS conversions come with the protocol, numpy-only)
 print(f"check_wheel: ok: silica-client alone (no torch, no app) predicted, streamed and fused on the edge "
       f"against {url}")
 EOF

@@ -36,15 +36,17 @@ CONFIG = REPO / "scripts" / "mutation.toml"
 WORK = REPO / ".mutation"
 #: what a snapshot links to in the checkout: the packages at the top (the SDK too: mutmut names a mutant after
 #: its file's path, which must be the module's import path) and the tests
-LINKED = {"silica_core": "silica_core", "app": "app", "silica_client": "clients/silica_client", "tests": "tests",
-          "docs": "docs", "bench": "bench", "configs": "configs", "README.md": "README.md"}
+LINKED = {"silica_core": "silica_core", "app": "app", "silica_client": "clients/silica_client",
+          "silica_protocol": "protocol/silica_protocol", "tests": "tests", "docs": "docs", "bench": "bench",
+          "configs": "configs", "README.md": "README.md"}
 #: copied beside the code for the tests that read them (a test's REPO is mutants/ in a run)
 ALSO_COPY = ("docs", "bench", "configs", "README.md")
 
 
 def mutmut_path(path: str) -> str:
-    """A module's path in the snapshot: ``clients/silica_client/x.py`` -> ``silica_client/x.py``."""
-    return path.removeprefix("clients/")
+    """A module's path in the snapshot: ``clients/silica_client/x.py`` -> ``silica_client/x.py`` (and
+    ``protocol/silica_protocol/x.py`` -> ``silica_protocol/x.py``)."""
+    return path.removeprefix("clients/").removeprefix("protocol/")
 
 #: mutmut's exit codes -> the columns of the table
 KILLED, TIMEOUT, SURVIVED, NO_TESTS = "killed", "timeout", "survived", "no tests"
@@ -102,7 +104,7 @@ def prepare(module: dict, run: dict, tests_from: Path, work_root: Path) -> Path:
         print(f"  (no such test files yet, skipped: {', '.join(missing)})")
     table = "\n".join([
         "", "[tool.mutmut]",
-        f"source_paths = {toml_list(['silica_core', 'app', 'silica_client'])}",
+        f"source_paths = {toml_list(['silica_protocol', 'silica_core', 'app', 'silica_client'])}",
         f"only_mutate = {toml_list([mutmut_path(module['path'])])}",
         f"also_copy = {toml_list(ALSO_COPY)}",
         f"pytest_add_cli_args_test_selection = {toml_list(tests)}",

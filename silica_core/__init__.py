@@ -1,8 +1,10 @@
-"""SILICA core: the single-step glass segmentation + depth model and its maths. No HTTP here.
+"""SILICA core: the single-step glass segmentation + depth model, its training and its evaluation. No HTTP here.
 
-``import silica_core`` loads nothing but this file: the public names below are imported on first use,
-so the client distribution (``silica-client``, which carries only ``wire/`` and ``maths/``) can import
-it without the model's code, and the service's start-up stays fast.
+What the robot and the service share (the wire format, the request options, the maths, the errors, the ROS
+conversions) is the protocol's: :mod:`silica_protocol`, a distribution of its own (``protocol/``).
+
+``import silica_core`` loads nothing but this file: the public names below are imported on first use, so
+the service's start-up and the ``silica`` command stay fast.
 """
 
 __version__ = "0.1.0"
@@ -10,10 +12,6 @@ __version__ = "0.1.0"
 #: public name -> the module that defines it
 _PUBLIC = {
     "SilicaConfig": "silica_core.model.config",
-    "SilicaError": "silica_core.errors", "InputError": "silica_core.errors", "CodecError": "silica_core.errors",
-    "TooLargeError": "silica_core.errors", "UnsupportedFormatError": "silica_core.errors",
-    "ModelLoadError": "silica_core.errors",
-    "Alignment": "silica_core.maths.geometry", "Intrinsics": "silica_core.maths.geometry",
     "SilicaPipeline": "silica_core.model.pipeline", "SilicaOutput": "silica_core.model.pipeline",
     "Prediction": "silica_core.model.pipeline", "PreparedImage": "silica_core.model.pipeline",
 }

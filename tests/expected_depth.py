@@ -1,4 +1,4 @@
-"""End-to-end depth values, computed independently of silica_core.maths: a glass scene with sensor depth
+"""End-to-end depth values, computed independently of silica_protocol.maths: a glass scene with sensor depth
 the default model finds glass in, and plain-numpy expectations of what the service must answer for it
 (the alignment by ``np.linalg.lstsq``, the aligned and fused depth, the point cloud and the fusion
 counts), from the model's own maps as the service returned them and the inputs that were sent.

@@ -7,7 +7,7 @@ import time
 from fastapi import APIRouter, Depends, Request
 
 import silica_core
-from silica_core import wire
+from silica_protocol import wire
 
 from ..auth import api_key_required
 from ..runtime import RuntimeDep, SettingsDep

@@ -11,7 +11,7 @@ from fastapi.responses import Response
 from starlette.datastructures import UploadFile
 from starlette.requests import ClientDisconnect
 
-from silica_core.wire.options import PredictFields, text_field_schema
+from silica_protocol.wire.options import PredictFields, text_field_schema
 
 from ..auth import api_key_required, client_identity
 from ..errors import ServiceError, error_response, request_id_of, to_service_error
@@ -22,7 +22,7 @@ router = APIRouter(tags=["predict"])
 
 RAW_IMAGE_TYPES = ("image/jpeg", "image/png", "image/webp")
 FILE_FIELDS = ("image", "depth")
-TEXT_FIELDS = tuple(PredictFields.model_fields)  # declared once, in silica_core.wire.options
+TEXT_FIELDS = tuple(PredictFields.model_fields)  # declared once, in silica_protocol.wire.options
 
 _FILE_SCHEMA = {
     "image": {"type": "string", "format": "binary", "description": "JPEG, PNG or WebP"},

@@ -8,7 +8,7 @@ import orjson
 from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketState
 
-from silica_core.errors import InputError
+from silica_protocol.errors import InputError
 
 from ..auth import UNAUTHORIZED_MESSAGE, ApiKeys
 from ..errors import error_doc

@@ -25,7 +25,7 @@ import numpy as np
 import orjson
 from PIL import Image
 
-from silica_core import wire
+from silica_protocol import wire
 
 # the size of the regular test image: small so the tiny model stays cheap on CPU
 H, W = 48, 64

@@ -23,9 +23,9 @@ from typing import Optional
 import numpy as np
 
 from silica_client import SilicaClient
-from silica_core.maths.geometry import Intrinsics, backproject, points_colors, write_ply
-from silica_core.wire import codecs
-from silica_core.wire.io import read_depth, read_image
+from silica_protocol.maths.geometry import Intrinsics, backproject, points_colors, write_ply
+from silica_protocol.wire import codecs
+from silica_protocol.wire.io import read_depth, read_image
 
 
 @dataclass

@@ -17,8 +17,8 @@ import numpy as np
 from PIL import Image
 
 from silica_client import SilicaClient
-from silica_core.maths.geometry import write_ply
-from silica_core.wire import codecs
+from silica_protocol.maths.geometry import write_ply
+from silica_protocol.wire import codecs
 
 
 def main(argv=None) -> int:

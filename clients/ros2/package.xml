@@ -17,7 +17,7 @@
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
-  <!-- the SILICA SDK and silica_core.ros are pip packages, not rosdep keys: see docs/ros2.md -->
+  <!-- the SILICA SDK and silica_protocol.ros are pip packages, not rosdep keys: see docs/ros2.md -->
 
   <export>
     <build_type>ament_python</build_type>

@@ -2,9 +2,9 @@
 
 With ``resolution=model`` the service answers a frame with ``glass_prob`` and ``depth_map`` at the model's
 size (a few tens of KB) and ``maps`` saying how it would have enlarged them. :func:`fuse_locally` enlarges
-them to the sensor depth's size exactly as the pipeline does (``silica_core.maths.resize``), thresholds
+them to the sensor depth's size exactly as the pipeline does (``silica_protocol.maths.resize``), thresholds
 the mask, and runs the same alignment, fusion and back-projection as the service
-(``silica_core.maths.frame.process_frame``): numpy only, no torch on the robot. The result is the
+(``silica_protocol.maths.frame.process_frame``): numpy only, no torch on the robot. The result is the
 :class:`~silica_client.results.PredictResult` a server-side frame would have given, within the maps'
 quantisation (:func:`edge_formats`; ``tests/clients/test_link_options.py`` compares the two).
 """
@@ -16,9 +16,9 @@ from typing import Optional
 
 import numpy as np
 
-from silica_core.maths.frame import process_frame
-from silica_core.maths.geometry import Intrinsics
-from silica_core.maths.resize import enlarge
+from silica_protocol.maths.frame import process_frame
+from silica_protocol.maths.geometry import Intrinsics
+from silica_protocol.maths.resize import enlarge
 
 from .results import PredictResult
 
@@ -27,7 +27,7 @@ def edge_formats() -> dict[str, str]:
     """How the maps of an edge-fusion frame travel: the glass probability as an 8-bit PNG (the mask
     differs only where it is within 1/510 of the threshold) and the depth map in 12 bits as JPEG XL when
     this install has ``imagecodecs`` (about 23 KB at 256x144), else 16-bit zstd (about 74 KB)."""
-    from silica_core.wire import codecs
+    from silica_protocol.wire import codecs
 
     return {"glass_prob": "png8", "depth_map": "jxl12" if codecs.imagecodecs is not None else "u16.zst"}
 

@@ -19,7 +19,7 @@ from typing import Any, Optional, Sequence, Union
 import numpy as np
 from PIL import Image
 
-from silica_core.wire import codecs
+from silica_protocol.wire import codecs
 
 ImageInput = Union[str, os.PathLike, bytes, bytearray, memoryview, np.ndarray, Image.Image]
 DepthInput = Union[str, os.PathLike, bytes, bytearray, memoryview, np.ndarray]

@@ -31,7 +31,7 @@ import httpx
 import numpy as np
 import orjson
 
-from silica_core import wire
+from silica_protocol import wire
 
 from .sdk import AsyncSilicaClient, PreparedRequest, build_predict_request
 

@@ -1,6 +1,6 @@
 """Typed results: what ``predict`` returns and what a stream yields, with decoded numpy arrays.
 
-Decoded arrays (``silica_core.wire``): ``mask`` bool ``[H, W]``; ``glass_prob`` and ``disparity``
+Decoded arrays (``silica_protocol.wire``): ``mask`` bool ``[H, W]``; ``glass_prob`` and ``disparity``
 float32 ``[H, W]`` in [0, 1]; ``aligned_depth`` and ``fused_depth`` float32 ``[H, W]`` metres with NaN
 invalid; ``points`` float32 ``[N, 3]`` metres in the camera optical frame.
 """
@@ -14,8 +14,8 @@ from typing import Any, Optional
 
 import numpy as np
 
-from silica_core import wire
-from silica_core.maths.geometry import Alignment
+from silica_protocol import wire
+from silica_protocol.maths.geometry import Alignment
 
 
 def _f(v: Any) -> float:

@@ -16,9 +16,9 @@ from typing import Any, Callable, Optional, Union
 import httpx
 import orjson
 
-from silica_core import wire
-from silica_core.errors import InputError
-from silica_core.wire.options import PredictFields
+from silica_protocol import wire
+from silica_protocol.errors import InputError
+from silica_protocol.wire.options import PredictFields
 
 from . import inputs as _in
 from .errors import ConnectionFailed, SilicaClientError, error_for

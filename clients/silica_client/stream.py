@@ -36,10 +36,10 @@ from typing import Any, Callable, Optional
 import numpy as np
 import orjson
 
-from silica_core import wire
-from silica_core.errors import InputError
-from silica_core.wire import codecs
-from silica_core.wire.options import StreamConfig
+from silica_protocol import wire
+from silica_protocol.errors import InputError
+from silica_protocol.wire import codecs
+from silica_protocol.wire.options import StreamConfig
 
 from . import inputs as _in
 from .errors import SilicaClientError
@@ -134,7 +134,7 @@ class AsyncStream:
         self._image_size = "model" if edge_fusion else image_size
         self._edge = None
         if edge_fusion:  # kept here: the service sees the downsized image only
-            from silica_core.maths.geometry import Intrinsics
+            from silica_protocol.maths.geometry import Intrinsics
 
             k = _in.intrinsics_list(intrinsics) if intrinsics is not None else None
             self._edge = {"intrinsics": Intrinsics(*k) if k else None, "fusion": fusion or "replace",
@@ -147,7 +147,7 @@ class AsyncStream:
         self._depth_scale = _in.resolve_depth_scale(depth_units, depth_scale)
         if self._depth_scale is not None:
             config["depth_scale"] = 1000.0 if depth_units is not None else self._depth_scale
-        try:  # the service's own declaration of the config (silica_core.wire.options): bad values fail here
+        try:  # the service's own declaration of the config (silica_protocol.wire.options): bad values fail here
             self.config: dict[str, Any] = StreamConfig.parse(config).to_message()
         except InputError as exc:
             raise ValueError(f"{exc} [{exc.code}]") from exc

@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     args = cmd_parser.parse_args(rest)
     logging.basicConfig(level=logging.DEBUG if known.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from silica_core.errors import SilicaError
+    from silica_protocol.errors import SilicaError
 
     try:
         return int(module.run(args) or 0)

@@ -11,8 +11,8 @@ from silica_core.cli.model_args import add_model_arguments
 
 
 def configure(p):
-    from silica_core.ros.bag import COPY_MODES, DEFAULT_SLOP_S
-    from silica_core.ros.frames import OUTPUTS
+    from silica_protocol.ros.bag import COPY_MODES, DEFAULT_SLOP_S
+    from silica_protocol.ros.frames import OUTPUTS
 
     p.add_argument("input", metavar="IN", help="rosbag2 directory (sqlite3 or MCAP), .mcap file, or ROS 1 .bag")
     p.add_argument("output", metavar="OUT", help="new rosbag2 directory to write (MCAP); must not exist")
@@ -46,20 +46,21 @@ def configure(p):
 
 
 def _backend(args, outputs):
-    from silica_core.ros.backends import LocalBackend, ServiceBackend
-
     if args.url:
+        from silica_client.ros.backend import ServiceBackend
+
         return ServiceBackend(args.url, api_key=args.api_key, outputs=outputs, fusion=args.fusion,
                               image_encoding=args.image_encoding, timeout=args.timeout)
     from silica_core.cli.model_args import load_pipeline
+    from silica_core.local_backend import LocalBackend
 
     return LocalBackend(load_pipeline(args), fusion=args.fusion)
 
 
 def run(args) -> int:
-    from silica_core.errors import InputError
-    from silica_core.ros.bag import BagJob, BagOptions
-    from silica_core.ros.frames import check_outputs
+    from silica_protocol.errors import InputError
+    from silica_protocol.ros.bag import BagJob, BagOptions
+    from silica_protocol.ros.frames import check_outputs
 
     outputs = check_outputs(args.outputs)
     if args.point_stride < 1:

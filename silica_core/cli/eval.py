@@ -22,8 +22,8 @@ def configure(p):
 def run(args) -> int:
     from pathlib import Path
 
+    from silica_core.datasets import open_records
     from silica_core.evaluation.evaluate import EvalOptions, evaluate_records, write_result
-    from silica_core.training.datasets import open_records
     pipe = load_pipeline(args)
     opts = EvalOptions(min_depth=args.min_depth, max_depth=args.max_depth, grid_images=args.grid_images,
                        eigen_crop=args.eigen_crop)

@@ -11,8 +11,8 @@ import struct
 from collections import Counter
 from pathlib import Path
 
-from silica_core import wire
 from silica_core.cli.model_args import add_model_arguments
+from silica_protocol import wire
 
 
 def configure(p):

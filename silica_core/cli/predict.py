@@ -26,12 +26,12 @@ def configure(p):
 def run(args) -> int:
     import numpy as np
 
-    from silica_core.errors import InputError
     from silica_core.evaluation.visualize import colorize_depth, colorize_disparity, overlay_mask
-    from silica_core.maths.frame import check_sensor_depth, process_frame
-    from silica_core.maths.geometry import Intrinsics, points_colors, write_ply
-    from silica_core.wire.codecs import encode_depth_png16, encode_mask_png1, encode_png_rgb, encode_prob_png8
-    from silica_core.wire.io import read_depth, read_image
+    from silica_protocol.errors import InputError
+    from silica_protocol.maths.frame import check_sensor_depth, process_frame
+    from silica_protocol.maths.geometry import Intrinsics, points_colors, write_ply
+    from silica_protocol.wire.codecs import encode_depth_png16, encode_mask_png1, encode_png_rgb, encode_prob_png8
+    from silica_protocol.wire.io import read_depth, read_image
 
     depths = args.depth or []
     if depths and len(depths) != len(args.images):

@@ -19,8 +19,8 @@ def configure(p):
 def run(args) -> int:
     import time
 
-    from silica_core.errors import InputError
     from silica_core.training.synth import write_split
+    from silica_protocol.errors import InputError
 
     if args.count < 1:
         raise InputError("--count must be >= 1")

@@ -1,7 +1,7 @@
 """Dataset evaluation with the paper's protocol (tables I, II, III).
 
 - Table I, segmentation: per-image glass-class IoU and mean IoU over {background, glass}
-  (:mod:`silica_core.maths.metrics`), averaged over images with a ground-truth mask; also the same average
+  (:mod:`silica_protocol.maths.metrics`), averaged over images with a ground-truth mask; also the same average
   over the images that contain glass (negatives predicted clean score 1.0 and flatter the first), the
   pooled all-pixel glass IoU and the share of glass-free images predicted clean.
 - Table II, depth: the predicted affine-invariant disparity is least-squares aligned to the
@@ -27,8 +27,8 @@ from typing import Optional
 
 import numpy as np
 
-from silica_core.maths.geometry import DEFAULT_MIN_POINTS, aligned_depth, fit_scale_shift, fuse_depth
-from silica_core.maths.metrics import (
+from silica_protocol.maths.geometry import DEFAULT_MIN_POINTS, aligned_depth, fit_scale_shift, fuse_depth
+from silica_protocol.maths.metrics import (
     DepthAccumulator,
     SegmentationAccumulator,
     depth_scores,
@@ -127,7 +127,7 @@ def evaluate_records(pipe, records, *, options: EvalOptions | None = None, progr
     """Predict every record with ``pipe`` and score it; optionally save a picture grid."""
     from tqdm import tqdm
 
-    from silica_core.training.datasets import load_item
+    from silica_core.datasets import load_item
 
     opt = options or EvalOptions()
     seg = SegmentationAccumulator()

@@ -344,7 +344,7 @@ def accelerate_pipeline(pipe, *, compile: bool = False, cuda_graphs: bool = Fals
     for autotuned GEMM / convolution kernels.
     """
     if pipe.profile.family != "silica":
-        from silica_core.errors import ModelLoadError
+        from silica_protocol.errors import ModelLoadError
 
         raise ModelLoadError(f"the accelerated forward computes the silica family's step only; a "
                              f"{pipe.profile.family} checkpoint runs on the pipeline's own forward")

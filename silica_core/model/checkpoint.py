@@ -9,7 +9,7 @@ import os
 from pathlib import Path
 from typing import Optional
 
-from silica_core.errors import ModelLoadError
+from silica_protocol.errors import ModelLoadError
 
 #: The embedded default checkpoint shipped inside the package.
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "weights" / "default"

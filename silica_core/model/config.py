@@ -6,7 +6,7 @@ import json
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
-from silica_core.errors import ModelLoadError
+from silica_protocol.errors import ModelLoadError
 
 SEGMENTATION_PROMPT = "predict glass segmentation"
 DEPTH_PROMPT = "predict depth map"

@@ -28,13 +28,13 @@ import torch
 import torch.nn.functional as F
 from PIL import ExifTags, Image, ImageOps
 
-from silica_core import jit
-from silica_core.errors import InputError, ModelLoadError, SilicaError
-from silica_core.maths.resize import enlarge
 from silica_core.model.checkpoint import DEFAULT_MODEL_DIR, check_modules, resolve_source, weight_variant
 from silica_core.model.config import SilicaConfig
 from silica_core.model.profile import CheckpointProfile, resolve_profile
-from silica_core.wire.codecs import pil_to_rgb_array
+from silica_protocol import jit
+from silica_protocol.errors import InputError, ModelLoadError, SilicaError
+from silica_protocol.maths.resize import enlarge
+from silica_protocol.wire.codecs import pil_to_rgb_array
 
 __all__ = ["SilicaPipeline", "SilicaOutput", "Prediction", "PreparedImage", "RawMaps", "DEFAULT_MODEL_DIR",
            "resolve_source", "check_load_args", "profile_from_config", "encode_prompts"]
@@ -547,7 +547,7 @@ class SilicaPipeline:
 
     @property
     def map_resize(self) -> str:
-        """How :meth:`finish` enlarges a map to the input size (``silica_core.maths.resize.enlarge``'s mode)."""
+        """How :meth:`finish` enlarges a map to the input size (``silica_protocol.maths.resize.enlarge``'s mode)."""
         return "nearest-exact" if self.profile.resize_output == "nearest-exact" else "bilinear"
 
     def _resize_back(self, maps: torch.Tensor, prepared: PreparedImage) -> torch.Tensor:
@@ -569,7 +569,7 @@ class SilicaPipeline:
         """Unpad and resize raw maps back to the input size (CPU, thread-safe).
 
         ``at="model"``: the maps at the model's resolution (unpadded, not resized) when that is no larger
-        than the input; ``silica_core.maths.resize.enlarge(maps, input size, self.map_resize)``, then the
+        than the input; ``silica_protocol.maths.resize.enlarge(maps, input size, self.map_resize)``, then the
         clamp and the mask threshold, gives what ``at="input"`` gives (within 1e-5).
         ``mask_threshold``: glass where ``glass_prob > mask_threshold``, in (0, 1); None = the checkpoint's
         (:attr:`CheckpointProfile.mask_threshold`)."""
@@ -582,7 +582,7 @@ class SilicaPipeline:
         if at == "model" and enlarging:
             both = np.clip(small[0].numpy(), 0.0, 1.0)
         elif enlarging and small.dtype == torch.float32 and (jit.AVAILABLE or self.map_resize == "nearest-exact"):
-            # torch's values without a torch kernel on a service thread (silica_core.maths.resize): bilinear by
+            # torch's values without a torch kernel on a service thread (silica_protocol.maths.resize): bilinear by
             # the compiled pass, at a quarter of torch's CPU; nearest-exact by numpy's indexing
             both = enlarge(small[0].numpy(), (H, W), self.map_resize)
             np.clip(both, 0.0, 1.0, out=both)

@@ -31,8 +31,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Optional
 
-from silica_core.errors import ModelLoadError
 from silica_core.model.config import DEPTH_PROMPT, SEGMENTATION_PROMPT
+from silica_protocol.errors import ModelLoadError
 
 FAMILIES = ("silica", "lotus-d", "marigold")
 TASKS = ("segmentation", "depth")

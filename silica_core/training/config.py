@@ -7,7 +7,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Optional
 
-from silica_core.errors import InputError
+from silica_protocol.errors import InputError
 
 
 @dataclass

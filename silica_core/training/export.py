@@ -9,11 +9,11 @@ from pathlib import Path
 
 import torch
 
-from silica_core.errors import InputError
 from silica_core.model.config import SilicaConfig
 from silica_core.training.config import TrainConfig
 from silica_core.training.state import latest_state
 from silica_core.training.step import Conditioning
+from silica_protocol.errors import InputError
 
 
 def build_pipeline(unet, vae, cond: Conditioning, config: SilicaConfig, device):

@@ -15,7 +15,7 @@ Per sample (:class:`SynthSample`), at ``H x W``:
 - ``background_depth``: ``[H, W]`` float32 metres, the first opaque surface (what lies behind glass);
 - ``sensor_depth``: ``[H, W]`` float32 metres, NaN invalid: a simulated RGB-D reading that sees
   through glass (or drops out on it), with holes, depth-dependent noise and millimetre quantisation;
-- ``intrinsics``: :class:`~silica_core.maths.geometry.Intrinsics` (camera optical frame, +z forward).
+- ``intrinsics``: :class:`~silica_protocol.maths.geometry.Intrinsics` (camera optical frame, +z forward).
 
 Depth is the camera-frame z (not the ray length), as RGB-D cameras report it.
 """
@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from silica_core.errors import InputError
-from silica_core.maths.geometry import Intrinsics
+from silica_protocol.errors import InputError
+from silica_protocol.maths.geometry import Intrinsics
 
 _EPS = 1e-9
 
@@ -576,7 +576,7 @@ def render(seed: int, *, height: int = 192, width: int = 256, glass: bool | None
 def write_sample(root: str | Path, name: str, s: SynthSample) -> None:
     """Write one sample in the folder format: images/, masks/, depth/, background_depth/,
     sensor_depth/ (16-bit PNG, millimetres, 0 = invalid) and intrinsics/NAME.json."""
-    from silica_core.wire.codecs import encode_depth_png16, encode_mask_png1, encode_png_rgb
+    from silica_protocol.wire.codecs import encode_depth_png16, encode_mask_png1, encode_png_rgb
 
     root = Path(root)
     for sub in ("images", "masks", "depth", "background_depth", "sensor_depth", "intrinsics"):

@@ -143,7 +143,7 @@ def _resume(run: Run, u: UNetStage, summary: dict) -> tuple[int, list]:
 
 
 def _val_records(cfg: TrainConfig) -> list:
-    from silica_core.training.datasets import open_records
+    from silica_core.datasets import open_records
 
     return open_records(cfg.val_data)[: cfg.val_samples] if cfg.val_data else []
 

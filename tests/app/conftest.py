@@ -10,7 +10,7 @@ from fastapi.testclient import TestClient
 from service_helpers import Loopback, make_settings, wait_ready
 
 from app.main import create_app
-from silica_core.wire import codecs
+from silica_protocol.wire import codecs
 
 
 @pytest.fixture(scope="session")

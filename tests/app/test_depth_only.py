@@ -10,10 +10,10 @@ from fastapi.testclient import TestClient
 from service_helpers import make_settings, wait_ready
 
 from app.main import create_app
-from silica_core import wire
 from silica_core.model.factory import build_marigold_checkpoint
 from silica_core.model.pipeline import SilicaPipeline
-from silica_core.wire import codecs
+from silica_protocol import wire
+from silica_protocol.wire import codecs
 
 
 @pytest.fixture(scope="module")

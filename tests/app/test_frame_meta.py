@@ -9,7 +9,7 @@ import struct
 import orjson
 import pytest
 
-from silica_core import wire
+from silica_protocol import wire
 
 
 def _model_calls(client) -> float:

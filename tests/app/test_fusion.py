@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from silica_core import wire
-from silica_core.wire import codecs
+from silica_protocol import wire
+from silica_protocol.wire import codecs
 
 
 @pytest.fixture(scope="module")

@@ -13,8 +13,8 @@ from fastapi.testclient import TestClient
 from service_helpers import ProxyPipeline, make_settings, wait_ready
 
 from app.main import create_app
-from silica_core import wire
-from silica_core.wire import codecs
+from silica_protocol import wire
+from silica_protocol.wire import codecs
 
 
 def post(client, image, depth=None, headers=None, **fields):

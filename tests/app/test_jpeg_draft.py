@@ -16,9 +16,9 @@ from PIL import Image
 from app.metrics import Metrics
 from app.service import FrameOptions, Service
 from app.settings import Settings
-from silica_core.errors import InputError
 from silica_core.model.pipeline import DRAFT_MARGIN
-from silica_core.wire.codecs import decode_image
+from silica_protocol.errors import InputError
+from silica_protocol.wire.codecs import decode_image
 
 ROOT = Path(__file__).resolve().parents[2]
 

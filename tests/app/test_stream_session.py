@@ -20,7 +20,7 @@ from starlette.websockets import WebSocketDisconnect
 from test_ws_stream import frame, receive, start
 
 from app.main import create_app
-from silica_core import wire
+from silica_protocol import wire
 
 NO_TAGS = {"seq": None, "frame_id": None, "stamp": None}
 

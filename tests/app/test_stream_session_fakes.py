@@ -23,9 +23,9 @@ from app.metrics import Metrics
 from app.scheduler import Cancelled, DeadlineExceeded, Superseded
 from app.service import FrameOptions
 from app.stream import StreamSession, parse_config
-from silica_core import wire
-from silica_core.errors import InputError, SilicaError
 from silica_core.model.pipeline import ResourceExhaustedError
+from silica_protocol import wire
+from silica_protocol.errors import InputError, SilicaError
 
 BOUND_S = 10.0
 

@@ -78,7 +78,7 @@ def test_web_demo_renders_a_real_photo(pipeline, loopback, data, tmp_path):
             page.click("#downloads a[download='fused_depth_mm.png']")
         saved = tmp_path / "fused_depth_mm.png"
         dl.value.save_as(saved)
-        from silica_core.wire.codecs import decode_depth_png16
+        from silica_protocol.wire.codecs import decode_depth_png16
 
         assert decode_depth_png16(saved.read_bytes()).shape == (720, 1280)
         shot = tmp_path / "web_demo.png"

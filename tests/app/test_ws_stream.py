@@ -13,8 +13,8 @@ from service_helpers import ProxyPipeline, make_settings, metric, wait_ready, wa
 from starlette.websockets import WebSocketDisconnect
 
 from app.main import create_app
-from silica_core import wire
-from silica_core.wire import codecs
+from silica_protocol import wire
+from silica_protocol.wire import codecs
 
 
 def frame(seq, image, depth=None, **extra):

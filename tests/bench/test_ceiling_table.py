@@ -51,7 +51,7 @@ def test_the_raw_client_frames_a_valid_multipart_request():
         r = c.post("/v1/predict", content=body, headers={"Accept": "application/x-silica",
                                                            "Content-Type": f"multipart/form-data; boundary={bench.BOUNDARY}"})
     assert r.status_code == 200 and r.content.startswith(b"SLC1"), r.text[:300]
-    from silica_core import wire
+    from silica_protocol import wire
 
     head, blobs = wire.unpack(r.content)
     assert set(head["outputs"]) == {"mask", "fused_depth"} and head["outputs"]["fused_depth"]["shape"] == [480, 640]

@@ -17,8 +17,8 @@ from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
 from starlette.routing import Route
 
-from silica_core import wire
-from silica_core.wire import codecs
+from silica_protocol import wire
+from silica_protocol.wire import codecs
 
 
 class ContractServer:

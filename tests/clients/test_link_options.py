@@ -15,8 +15,8 @@ from app.testing.loopback import LoopbackServer
 from app.testing.pipeline_proxy import ProxyPipeline
 from silica_client import SilicaClient
 from silica_client.stream import AsyncStream
-from silica_core.maths.geometry import Intrinsics, backproject
-from silica_core.wire import codecs
+from silica_protocol.maths.geometry import Intrinsics, backproject
+from silica_protocol.wire import codecs
 
 H, W = 120, 160
 K = (150.0, 150.0, 80.0, 60.0)
@@ -173,7 +173,7 @@ def test_edge_fusion_sends_only_the_downsized_image(served, frame):
 
     ev, model = asyncio.run(run())
     assert ev.ok and ev.result.fused_depth.shape == (H, W)
-    from silica_core import wire
+    from silica_protocol import wire
 
     header, blobs = wire.unpack(sizes[0], magic=wire.FRAME_MAGIC)
     assert set(blobs) == {"image"}  # the depth never crossed the link

@@ -15,7 +15,7 @@ from expected_depth import K, check, expected, glass_scene
 from app.testing.pipeline_proxy import ProxyPipeline
 from silica_client import AsyncSilicaClient, AuthError, BadRequestError, RetryPolicy, ServiceUnavailable, SilicaClient
 from silica_client.asgi import SyncASGITransport, lifespan
-from silica_core.wire.io import read_depth, read_image
+from silica_protocol.wire.io import read_depth, read_image
 
 TUM_K = (525.0, 525.0, 319.5, 239.5)
 

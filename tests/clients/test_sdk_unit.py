@@ -21,7 +21,7 @@ from silica_client import (
 )
 from silica_client.asgi import SyncASGITransport
 from silica_client.retry import parse_retry_after
-from silica_core.wire import codecs
+from silica_protocol.wire import codecs
 
 RNG = np.random.default_rng(0)
 IMG = RNG.integers(0, 256, size=(48, 64, 3), dtype=np.uint8)
@@ -257,7 +257,7 @@ def test_retryable_comes_from_the_server_flag_else_the_status():
 def test_a_connection_dropped_mid_answer_is_retried(dropped):
     """A replica killed behind nginx can cut a response short: predict is idempotent, so the SDK tries
     again (it used to raise httpx's error straight to the caller)."""
-    from silica_core import wire
+    from silica_protocol import wire
 
     calls = []
 

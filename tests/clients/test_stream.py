@@ -14,7 +14,7 @@ from PIL import Image
 from app.testing.loopback import LoopbackServer, free_port
 from silica_client import AsyncSilicaClient, SilicaClient
 from silica_client.stream import StreamConfigError
-from silica_core.wire.io import read_depth, read_image
+from silica_protocol.wire.io import read_depth, read_image
 
 
 @pytest.fixture(scope="module")

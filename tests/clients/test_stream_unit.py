@@ -28,8 +28,8 @@ from silica_client.stream import (
     _tags,
     ws_url,
 )
-from silica_core import wire
-from silica_core.wire import codecs
+from silica_protocol import wire
+from silica_protocol.wire import codecs
 
 BOUND_S = 10.0
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from silica_core import jit
+from silica_protocol import jit
 
 
 @pytest.fixture(params=["compiled", "numpy"])

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from silica_core.errors import ModelLoadError
 from silica_core.model import checkpoint
 from silica_core.model.factory import build_checkpoint, build_lotus_d_checkpoint, build_marigold_checkpoint
 from silica_core.model.pipeline import SilicaPipeline, encode_prompts
 from silica_core.model.profile import resolve_profile
+from silica_protocol.errors import ModelLoadError
 
 
 @pytest.fixture(scope="module")

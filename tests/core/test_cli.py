@@ -28,7 +28,7 @@ def test_predict_on_real_cleargrasp_frame_writes_everything(tmp_path, shared_dat
     glass, and the point cloud of the fused depth with the image's colours."""
     from expected_depth import expected
 
-    from silica_core.wire import codecs
+    from silica_protocol.wire import codecs
 
     f = manifest["glass_gt"]["frames"]["080"]
     k = manifest["glass_gt"]["intrinsics"]

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from silica_core.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError
-from silica_core.wire import codecs
+from silica_protocol.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError
+from silica_protocol.wire import codecs
 
 
 def _png(img: Image.Image, **kw) -> bytes:

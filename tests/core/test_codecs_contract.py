@@ -1,4 +1,4 @@
-"""The codecs (silica_core/wire/codecs.py) through their public functions: what every image mode decodes to,
+"""The codecs (protocol/silica_protocol/wire/codecs.py) through their public functions: what every image mode decodes to,
 the reduced-scale JPEG decode, integer depth units and their limits, the JPEG XL size header (bare and in
 its container), masks, probabilities, COCO RLE and .npy, and every refusal word for word. Expected values
 are worked out here from the inputs; pycocotools and imagecodecs are the independent references where
@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from silica_core.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError
-from silica_core.wire import codecs
+from silica_protocol.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError
+from silica_protocol.wire import codecs
 
 ic = codecs.imagecodecs  # the server extra's libpng / libjxl (the tests run on it)
 
@@ -838,7 +838,7 @@ def test_jxl16_depth_takes_its_effort():
 def test_integer_depth_can_stay_in_its_units():
     """``keep_units``: an 8/16-bit payload comes back as the very units with their scale (the service fuses
     on them); wider or signed integers and floats come back as metres as before."""
-    from silica_core.maths.units import UnitDepth
+    from silica_protocol.maths.units import UnitDepth
 
     mm = np.array([[0, 1500, 65535]], np.uint16)
     for arr in (mm, mm.astype(np.uint8), mm.reshape(1, 3, 1)):

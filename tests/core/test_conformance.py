@@ -32,9 +32,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from silica_core.errors import ModelLoadError
 from silica_core.model.factory import build_lotus_d_checkpoint, build_marigold_checkpoint
 from silica_core.model.pipeline import SilicaPipeline
+from silica_protocol.errors import ModelLoadError
 
 SIZES = [(131, 200), (97, 64), (48, 80), (61, 61)]
 TOL = 1e-4

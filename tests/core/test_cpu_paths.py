@@ -15,12 +15,12 @@ import pytest
 import torch
 from PIL import Image
 
-from silica_core import wire
-from silica_core.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError
-from silica_core.maths import geometry as g
-from silica_core.maths.frame import check_sensor_depth
-from silica_core.maths.units import UnitDepth
-from silica_core.wire import codecs
+from silica_protocol import wire
+from silica_protocol.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError
+from silica_protocol.maths import geometry as g
+from silica_protocol.maths.frame import check_sensor_depth
+from silica_protocol.maths.units import UnitDepth
+from silica_protocol.wire import codecs
 
 pytestmark = pytest.mark.usefixtures("cpu_path")  # each test on the compiled loops and on numpy's
 

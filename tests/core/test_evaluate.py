@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 
-from silica_core.errors import InputError
+from silica_core.datasets import cleargrasp_records, folder_records, load_item, open_records
 from silica_core.evaluation.evaluate import evaluate_records, glass_region_scores
 from silica_core.model.pipeline import Prediction, SilicaOutput
-from silica_core.training.datasets import cleargrasp_records, folder_records, load_item, open_records
-from silica_core.wire.codecs import encode_depth_png16, encode_mask_png1, encode_png_rgb
+from silica_protocol.errors import InputError
+from silica_protocol.wire.codecs import encode_depth_png16, encode_mask_png1, encode_png_rgb
 
 H, W = 40, 60
 
@@ -172,7 +172,7 @@ def test_unknown_dataset_is_refused(tmp_path):
 
 def test_eigen_crop_scores_only_inside_the_crop(tmp_path):
     from silica_core.evaluation.evaluate import EvalOptions
-    from silica_core.maths.metrics import EIGEN_CROP, eigen_crop_mask
+    from silica_protocol.maths.metrics import EIGEN_CROP, eigen_crop_mask
 
     gt = np.full((480, 640), 3.0, np.float32)
     gt[:, 320:] = 5.0

@@ -1,4 +1,4 @@
-"""Per-frame post-processing (silica_core/maths/frame.py): which sensor depths are refused and why, what is
+"""Per-frame post-processing (protocol/silica_protocol/maths/frame.py): which sensor depths are refused and why, what is
 made invalid, and what ``process_frame`` hands back for each combination of inputs. Expectations are
 computed here from the inputs (numpy least squares, the pinhole model), not with the module's helpers."""
 
@@ -7,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from silica_core.errors import InputError
-from silica_core.maths.frame import MAX_SENSOR_DEPTH_M, MIN_SENSOR_DEPTH_M, check_sensor_depth, process_frame
-from silica_core.maths.geometry import Intrinsics
+from silica_protocol.errors import InputError
+from silica_protocol.maths.frame import MAX_SENSOR_DEPTH_M, MIN_SENSOR_DEPTH_M, check_sensor_depth, process_frame
+from silica_protocol.maths.geometry import Intrinsics
 
 H, W = 12, 16
 

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from silica_core.errors import InputError
-from silica_core.maths import geometry as g
+from silica_protocol.errors import InputError
+from silica_protocol.maths import geometry as g
 
 
 def test_fit_matches_numpy_lstsq(rng):
@@ -111,7 +111,7 @@ def test_intrinsics_parse_and_checks():
 def test_cleargrasp_fusion_beats_raw_sensor_inside_glass(shared_data, manifest):
     """With the GT mask as glass mask and GT disparity as prediction, the fused depth is closer to
     the ground truth inside the mask than the raw sensor is (the failure the project fixes)."""
-    from silica_core.wire.io import read_depth, read_mask
+    from silica_protocol.wire.io import read_depth, read_mask
 
     for fid, f in manifest["glass_gt"]["frames"].items():
         gt = read_depth(shared_data / f["depth_gt"])
@@ -134,7 +134,7 @@ def test_cleargrasp_fusion_beats_raw_sensor_inside_glass(shared_data, manifest):
 
 def test_depth_space_fit_targets_metres_and_inverts_nothing():
     """A depth model (Marigold, Lotus-D v1): fit s * d + t = D, aligned depth = s * d + t."""
-    from silica_core.maths.geometry import aligned_depth, fit_scale_shift
+    from silica_protocol.maths.geometry import aligned_depth, fit_scale_shift
 
     rng = np.random.default_rng(3)
     d_hat = rng.uniform(0.1, 0.9, (40, 50)).astype(np.float32)
@@ -152,7 +152,7 @@ def test_depth_space_fit_targets_metres_and_inverts_nothing():
 
 
 def test_fusion_without_a_mask_keeps_every_reading_and_fills_holes():
-    from silica_core.maths.geometry import fuse_depth, recover_glass_depth
+    from silica_protocol.maths.geometry import fuse_depth, recover_glass_depth
 
     sensor = np.full((20, 20), 2.0, np.float32)
     sensor[5:8, 5:8] = np.nan
@@ -169,7 +169,7 @@ def test_fusion_without_a_mask_keeps_every_reading_and_fills_holes():
 
 
 def test_alignment_round_trips_through_its_document():
-    from silica_core.maths.geometry import Alignment
+    from silica_protocol.maths.geometry import Alignment
 
     for al in (Alignment(2.0, 0.5, 123, 0.01, True, None, "depth"),
                Alignment(float("nan"), float("nan"), 3, float("nan"), False, "too few", "disparity")):
@@ -181,7 +181,7 @@ def test_alignment_round_trips_through_its_document():
 def test_fusion_modes_replace_and_fill_and_their_counts():
     """replace (the paper's): inside glass the model's depth replaces the sensor; fill: readings inside
     the glass are kept and only the sensor's holes there are filled. The counts add up to the image."""
-    from silica_core.maths.geometry import fuse_depth, fusion_counts
+    from silica_protocol.maths.geometry import fuse_depth, fusion_counts
 
     sensor = np.full((10, 10), 2.0, np.float32)
     sensor[0, :] = np.nan  # a blind row
@@ -203,7 +203,7 @@ def test_fusion_modes_replace_and_fill_and_their_counts():
 
 
 def test_a_refused_fit_with_fill_keeps_every_reading_inside_the_mask():
-    from silica_core.maths.geometry import recover_glass_depth
+    from silica_protocol.maths.geometry import recover_glass_depth
 
     sensor = np.full((20, 20), 2.0, np.float32)
     mask = np.ones((20, 20), bool)  # all glass: no background to fit on -> refused

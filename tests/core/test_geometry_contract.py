@@ -1,4 +1,4 @@
-"""Metric depth for glass (silica_core/maths/geometry.py) through its public functions, on small cases
+"""Metric depth for glass (protocol/silica_protocol/maths/geometry.py) through its public functions, on small cases
 whose answers are worked out here (numpy least squares, the pinhole model written out): every refusal and
 its message, the boundaries (the minimum number of points, positive scale, the principal point on the
 image's edge, max_depth), the alignment document both ways, fusion and its counts, and the PLY bytes."""
@@ -10,8 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from silica_core.errors import InputError
-from silica_core.maths.geometry import (
+from silica_protocol.errors import InputError
+from silica_protocol.maths.geometry import (
     DEFAULT_MIN_POINTS,
     FUSION_MODES,
     Alignment,
@@ -484,7 +484,7 @@ def _exact_scene(sensor_mm: np.ndarray):
 
 
 def test_a_sensor_frame_in_units_fits_fuses_and_counts_like_its_metres():
-    from silica_core.maths.units import UnitDepth
+    from silica_protocol.maths.units import UnitDepth
 
     rng = np.random.default_rng(12)
     h, w = 16, 24

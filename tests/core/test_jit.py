@@ -1,4 +1,4 @@
-"""silica_core.jit: which path runs is decided by importing numba, once, when first asked."""
+"""silica_protocol.jit: which path runs is decided by importing numba, once, when first asked."""
 
 from __future__ import annotations
 
@@ -28,14 +28,14 @@ def test_an_installed_numba_that_does_not_import_counts_as_none(tmp_path):
     out = _run("""
         import sys
         import numpy as np
-        import silica_core.wire, silica_core.maths.geometry
-        from silica_core import jit
+        import silica_protocol.wire, silica_protocol.maths.geometry
+        from silica_protocol import jit
         assert "numba" not in sys.modules  # importing the package imports no numba
         assert jit.AVAILABLE is False
-        from silica_core.maths.resize import enlarge
-        from silica_core.maths.units import UnitDepth
-        from silica_core.maths import geometry as g
-        from silica_core.wire import codecs, png_grey
+        from silica_protocol.maths.resize import enlarge
+        from silica_protocol.maths.units import UnitDepth
+        from silica_protocol.maths import geometry as g
+        from silica_protocol.wire import codecs, png_grey
         assert not png_grey.available()
         units = (np.arange(4800, dtype=np.uint16).reshape(60, 80) % 700 * 5 + 400)
         png = codecs.encode_units_png16(units)

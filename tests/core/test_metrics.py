@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from silica_core.maths import metrics as M
+from silica_protocol.maths import metrics as M
 
 
 def test_glass_iou_and_miou_match_torchmetrics(rng):

@@ -1,4 +1,4 @@
-"""The evaluation metrics (silica_core/maths/metrics.py) on hand-made cases whose answers are worked out
+"""The evaluation metrics (protocol/silica_protocol/maths/metrics.py) on hand-made cases whose answers are worked out
 here: thresholds on both sides, the defaults, empty and degenerate inputs (NaN, no warnings), clipping,
 and what the accumulators report when they saw nothing."""
 
@@ -11,8 +11,8 @@ import warnings
 import numpy as np
 import pytest
 
-from silica_core.errors import InputError
-from silica_core.maths.metrics import (
+from silica_protocol.errors import InputError
+from silica_protocol.maths.metrics import (
     EIGEN_CROP,
     DepthAccumulator,
     DepthScores,
@@ -197,7 +197,7 @@ def test_segmentation_accumulator_without_negatives_or_without_glass():
 
 def test_align_affine_fits_over_ground_truth_closer_than_a_metre():
     # every valid ground truth is used by default: depths between 0 and 1 m too (a table-top scene)
-    from silica_core.maths.metrics import align_affine
+    from silica_protocol.maths.metrics import align_affine
 
     gt = np.array([[0.4, 0.5, 0.8, 2.0]])
     pred = 1.0 / gt * 0.5 + 0.1  # an exact affine disparity
@@ -207,7 +207,7 @@ def test_align_affine_fits_over_ground_truth_closer_than_a_metre():
 
 
 def test_negatives_clean_counts_the_glass_free_images_predicted_glass_free():
-    from silica_core.maths.metrics import SegmentationAccumulator
+    from silica_protocol.maths.metrics import SegmentationAccumulator
 
     acc = SegmentationAccumulator()
     empty = np.zeros((4, 4), bool)

@@ -7,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from silica_core.errors import InputError
-from silica_core.maths import geometry as g
-from silica_core.maths import metrics as M
+from silica_protocol.errors import InputError
+from silica_protocol.maths import geometry as g
+from silica_protocol.maths import metrics as M
 
 
 def test_backprojection_uses_cx_for_columns_and_cy_for_rows_on_a_non_square_image():

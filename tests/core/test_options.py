@@ -1,4 +1,4 @@
-"""Request options are declared once (silica_core.wire.options): parsing, stable error codes, the form
+"""Request options are declared once (silica_protocol.wire.options): parsing, stable error codes, the form
 fields the SDK sends, the OpenAPI schema the service publishes and the docs all come from it."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from silica_core.errors import InputError
-from silica_core.wire.options import FrameFields, PredictFields, StreamConfig, text_field_schema
+from silica_protocol.errors import InputError
+from silica_protocol.wire.options import FrameFields, PredictFields, StreamConfig, text_field_schema
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "api.md"
 

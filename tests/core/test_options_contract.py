@@ -1,14 +1,14 @@
 """What a client reads when an option is refused, and the exact text fields the SDK sends
-(silica_core.wire.options): the messages name the field, say what was expected and echo the value; the
+(silica_protocol.wire.options): the messages name the field, say what was expected and echo the value; the
 form fields round-trip whatever the number."""
 
 from __future__ import annotations
 
 import pytest
 
-from silica_core.errors import InputError
-from silica_core.maths.geometry import Intrinsics
-from silica_core.wire.options import FrameMeta, PredictFields, StreamConfig, text_field_schema
+from silica_protocol.errors import InputError
+from silica_protocol.maths.geometry import Intrinsics
+from silica_protocol.wire.options import FrameMeta, PredictFields, StreamConfig, text_field_schema
 
 
 def refused(model, fields) -> InputError:

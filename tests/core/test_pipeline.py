@@ -6,8 +6,8 @@ import pytest
 import torch
 from PIL import Image
 
-from silica_core.errors import InputError, ModelLoadError
 from silica_core.model.pipeline import SilicaPipeline, resolve_source
+from silica_protocol.errors import InputError, ModelLoadError
 
 
 def _check_prediction(out, i, h, w):

@@ -1,4 +1,4 @@
-"""The fast greyscale PNG reader (silica_core.wire.png_grey) reads what libpng and Pillow read.
+"""The fast greyscale PNG reader (silica_protocol.wire.png_grey) reads what libpng and Pillow read.
 
 The PNGs are written here with every row filter PNG has (a filter written from the specification's
 definition), and libpng and Pillow, not this reader, say what they hold; the real depth frames of
@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from silica_core.errors import CodecError, TooLargeError
-from silica_core.wire import codecs, png_grey
+from silica_protocol.errors import CodecError, TooLargeError
+from silica_protocol.wire import codecs, png_grey
 
 
 def _paeth(a: int, b: int, c: int) -> int:

@@ -1,4 +1,4 @@
-"""silica_core.maths.resize against torch's own ``F.interpolate``, on the compiled path and numpy's.
+"""silica_protocol.maths.resize against torch's own ``F.interpolate``, on the compiled path and numpy's.
 
 The pipeline's ``finish`` enlarges the model's maps with :func:`enlarge` when numba is installed, and a robot
 does it at the edge (``resolution=model``) without torch: both must give torch's maps.
@@ -12,9 +12,9 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from silica_core import jit
-from silica_core.errors import InputError
-from silica_core.maths.resize import enlarge
+from silica_protocol import jit
+from silica_protocol.errors import InputError
+from silica_protocol.maths.resize import enlarge
 
 #: (model size, image size) pairs the service meets: the shipped model's 256 long edge and larger checkpoints'
 #: 768 for 4:3, 16:9 and portrait cameras, a size that is not a multiple of anything, and one equal edge

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from silica_core.errors import InputError
-from silica_core.training.datasets import folder_records, load_item
+from silica_core.datasets import folder_records, load_item
 from silica_core.training.synth import render, split_seed, write_split
+from silica_protocol.errors import InputError
 
 H, W = 48, 64
 

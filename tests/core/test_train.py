@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from silica_core.errors import InputError
-from silica_core.training.datasets import folder_records
+from silica_core.datasets import folder_records
 from silica_core.training.synth import write_split
 from silica_core.training.train import TrainConfig, normalize_disparity, train
+from silica_protocol.errors import InputError
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +97,7 @@ def _scores_by_hand(pipe, records) -> dict:
     """The validation's headline figures computed here with plain numpy from the pipeline's predictions:
     per-image glass IoU; AbsRel after least squares of the disparity to 1 / depth (clipped to 1 mm - 30 m);
     glass-region AbsRel after fitting to the sensor outside the predicted mask and fusing."""
-    from silica_core.training.datasets import load_item
+    from silica_core.datasets import load_item
 
     ious, rels, glass_rels = [], [], []
     for r in records:

@@ -1,4 +1,4 @@
-"""Depth kept as integer units (silica_core/maths/units.py): every conversion it skips gives what the float
+"""Depth kept as integer units (protocol/silica_protocol/maths/units.py): every conversion it skips gives what the float
 path gives, bit for bit, and every check it makes refuses what the float path refuses."""
 
 from __future__ import annotations
@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from silica_core.errors import InputError
-from silica_core.maths import geometry as g
-from silica_core.maths.frame import check_sensor_depth, process_frame
-from silica_core.maths.units import FusedDepth, UnitDepth, depth_to_units, unit_metres, units_to_metres
-from silica_core.wire import codecs, decode_output, encode_output
+from silica_protocol.errors import InputError
+from silica_protocol.maths import geometry as g
+from silica_protocol.maths.frame import check_sensor_depth, process_frame
+from silica_protocol.maths.units import FusedDepth, UnitDepth, depth_to_units, unit_metres, units_to_metres
+from silica_protocol.wire import codecs, decode_output, encode_output
 
 pytestmark = pytest.mark.usefixtures("cpu_path")  # each test on the compiled loops and on numpy's
 

@@ -3,8 +3,8 @@ import struct
 import numpy as np
 import pytest
 
-from silica_core import wire
-from silica_core.errors import CodecError, InputError
+from silica_protocol import wire
+from silica_protocol.errors import CodecError, InputError
 
 
 def _sample(output, rng):

@@ -1,4 +1,4 @@
-"""The wire contract word for word (silica_core/wire/__init__.py): each output's metadata in each encoding,
+"""The wire contract word for word (protocol/silica_protocol/wire/__init__.py): each output's metadata in each encoding,
 the default encodings, what a model can give, the JSON / msgpack / binary result documents, the PLY and
 container parsers on malformed input, and the exact error each refusal carries. The round trips of every
 (output, encoding) pair are tests/core/test_wire.py."""
@@ -14,10 +14,10 @@ import numpy as np
 import orjson
 import pytest
 
-from silica_core import wire
-from silica_core.errors import CodecError, InputError
-from silica_core.maths.geometry import ply_bytes
-from silica_core.wire import codecs
+from silica_protocol import wire
+from silica_protocol.errors import CodecError, InputError
+from silica_protocol.maths.geometry import ply_bytes
+from silica_protocol.wire import codecs
 
 #: the metadata each encoding adds (besides encoding and shape), per the table in docs/api.md
 EXTRA = {"png1": {"dtype": "bool"}, "rle": {"dtype": "bool"}, "u8.zst": {"dtype": "uint8"},

@@ -19,7 +19,7 @@ import orjson
 import pytest
 
 from app.testing.corpus import H, W, check_response, frame, http_cases, jpeg, png, send_case
-from silica_core import wire
+from silica_protocol import wire
 
 from .conftest import five_xx
 

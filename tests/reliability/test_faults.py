@@ -22,7 +22,7 @@ from PIL import Image
 
 from app.testing.corpus import H, W, _multipart_bytes, _save, frame, png
 from app.testing.loopback import LoopbackServer as Loopback
-from silica_core import wire
+from silica_protocol import wire
 
 from .conftest import make_app
 

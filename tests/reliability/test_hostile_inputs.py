@@ -62,7 +62,7 @@ def test_ws_case(client, case):
         ws.send_bytes(frame(png(), seq=42))
         msg = ws.receive()
         assert msg.get("bytes") is not None, msg
-        from silica_core import wire
+        from silica_protocol import wire
 
         head, blobs = wire.unpack(msg["bytes"])
         assert head["type"] == "result" and head["seq"] == 42 and head["outputs"]["mask"]["shape"] == [H, W]

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from silica_core.ros import frames
+from silica_protocol.ros import frames
 
 PKG = Path(__file__).resolve().parents[2] / "clients" / "ros2"
 NODE = PKG / "silica_ros" / "node.py"
@@ -46,7 +46,7 @@ def test_package_xml_declares_every_ros_package_the_node_and_launch_file_import(
     assert root.get("format") == "3" and root.findtext("name") == "silica_ros"
     assert root.find("export/build_type").text == "ament_python"
     depends = {e.text for e in root.iter("exec_depend")}
-    plain_python = {"__future__", "array", "os", "silica_core"}
+    plain_python = {"__future__", "array", "os", "silica_protocol", "silica_client"}
     imported = (_imports(NODE) | _imports(LAUNCH)) - plain_python
     assert imported == {"rclpy", "message_filters", "builtin_interfaces", "diagnostic_msgs", "sensor_msgs", "std_msgs",
                         "launch", "launch_ros", "ament_index_python"}

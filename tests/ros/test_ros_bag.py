@@ -16,10 +16,11 @@ import pytest
 import ros_helpers as rh
 from ros_helpers import PROCESSING
 
+from silica_client.ros.backend import ServiceBackend
 from silica_core.cli import main
-from silica_core.errors import InputError
-from silica_core.ros.backends import LocalBackend, ServiceBackend
-from silica_core.ros.bag import BagOptions, process_bag
+from silica_core.local_backend import LocalBackend
+from silica_protocol.errors import InputError
+from silica_protocol.ros.bag import BagOptions, process_bag
 
 OUT = ("glass_mask", "fused_depth", "aligned_depth", "points", "camera_info")
 TOPIC_ARGS = ["--color", rh.COLOR, "--depth", rh.DEPTH, "--info", rh.INFO]

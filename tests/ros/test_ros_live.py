@@ -1,4 +1,4 @@
-"""silica_core.ros.live.LiveBridge (all of the ROS 2 node but rclpy) against the real app on loopback."""
+"""silica_client.ros.live.LiveBridge (all of the ROS 2 node but rclpy) against the real app on loopback."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import ros_helpers as rh
 
-from silica_core.ros.frames import OUTPUT_TYPES, OUTPUTS
-from silica_core.ros.live import LiveBridge
-from silica_core.ros.messages import build_message
+from silica_client.ros.live import LiveBridge
+from silica_protocol.ros.frames import OUTPUT_TYPES, OUTPUTS
+from silica_protocol.ros.messages import build_message
 
 
 @pytest.fixture(scope="module")

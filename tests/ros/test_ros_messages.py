@@ -1,4 +1,4 @@
-"""silica_core.ros.messages on rosbags' own message classes: every encoding read and written, and the errors."""
+"""silica_protocol.ros.messages on rosbags' own message classes: every encoding read and written, and the errors."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import ros_helpers as rh
 
-from silica_core.errors import InputError
-from silica_core.ros import messages as m
+from silica_protocol.errors import InputError
+from silica_protocol.ros import messages as m
 
 
 @pytest.fixture(scope="module")

@@ -1,10 +1,10 @@
-"""silica_core.ros.pairing: one-to-one nearest-stamp matching within the slop, and the nearest camera info."""
+"""silica_protocol.ros.pairing: one-to-one nearest-stamp matching within the slop, and the nearest camera info."""
 
 from __future__ import annotations
 
 import pytest
 
-from silica_core.ros.pairing import nearest, pair_by_stamp
+from silica_protocol.ros.pairing import nearest, pair_by_stamp
 
 MS = 1_000_000
 

@@ -3,7 +3,7 @@ message_filters' ApproximateTimeSynchronizer, streams each triple to the SILICA 
 and publishes ``<prefix>/glass_mask``, ``fused_depth``, ``aligned_depth``, ``points`` and ``camera_info``
 under the colour image's header, plus ``/diagnostics`` (result age, drops).
 
-Everything but the ROS plumbing is ``silica_core.ros.live.LiveBridge``, which is tested without ROS;
+Everything but the ROS plumbing is ``silica_client.ros.live.LiveBridge``, which is tested without ROS;
 this file was not run where it was written (no rclpy there): docs/ros2.md says what was.
 """
 
@@ -22,9 +22,9 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField, RegionOfInterest
 from std_msgs.msg import Header
 
-from silica_core.ros.frames import OUTPUT_TYPES, OUTPUTS, check_outputs
-from silica_core.ros.live import LiveBridge
-from silica_core.ros.messages import build_message
+from silica_client.ros.live import LiveBridge
+from silica_protocol.ros.frames import OUTPUT_TYPES, OUTPUTS, check_outputs
+from silica_protocol.ros.messages import build_message
 
 #: parameter -> default (config/silica.yaml lists the same)
 PARAMETERS = {

@@ -22,9 +22,9 @@ from typing import Optional
 
 import numpy as np
 
-from silica_core.errors import InputError
-from silica_core.maths.geometry import Intrinsics
-from silica_core.wire.io import read_depth, read_image, read_mask
+from silica_protocol.errors import InputError
+from silica_protocol.maths.geometry import Intrinsics
+from silica_protocol.wire.io import read_depth, read_image, read_mask
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".webp", ".ppm", ".bmp")
 

@@ -1,7 +1,9 @@
-"""Two ways to compute a frame: the local pipeline, or the service through the SDK's robot stream.
+"""``silica bag --url``'s frame backend: the service through the SDK's robot stream.
 
-Both take a :class:`~silica_core.ros.frames.Frame` and return :class:`~silica_core.ros.frames.FrameOutputs`;
-points are made from the fused depth afterwards, so both give the same cloud for the same depth.
+It takes a :class:`~silica_protocol.ros.frames.Frame` and returns a
+:class:`~silica_protocol.ros.frames.FrameOutputs`, as the local model's backend does
+(:class:`silica_core.local_backend.LocalBackend`); points are made from the fused depth afterwards, so both give
+the same cloud for the same depth.
 """
 
 from __future__ import annotations
@@ -10,37 +12,17 @@ import itertools
 import time
 from typing import Iterable, Optional
 
-from silica_core.errors import SilicaError
-from silica_core.maths.frame import process_frame
-from silica_core.ros.frames import OUTPUTS, Frame, FrameOutputs, outputs_from_result, service_outputs
+from silica_protocol.errors import SilicaError
+from silica_protocol.ros.frames import OUTPUTS, Frame, FrameOutputs, outputs_from_result, service_outputs
+
+from ..errors import SilicaClientError
+from ..sdk import SilicaClient
 
 
 class FrameError(SilicaError):
     """A frame could not be computed (the service refused it, or it never came back)."""
 
     code = "frame_failed"
-
-
-class LocalBackend:
-    """The model in this process (``SilicaPipeline``) and ``silica_core.maths.frame.process_frame``."""
-
-    def __init__(self, pipeline, *, fusion: str = "replace"):
-        self.pipeline, self.fusion = pipeline, fusion
-
-    def __enter__(self) -> "LocalBackend":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        pass
-
-    def describe(self) -> str:
-        return f"local model {self.pipeline.info().get('name')}"
-
-    def process(self, frame: Frame) -> FrameOutputs:
-        pred = self.pipeline(frame.rgb)[0]
-        res = process_frame(pred.depth_map, pred.mask, frame.depth_m, None, want_points=False,
-                            space=pred.depth_kind, fusion=self.fusion)
-        return FrameOutputs(pred.mask, res.aligned_depth, res.fused_depth, res.alignment)
 
 
 class ServiceBackend:
@@ -62,8 +44,6 @@ class ServiceBackend:
         self._stream = self._client = None
 
     def __enter__(self) -> "ServiceBackend":
-        from silica_client import SilicaClient, SilicaClientError
-
         self._client = SilicaClient(self.url, api_key=self.api_key)
         try:
             self._stream = self._client.stream(**self._config)

@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
-from silica_core.errors import InputError, SilicaError
-from silica_core.ros import messages as m
-from silica_core.ros.frames import OUTPUT_TYPES, OUTPUTS, output_messages, read_frame
-from silica_core.ros.pairing import nearest, pair_by_stamp
+from silica_protocol.errors import InputError, SilicaError
+from silica_protocol.ros import messages as m
+from silica_protocol.ros.frames import OUTPUT_TYPES, OUTPUTS, output_messages, read_frame
+from silica_protocol.ros.pairing import nearest, pair_by_stamp
 
 DEFAULT_SLOP_S = 0.05
 COPY_MODES = ("inputs", "all", "none")

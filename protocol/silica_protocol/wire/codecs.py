@@ -28,14 +28,14 @@ from typing import Iterable
 import numpy as np
 from PIL import ExifTags, Image, ImageOps
 
-from silica_core.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError, depth_size_mismatch
-from silica_core.maths import units as depth_units
-from silica_core.wire import png_grey
+from silica_protocol.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError, depth_size_mismatch
+from silica_protocol.maths import units as depth_units
+from silica_protocol.wire import png_grey
 
 try:  # zstandard is a hard dependency of the package; keep import errors readable
     import zstandard
 except ImportError as exc:  # pragma: no cover - installation problem
-    raise ImportError("silica_core.wire.codecs needs the 'zstandard' package") from exc
+    raise ImportError("silica_protocol.wire.codecs needs the 'zstandard' package") from exc
 
 try:  # the service always has imagecodecs (libpng, libjxl); a client install may not: Pillow then does PNG
     import imagecodecs
@@ -171,7 +171,7 @@ def encode_jpeg(arr: np.ndarray, quality: int = 90) -> bytes:
 
 def depth_to_units(depth_m: np.ndarray, scale: float = 1000.0) -> np.ndarray:
     """Float metres ``[H, W]`` (NaN/<=0 = invalid) -> uint16 ``round(depth * scale)``, 0 where invalid or
-    where the value does not fit in 16 bits (:func:`silica_core.maths.units.depth_to_units` for a 2-D map).
+    where the value does not fit in 16 bits (:func:`silica_protocol.maths.units.depth_to_units` for a 2-D map).
 
     >>> depth_to_units(np.array([[1.2344, np.nan, 0.0, 70.0]], np.float32)).tolist()
     [[1234, 0, 0, 0]]
@@ -632,7 +632,7 @@ def decode_depth_npy(data: bytes, *, shape=None, max_bytes: int = 1 << 30,
     """``.npy`` depth (optionally zstd-compressed) -> float32 metres, NaN invalid. A float array is metres
     (NaN, 0 or negative = invalid); an integer array is ``scale`` units per metre (0 = invalid), as
     :func:`encode_depth_u16zst` writes them; ``keep_units``: an 8/16-bit one comes back as a
-    :class:`~silica_core.maths.units.UnitDepth`.
+    :class:`~silica_protocol.maths.units.UnitDepth`.
 
     ``shape``: the ``(H, W)`` the depth must have (or a callable that refuses a header's ``(H, W)``);
     checked from the header, before inflating.

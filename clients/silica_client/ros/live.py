@@ -12,8 +12,10 @@ import time
 from collections import Counter, deque
 from typing import Callable, Iterable, Optional
 
-from silica_core.errors import SilicaError
-from silica_core.ros import frames as fr
+from silica_protocol.errors import SilicaError
+from silica_protocol.ros import frames as fr
+
+from ..sdk import SilicaClient
 
 #: events that mean a frame was not computed
 DROP_KINDS = ("dropped", "superseded", "expired", "lost")
@@ -58,8 +60,6 @@ class LiveBridge:
         self.close()
 
     def start(self) -> None:
-        from silica_client import SilicaClient
-
         self._client = SilicaClient(self.url, api_key=self.api_key)
         self._stream = self._client.stream(on_event=self._on_event, **self._config)
         try:

@@ -14,8 +14,8 @@ from typing import Optional
 
 import numpy as np
 
-from silica_core import jit
-from silica_core.errors import InputError
+from silica_protocol import jit
+from silica_protocol.errors import InputError
 
 _F32_MAX = float(np.finfo(np.float32).max)
 _F32_NORMAL_MIN = float(np.finfo(np.float32).tiny)  # the smallest normal float32

@@ -6,7 +6,7 @@ predict form is generated from them, and the SDK builds its requests with them. 
 field here (with its description) plus its line in ``docs/api.md``.
 
 Every field is parsed from text as a form sends it or from JSON as the stream config sends it; a bad
-value raises :class:`~silica_core.errors.InputError` with the field's stable error code
+value raises :class:`~silica_protocol.errors.InputError` with the field's stable error code
 (:data:`ERROR_CODES`), never a generic validation error.
 """
 
@@ -17,9 +17,9 @@ from typing import Any, ClassVar, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from silica_core import wire
-from silica_core.errors import InputError
-from silica_core.maths.geometry import Intrinsics
+from silica_protocol import wire
+from silica_protocol.errors import InputError
+from silica_protocol.maths.geometry import Intrinsics
 
 #: field -> the error code a bad value of it gets
 ERROR_CODES = {"outputs": "bad_outputs", "formats": "bad_format", "intrinsics": "bad_intrinsics",

@@ -8,10 +8,10 @@ from typing import Iterable, Optional
 
 import numpy as np
 
-from silica_core.errors import InputError
-from silica_core.maths.frame import check_sensor_depth
-from silica_core.maths.geometry import Alignment, Intrinsics, backproject
-from silica_core.ros import messages as m
+from silica_protocol.errors import InputError
+from silica_protocol.maths.frame import check_sensor_depth
+from silica_protocol.maths.geometry import Alignment, Intrinsics, backproject
+from silica_protocol.ros import messages as m
 
 #: output name -> message type; topics are ``<prefix>/<name>``
 OUTPUT_TYPES = {

@@ -47,9 +47,9 @@ from typing import Any
 import numpy as np
 import orjson
 
-from silica_core.errors import CodecError, InputError
-from silica_core.maths.units import FusedDepth, UnitDepth
-from silica_core.wire import codecs
+from silica_protocol.errors import CodecError, InputError
+from silica_protocol.maths.units import FusedDepth, UnitDepth
+from silica_protocol.wire import codecs
 
 RESULT_MAGIC = b"SLC1"
 FRAME_MAGIC = b"SLF1"
@@ -112,7 +112,7 @@ _MAP_SCALES = {"u16.zst": 65535, "jxl16": 65535, "jxl12": 4095}
 
 def encode_output(output: str, array, fmt: str | None = None) -> tuple[dict, bytes]:
     """Encode one output array; returns ``(metadata, blob)``. A depth may also be a
-    :class:`~silica_core.maths.units.FusedDepth` or :class:`~silica_core.maths.units.UnitDepth`: the
+    :class:`~silica_protocol.maths.units.FusedDepth` or :class:`~silica_protocol.maths.units.UnitDepth`: the
     millimetre encodings then take its integer units as they are kept, without making float metres."""
     fmt = fmt or default_format(output)
     check_format(output, fmt)
@@ -135,7 +135,7 @@ def encode_output(output: str, array, fmt: str | None = None) -> tuple[dict, byt
         blob = codecs.encode_npy(q, level=1) if fmt == "u16.zst" else codecs.encode_units_jxl(q)
         meta["dtype"], meta["scale"] = "uint16", top
     elif fmt == "ply":
-        from silica_core.maths.geometry import ply_bytes
+        from silica_protocol.maths.geometry import ply_bytes
 
         blob, meta["dtype"] = ply_bytes(a), "float32"
     else:  # u8.zst / f16.zst / f32.zst

@@ -16,7 +16,7 @@ from typing import Literal
 
 import numpy as np
 
-from silica_core.errors import InputError
+from silica_protocol.errors import InputError
 
 Space = Literal["depth", "disparity"]
 

@@ -22,9 +22,9 @@ from typing import Callable, Mapping, Optional
 
 import numpy as np
 
-from silica_core.errors import InputError
-from silica_core.maths.geometry import Intrinsics, valid_depth
-from silica_core.wire import codecs
+from silica_protocol.errors import InputError
+from silica_protocol.maths.geometry import Intrinsics, valid_depth
+from silica_protocol.wire import codecs
 
 #: colour ``Image`` encodings read: channels, and the order that makes them RGB
 COLOR_ENCODINGS = {"rgb8": (3, (0, 1, 2)), "bgr8": (3, (2, 1, 0)), "rgba8": (4, (0, 1, 2)),

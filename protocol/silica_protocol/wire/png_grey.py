@@ -10,7 +10,7 @@ units directly: about 1.6 ms in all against libpng's 2.5 here (alternating runs;
 a transparent value, an odd header or chunk order; no numba or imagecodecs installed), and for the damage
 libpng reads past (extra bytes after the rows, a bad CRC in an ancillary chunk): the caller then decodes
 with libpng or Pillow, as before. What it takes it reads exactly as libpng does, and what it refuses
-(a :class:`~silica_core.errors.CodecError`, with what is wrong) libpng refuses too
+(a :class:`~silica_protocol.errors.CodecError`, with what is wrong) libpng refuses too
 (``tests/core/test_png_grey.py``).
 """
 
@@ -22,8 +22,8 @@ from typing import Optional
 
 import numpy as np
 
-from silica_core import jit
-from silica_core.errors import CodecError, TooLargeError
+from silica_protocol import jit
+from silica_protocol.errors import CodecError, TooLargeError
 
 try:
     import imagecodecs

@@ -8,8 +8,8 @@ from typing import Optional
 
 import numpy as np
 
-from silica_core.errors import InputError, depth_size_mismatch
-from silica_core.maths.geometry import (
+from silica_protocol.errors import InputError, depth_size_mismatch
+from silica_protocol.maths.geometry import (
     DEFAULT_MIN_POINTS,
     Alignment,
     GlassDepth,
@@ -18,7 +18,7 @@ from silica_core.maths.geometry import (
     backproject,
     recover_glass_depth,
 )
-from silica_core.maths.units import FusedDepth, UnitDepth
+from silica_protocol.maths.units import FusedDepth, UnitDepth
 
 #: Sensor depths beyond this many metres are refused as absurd (no RGB-D camera reaches it).
 MAX_SENSOR_DEPTH_M = 100.0

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from silica_core.errors import InputError
-from silica_core.wire.codecs import decode_depth_npy, decode_depth_png16, decode_image
+from silica_protocol.errors import InputError
+from silica_protocol.wire.codecs import decode_depth_npy, decode_depth_png16, decode_image
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -27,6 +27,6 @@ def read_depth(path: str | Path, scale: float = 1000.0) -> np.ndarray:
 
 
 def read_mask(path: str | Path) -> np.ndarray:
-    from silica_core.wire.codecs import decode_mask_png
+    from silica_protocol.wire.codecs import decode_mask_png
 
     return decode_mask_png(Path(path).read_bytes())

@@ -21,9 +21,9 @@ from functools import lru_cache
 
 import numpy as np
 
-from silica_core import jit
-from silica_core.errors import InputError
-from silica_core.jit import fma
+from silica_protocol import jit
+from silica_protocol.errors import InputError
+from silica_protocol.jit import fma
 
 #: the resize modes a map description may name
 RESIZE_MODES = ("bilinear", "nearest-exact")

@@ -3,8 +3,8 @@
 Pure numpy functions. Conventions:
 
 - depth maps are float32 metres ``[H, W]`` with NaN = invalid (REP 118); 0 and negatives are
-  treated as invalid on input; sensor depth may also come as a :class:`~silica_core.maths.units.UnitDepth`
-  (its integer frame), and fusion returns a :class:`~silica_core.maths.units.FusedDepth`, made into
+  treated as invalid on input; sensor depth may also come as a :class:`~silica_protocol.maths.units.UnitDepth`
+  (its integer frame), and fusion returns a :class:`~silica_protocol.maths.units.FusedDepth`, made into
   metres or units when asked;
 - disparity is ``1 / depth`` in 1/m (sensor) or affine-invariant in [0, 1] (model);
 - a model's map lives in its own ``space``: ``"disparity"`` (the fit targets ``1 / D``, as Lotus v2 and
@@ -21,9 +21,9 @@ from typing import Callable, Optional, Union
 
 import numpy as np
 
-from silica_core import jit
-from silica_core.errors import InputError
-from silica_core.maths.units import FusedDepth, UnitDepth, unit_metres
+from silica_protocol import jit
+from silica_protocol.errors import InputError
+from silica_protocol.maths.units import FusedDepth, UnitDepth, unit_metres
 
 #: sensor depth: float metres (NaN/0 = invalid) or the sensor's integer frame
 SensorDepth = Union[np.ndarray, UnitDepth]
