@@ -20,8 +20,8 @@ $(VENV)/.installed: pyproject.toml protocol/pyproject.toml clients/pyproject.tom
 	$(PIP) install -q -c constraints.txt -e ./protocol -e ./clients -e '.[server,client]'
 	touch $@
 
-$(VENV)/.installed-test: $(VENV)/.installed
-	$(PIP) install -q -c constraints.txt -e ./protocol -e ./clients -e '.[server,client,test]'
+$(VENV)/.installed-test: $(VENV)/.installed harness/pyproject.toml
+	$(PIP) install -q -c constraints.txt -e ./protocol -e ./clients -e ./harness -e '.[server,client,test]'
 	touch $@
 
 install: $(VENV)/.installed
@@ -46,7 +46,7 @@ lint: install-test
 ## mutation testing of the core maths, codecs, wire, scheduler, stream session and SDK (docs/testing.md;
 ## about 40 minutes on 2 cores, under nice; not part of CI): bench/results/mutation.json
 mutation: install-test
-	$(PIP) install -q -c constraints.txt -e ./protocol -e ./clients -e '.[server,client,test,mutation]'
+	$(PIP) install -q -c constraints.txt -e ./protocol -e ./clients -e ./harness -e '.[server,client,test,mutation]'
 	$(PY) scripts/mutation.py $(MUTATION_ARGS)
 
 clean:

@@ -1,5 +1,5 @@
 """Robots over a real link: the real service and the SDK's stream client in two network namespaces,
-joined through an emulated link (:mod:`app.testing.netlink`: tbf rate caps per direction, a userspace
+joined through an emulated link (:mod:`silica_harness.netlink`: tbf rate caps per direction, a userspace
 L2 relay for one-way delay and random loss), ClearGrasp 1280x720 RGB-D frames offered at a rate for a
 duration, outputs ``mask,fused_depth``.
 
@@ -7,7 +7,7 @@ For each link profile (and server_env) the bench builds the link and starts ``si
 default model, warm-up on) inside the service's namespace, all of them up front, waits for ``/readyz``
 from inside each robot namespace, then makes the runs one after the other in the order given
 (``--repeat N``: N rounds of them, interleaved, so that runs to compare share the machine's drifting
-load): ``python -m app.testing.link_robot`` inside the robot's namespace, with the run's
+load): ``python -m silica_harness.link_robot`` inside the robot's namespace, with the run's
 ``stream_kwargs`` passed straight to ``AsyncStream``. Per run: results/s,
 result age p50 / p99 and its mean breakdown, bytes per result each way, frame message size, client CPU
 per frame, frames dropped on the client and superseded on the server; then the issue's Aims are checked
@@ -45,8 +45,8 @@ import time
 from pathlib import Path
 from typing import Optional
 
-from app.testing import link_robot
-from app.testing.netlink import Link, Profile, cleanup_stale, unavailable_reason
+from silica_harness import link_robot
+from silica_harness.netlink import Link, Profile, cleanup_stale, unavailable_reason
 
 REPO = Path(__file__).resolve().parents[1]
 PORT = 8000
@@ -145,7 +145,7 @@ def proc_cpu_s(pid: int) -> Optional[float]:
 
 
 def robot_cmd(url: str, extra: list[str]) -> list[str]:
-    return [sys.executable, "-m", "app.testing.link_robot", "--url", url, *extra]
+    return [sys.executable, "-m", "silica_harness.link_robot", "--url", url, *extra]
 
 
 class Served:

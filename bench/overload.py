@@ -8,7 +8,7 @@ Pass criteria (what ``tests/reliability/test_overload.py`` asserts on a short ru
 are refused at once with 503 + Retry-After (``queue_full``), every accepted request is answered 200
 within its deadline, nothing else comes back, and RSS stays flat between the first and second half.
 
-    python bench/overload.py                         # starts its own replica (app.testing.cluster)
+    python bench/overload.py                         # starts its own replica (silica_harness.cluster)
     python bench/overload.py --url http://127.0.0.1:8000 --pid 1234   # an existing server
 Writes bench/results/overload.json (or --out).
 """
@@ -22,7 +22,7 @@ import platform
 import sys
 from pathlib import Path
 
-from app.testing.overload import run
+from silica_harness.overload import run
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -39,10 +39,10 @@ def main(argv=None) -> int:
     ap.add_argument("--max-queue", type=int, default=8)
     ap.add_argument("--processing-resolution", type=int, default=128)
     ap.add_argument("--nginx", type=int, default=0, metavar="N",
-                    help="start N replicas behind nginx (app.testing.cluster) and offer the load to nginx")
+                    help="start N replicas behind nginx (silica_harness.cluster) and offer the load to nginx")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "overload.json"))
     args = ap.parse_args(argv)
-    from app.testing.corpus import jpeg
+    from silica_harness.corpus import jpeg
 
     image = jpeg(240, 320)
     meta = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
@@ -51,7 +51,7 @@ def main(argv=None) -> int:
         res = run(args.url, args.pid, factor=args.factor, seconds=args.seconds, deadline_ms=args.deadline_ms,
                   concurrency=args.concurrency, probe_s=args.probe_s, image=image)
     else:
-        from app.testing.cluster import Cluster
+        from silica_harness.cluster import Cluster
 
         env = {"SILICA_MAX_QUEUE": str(args.max_queue), "SILICA_MAX_BATCH_SIZE": "4"}
         replicas = max(1, args.nginx)

@@ -1,7 +1,7 @@
 """Soak (minutes, not in CI): mixed HTTP + WebSocket load through nginx on 2 replicas, with hostile
 requests from the reliability corpus mixed in; reports RSS growth per process and error counts.
 
-    python bench/soak.py --minutes 3            # starts 2 replicas + nginx (app.testing.cluster)
+    python bench/soak.py --minutes 3            # starts 2 replicas + nginx (silica_harness.cluster)
 
 Load: ``--http`` closed-loop SDK clients (binary responses; every ``--hostile-every``-th request of
 each client is a corpus case instead, which must get exactly its contract answer), and ``--streams``
@@ -13,9 +13,9 @@ Writes bench/results/soak.json (or --out).
 
 Hostile phases, straight at replica r0 before the mixed load (``--minutes 0``: the phases only):
 ``--slow-clients N`` holds N slow clients at once (silent, trickling a head, trickling a body;
-app.testing.rawhttp) and records how long each was held, the replica's file descriptors before, at
+silica_harness.rawhttp) and records how long each was held, the replica's file descriptors before, at
 their peak and after, and /readyz latency meanwhile; ``--large-frames N`` sends ``--large-rounds`` bursts of
-N concurrent ``--large-side`` square PNG uploads (app.testing.overload.large_frame_mix) and records RSS
+N concurrent ``--large-side`` square PNG uploads (silica_harness.overload.large_frame_mix) and records RSS
 after start, at the peak and after each burst, and every answer. ``--replica-env KEY=VALUE`` sets a
 setting on every replica (e.g. ``SILICA_MAX_PIXELS_IN_FLIGHT=0`` for the unbounded baseline).
 """
@@ -57,8 +57,8 @@ def _children(pid: int) -> list[int]:
 def http_worker(url: str, k: int, stop: threading.Event, hostile_every: int, out: dict, lat: list, lock):
     import httpx
 
-    from app.testing.corpus import check_response, http_cases, jpeg, send_case
     from silica_client import SilicaClient
+    from silica_harness.corpus import check_response, http_cases, jpeg, send_case
 
     cases = [c for c in http_cases() if not c.valid and c.kind != "get"]
     image = jpeg(240, 320)
@@ -93,7 +93,7 @@ async def stream_worker(ws_url: str, k: int, stop: threading.Event, hz: float, o
     import orjson
     from websockets.asyncio.client import connect
 
-    from app.testing.corpus import frame, jpeg
+    from silica_harness.corpus import frame, jpeg
     from silica_protocol import wire
 
     image = jpeg(240, 320)
@@ -150,8 +150,8 @@ def main(argv=None) -> int:
                     help="a SILICA_* setting for every replica (repeatable)")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "soak.json"))
     args = ap.parse_args(argv)
-    from app.testing.cluster import Cluster
-    from app.testing.corpus import CORPUS_MAX_UPLOAD
+    from silica_harness.cluster import Cluster
+    from silica_harness.corpus import CORPUS_MAX_UPLOAD
 
     out: dict = Counter()
     lat: list[float] = []
@@ -166,14 +166,14 @@ def main(argv=None) -> int:
         r0 = c.nodes[0]
         phases["replica_rss_after_start_mb"] = round(rss_mb(r0.proc.pid), 1)
         if args.slow_clients:
-            from app.testing.rawhttp import slow_client_run
+            from silica_harness.rawhttp import slow_client_run
 
             run = slow_client_run(r0.url, r0.port, r0.proc.pid, args.slow_clients, limit_s=120)
             run["results"] = [vars(r) for r in run.pop("results")][:20]  # a sample; the figures are above
             phases["slow_clients"] = run
             print("slow clients:", json.dumps({k: v for k, v in run.items() if k != "results"}), flush=True)
         if args.large_frames:
-            from app.testing.overload import large_frame_mix
+            from silica_harness.overload import large_frame_mix
 
             bursts = []
             for _ in range(args.large_rounds):

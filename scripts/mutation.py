@@ -37,7 +37,8 @@ WORK = REPO / ".mutation"
 #: what a snapshot links to in the checkout: the packages at the top (the SDK too: mutmut names a mutant after
 #: its file's path, which must be the module's import path) and the tests
 LINKED = {"silica_core": "silica_core", "app": "app", "silica_client": "clients/silica_client",
-          "silica_protocol": "protocol/silica_protocol", "tests": "tests", "docs": "docs", "bench": "bench",
+          "silica_protocol": "protocol/silica_protocol", "silica_harness": "harness/silica_harness", "tests": "tests",
+          "docs": "docs", "bench": "bench",
           "configs": "configs", "README.md": "README.md"}
 #: copied beside the code for the tests that read them (a test's REPO is mutants/ in a run)
 ALSO_COPY = ("docs", "bench", "configs", "README.md")

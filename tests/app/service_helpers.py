@@ -7,9 +7,9 @@ import time
 from fastapi.testclient import TestClient
 
 from app.settings import Settings
-from app.testing.loopback import LoopbackServer as Loopback  # noqa: F401  (re-exported for the tests)
-from app.testing.loopback import free_port  # noqa: F401  (re-exported for the tests)
-from app.testing.pipeline_proxy import ProxyPipeline  # noqa: F401  (re-exported for the tests)
+from silica_harness.loopback import LoopbackServer as Loopback  # noqa: F401  (re-exported for the tests)
+from silica_harness.loopback import free_port  # noqa: F401  (re-exported for the tests)
+from silica_harness.pipeline_proxy import ProxyPipeline  # noqa: F401  (re-exported for the tests)
 
 
 def make_settings(**overrides) -> Settings:

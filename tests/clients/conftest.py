@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from client_helpers import ContractServer, make_app
 
-from app.testing.loopback import LoopbackServer
+from silica_harness.loopback import LoopbackServer
 
 
 @pytest.fixture

@@ -11,10 +11,10 @@ import pytest
 from client_helpers import BOUND_S, async_wait_until, make_app
 from PIL import Image
 
-from app.testing.loopback import LoopbackServer
-from app.testing.pipeline_proxy import ProxyPipeline
 from silica_client import SilicaClient
 from silica_client.stream import AsyncStream
+from silica_harness.loopback import LoopbackServer
+from silica_harness.pipeline_proxy import ProxyPipeline
 from silica_protocol.maths.geometry import Intrinsics, backproject
 from silica_protocol.wire import codecs
 

@@ -12,9 +12,9 @@ import pytest
 from client_helpers import BOUND_S, async_wait_until, make_app
 from expected_depth import K, check, expected, glass_scene
 
-from app.testing.pipeline_proxy import ProxyPipeline
 from silica_client import AsyncSilicaClient, AuthError, BadRequestError, RetryPolicy, ServiceUnavailable, SilicaClient
 from silica_client.asgi import SyncASGITransport, lifespan
+from silica_harness.pipeline_proxy import ProxyPipeline
 from silica_protocol.wire.io import read_depth, read_image
 
 TUM_K = (525.0, 525.0, 319.5, 239.5)

@@ -11,9 +11,9 @@ import pytest
 from client_helpers import make_app
 from PIL import Image
 
-from app.testing.loopback import LoopbackServer, free_port
 from silica_client import AsyncSilicaClient, SilicaClient
 from silica_client.stream import StreamConfigError
+from silica_harness.loopback import LoopbackServer, free_port
 from silica_protocol.wire.io import read_depth, read_image
 
 
@@ -128,7 +128,7 @@ def _wait(cond, timeout: float = 10.0) -> None:
 def test_a_frame_in_flight_when_the_link_drops_is_reported_lost_then_the_stream_recovers(small_pipeline, frame):
     """Wi-Fi goes under the robot while the server computes its frame: exactly one ``lost`` event for
     it, then the stream reconnects by itself and the next frame gets its result."""
-    from app.testing.pipeline_proxy import ProxyPipeline
+    from silica_harness.pipeline_proxy import ProxyPipeline
 
     rgb, _ = frame
     events = []

@@ -9,7 +9,7 @@ import orjson
 import pytest
 from client_helpers import make_app
 
-from app.testing.loopback import LoopbackServer
+from silica_harness.loopback import LoopbackServer
 
 
 async def _extensions(url: str) -> tuple[str | None, dict]:

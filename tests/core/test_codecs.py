@@ -128,7 +128,7 @@ def test_npy_big_endian_is_written_little_endian():
 
 
 def test_npy_refuses_pickles_and_garbage():
-    from app.testing.corpus import pickled_npy
+    from silica_harness.corpus import pickled_npy
 
     payload = pickled_npy(np.array([{"a": 1}], dtype=object))
     assert b"'descr': '|O'" in payload[:128]  # an object-array header followed by a pickle

@@ -1,4 +1,4 @@
-"""The link harness (app/testing/netlink.py) does what it says: rate caps, delay, loss, a real stream
+"""The link harness (harness/silica_harness/netlink.py) does what it says: rate caps, delay, loss, a real stream
 session through it, and nothing left behind. Needs root and iproute2; skipped with the reason elsewhere.
 
 Tolerances are loose enough for a loaded 2-core machine and tight enough that a broken mechanism fails:
@@ -18,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from app.testing import link_robot
-from app.testing.netlink import Link, cleanup_stale, list_namespaces, unavailable_reason
+from silica_harness import link_robot
+from silica_harness.netlink import Link, cleanup_stale, list_namespaces, unavailable_reason
 
 pytestmark = pytest.mark.netns
 REPO = Path(__file__).resolve().parents[2]
@@ -92,7 +92,7 @@ def test_stream_session_through_wifi_good(tmp_path):
         log = open(tmp_path / "serve.log", "wb")
         srv = link.popen("server", [str(Path(sys.executable).parent / "silica"), "serve", "--host", link.server_addr,
                                     "--port", "8000"], cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
-        robot = [sys.executable, "-m", "app.testing.link_robot", "--url", url]
+        robot = [sys.executable, "-m", "silica_harness.link_robot", "--url", url]
         ready = link.run("robot", robot + ["--ready-only", "--wait-ready", "120"], cwd=REPO, timeout=150)
         assert ready.returncode == 0, (ready.stderr, (tmp_path / "serve.log").read_text())
         r = link.run("robot", robot + ["--rate", "5", "--duration", "5", "--warmup", "1", "--size", "320x180",
@@ -131,7 +131,7 @@ def test_teardown_leaves_nothing_also_when_the_body_raises():
 
 @pytest.mark.usefixtures("netns")
 def test_sigterm_tears_down_and_cleanup_stale_removes_a_killed_runs_leftovers():
-    code = ("import json, sys, time\nfrom app.testing.netlink import Link\n"
+    code = ("import json, sys, time\nfrom silica_harness.netlink import Link\n"
             "link = Link('wifi-good').open()\nprint(json.dumps(link.namespaces), flush=True)\ntime.sleep(120)\n")
     for sig in (signal.SIGTERM, signal.SIGKILL):
         p = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, text=True)
@@ -153,7 +153,7 @@ def test_sigterm_tears_down_and_cleanup_stale_removes_a_killed_runs_leftovers():
 
 
 def test_profiles_parse():
-    from app.testing.netlink import PROFILES, Profile
+    from silica_harness.netlink import PROFILES, Profile
 
     p = Profile.parse("wifi-poor")
     assert (p.up_mbit, p.down_mbit, p.delay_ms, p.loss) == (5.0, 10.0, 30.0, 0.01)

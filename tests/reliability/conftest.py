@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from app.testing.corpus import CORPUS_MAX_UPLOAD
+from silica_harness.corpus import CORPUS_MAX_UPLOAD
 
 
 def make_app(pipeline, **settings):
@@ -40,7 +40,7 @@ def client(small_pipeline):
 @pytest.fixture(scope="session")
 def cluster():
     """2 replicas + nginx, started once for the session; teardown always stops every process."""
-    from app.testing.cluster import Cluster
+    from silica_harness.cluster import Cluster
 
     with Cluster(replicas=2, processing_resolution=64, max_body=f"{CORPUS_MAX_UPLOAD // 1024}k",
                  env={"SILICA_MAX_UPLOAD_BYTES": str(CORPUS_MAX_UPLOAD), "SILICA_DRAIN_TIMEOUT_S": "15"}) as c:

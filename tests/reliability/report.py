@@ -28,7 +28,7 @@ def main() -> int:
     lines = proc.stdout.splitlines()
     figures = [ln.strip() for ln in lines if FIGURE.match(ln.strip())]
     summary = next((ln for ln in reversed(lines) if re.search(r"\d+ (passed|failed)", ln)), "")
-    from app.testing.corpus import http_cases, raw_cases, ws_cases
+    from silica_harness.corpus import http_cases, raw_cases, ws_cases
 
     cases = http_cases()
     res = {

@@ -18,7 +18,7 @@ import httpx
 import orjson
 import pytest
 
-from app.testing.corpus import H, W, check_response, frame, http_cases, jpeg, png, send_case
+from silica_harness.corpus import H, W, check_response, frame, http_cases, jpeg, png, send_case
 from silica_protocol import wire
 
 from .conftest import five_xx

@@ -12,9 +12,9 @@ import time
 
 import pytest
 
-from app.testing.corpus import RAW_SETTINGS, check_raw, http_head, raw_cases
-from app.testing.loopback import LoopbackServer as Loopback
-from app.testing.rawhttp import exchange, slow_client_run
+from silica_harness.corpus import RAW_SETTINGS, check_raw, http_head, raw_cases
+from silica_harness.loopback import LoopbackServer as Loopback
+from silica_harness.rawhttp import exchange, slow_client_run
 
 from .conftest import make_app
 
@@ -145,7 +145,7 @@ def test_slow_clients_are_answered_or_closed_and_readyz_stays_fast():
     """48 slow clients at once (16 silent, 16 trickling a head, 16 trickling a body) against a real
     ``silica serve``: each is answered 408 or closed within its timeout + slack, the server's file
     descriptors come back down, and /readyz answers fast meanwhile."""
-    from app.testing.cluster import Cluster
+    from silica_harness.cluster import Cluster
 
     header_s, body_s = 3.0, 3.0
     env = {"SILICA_HEADER_TIMEOUT_S": str(header_s), "SILICA_BODY_TIMEOUT_S": str(body_s)}
@@ -180,8 +180,8 @@ def test_a_client_that_closed_its_socket_is_still_seen_gone(small_pipeline, pars
     client's queued frame is dropped (never computed), the half-closed one's is answered."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from app.testing.corpus import _multipart_request
-    from app.testing.pipeline_proxy import ProxyPipeline
+    from silica_harness.corpus import _multipart_request
+    from silica_harness.pipeline_proxy import ProxyPipeline
 
     pipe = ProxyPipeline(small_pipeline, delay=1.5)  # each model call takes 1.5 s: the next frame queues
     with Loopback(make_app(pipe, http_parser=parser, max_batch_size=1, **RAW_SETTINGS)) as srv:

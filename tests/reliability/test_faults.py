@@ -20,8 +20,8 @@ import pytest
 import torch
 from PIL import Image
 
-from app.testing.corpus import H, W, _multipart_bytes, _save, frame, png
-from app.testing.loopback import LoopbackServer as Loopback
+from silica_harness.corpus import H, W, _multipart_bytes, _save, frame, png
+from silica_harness.loopback import LoopbackServer as Loopback
 from silica_protocol import wire
 
 from .conftest import make_app

@@ -8,7 +8,7 @@ import orjson
 import pytest
 from starlette.websockets import WebSocketDisconnect
 
-from app.testing.corpus import H, W, check_response, frame, http_cases, png, send_case, ws_cases
+from silica_harness.corpus import H, W, check_response, frame, http_cases, png, send_case, ws_cases
 
 from .conftest import five_xx
 

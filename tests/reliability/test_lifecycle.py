@@ -13,7 +13,7 @@ import time
 
 import httpx
 
-from app.testing.corpus import jpeg
+from silica_harness.corpus import jpeg
 
 DRAIN_S = 15.0
 N_INFLIGHT = 8
@@ -25,7 +25,7 @@ def _gauge(text: str, name: str) -> float:
 
 
 def test_sigterm_answers_every_accepted_request_then_exits():
-    from app.testing.cluster import Cluster
+    from silica_harness.cluster import Cluster
 
     # batch size 1 and 256 px: frames queue up behind each other, so several are waiting at SIGTERM
     with Cluster(replicas=1, with_nginx=False, processing_resolution=256,
@@ -76,7 +76,7 @@ def test_sigterm_answers_every_accepted_request_then_exits():
 
 
 def test_broken_model_path_fails_fast(tmp_path):
-    from app.testing.cluster import _silica_command
+    from silica_harness.cluster import _silica_command
 
     env = dict(os.environ, SILICA_MODEL=str(tmp_path / "no-such-checkpoint"), SILICA_PORT="0")
     t0 = time.monotonic()
@@ -91,7 +91,7 @@ def test_broken_model_path_fails_fast(tmp_path):
 
 def test_broken_checkpoint_contents_fail_fast(tmp_path):
     """A directory that exists but is not a checkpoint (e.g. a volume mounted at the wrong level)."""
-    from app.testing.cluster import _silica_command
+    from silica_harness.cluster import _silica_command
 
     (tmp_path / "silica.json").write_text("{ this is not json")
     env = dict(os.environ, SILICA_MODEL=str(tmp_path), SILICA_PORT="0")

@@ -16,9 +16,9 @@ BOMBS = ("depth_zstd_bomb", "depth_zstd_bomb_right_shape", "image_decompression_
 
 
 def test_bombs_leave_no_memory_behind():
-    from app.testing.cluster import Cluster
-    from app.testing.corpus import CORPUS_MAX_UPLOAD, check_response, http_cases, png, send_case
-    from app.testing.overload import rss_mb
+    from silica_harness.cluster import Cluster
+    from silica_harness.corpus import CORPUS_MAX_UPLOAD, check_response, http_cases, png, send_case
+    from silica_harness.overload import rss_mb
 
     cases = [c for c in http_cases() if c.name in BOMBS]
     assert len(cases) == len(BOMBS)
@@ -83,8 +83,8 @@ def test_large_frames_are_bounded_by_pixels_in_flight_and_memory_comes_back():
     """A hostile mix of large frames against a real replica (8 concurrent 2000x2000 PNG uploads, 4 Mpx each,
     with room for 8 Mpx in flight): at most the budget is ever in flight, what does not fit waits or gets
     503 overloaded + Retry-After (nothing else), and RSS comes back down after each burst (malloc_trim)."""
-    from app.testing.cluster import Cluster
-    from app.testing.overload import large_frame_mix, rss_mb
+    from silica_harness.cluster import Cluster
+    from silica_harness.overload import large_frame_mix, rss_mb
 
     budget = 8_000_000
     env = {"SILICA_MAX_PIXELS": "4000000", "SILICA_MAX_PIXELS_IN_FLIGHT": str(budget), "SILICA_CPU_WORKERS": "4",

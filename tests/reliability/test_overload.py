@@ -1,4 +1,4 @@
-"""Overload a real ``silica serve`` replica at 4x its measured saturation rate (app.testing.overload,
+"""Overload a real ``silica serve`` replica at 4x its measured saturation rate (silica_harness.overload,
 what bench/overload.py runs; a short run): excess requests are refused at once with 503 + Retry-After, every accepted one is
 answered 200 within its deadline, nothing else comes back, and RSS stays flat."""
 
@@ -8,9 +8,9 @@ DEADLINE_MS = 5000
 
 
 def test_overload_sheds_at_once_and_keeps_every_deadline():
-    from app.testing.cluster import Cluster
-    from app.testing.corpus import jpeg
-    from app.testing.overload import run
+    from silica_harness.cluster import Cluster
+    from silica_harness.corpus import jpeg
+    from silica_harness.overload import run
 
     with Cluster(replicas=1, with_nginx=False, processing_resolution=128,
                  env={"SILICA_MAX_QUEUE": "4", "SILICA_MAX_BATCH_SIZE": "4"}) as c:

@@ -4,7 +4,7 @@ service's JSON error document. Bounded: ``MAX_EXAMPLES`` per operation, derandom
 
 And the ``schemathesis run`` command line, as a user runs it from the checkout (its default checks, the
 project's ``schemathesis.toml``), reports nothing: no failure, no warning. Generated images are real
-(app/testing/schemathesis_hooks.py), so most fuzzed predictions reach the model."""
+(harness/silica_harness/schemathesis_hooks.py), so most fuzzed predictions reach the model."""
 
 from __future__ import annotations
 
@@ -18,10 +18,10 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
 
-import app.testing.schemathesis_hooks  # noqa: F401 (registers real images for the image media types)
+import silica_harness.schemathesis_hooks  # noqa: F401 (registers real images for the image media types)
 from app.main import create_app
 from app.settings import Settings
-from app.testing.loopback import LoopbackServer as Loopback
+from silica_harness.loopback import LoopbackServer as Loopback
 
 from .conftest import make_app
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from ros_helpers import PROCESSING
 
-from app.testing.loopback import LoopbackServer
+from silica_harness.loopback import LoopbackServer
 
 
 @pytest.fixture(scope="session")

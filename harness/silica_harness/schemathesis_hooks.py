@@ -1,4 +1,4 @@
-"""Schemathesis hooks (``schemathesis.toml``: ``hooks = "app.testing.schemathesis_hooks"``; the pytest fuzz test
+"""Schemathesis hooks (``schemathesis.toml``: ``hooks = "silica_harness.schemathesis_hooks"``; the pytest fuzz test
 imports it): real images for the media types the predict form's ``encoding`` names, so that generated
 requests reach the model instead of stopping at 415 (random bytes are not an image).
 

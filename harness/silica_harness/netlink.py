@@ -39,7 +39,7 @@ Usage::
         link.relay_stats()           # per direction: frames, bytes, random / queue drops, largest frame
         link.tcp_throughput("up"), link.connect_rtt(), link.udp_loss("down")   # probes (no iperf3 / nc here)
 
-``python -m app.testing.netlink verify [PROFILE ...]`` builds each profile's link and measures it (TCP
+``python -m silica_harness.netlink verify [PROFILE ...]`` builds each profile's link and measures it (TCP
 rate each way, connect round trip, UDP loss each way).
 
 Everything the harness creates is named ``silica-link-<pid>-<n>-...`` and removed on exit (context

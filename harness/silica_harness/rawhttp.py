@@ -1,6 +1,6 @@
 """HTTP over raw sockets, for what an HTTP client library will not send: half-closed requests, heads and
 bodies that never finish, oversized heads, malformed framing, many slow clients at once. Used by the
-raw-socket corpus (:func:`app.testing.corpus.raw_cases`), the reliability tests and ``bench/soak.py``.
+raw-socket corpus (:func:`silica_harness.corpus.raw_cases`), the reliability tests and ``bench/soak.py``.
 
 - :func:`exchange`: send a request (bytes, or chunks paced over time), optionally half-close, and read
   whatever comes back until the server closes (or a complete response on a kept-alive connection);

@@ -1,6 +1,6 @@
 """The real app under a real uvicorn on 127.0.0.1, in a background thread: real sockets, one process.
 
-Shared by the service, client and reliability tests: ``from app.testing.loopback import LoopbackServer``.
+Shared by the service, client and reliability tests: ``from silica_harness.loopback import LoopbackServer``.
 """
 
 from __future__ import annotations

@@ -488,7 +488,7 @@ def ws_cases() -> list[WsCase]:
 
 # ----------------------------------------------------------------------------------------------
 # raw-socket cases: what the connection layer (app/protocol.py) answers, sent with
-# app.testing.rawhttp.exchange (no HTTP library would send them)
+# silica_harness.rawhttp.exchange (no HTTP library would send them)
 
 #: the connection settings the raw cases are written for (tests start the app with them)
 RAW_SETTINGS = dict(header_timeout_s=1.5, body_timeout_s=2.0, keepalive_timeout_s=1.0, max_header_bytes=8192)
@@ -604,7 +604,7 @@ def raw_cases() -> list[RawCase]:
 
 
 def check_raw(case: RawCase, reply, *, slack_s: float = 5.0, settings: Optional[dict] = None) -> list[str]:
-    """What is wrong with ``reply`` (:class:`app.testing.rawhttp.RawReply`) for ``case`` (empty = as the
+    """What is wrong with ``reply`` (:class:`silica_harness.rawhttp.RawReply`) for ``case`` (empty = as the
     contract says); ``settings``: the server's connection settings (default :data:`RAW_SETTINGS`)."""
     settings = settings or RAW_SETTINGS
     problems = []

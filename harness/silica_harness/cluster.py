@@ -3,7 +3,7 @@
 This is the docker-compose topology (``docker-compose.yml``) run as plain processes: nginx is
 started from the SAME template, ``deploy/nginx/nginx.conf.template``, with its ``${SILICA_NGINX_*}``
 placeholders filled in (upstream = the replicas' loopback ports). The reliability tests and the
-bench scripts use it (``from app.testing.cluster import Cluster``), and an operator can run it by hand::
+bench scripts use it (``from silica_harness.cluster import Cluster``), and an operator can run it by hand::
 
     python scripts/cluster.py --replicas 2 --port 8080          # Ctrl-C stops everything
 
@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
-REPO = Path(__file__).resolve().parents[2]  # the checkout: app/testing/cluster.py -> repo root
+REPO = Path(__file__).resolve().parents[2]  # the checkout: harness/silica_harness/cluster.py -> repo root
 TEMPLATE = REPO / "deploy" / "nginx" / "nginx.conf.template"
 NGINX_BIN = os.environ.get("SILICA_NGINX_BIN", "/usr/sbin/nginx")
 _PLACEHOLDER = re.compile(r"\$\{(SILICA_NGINX_[A-Z_]+)\}")

@@ -2,9 +2,9 @@
 rate for a duration and report what came back (one JSON document on stdout).
 
 Run it inside the robot's network namespace (``bench/link.py`` does, through
-:class:`app.testing.netlink.Link`)::
+:class:`silica_harness.netlink.Link`)::
 
-    ip netns exec ROBOT_NS .venv/bin/python -m app.testing.link_robot --url http://10.77.1.1:8000 \\
+    ip netns exec ROBOT_NS .venv/bin/python -m silica_harness.link_robot --url http://10.77.1.1:8000 \\
         --rate 10 --duration 30 --stream-kwargs '{"jpeg_quality": 80}'
 
 Frames: the ClearGrasp D435 frames in ``glass_gt/`` of the shared data (``SILICA_SHARED_DATA``, else
