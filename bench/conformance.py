@@ -2,7 +2,7 @@
 pipeline (diffusers' MarigoldDepthPipeline; Lotus-D's published steps) on tiny random checkpoints of
 their layouts, over 4 image sizes (odd ones included) and 3 processing resolutions per case.
 
-    python bench/conformance.py        # runs tests/core/test_conformance.py, writes bench/results/conformance.json
+    python bench/conformance.py        # runs tests/core/model/test_conformance.py, writes bench/results/conformance.json
 
 The figures are measured by the conformance tests themselves (one source of truth); this prints them
 as the table in docs/models.md.
@@ -29,7 +29,7 @@ def table(doc: dict) -> str:
 
 def main() -> int:
     env = {**os.environ, "SILICA_CONFORMANCE_OUT": str(OUT)}
-    rc = subprocess.call([sys.executable, "-m", "pytest", "-q", "tests/core/test_conformance.py"], cwd=ROOT, env=env)
+    rc = subprocess.call([sys.executable, "-m", "pytest", "-q", "tests/core/model/test_conformance.py"], cwd=ROOT, env=env)
     if rc:
         return rc
     print(table(json.loads(OUT.read_text())))

@@ -2,7 +2,7 @@
 at load time and written down, never guessed.
 
 Three families are served (measured against each family's own code; see the README's "Loading real
-weights", docs/models.md and ``tests/core/test_conformance.py``):
+weights", docs/models.md and ``tests/core/model/test_conformance.py``):
 
 - ``silica``: this project's checkpoints and the paper's method (section III): CLIP prompts as Stable
   Diffusion encodes them (padded to 77 tokens), the U-Net's output at t = T decoded as the clean latent,

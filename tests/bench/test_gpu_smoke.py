@@ -54,7 +54,7 @@ def _run(args, tmp_path, timeout=420):
 @pytest.mark.slow
 def test_smoke_run_writes_the_bench_json(tmp_path):
     out = tmp_path / "bench_out"
-    # compile is covered by tests/core/test_accel.py; leaving it out keeps this run short
+    # compile is covered by tests/core/model/test_accel.py; leaving it out keeps this run short
     proc = _run(["--smoke", "--out", str(out), "--variants", "pipeline,accel_off,fuse_qkv,cuda_graphs,combined"],
                 tmp_path)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -212,7 +212,7 @@ def test_output_error():
 
 
 def test_fused_qkv_math_attention_and_channels_last_stay_in_tolerance(pipe):
-    """The accelerations the bench compares stay within its tolerance (tests/core/test_accel.py
+    """The accelerations the bench compares stay within its tolerance (tests/core/model/test_accel.py
     checks the same step against a max-abs bound)."""
     from silica_core.model.accel import accelerate_pipeline
 

@@ -185,7 +185,7 @@ def fit_scale_shift(
     float64, shifted by their first values, with sums of products (no BLAS: a BLAS library's threads would
     spin on the server's cores). The shift keeps the sums exact where the values sit far from 0 with a small
     spread, as centring does, without a pass for the means first; ``s`` and ``t`` are float64 least squares'
-    (``tests/core/test_cpu_paths.py``).
+    (``tests/protocol/test_cpu_paths.py``).
     """
     _check_same_shape(pred_disparity=pred_disparity, sensor_depth=sensor_depth, exclude=exclude, valid=valid)
     _check_space(space)
@@ -283,7 +283,7 @@ def _compiled_sums(d_hat: np.ndarray, sensor: SensorDepth, exclude: Optional[np.
                    valid: Optional[np.ndarray]):
     """The fit's sums by a compiled pass (None without numba: numpy's path). Float metres are summed as their
     float32 copies, as numpy's path fits them. The sums run in pixel order rather than numpy's pairwise order:
-    on a real frame the two fits agree to 1e-11 relative (``tests/core/test_cpu_paths.py``)."""
+    on a real frame the two fits agree to 1e-11 relative (``tests/protocol/test_cpu_paths.py``)."""
     if not jit.AVAILABLE:
         return None
     d = np.ascontiguousarray(d_hat, dtype=np.float32).reshape(-1)
@@ -536,7 +536,7 @@ _fuse_kernel = jit.compiled(_fuse_pass)
 def _fuse_units(sensor: UnitDepth, pred: np.ndarray, mask: Optional[np.ndarray], mode: str,
                 al: Alignment) -> tuple[FusedDepth, dict[str, int]]:
     """:func:`_fuse` of a 16-bit frame with :func:`aligned_depth` at the written pixels, by one compiled pass
-    (the same values and counts: ``tests/core/test_units.py``)."""
+    (the same values and counts: ``tests/protocol/maths/test_units.py``)."""
     _check_fusion(sensor, mask, mode)
     d = np.ascontiguousarray(pred, dtype=np.float32).reshape(-1)
     raw = np.ascontiguousarray(sensor.raw).reshape(-1)

@@ -12,7 +12,7 @@ kernel does (each source row interpolated across, then the two rows mixed, each 
 so the pipeline's ``finish`` uses it instead of torch (a quarter of the CPU time): bitwise torch's output at
 the service's shapes, and within 2 float32 ulps where torch's own kernel rounds otherwise (some outputs of a
 few thousand pixels or fewer). numpy's path (a client without numba) is within 1e-5.
-``tests/core/test_resize.py`` holds both to torch.
+``tests/protocol/maths/test_resize.py`` holds both to torch.
 """
 
 from __future__ import annotations

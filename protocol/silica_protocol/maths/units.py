@@ -4,7 +4,7 @@ only when something asks for them.
 
 A robot's depth arrives as uint16 millimetres and, for ``fused_depth``, goes back as uint16 millimetres
 with only the glass pixels changed: kept as units, those pixels are the only ones converted, and the
-encoded millimetres are bitwise those of converting the whole float frame (``tests/core/test_units.py``).
+encoded millimetres are bitwise those of converting the whole float frame (``tests/protocol/maths/test_units.py``).
 """
 
 from __future__ import annotations

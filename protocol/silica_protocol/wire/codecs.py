@@ -366,7 +366,7 @@ def encode_mask_png1(mask: np.ndarray) -> bytes:
 
     Written directly: each row's bits packed by numpy behind PNG's "no filter" byte, deflated at level 1.
     Pillow packed the bits itself and tried every filter, ten times slower for a larger file; Pillow and
-    libpng read this one back (``tests/core/test_codecs.py``)."""
+    libpng read this one back (``tests/protocol/wire/test_codecs.py``)."""
     m = np.asarray(mask)
     if m.ndim != 2:
         raise InputError(f"mask must be 2-D [H, W], got shape {m.shape}")

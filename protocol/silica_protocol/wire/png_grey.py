@@ -11,7 +11,7 @@ a transparent value, an odd header or chunk order; no numba or imagecodecs insta
 libpng reads past (extra bytes after the rows, a bad CRC in an ancillary chunk): the caller then decodes
 with libpng or Pillow, as before. What it takes it reads exactly as libpng does, and what it refuses
 (a :class:`~silica_protocol.errors.CodecError`, with what is wrong) libpng refuses too
-(``tests/core/test_png_grey.py``).
+(``tests/protocol/wire/test_png_grey.py``).
 """
 
 from __future__ import annotations

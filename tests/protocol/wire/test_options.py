@@ -11,7 +11,7 @@ import pytest
 from silica_protocol.errors import InputError
 from silica_protocol.wire.options import FrameFields, PredictFields, StreamConfig, text_field_schema
 
-DOCS = Path(__file__).resolve().parents[2] / "docs" / "api.md"
+DOCS = Path(__file__).resolve().parents[3] / "docs" / "api.md"
 
 
 def test_text_fields_parse_to_typed_values_and_back():

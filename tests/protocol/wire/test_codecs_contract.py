@@ -2,7 +2,7 @@
 the reduced-scale JPEG decode, integer depth units and their limits, the JPEG XL size header (bare and in
 its container), masks, probabilities, COCO RLE and .npy, and every refusal word for word. Expected values
 are worked out here from the inputs; pycocotools and imagecodecs are the independent references where
-they apply. The round trips and the bomb defences are tests/core/test_codecs.py."""
+they apply. The round trips and the bomb defences are tests/protocol/wire/test_codecs.py."""
 
 from __future__ import annotations
 

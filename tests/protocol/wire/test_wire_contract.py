@@ -1,7 +1,7 @@
 """The wire contract word for word (protocol/silica_protocol/wire/__init__.py): each output's metadata in each encoding,
 the default encodings, what a model can give, the JSON / msgpack / binary result documents, the PLY and
 container parsers on malformed input, and the exact error each refusal carries. The round trips of every
-(output, encoding) pair are tests/core/test_wire.py."""
+(output, encoding) pair are tests/protocol/wire/test_wire.py."""
 
 from __future__ import annotations
 
