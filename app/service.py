@@ -11,15 +11,15 @@ import asyncio
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Optional
 
 import numpy as np
 
 from silica_protocol import wire
-from silica_protocol.errors import CodecError, InputError, UnsupportedFormatError, depth_size_mismatch
+from silica_protocol.errors import CodecError, UnsupportedFormatError, depth_size_mismatch
 from silica_protocol.maths.frame import check_sensor_depth, process_frame
-from silica_protocol.maths.geometry import Intrinsics, SensorDepth
+from silica_protocol.maths.geometry import SensorDepth
 from silica_protocol.maths.units import UnitDepth
 from silica_protocol.wire.codecs import (
     JXL_MAGICS,
@@ -32,7 +32,7 @@ from silica_protocol.wire.codecs import (
     decode_units_jxl,
     decode_units_png16,
 )
-from silica_protocol.wire.options import FrameFields
+from silica_protocol.wire.options import FrameFields, PredictFields
 
 from .errors import ServiceError
 from .metrics import Metrics
@@ -40,105 +40,6 @@ from .scheduler import BatchScheduler, Job
 from .settings import Settings
 
 log = logging.getLogger("app.service")
-
-#: response kinds and their media types
-MEDIA_TYPES = wire.RESULT_MEDIA_TYPES
-_ACCEPT_ALIASES = {"application/json": "json", wire.BINARY_MEDIA_TYPE: "binary", "application/msgpack": "msgpack",
-                   "application/x-msgpack": "msgpack", "application/vnd.msgpack": "msgpack"}
-
-
-# ----------------------------------------------------------------------------------------------
-# options
-
-
-@dataclass(frozen=True)
-class FrameOptions:
-    """What the client asked for, validated (from :mod:`silica_protocol.wire.options`, where the request fields
-    are declared). ``outputs=None`` means the default for each frame."""
-
-    outputs: Optional[tuple[str, ...]] = None
-    formats: dict = field(default_factory=dict)
-    intrinsics: Optional[Intrinsics] = None
-    depth_scale: float = 1000.0
-    timeout_s: float = 30.0
-    fusion: str = "replace"
-    resolution: str = "input"
-
-    @classmethod
-    def from_fields(cls, fields: FrameFields, default_ms: float, max_ms: float) -> "FrameOptions":
-        return cls(outputs=fields.outputs, formats=dict(fields.formats), intrinsics=fields.intrinsics_obj(),
-                   depth_scale=fields.depth_scale, timeout_s=fields.deadline_s(default_ms, max_ms),
-                   fusion=fields.fusion, resolution=fields.resolution)
-
-    def check(self, available: tuple[str, ...] = tuple(wire.OUTPUTS)) -> None:
-        """What holds for every frame: the outputs are the model's (else ``output_unavailable``) and
-        points come with intrinsics (``intrinsics_required``)."""
-        missing = [o for o in (self.outputs or ()) if o not in available]
-        if missing:
-            raise InputError(f"this model cannot give {', '.join(missing)}: "
-                             + ("it has no glass head (a depth-only checkpoint); " if "mask" not in available else "")
-                             + f"available: {', '.join(available)}", code="output_unavailable")
-        if self.outputs is not None and "points" in self.outputs and self.intrinsics is None:
-            raise InputError("points need intrinsics 'fx,fy,cx,cy'", code="intrinsics_required")
-        if self.resolution == "model":
-            metric = [o for o in (self.outputs or ()) if o in wire.METRIC_OUTPUTS]
-            if self.outputs is None or metric:
-                raise InputError("resolution=model gives the maps only: name them in `outputs` (mask, glass_prob, "
-                                 f"disparity, depth_map){'; not ' + ', '.join(metric) if metric else ''}",
-                                 code="bad_parameter")
-
-    def resolve_outputs(self, has_depth: bool, available: tuple[str, ...] = tuple(wire.OUTPUTS),
-                        base: tuple[str, ...] = ("mask", "disparity")) -> tuple[str, ...]:
-        """The outputs for one frame: :meth:`check`, then metric outputs need depth (``depth_required``).
-        ``available`` and ``base`` (the default without depth) are the model's (:attr:`Service.outputs`)."""
-        self.check(available)
-        if self.outputs is None:
-            outs = list(base)
-            if has_depth:
-                outs.append("fused_depth")
-                if self.intrinsics is not None:
-                    outs.append("points")
-            return tuple(outs)
-        missing_depth = [o for o in self.outputs if o in wire.METRIC_OUTPUTS]
-        if missing_depth and not has_depth:
-            raise InputError(f"{', '.join(missing_depth)} need sensor depth: send `depth` with the image",
-                             code="depth_required")
-        return self.outputs
-
-    def public(self) -> dict:
-        i = self.intrinsics
-        return {"outputs": list(self.outputs) if self.outputs is not None else None, "formats": dict(self.formats),
-                "intrinsics": [i.fx, i.fy, i.cx, i.cy] if i else None, "depth_scale": self.depth_scale,
-                "deadline_ms": round(self.timeout_s * 1000.0, 3), "fusion": self.fusion, "resolution": self.resolution}
-
-
-def choose_kind(accept: Optional[str]) -> str:
-    """Response kind from an ``Accept`` header (q-values honoured); JSON when anything goes."""
-    if not accept or not accept.strip():
-        return "json"
-    best, best_q, wildcard = None, -1.0, False
-    for part in accept.split(","):
-        bits = [b.strip() for b in part.split(";")]
-        media = bits[0].lower()
-        q = 1.0
-        for b in bits[1:]:
-            if b.startswith("q="):
-                try:
-                    q = float(b[2:])
-                except ValueError:
-                    q = 0.0
-        if q <= 0:
-            continue
-        if media in _ACCEPT_ALIASES and q > best_q:
-            best, best_q = _ACCEPT_ALIASES[media], q
-        elif media in ("*/*", "application/*"):
-            wildcard = True
-    if best is not None:
-        return best
-    if wildcard:
-        return "json"
-    raise ServiceError("not_acceptable", f"cannot answer with {accept!r}; accept one of {', '.join(_ACCEPT_ALIASES)}")
-
 
 # ----------------------------------------------------------------------------------------------
 # the frame path
@@ -172,7 +73,7 @@ class Decoded:
     width: int
     sensor: Optional[SensorDepth]  # a 16-bit frame stays integer units (UnitDepth)
     outputs: tuple[str, ...]
-    options: FrameOptions
+    options: FrameFields  # the request's options, its deadline resolved (silica_protocol.wire.options)
     decode_s: float
 
 
@@ -186,7 +87,7 @@ class Service:
         self.model_name = getattr(getattr(pipeline, "config", None), "name", "silica")
         has_mask, kind = getattr(pipeline, "has_mask", True), getattr(pipeline, "depth_kind", "disparity")
         #: what this model can give, and its default outputs before depth-dependent ones
-        self.outputs = (wire.model_outputs(has_mask, kind), wire.base_outputs(has_mask, kind))
+        self.model_outputs = wire.ModelOutputs.of(has_mask, kind)
         # each pool thread runs torch kernels on itself alone (SilicaPipeline.init_cpu_thread): the model's
         # threads keep the cores
         self.cpu = ThreadPoolExecutor(max_workers=settings.cpu_threads, thread_name_prefix="silica-cpu",
@@ -249,9 +150,9 @@ class Service:
                                      "metre), a uint16 .npy(.zst) of the same units, or a float32 .npy(.zst) in "
                                      "metres")
 
-    def _decode(self, image: bytes, depth: Optional[bytes], options: FrameOptions) -> Decoded:
+    def _decode(self, image: bytes, depth: Optional[bytes], options: FrameFields) -> Decoded:
         t0 = time.perf_counter()
-        outputs = options.resolve_outputs(depth is not None, *self.outputs)
+        outputs = options.outputs_for(depth is not None, self.model_outputs)
         draft = getattr(self.pipe, "draft_size", None) if self.settings.jpeg_draft else None
         if draft is not None:  # only the model looks at the RGB: a JPEG needs no more than its input size
             margin = self.settings.jpeg_draft_margin
@@ -269,14 +170,14 @@ class Service:
             H, W = frame_size((H, W), sensor.shape[:2])  # the depth's, when the image was sent downsized
             sensor = check_sensor_depth(sensor, (H, W), copy=False)
         if options.intrinsics is not None:
-            options.intrinsics.check_image(H, W)
+            options.intrinsics_obj().check_image(H, W)
         # the maps come back at (H, W): the image's, or the depth's when the image was sent (or decoded) smaller
         prepared = self.pipe.prepare(rgb, original_size=(H, W))
         dt = time.perf_counter() - t0
         self.metrics.observe_stage("decode", dt)
         return Decoded(prepared, H, W, sensor, outputs, options, dt)
 
-    async def decode(self, image: bytes, depth: Optional[bytes], options: FrameOptions) -> Decoded:
+    async def decode(self, image: bytes, depth: Optional[bytes], options: FrameFields) -> Decoded:
         return await self._in_pool(self._decode, image, depth, options)
 
     # --- 2. schedule
@@ -293,7 +194,8 @@ class Service:
         at_model = decoded.options.resolution == "model"
         pred = self.pipe.finish(decoded.prepared, raw, at="model") if at_model else self.pipe.finish(decoded.prepared, raw)
         want_points = "points" in decoded.outputs
-        res = process_frame(pred.depth_map, pred.mask, None if at_model else decoded.sensor, decoded.options.intrinsics,
+        res = process_frame(pred.depth_map, pred.mask, None if at_model else decoded.sensor,
+                            decoded.options.intrinsics_obj(),
                             want_points=want_points, point_stride=self.settings.point_stride, space=pred.depth_kind,
                             fusion=decoded.options.fusion)
         t1 = time.perf_counter()
@@ -331,7 +233,7 @@ class Service:
 
     # --- the whole path for one HTTP request
 
-    async def predict(self, image: bytes, depth: Optional[bytes], options: FrameOptions, *, kind: str, head: dict,
+    async def predict(self, image: bytes, depth: Optional[bytes], options: FrameFields, *, kind: str, head: dict,
                       arrival: float, lane: str = "http") -> bytes:
         if self.scheduler.full:  # refuse before spending CPU on decoding
             self.metrics.on_reject("queue_full")
@@ -352,7 +254,7 @@ class Service:
         yy, xx = np.mgrid[0:height, 0:width]
         rgb = np.stack([xx * 255 // width, yy * 255 // height, np.full_like(xx, 128)], -1).astype(np.uint8)
         depth = encode_depth_png16(np.full((height, width), 1.5, np.float32) + yy / height)
-        opts = FrameOptions(intrinsics=Intrinsics(500.0, 500.0, width / 2, height / 2), timeout_s=600.0)
+        opts = PredictFields.parse({"intrinsics": (500.0, 500.0, width / 2, height / 2), "timeout_ms": 600_000.0})
         loop = asyncio.get_running_loop()
         jpeg = await self._in_pool(encode_jpeg, rgb)
         n = min(self.settings.max_batch_size, self.settings.max_queue)

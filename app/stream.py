@@ -29,7 +29,6 @@ from silica_protocol.wire.options import FrameMeta, StreamConfig
 
 from .errors import ServiceError, error_doc, to_service_error
 from .scheduler import Cancelled, DeadlineExceeded, Job, Superseded
-from .service import FrameOptions
 
 log = logging.getLogger("app.stream")
 
@@ -37,11 +36,11 @@ log = logging.getLogger("app.stream")
 CLOSE_NORMAL, CLOSE_POLICY, CLOSE_RESTART, CLOSE_TRY_LATER = 1000, 1008, 1012, 1013
 
 
-def parse_config(msg: Any, settings, available: Optional[tuple[str, ...]] = None) -> FrameOptions:
-    """The session's first message (:class:`silica_protocol.wire.options.StreamConfig`) -> :class:`FrameOptions`
-    (raises InputError ``bad_config``, ``output_unavailable``, ...); ``available``: the model's outputs."""
-    options = FrameOptions.from_fields(StreamConfig.parse(msg), settings.stream_deadline_ms, settings.max_timeout_ms)
-    options.check(available if available is not None else tuple(wire.OUTPUTS))
+def parse_config(msg: Any, settings, model: wire.ModelOutputs = wire.ANY_MODEL) -> StreamConfig:
+    """The session's first message (:class:`silica_protocol.wire.options.StreamConfig`), its deadline resolved
+    and its rules checked against ``model`` (raises InputError ``bad_config``, ``output_unavailable``, ...)."""
+    options = StreamConfig.parse(msg).with_deadline(settings.stream_deadline_ms, settings.max_timeout_ms)
+    options.check(model)
     return options
 
 
@@ -73,7 +72,7 @@ def _frame_meta(header: dict) -> dict:
 
 
 class StreamSession:
-    def __init__(self, ws: WebSocket, runtime, options: FrameOptions):
+    def __init__(self, ws: WebSocket, runtime, options: StreamConfig):
         self.ws = ws
         self.runtime = runtime
         self.service = runtime.service

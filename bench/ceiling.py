@@ -315,17 +315,24 @@ STAGES_SNIPPET = r"""
 import json, sys, time, types
 import numpy as np
 from app.metrics import Metrics
-from app.service import FrameOptions, Service
+from app.service import Service
 from app.settings import Settings
-from silica_protocol.maths.geometry import Intrinsics
 from silica_core.model.pipeline import SilicaPipeline
 from instant import InstantPipeline
+
+try:  # a request's options: the protocol's own object since issue 28
+    from silica_protocol.wire.options import PredictFields
+    opts = PredictFields.parse({"outputs": "mask,fused_depth", "intrinsics": "525,525,319.5,239.5",
+                                "timeout_ms": 30000})
+except ImportError:  # a tree before it (--baseline): the service's dataclass
+    from app.service import FrameOptions
+    from silica_core.maths.geometry import Intrinsics
+    opts = FrameOptions(outputs=("mask", "fused_depth"), intrinsics=Intrinsics(525, 525, 319.5, 239.5))
 
 jpeg, png = open(sys.argv[1], "rb").read(), open(sys.argv[2], "rb").read()
 reps, fine = int(sys.argv[3]), sys.argv[4] == "fine"
 pipe = InstantPipeline(SilicaPipeline.from_pretrained(device="cpu"))
 svc = Service(Settings(), pipe, Metrics(4))
-opts = FrameOptions(outputs=("mask", "fused_depth"), intrinsics=Intrinsics(525, 525, 319.5, 239.5))
 job = types.SimpleNamespace(queue_s=0.0, compute_s=0.0, batch_size=1)
 
 def cpu_ms(fn):
@@ -358,7 +365,7 @@ def fine_stages(svc, pipe, jpeg, png, opts, decoded, raw, cpu_ms) -> dict:
     rgb, (H, W) = decode_image()
     sensor = check_sensor_depth(svc._decode_depth(png, opts.depth_scale, (H, W)), (H, W))
     pred = pipe.finish(decoded.prepared, raw)
-    res = process_frame(pred.depth_map, pred.mask, sensor, opts.intrinsics, want_points=False)
+    res = process_frame(pred.depth_map, pred.mask, sensor, opts.intrinsics_obj(), want_points=False)
     arrays = {"mask": pred.mask, "fused_depth": res.fused}
     metas, blobs = {}, {}
     for n in arrays:
@@ -369,7 +376,7 @@ def fine_stages(svc, pipe, jpeg, png, opts, decoded, raw, cpu_ms) -> dict:
         "check_depth": cpu_ms(lambda: check_sensor_depth(sensor, (H, W))),
         "prepare": cpu_ms(lambda: pipe.prepare(rgb, original_size=(H, W))),
         "finish": cpu_ms(lambda: pipe.finish(decoded.prepared, raw)),
-        "geometry": cpu_ms(lambda: process_frame(pred.depth_map, pred.mask, sensor, opts.intrinsics,
+        "geometry": cpu_ms(lambda: process_frame(pred.depth_map, pred.mask, sensor, opts.intrinsics_obj(),
                                                  want_points=False)),
         "encode_mask": cpu_ms(lambda: wire.encode_output("mask", pred.mask)),
         "encode_fused_depth": cpu_ms(lambda: wire.encode_output("fused_depth", res.fused)),

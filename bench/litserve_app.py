@@ -109,7 +109,7 @@ class SilicaRGBDLitAPI(SilicaLitAPI):
         h, w = pred.mask.shape
         doc = {"model": "silica-litserve", "image": {"height": h, "width": w},
                "alignment": res.alignment.to_dict(), "fusion": res.fusion}
-        return Response(wire.encode_result(doc, metas, blobs, "binary"), media_type=wire.BINARY_MEDIA_TYPE)
+        return Response(wire.encode_result(doc, metas, blobs, "binary"), media_type=wire.MEDIA_TYPES["binary"])
 
 
 def main() -> None:

@@ -11,7 +11,6 @@ from silica_protocol import wire
 
 from ..auth import api_key_required
 from ..runtime import RuntimeDep, SettingsDep
-from ..service import MEDIA_TYPES
 
 router = APIRouter(tags=["info"])
 
@@ -22,7 +21,8 @@ _NEEDS = {name: "depth" for name in wire.METRIC_OUTPUTS} | {"points": "depth+int
             dependencies=[Depends(api_key_required)])
 async def info(request: Request, rt: RuntimeDep, s: SettingsDep) -> dict:
     m = rt.model_info or {}
-    available, base = rt.service.outputs if rt.service is not None else (tuple(wire.OUTPUTS), ("mask", "disparity"))
+    model = rt.service.model_outputs if rt.service is not None else wire.ANY_MODEL
+    available, base = model.available, model.base
     return {
         "service": {"version": silica_core.__version__, "phase": rt.phase, "ready": rt.ready,
                     "uptime_s": round(time.time() - rt.started_at, 3), "warmup_s": rt.warmup_s},
@@ -35,7 +35,7 @@ async def info(request: Request, rt: RuntimeDep, s: SettingsDep) -> dict:
         "outputs": {name: {"encodings": list(encs), "default": encs[0], "needs": _NEEDS.get(name)}
                     for name, encs in wire.OUTPUTS.items() if name in available},
         "default_outputs": f"{','.join(base)} (+ fused_depth with depth, + points with depth and intrinsics)",
-        "response_types": list(MEDIA_TYPES.values()),
+        "response_types": list(wire.MEDIA_TYPES.values()),
         "limits": {"max_upload_bytes": s.max_upload_bytes, "max_pixels": s.max_pixels,
                    "image_formats": s.image_formats, "depth_formats": ["png16", "jxl16", "u16.zst", "npy"],
                    "default_timeout_ms": s.default_timeout_ms, "max_timeout_ms": s.max_timeout_ms,

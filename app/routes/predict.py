@@ -11,12 +11,13 @@ from fastapi.responses import Response
 from starlette.datastructures import UploadFile
 from starlette.requests import ClientDisconnect
 
+from silica_protocol import wire
 from silica_protocol.wire.options import PredictFields, text_field_schema
 
 from ..auth import api_key_required, client_identity
 from ..errors import ServiceError, error_response, request_id_of, to_service_error
+from ..http.negotiation import choose_kind
 from ..runtime import RuntimeDep, SettingsDep
-from ..service import MEDIA_TYPES, FrameOptions, choose_kind
 
 router = APIRouter(tags=["predict"])
 
@@ -48,7 +49,7 @@ _ERROR = {"content": {"application/json": {"example": {"error": {"code": "…", 
 _RESPONSES = {
     200: {"description": "the outputs; JSON by default, `application/x-silica` (SLC1 container) or "
                          "`application/msgpack` by Accept",
-          "content": {MEDIA_TYPES["binary"]: {}, MEDIA_TYPES["msgpack"]: {}}},
+          "content": {wire.MEDIA_TYPES["binary"]: {}, wire.MEDIA_TYPES["msgpack"]: {}}},
     400: {"description": "malformed request", **_ERROR}, 401: {"description": "API key missing or wrong", **_ERROR},
     406: {"description": "Accept names no supported type", **_ERROR},
     413: {"description": "body or image too large", **_ERROR}, 415: {"description": "unsupported format", **_ERROR},
@@ -130,9 +131,8 @@ async def _answer(request: Request, rt, settings, rid: str, arrival: float) -> R
         service = rt.require_ready()
         kind = choose_kind(request.headers.get("accept"))
         image, depth, f = await _read_request(request)
-        fields = PredictFields.parse(f)
-        options = FrameOptions.from_fields(fields, settings.default_timeout_ms, settings.max_timeout_ms)
-        head = {"request_id": rid, "frame": {"frame_id": fields.frame_id, "seq": fields.seq, "stamp": fields.stamp}}
+        options = PredictFields.parse(f).with_deadline(settings.default_timeout_ms, settings.max_timeout_ms)
+        head = {"request_id": rid, "frame": options.tags()}
         lane = f"http:{client_identity(request)}" if settings.http_fairness == "client" else "http"
         work = asyncio.create_task(service.predict(image, depth, options, kind=kind, head=head, arrival=arrival,
                                                    lane=lane))
@@ -149,7 +149,7 @@ async def _answer(request: Request, rt, settings, rid: str, arrival: float) -> R
                 pass
             return Response(status_code=499)
         body = work.result()
-        return Response(body, media_type=MEDIA_TYPES[kind])
+        return Response(body, media_type=wire.MEDIA_TYPES[kind])
     except ClientDisconnect:  # gone while uploading: nobody to answer
         return Response(status_code=499)
     except Exception as exc:

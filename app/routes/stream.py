@@ -8,6 +8,7 @@ import orjson
 from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketState
 
+from silica_protocol import wire
 from silica_protocol.errors import InputError
 
 from ..auth import UNAUTHORIZED_MESSAGE, ApiKeys
@@ -56,8 +57,8 @@ async def stream(ws: WebSocket) -> None:
         await _refuse(ws, "bad_config", "the first message must be the JSON config (a text message)", CLOSE_POLICY)
         return
     try:
-        available = rt.service.outputs[0] if rt.service is not None else None
-        options = parse_config(orjson.loads(first["text"]), settings, available)
+        model = rt.service.model_outputs if rt.service is not None else wire.ANY_MODEL
+        options = parse_config(orjson.loads(first["text"]), settings, model)
     except orjson.JSONDecodeError:
         await _refuse(ws, "bad_config", "the config is not valid JSON", CLOSE_POLICY)
         return
@@ -67,7 +68,7 @@ async def stream(ws: WebSocket) -> None:
     session = StreamSession(ws, rt, options)
     m = rt.model_info or {}  # what a robot needs to send a downsized image or to enlarge maps itself
     model = {k: m.get(k) for k in ("processing_resolution", "mask_threshold", "map_resize", "depth_kind")}
-    await ws.send_text(orjson.dumps({"type": "ready", "session_id": session.id, "config": options.public(),
+    await ws.send_text(orjson.dumps({"type": "ready", "session_id": session.id, "config": options.echo(),
                                      "model": model}).decode())
     await session.run()
     if ws.application_state != WebSocketState.DISCONNECTED:

@@ -18,7 +18,7 @@ import orjson
 
 from silica_protocol import wire
 from silica_protocol.errors import InputError
-from silica_protocol.wire.options import PredictFields
+from silica_protocol.wire.options import PredictFields, describe
 
 from . import inputs as _in
 from .errors import ConnectionFailed, SilicaClientError, error_for
@@ -26,10 +26,12 @@ from .results import PredictResult
 from .retry import RetryPolicy, parse_retry_after
 
 DEFAULT_URL = "http://127.0.0.1:8000"
-JSON_MEDIA_TYPE = "application/json"
-MSGPACK_MEDIA_TYPE = "application/msgpack"
-#: response_format -> Accept header. Binary (SLC1) is the default: raw blobs, no base64.
-RESPONSE_MEDIA_TYPES = {"binary": wire.BINARY_MEDIA_TYPE, "json": JSON_MEDIA_TYPE, "msgpack": MSGPACK_MEDIA_TYPE}
+#: response_format -> Accept header (the protocol's media types). Binary (SLC1) is the default: raw blobs, no base64.
+RESPONSE_MEDIA_TYPES = wire.MEDIA_TYPES
+#: the request's options a call passes as they are, by their own names (their declarations, bounds and docs:
+#: :class:`~silica_protocol.wire.options.PredictFields`); the SDK makes the others itself: ``intrinsics``
+#: (any four-number form), ``depth_scale`` (from ``depth_units``) and ``timeout_ms`` (from ``timeout``)
+OPTIONS = tuple(n for n in PredictFields.model_fields if n not in ("intrinsics", "depth_scale", "timeout_ms"))
 #: Extra seconds given to the HTTP read beyond the request's own deadline (compute + transfer).
 READ_MARGIN_S = 30.0
 
@@ -48,19 +50,27 @@ class PreparedRequest:
     response_format: str
 
 
+def check_options(options: dict, accepted: tuple[str, ...], where: str) -> None:
+    """A keyword that is no request option is a TypeError that names the accepted ones (a typo never passes)."""
+    unknown = sorted(set(options) - set(accepted))
+    if unknown:
+        raise TypeError(f"{where} got unexpected keyword arguments {unknown}; the request options are: "
+                        f"{', '.join(accepted)}")
+
+
 def build_predict_request(
-    image, depth=None, intrinsics=None, *, outputs=None, formats=None, timeout: Optional[float] = None,
-    depth_units: Optional[str] = None, depth_scale: Optional[float] = None, depth_encoding: str = "png16",
-    image_encoding: str = "png", frame_id: Optional[str] = None, seq: Optional[int] = None,
-    stamp: Optional[float] = None, response_format: str = "binary", fusion: Optional[str] = None,
+    image, depth=None, intrinsics=None, *, timeout: Optional[float] = None, depth_units: Optional[str] = None,
+    depth_scale: Optional[float] = None, depth_encoding: str = "png16", image_encoding: str = "png",
+    response_format: str = "binary", **options,
 ) -> PreparedRequest:
-    """Validate and encode the caller's arguments into multipart fields (no I/O besides reading files)."""
+    """Validate and encode the caller's arguments into multipart fields (no I/O besides reading files).
+    ``options``: any of :data:`OPTIONS`, as the service declares them."""
+    check_options(options, OPTIONS, "predict()")
     if response_format not in RESPONSE_MEDIA_TYPES:
         raise ValueError(f"response_format must be one of {', '.join(RESPONSE_MEDIA_TYPES)}, not {response_format!r}")
     img, media, ext = _in.encode_image(image, image_encoding=image_encoding)
     files: dict[str, Any] = {"image": (f"image.{ext}", img, media)}
-    fields: dict[str, Any] = {"outputs": outputs, "formats": formats, "frame_id": frame_id, "seq": seq, "stamp": stamp,
-                              "fusion": fusion}
+    fields: dict[str, Any] = dict(options)
     if depth is not None:
         dbytes, scale, dext = _in.encode_depth(depth, depth_units=depth_units, depth_scale=depth_scale,
                                                depth_encoding=depth_encoding)
@@ -107,7 +117,7 @@ def parse_response(resp: httpx.Response, *, attempts: int, round_trip_ms: float)
         raise _error_from_response(resp, attempts)
     ctype = resp.headers.get("content-type", "").split(";")[0].strip()
     kw = {"attempts": attempts, "round_trip_ms": round_trip_ms}
-    if ctype == wire.BINARY_MEDIA_TYPE or resp.content[:4] == wire.RESULT_MAGIC:
+    if ctype == wire.MEDIA_TYPES["binary"] or resp.content[:4] == wire.RESULT_MAGIC:
         return PredictResult.from_binary(resp.content, **kw)
     if "msgpack" in ctype:
         return PredictResult.from_msgpack(resp.content, **kw)
@@ -235,20 +245,21 @@ class SilicaClient(_Base):
             depth: registered sensor depth: path/bytes of a 16-bit PNG or ``.npy``, or an array with
                 ``depth_units="m"|"mm"`` (or ``depth_scale`` units per metre).
             intrinsics: ``(fx, fy, cx, cy)`` in pixels of the image as sent (needed for ``points``).
-            outputs: list or comma string of outputs; None = the service's default.
-            formats: ``{"mask": "rle"}`` or ``"mask:rle"``.
             timeout: seconds; the server deadline (never computed if still queued past it) and the
                 budget retries must fit in.
-            frame_id, seq, stamp: echoed in ``result.frame``.
-            fusion: ``"replace"`` (the service's default, the paper's rule) or ``"fill"`` (keep every sensor
-                reading inside the glass mask; fill only its holes); ``result.fusion`` counts the pixels.
             response_format: ``"binary"`` (default), ``"json"`` or ``"msgpack"``.
+            **options: the request's options by their names (lists and dicts where the form takes comma
+                lists), checked here as the service checks them (a bad value is ValueError naming its code):
+{options}
         Raises:
             BadRequestError (4xx), AuthError (401), ServiceUnavailable (503 after the retries),
             DeadlineExceeded (504), APIError (other), ConnectionFailed.
         """
         req = self._build(image, depth, intrinsics, kw)
         return self._send(req)
+
+    if predict.__doc__:  # (python -OO drops docstrings)
+        predict.__doc__ = predict.__doc__.format(options=describe(PredictFields, OPTIONS, indent=16))
 
     def _send(self, req: PreparedRequest) -> PredictResult:
         attempt = 0

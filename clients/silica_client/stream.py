@@ -38,16 +38,23 @@ import orjson
 
 from silica_protocol import wire
 from silica_protocol.errors import InputError
+from silica_protocol.maths.geometry import Intrinsics
 from silica_protocol.wire import codecs
-from silica_protocol.wire.options import StreamConfig
+from silica_protocol.wire.options import StreamConfig, describe
 
 from . import inputs as _in
 from .errors import SilicaClientError
 from .results import PredictResult, StreamEvent
+from .sdk import check_options
 
 log = logging.getLogger("silica.stream")
 
 _STATUS_KINDS = ("superseded", "expired", "error")
+#: the session config's options a stream passes as they are, by their own names (their declarations, bounds and
+#: docs: :class:`~silica_protocol.wire.options.StreamConfig`); ``depth_scale`` the stream makes from ``depth_units``
+OPTIONS = tuple(n for n in StreamConfig.model_fields if n not in ("type", "depth_scale"))
+#: what edge fusion keeps on the robot instead of sending (the service then answers the maps only)
+EDGE_LOCAL = ("outputs", "formats", "intrinsics", "fusion")
 #: handshake refusals worth reconnecting for when the server does not say (servers before ``retryable``)
 TRANSIENT_CODES = frozenset({"not_ready", "shutting_down", "too_many_streams"})
 
@@ -96,7 +103,9 @@ class AsyncStream:
     """One streaming session (reconnecting). Create with ``AsyncSilicaClient.stream(...)``.
 
     Args:
-        outputs, formats, intrinsics, deadline_ms: the session config (see docs/api.md).
+        **options: the session config by its fields' names (docs/api.md; checked here as the service checks
+            them, a bad value is ValueError naming its code; ``intrinsics`` in any four-number form):
+{options}
         depth_units / depth_scale: units of depth arrays passed to :meth:`send` (PNG bytes: scale).
         depth_encoding: how depth arrays travel: ``"png16"`` (default), ``"u16.zst"`` (the cheapest to
             encode), ``"jxl16"`` (lossless JPEG XL, the fewest bytes; needs ``imagecodecs``) or ``"npy"``.
@@ -114,14 +123,15 @@ class AsyncStream:
         reconnect: re-open the socket when it drops; ``max_backoff`` caps the wait between tries.
     """
 
-    def __init__(self, base_url: str, *, outputs=None, formats=None, intrinsics=None, deadline_ms: Optional[int] = None,
-                 fusion: Optional[str] = None,
-                 depth_units: Optional[str] = None, depth_scale: Optional[float] = None,
+    def __init__(self, base_url: str, *, depth_units: Optional[str] = None, depth_scale: Optional[float] = None,
                  depth_encoding: str = "png16", image_encoding: str = "jpeg", jpeg_quality: int = 90,
                  image_size: Optional[str] = None, max_in_flight: Optional[int] = 2, edge_fusion: bool = False,
                  on_event: Optional[Callable[[StreamEvent], Any]] = None, api_key: Optional[str] = None,
                  reconnect: bool = True, max_backoff: float = 2.0, connect_timeout: float = 10.0,
-                 extra_config: Optional[dict] = None):
+                 extra_config: Optional[dict] = None, **options):
+        check_options(options, OPTIONS, "stream()")
+        if options.get("intrinsics") is not None:
+            options["intrinsics"] = _in.intrinsics_list(options["intrinsics"])
         if depth_encoding not in _in.DEPTH_ENCODINGS:
             raise ValueError(f"depth_encoding must be one of {', '.join(_in.DEPTH_ENCODINGS)}, not {depth_encoding!r}")
         if image_size not in (None, "model"):
@@ -133,15 +143,12 @@ class AsyncStream:
         self.edge_fusion = bool(edge_fusion)
         self._image_size = "model" if edge_fusion else image_size
         self._edge = None
-        if edge_fusion:  # kept here: the service sees the downsized image only
-            from silica_protocol.maths.geometry import Intrinsics
-
-            k = _in.intrinsics_list(intrinsics) if intrinsics is not None else None
-            self._edge = {"intrinsics": Intrinsics(*k) if k else None, "fusion": fusion or "replace",
-                          "outputs": tuple(outputs) if outputs is not None else None}
-            outputs, formats, intrinsics, fusion = None, None, None, None
-        config: dict[str, Any] = {"outputs": outputs, "formats": formats, "deadline_ms": deadline_ms, "fusion": fusion,
-                                  "intrinsics": _in.intrinsics_list(intrinsics) if intrinsics is not None else None}
+        if edge_fusion:  # kept here, on the robot (the service sees the downsized image only); the rest goes
+            local = {k: options.pop(k, None) for k in EDGE_LOCAL}
+            self._edge = {"intrinsics": Intrinsics(*local["intrinsics"]) if local["intrinsics"] else None,
+                          "fusion": local["fusion"] or "replace",
+                          "outputs": tuple(local["outputs"]) if local["outputs"] is not None else None}
+        config: dict[str, Any] = dict(options)
         # units of depth *arrays* given to send(); PNG bytes are sent untouched, in the session's
         # depth_scale (depth_scale if given, else 1000 = mm), and arrays are written in that scale too
         self._depth_scale = _in.resolve_depth_scale(depth_units, depth_scale)
@@ -176,6 +183,9 @@ class AsyncStream:
         self._loop: Optional[asyncio.AbstractEventLoop] = None
         self._fatal: Optional[BaseException] = None
         self._rng = random.Random()
+
+    if __doc__:  # (python -OO drops docstrings)
+        __doc__ = __doc__.format(options=describe(StreamConfig, OPTIONS, indent=12))
 
     # ------------------------------------------------------------------ lifecycle
 

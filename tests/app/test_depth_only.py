@@ -29,7 +29,7 @@ def _post(client, image, depth=None, **fields):
     files = {"image": ("image.jpg", image, "image/jpeg")}
     if depth is not None:
         files["depth"] = ("depth.png", depth, "application/octet-stream")
-    return client.post("/v1/predict", files=files, data=fields, headers={"accept": wire.BINARY_MEDIA_TYPE})
+    return client.post("/v1/predict", files=files, data=fields, headers={"accept": wire.MEDIA_TYPES["binary"]})
 
 
 def test_info_lists_only_the_outputs_the_model_has(depth_client):

@@ -21,7 +21,7 @@ def _post(client, frame, **fields):
     r = client.post("/v1/predict", files={"image": ("a.jpg", frame["image"], "image/jpeg"),
                                           "depth": ("d.png", frame["depth"], "image/png")},
                     data={"outputs": "mask,fused_depth", "formats": "fused_depth:f32.zst", **fields},
-                    headers={"accept": wire.BINARY_MEDIA_TYPE})
+                    headers={"accept": wire.MEDIA_TYPES["binary"]})
     assert r.status_code == 200, r.text
     doc, blobs = wire.decode_result(r.content)
     return doc, wire.decode_outputs(doc, blobs)

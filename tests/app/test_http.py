@@ -153,10 +153,10 @@ def test_png_and_webp_images(client, small_jpeg, small_pipeline):
 def test_binary_and_msgpack_responses_match_json(client, small_jpeg, small_depth_png):
     fields = {"outputs": "mask,fused_depth,glass_prob", "formats": "mask:rle,fused_depth:f32.zst"}
     j = post(client, small_jpeg, small_depth_png, **fields)
-    b = post(client, small_jpeg, small_depth_png, headers={"Accept": wire.BINARY_MEDIA_TYPE}, **fields)
+    b = post(client, small_jpeg, small_depth_png, headers={"Accept": wire.MEDIA_TYPES["binary"]}, **fields)
     m = post(client, small_jpeg, small_depth_png, headers={"Accept": "application/msgpack"}, **fields)
     assert j.status_code == b.status_code == m.status_code == 200
-    assert b.headers["content-type"] == wire.BINARY_MEDIA_TYPE and b.content[:4] == wire.RESULT_MAGIC
+    assert b.headers["content-type"] == wire.MEDIA_TYPES["binary"] and b.content[:4] == wire.RESULT_MAGIC
     header, blobs = wire.unpack(b.content)
     from_bin = wire.decode_outputs(header, blobs)
     jd = j.json()
@@ -175,7 +175,7 @@ def test_binary_and_msgpack_responses_match_json(client, small_jpeg, small_depth
 def test_accept_negotiation(client, small_jpeg):
     r = client.post("/v1/predict", content=small_jpeg,
                     headers={"Content-Type": "image/jpeg", "Accept": "application/json;q=0.5, application/x-silica"})
-    assert r.headers["content-type"] == wire.BINARY_MEDIA_TYPE
+    assert r.headers["content-type"] == wire.MEDIA_TYPES["binary"]
     r = client.post("/v1/predict", content=small_jpeg, headers={"Content-Type": "image/jpeg", "Accept": "*/*"})
     assert r.headers["content-type"] == "application/json"
     r = client.post("/v1/predict", content=small_jpeg, headers={"Content-Type": "image/jpeg", "Accept": "text/csv"})

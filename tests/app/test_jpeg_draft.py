@@ -14,11 +14,12 @@ import torch
 from PIL import Image
 
 from app.metrics import Metrics
-from app.service import FrameOptions, Service
+from app.service import Service
 from app.settings import Settings
 from silica_core.model.pipeline import DRAFT_MARGIN
 from silica_protocol.errors import InputError
 from silica_protocol.wire.codecs import decode_image
+from silica_protocol.wire.options import PredictFields
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -38,7 +39,7 @@ def test_the_service_drafts_a_jpeg_down_to_its_margin(small_pipeline, margin, dr
     # the 64 px model: 1/2 scale of a 160x120 frame (80x60) is 1.25x its 64x48, not 2x
     data = _jpeg(120, 160)
     svc = Service(Settings(jpeg_draft_margin=margin), small_pipeline, Metrics(4))
-    got = svc._decode(data, None, FrameOptions(outputs=("mask",))).prepared
+    got = svc._decode(data, None, PredictFields.parse({"outputs": "mask"})).prepared
     full = small_pipeline.prepare(decode_image(data))
     assert got.original_size == full.original_size == (120, 160) and got.batch_key == full.batch_key
     assert torch.equal(got.tensor, full.tensor) is not drafted

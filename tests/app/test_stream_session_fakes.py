@@ -21,11 +21,11 @@ from starlette.websockets import WebSocketState
 from app.errors import ServiceError
 from app.metrics import Metrics
 from app.scheduler import Cancelled, DeadlineExceeded, Superseded
-from app.service import FrameOptions
 from app.stream import StreamSession, parse_config
 from silica_core.model.pipeline import ResourceExhaustedError
 from silica_protocol import wire
 from silica_protocol.errors import InputError, SilicaError
+from silica_protocol.wire.options import StreamConfig
 
 BOUND_S = 10.0
 
@@ -209,7 +209,8 @@ async def session(timeout_s: float = 30.0):
     """A running session: (socket, service, runtime, session); on exit the robot disconnects."""
     ws, svc = FakeSocket(), FakeService()
     rt = FakeRuntime(svc)
-    s = StreamSession(ws, rt, FrameOptions(timeout_s=timeout_s))
+    # the session's options with their deadline resolved, as parse_config leaves them (0 s: a deadline that is now)
+    s = StreamSession(ws, rt, StreamConfig.parse({}).model_copy(update={"deadline_ms": timeout_s * 1000.0}))
     task = asyncio.create_task(s.run())
     await until(lambda: s._decoder is not None, "the session running")
     try:
@@ -240,7 +241,7 @@ def test_the_config_is_checked_against_every_output_when_the_model_is_not_named(
     opts = parse_config({"outputs": ["glass_prob", "depth_map", "points"], "intrinsics": [1, 1, 1, 1]}, settings)
     assert opts.outputs == ("glass_prob", "depth_map", "points")
     with pytest.raises(InputError, match="no glass head") as ei:
-        parse_config({"outputs": ["mask"]}, settings, ("disparity", "depth_map"))
+        parse_config({"outputs": ["mask"]}, settings, wire.ModelOutputs(("disparity", "depth_map"), ("disparity",)))
     assert ei.value.code == "output_unavailable"
 
 

@@ -51,8 +51,8 @@ class ContractServer:
         metas, blobs = {}, {}
         for name, arr in outs.items():
             metas[name], blobs[name] = wire.encode_output(name, arr, formats.get(name))
-        if request.headers.get("accept") == wire.BINARY_MEDIA_TYPE:
-            return Response(wire.pack({**header, "outputs": metas}, blobs), media_type=wire.BINARY_MEDIA_TYPE)
+        if request.headers.get("accept") == wire.MEDIA_TYPES["binary"]:
+            return Response(wire.pack({**header, "outputs": metas}, blobs), media_type=wire.MEDIA_TYPES["binary"])
         header["outputs"] = {n: wire.output_to_json(metas[n], blobs[n]) for n in metas}
         return Response(orjson.dumps(header), media_type="application/json")
 

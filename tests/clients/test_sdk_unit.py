@@ -267,7 +267,7 @@ def test_a_connection_dropped_mid_answer_is_retried(dropped):
             raise dropped
         body = wire.encode_result({"request_id": "r", "frame": {"frame_id": None, "seq": None, "stamp": None},
                                    "model": "m", "image": {"height": 2, "width": 2}, "alignment": None}, {}, {})
-        return httpx.Response(200, content=body, headers={"content-type": wire.BINARY_MEDIA_TYPE})
+        return httpx.Response(200, content=body, headers={"content-type": wire.MEDIA_TYPES["binary"]})
 
     from silica_client.retry import RetryPolicy
 

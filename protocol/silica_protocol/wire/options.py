@@ -1,27 +1,31 @@
-"""Request options, declared once.
+"""A request's meaning, in one room: the options of a frame, their rules, and what they resolve to.
 
 ``POST /v1/predict`` (form fields or query parameters) and the stream's session config share the frame
-options below; the service parses and validates requests with these models, the OpenAPI schema of the
-predict form is generated from them, and the SDK builds its requests with them. Adding an option is one
-field here (with its description) plus its line in ``docs/api.md``.
+options below. Everything that reads a request reads these models: the service parses and validates a
+request with them and its frame path consumes the parsed object itself (:meth:`FrameFields.check`,
+:meth:`FrameFields.outputs_for`, :attr:`FrameFields.timeout_s`); the OpenAPI schema of the predict form is
+generated from them (:func:`text_field_schema`); the SDK's keyword arguments and the stream's config are
+these fields, checked by these models before anything is sent. Adding an option is one field here (its
+type, bounds and description: the rule), the code that uses its value, and its line in ``docs/api.md``.
 
 Every field is parsed from text as a form sends it or from JSON as the stream config sends it; a bad
 value raises :class:`~silica_protocol.errors.InputError` with the field's stable error code
-(:data:`ERROR_CODES`), never a generic validation error.
+(:data:`ERROR_CODES`, ``bad_parameter`` when not listed), never a generic validation error.
 """
 
 from __future__ import annotations
 
 import math
+import typing
 from typing import Any, ClassVar, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from silica_protocol import wire
 from silica_protocol.errors import InputError
 from silica_protocol.maths.geometry import Intrinsics
+from silica_protocol.wire.outputs import ANY_MODEL, METRIC_OUTPUTS, OUTPUTS, ModelOutputs, check_format
 
-#: field -> the error code a bad value of it gets
+#: field -> the error code a bad value of it gets (any other field: ``bad_parameter``)
 ERROR_CODES = {"outputs": "bad_outputs", "formats": "bad_format", "intrinsics": "bad_intrinsics",
                "depth_scale": "bad_depth_scale", "timeout_ms": "bad_timeout", "deadline_ms": "bad_timeout",
                "frame_id": "bad_parameter", "seq": "bad_parameter", "stamp": "bad_parameter",
@@ -43,8 +47,16 @@ class _Fields(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     unknown_code: ClassVar[str] = "unknown_field"
-    #: fields read as numbers from text: Python's int() / float() would take "1_0" as 10
-    NUMERIC: ClassVar[frozenset] = frozenset({"depth_scale", "timeout_ms", "deadline_ms", "seq", "stamp", "intrinsics"})
+
+    @classmethod
+    def numeric(cls) -> frozenset:
+        """The fields read as numbers from text (their type says so): Python's int() / float(), and
+        pydantic, would take "1_0" as 10."""
+        found = cls.__dict__.get("_numeric")
+        if found is None:
+            found = frozenset(name for name, f in cls.model_fields.items() if _is_numeric(f.annotation))
+            setattr(cls, "_numeric", found)
+        return found
 
     @classmethod
     def parse(cls, data: dict):
@@ -53,8 +65,9 @@ class _Fields(BaseModel):
         if unknown:
             raise InputError(f"unknown fields {unknown}; accepted: {', '.join(cls.model_fields)}",
                              code=cls.unknown_code)
+        numeric = cls.numeric()
         for name, value in data.items():
-            if name in cls.NUMERIC and isinstance(value, str) and "_" in value:
+            if name in numeric and isinstance(value, str) and "_" in value:
                 raise InputError(f"{name}: {value!r} is not a plain number (no '_' separators)",
                                  code=ERROR_CODES.get(name, "bad_parameter"))
         try:
@@ -92,12 +105,16 @@ class FrameMeta(_Fields):
     seq: Optional[int] = Field(None, ge=-(2 ** 63), le=2 ** 63 - 1, description="echoed with the answer (int64)")
     stamp: Optional[float] = Field(None, allow_inf_nan=False, description="echoed with the answer (finite)")
 
+    def tags(self) -> dict:
+        """The tags as the answer echoes them (``frame``): each of the three, null where not sent."""
+        return {"frame_id": self.frame_id, "seq": self.seq, "stamp": self.stamp}
+
 
 class FrameFields(_Fields):
     """The options of one frame, shared by HTTP predict requests and stream sessions."""
 
     outputs: Optional[tuple[str, ...]] = Field(
-        None, description="comma list of " + ", ".join(wire.OUTPUTS) + " (those the model has: see /v1/info); "
+        None, description="comma list of " + ", ".join(OUTPUTS) + " (those the model has: see /v1/info); "
         "default mask,disparity (depth-only models: depth_map), + fused_depth with depth, + points with intrinsics",
         examples=["mask,fused_depth"])
     formats: dict[str, str] = Field(
@@ -122,8 +139,8 @@ class FrameFields(_Fields):
             return None
         names = [str(n).strip() for n in names]
         for n in names:
-            if n not in wire.OUTPUTS:
-                raise InputError(f"unknown output {n!r}; choose from {', '.join(wire.OUTPUTS)}", code="bad_outputs")
+            if n not in OUTPUTS:
+                raise InputError(f"unknown output {n!r}; choose from {', '.join(OUTPUTS)}", code="bad_outputs")
         return tuple(dict.fromkeys(names))
 
     @field_validator("formats", mode="before")
@@ -144,7 +161,7 @@ class FrameFields(_Fields):
         if not isinstance(value, dict):
             raise InputError("formats must be 'output:encoding,...' or an object", code="bad_format")
         for k, v in value.items():
-            wire.check_format(str(k), str(v))
+            check_format(str(k), str(v))
         return {str(k): str(v) for k, v in value.items()}
 
     @model_validator(mode="after")
@@ -179,22 +196,91 @@ class FrameFields(_Fields):
         scale = _positive(value, "depth_scale", "units per metre", "bad_depth_scale")
         return 1000.0 if scale is None else scale
 
-    # --- parsing and building
+    # --- the rules between fields, and against the model: what holds for every frame of these options
+
+    def check(self, model: ModelOutputs = ANY_MODEL) -> None:
+        """The outputs are the model's (else ``output_unavailable``), points come with intrinsics
+        (``intrinsics_required``), and ``resolution=model`` names maps only (``bad_parameter``). The service
+        checks a stream's config with it once, and every frame (:meth:`outputs_for`)."""
+        missing = [o for o in (self.outputs or ()) if o not in model.available]
+        if missing:
+            raise InputError(f"this model cannot give {', '.join(missing)}: "
+                             + ("it has no glass head (a depth-only checkpoint); "
+                                if "mask" not in model.available else "")
+                             + f"available: {', '.join(model.available)}", code="output_unavailable")
+        if self.outputs is not None and "points" in self.outputs and self.intrinsics is None:
+            raise InputError("points need intrinsics 'fx,fy,cx,cy'", code="intrinsics_required")
+        if self.resolution == "model":
+            metric = [o for o in (self.outputs or ()) if o in METRIC_OUTPUTS]
+            if self.outputs is None or metric:
+                raise InputError("resolution=model gives the maps only: name them in `outputs` (mask, glass_prob, "
+                                 f"disparity, depth_map){'; not ' + ', '.join(metric) if metric else ''}",
+                                 code="bad_parameter")
+
+    def outputs_for(self, has_depth: bool, model: ModelOutputs = ANY_MODEL) -> tuple[str, ...]:
+        """The outputs of one frame: :meth:`check`, then metric outputs need depth (``depth_required``);
+        none named: the model's default (``model.base``), + ``fused_depth`` with depth, + ``points`` with
+        depth and intrinsics."""
+        self.check(model)
+        if self.outputs is None:
+            outs = list(model.base)
+            if has_depth:
+                outs.append("fused_depth")
+                if self.intrinsics is not None:
+                    outs.append("points")
+            return tuple(outs)
+        missing_depth = [o for o in self.outputs if o in METRIC_OUTPUTS]
+        if missing_depth and not has_depth:
+            raise InputError(f"{', '.join(missing_depth)} need sensor depth: send `depth` with the image",
+                             code="depth_required")
+        return self.outputs
+
+    def intrinsics_obj(self) -> Optional[Intrinsics]:
+        return Intrinsics(*self.intrinsics) if self.intrinsics is not None else None
+
+    # --- the deadline: a field of the request, its default and its bound the service's settings
 
     #: the field holding the deadline in milliseconds (``timeout_ms`` over HTTP, ``deadline_ms`` in a stream)
     timeout_field: ClassVar[str] = "timeout_ms"
 
-    def deadline_s(self, default_ms: float, max_ms: float) -> float:
-        """The deadline in seconds: the timeout field, or ``default_ms``; must lie in (0, ``max_ms``]."""
+    def with_deadline(self, default_ms: float, max_ms: float):
+        """These options with the deadline resolved: the timeout field as sent, which must lie in
+        (0, ``max_ms``] (``bad_timeout``), or ``default_ms``."""
         ms = getattr(self, self.timeout_field)
         if ms is None:
-            return default_ms / 1000.0
+            return self.model_copy(update={self.timeout_field: float(default_ms)})
         if not 0 < ms <= max_ms:
             raise InputError(f"{self.timeout_field} must lie in (0, {max_ms:g}], got {ms:g}", code="bad_timeout")
+        return self
+
+    @property
+    def timeout_s(self) -> float:
+        """The deadline in seconds from the frame's arrival (:meth:`with_deadline` resolves it)."""
+        ms = getattr(self, self.timeout_field)
+        if ms is None:
+            raise ValueError(f"{type(self).__name__}: no deadline yet (with_deadline resolves it)")
         return ms / 1000.0
 
-    def intrinsics_obj(self) -> Optional[Intrinsics]:
-        return Intrinsics(*self.intrinsics) if self.intrinsics is not None else None
+    def echo(self) -> dict:
+        """What the service took these options as, JSON-ready (the stream's ``ready`` message): every frame
+        option, null where not given, the deadline resolved."""
+        out = {name: _jsonable(getattr(self, name)) for name in FrameFields.model_fields}
+        ms = getattr(self, self.timeout_field)
+        out[self.timeout_field] = round(ms, 3) if ms is not None else None
+        return out
+
+
+def _jsonable(value):
+    return list(value) if isinstance(value, tuple) else dict(value) if isinstance(value, dict) else value
+
+
+def _is_numeric(annotation) -> bool:
+    """int or float (optional), or a tuple of floats."""
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    kind = args[0] if typing.get_origin(annotation) is typing.Union and len(args) == 1 else annotation
+    if kind in (int, float):
+        return True
+    return typing.get_origin(kind) is tuple and all(a in (int, float) for a in typing.get_args(kind))
 
 
 def _positive(value, name: str, unit: str, code: str) -> Optional[float]:
@@ -263,8 +349,6 @@ class StreamConfig(FrameFields):
 def text_field_schema(model: type[_Fields]) -> dict[str, dict]:
     """OpenAPI schemas of a model's fields as they travel in a form or a query string (text): comma lists
     are strings, numbers keep their bounds; descriptions and examples are the fields' own."""
-    import typing
-
     out: dict[str, dict] = {}
     for name, f in model.model_fields.items():
         if name == "type":
@@ -282,6 +366,8 @@ def text_field_schema(model: type[_Fields]) -> dict[str, dict]:
                 schema["exclusiveMinimum"] = meta.gt
             if getattr(meta, "ge", None) is not None:
                 schema["minimum"] = meta.ge
+            if getattr(meta, "lt", None) is not None:
+                schema["exclusiveMaximum"] = meta.lt
             if getattr(meta, "le", None) is not None:
                 schema["maximum"] = meta.le
             if getattr(meta, "max_length", None) is not None:
@@ -294,3 +380,9 @@ def text_field_schema(model: type[_Fields]) -> dict[str, dict]:
             schema["example"] = f.examples[0]
         out[name] = schema
     return out
+
+
+def describe(model: type[_Fields], names, indent: int = 4) -> str:
+    """``names``' descriptions from ``model``, one line each, for a docstring (the SDK's keyword arguments
+    are the request's fields: their docs are the fields' own)."""
+    return "\n".join(f"{' ' * indent}{name}: {model.model_fields[name].description}" for name in names)

@@ -22,7 +22,8 @@ def test_text_fields_parse_to_typed_values_and_back():
     assert (f.depth_scale, f.timeout_ms, f.frame_id, f.seq, f.stamp) == (5000.0, 2500.0, "f7", 7, 1.5)
     assert PredictFields.parse(f.to_fields()) == f
     assert PredictFields.parse({}).to_fields() == {}
-    assert f.deadline_s(30000, 60000) == 2.5 and PredictFields.parse({}).deadline_s(30000, 60000) == 30.0
+    assert f.with_deadline(30000, 60000).timeout_s == 2.5
+    assert PredictFields.parse({}).with_deadline(30000, 60000).timeout_s == 30.0
 
 
 @pytest.mark.parametrize("fields,code", [
@@ -48,7 +49,7 @@ def test_a_bad_field_gets_its_stable_code(fields, code):
 
 def test_the_deadline_bound_comes_from_the_settings():
     with pytest.raises(InputError, match=r"timeout_ms must lie in \(0, 60000\]") as ei:
-        PredictFields.parse({"timeout_ms": "60001"}).deadline_s(30000, 60000)
+        PredictFields.parse({"timeout_ms": "60001"}).with_deadline(30000, 60000).timeout_s
     assert ei.value.code == "bad_timeout"
 
 

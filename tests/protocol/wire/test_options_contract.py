@@ -58,7 +58,7 @@ def test_empty_values_mean_the_default():
                              "frame_id": None})
     assert (f.outputs, f.formats, f.intrinsics, f.depth_scale, f.timeout_ms, f.frame_id) == (None, {}, None, 1000.0,
                                                                                               None, None)
-    assert f.intrinsics_obj() is None and f.deadline_s(1500, 60000) == 1.5
+    assert f.intrinsics_obj() is None and f.with_deadline(1500, 60000).timeout_s == 1.5
 
 
 def test_stream_config_refusals():
@@ -73,13 +73,13 @@ def test_stream_config_refusals():
 
 def test_the_deadline_must_lie_in_range():
     f = PredictFields.parse({"timeout_ms": "0.5"})
-    assert f.deadline_s(30000, 60000) == 0.0005  # half a millisecond is a deadline too
-    assert PredictFields.parse({"timeout_ms": "60000"}).deadline_s(30000, 60000) == 60.0  # the maximum itself
+    assert f.with_deadline(30000, 60000).timeout_s == 0.0005  # half a millisecond is a deadline too
+    assert PredictFields.parse({"timeout_ms": "60000"}).with_deadline(30000, 60000).timeout_s == 60.0  # the maximum itself
     with pytest.raises(InputError) as ei:
-        PredictFields.parse({"timeout_ms": "60000.5"}).deadline_s(30000, 60000)
+        PredictFields.parse({"timeout_ms": "60000.5"}).with_deadline(30000, 60000).timeout_s
     assert (ei.value.code, str(ei.value)) == ("bad_timeout", "timeout_ms must lie in (0, 60000], got 60000.5")
     with pytest.raises(InputError, match=r"^deadline_ms must lie in \(0, 100\], got 101$"):
-        StreamConfig.parse({"deadline_ms": 101}).deadline_s(50, 100)
+        StreamConfig.parse({"deadline_ms": 101}).with_deadline(50, 100).timeout_s
 
 
 def test_intrinsics_as_an_object():
