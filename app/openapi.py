@@ -1,7 +1,8 @@
 """The OpenAPI document says exactly what the service answers and accepts, and ``/docs`` works offline.
 
 - :func:`complete_schema`: what the routes' declarations cannot know: the 200 JSON document of
-  ``POST /v1/predict`` (its schema, beside the binary and msgpack media types), the JSON error document
+  ``POST /v1/predict`` (its schema, generated from the protocol's
+  :class:`~silica_protocol.wire.ResultDocument`, beside the binary and msgpack media types), the JSON error document
   of every error response, and ``timeout_ms``'s maximum, which is a setting (``SILICA_MAX_TIMEOUT_MS``).
   ``schemathesis run`` with its default checks finds nothing against it (tests/reliability/test_schema_fuzz.py).
 - :func:`mount_docs`: Swagger UI at ``/docs`` from a packaged copy of its files (the ``fastapi-offline``
@@ -21,11 +22,12 @@ from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
 
+from silica_protocol import wire
+from silica_protocol.wire.options import PredictFields
+from silica_protocol.wire.result import http_json_schema
+
 #: where the Swagger UI files are served
 DOCS_STATIC = "/docs-static"
-
-_NUM = {"type": "number"}
-_NULLABLE_NUM = {"type": ["number", "null"]}
 
 ERROR_SCHEMA = {
     "type": "object", "required": ["error"],
@@ -33,47 +35,6 @@ ERROR_SCHEMA = {
         "type": "object", "required": ["code", "message", "request_id", "retryable"],
         "properties": {"code": {"type": "string"}, "message": {"type": "string"},
                        "request_id": {"type": ["string", "null"]}, "retryable": {"type": "boolean"}}}},
-}
-
-_OUTPUT = {
-    "type": "object", "required": ["encoding", "dtype", "shape", "data"],
-    "properties": {
-        "encoding": {"type": "string"}, "dtype": {"type": "string"},
-        "shape": {"type": "array", "items": {"type": "integer", "minimum": 0}},
-        "units": {"type": ["string", "null"]}, "data": {"type": "string", "description": "base64 (rle: as is)"},
-        "scale": _NUM, "size": {"type": "array", "items": {"type": "integer"}},
-    },
-}
-
-#: the JSON response document of POST /v1/predict (docs/api.md, "Response document")
-RESULT_SCHEMA = {
-    "type": "object",
-    "required": ["request_id", "model", "image", "outputs", "alignment", "fusion", "glass_fraction", "depth_kind",
-                 "batch_size", "timings_ms", "frame"],
-    "properties": {
-        "request_id": {"type": "string"},
-        "model": {"type": "string"},
-        "image": {"type": "object", "required": ["height", "width"],
-                  "properties": {"height": {"type": "integer", "minimum": 1}, "width": {"type": "integer", "minimum": 1}}},
-        "outputs": {"type": "object", "additionalProperties": _OUTPUT},
-        "alignment": {"anyOf": [{"type": "null"}, {
-            "type": "object", "required": ["ok"],
-            "properties": {"ok": {"type": "boolean"}, "scale": _NULLABLE_NUM, "shift": _NULLABLE_NUM,
-                           "residual_rms": _NULLABLE_NUM, "points_used": {"type": "integer"},
-                           "reason": {"type": ["string", "null"]}, "space": {"type": "string"}}}]},
-        "fusion": {"anyOf": [{"type": "null"}, {
-            "type": "object", "required": ["mode", "kept", "replaced", "filled", "invalidated"],
-            "properties": {"mode": {"enum": ["replace", "fill"]},
-                           **{k: {"type": "integer", "minimum": 0} for k in ("kept", "replaced", "filled",
-                                                                              "invalidated")}}}]},
-        "glass_fraction": {"type": ["number", "null"], "minimum": 0, "maximum": 1},
-        "depth_kind": {"enum": ["disparity", "depth"]},
-        "batch_size": {"type": "integer", "minimum": 1},
-        "timings_ms": {"type": "object", "additionalProperties": _NUM},
-        "frame": {"type": "object", "required": ["frame_id", "seq", "stamp"],
-                  "properties": {"frame_id": {"type": ["string", "null"]}, "seq": {"type": ["integer", "null"]},
-                                 "stamp": _NULLABLE_NUM}},
-    },
 }
 
 
@@ -95,9 +56,6 @@ def text_field_constraints() -> dict[str, dict]:
     outputs and ``output:encoding`` pairs (from ``wire.OUTPUTS``), four numbers for intrinsics, positive
     numbers. What depends on other fields or on the image (a principal point inside it, metric outputs
     needing depth, ``formats`` naming only requested outputs) is beyond a schema: docs/api.md."""
-    from silica_protocol import wire
-    from silica_protocol.wire.options import PredictFields
-
     out: dict[str, dict] = {}
     for name, f in PredictFields.model_fields.items():
         choices = [a for a in typing.get_args(f.annotation) if isinstance(a, str)]
@@ -124,7 +82,7 @@ def complete_schema(schema: dict, settings) -> dict:
     predict = schema.get("paths", {}).get("/v1/predict", {}).get("post")
     if predict is not None:
         ok = predict.setdefault("responses", {}).setdefault("200", {"description": "the outputs"})
-        ok["content"] = {"application/json": {"schema": RESULT_SCHEMA}, **ok.get("content", {})}
+        ok["content"] = {"application/json": {"schema": http_json_schema()}, **ok.get("content", {})}
         form = predict.get("requestBody", {}).get("content", {}).get("multipart/form-data", {}).get("schema", {})
         # each text field twice: a form field, and a query parameter (with a raw image body)
         fields = dict(form.get("properties", {}))

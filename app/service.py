@@ -211,21 +211,17 @@ class Service:
         timings = {"decode": decoded.decode_s * 1e3, "queue": job.queue_s * 1e3, "compute": job.compute_s * 1e3,
                    "postprocess": (t1 - t0) * 1e3, "encode": (t2 - t1) * 1e3,
                    "total": (loop_now() - arrival) * 1e3}
-        doc = {
-            **head,
-            "model": self.model_name,
-            "image": {"height": decoded.height, "width": decoded.width},
-            "alignment": res.alignment.to_dict() if res.alignment is not None else None,
-            "fusion": res.fusion,
-            "glass_fraction": np.count_nonzero(pred.mask) / pred.mask.size if pred.mask is not None else None,
-            "depth_kind": pred.depth_kind,
-            "batch_size": job.batch_size,
-            "timings_ms": {k: round(v, 3) for k, v in timings.items()},
-        }
+        extra = {}
         if at_model:  # how the robot brings the maps to the image size (silica_protocol.maths.resize.enlarge)
-            doc["maps"] = {"size": list(pred.depth_map.shape), "for_size": [decoded.height, decoded.width],
-                           "resize": self.pipe.map_resize, "mask_threshold": self.pipe.profile.mask_threshold}
-        return wire.encode_result(doc, metas, blobs, kind)
+            extra["maps"] = {"size": list(pred.depth_map.shape), "for_size": [decoded.height, decoded.width],
+                             "resize": self.pipe.map_resize, "mask_threshold": self.pipe.profile.mask_threshold}
+        doc = wire.ResultDocument(
+            **head, model=self.model_name, image={"height": decoded.height, "width": decoded.width}, outputs=metas,
+            alignment=res.alignment.to_dict() if res.alignment is not None else None, fusion=res.fusion,
+            glass_fraction=np.count_nonzero(pred.mask) / pred.mask.size if pred.mask is not None else None,
+            depth_kind=pred.depth_kind, batch_size=job.batch_size,
+            timings_ms={k: round(v, 3) for k, v in timings.items()}, **extra)
+        return wire.encode_result(doc, blobs, kind)
 
     async def finish(self, decoded: Decoded, raw, job: Job, *, kind: str, head: dict, arrival: float) -> bytes:
         loop = asyncio.get_running_loop()

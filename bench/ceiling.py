@@ -380,7 +380,8 @@ def fine_stages(svc, pipe, jpeg, png, opts, decoded, raw, cpu_ms) -> dict:
                                                  want_points=False)),
         "encode_mask": cpu_ms(lambda: wire.encode_output("mask", pred.mask)),
         "encode_fused_depth": cpu_ms(lambda: wire.encode_output("fused_depth", res.fused)),
-        "pack": cpu_ms(lambda: wire.encode_result({"model": "x"}, metas, blobs, "binary")),
+        "pack": cpu_ms(lambda: wire.encode_result(wire.ResultDocument(model="x", image={"height": H, "width": W},
+                                                                      outputs=metas), blobs, "binary")),
     }
 
 

@@ -109,7 +109,11 @@ class SilicaRGBDLitAPI(SilicaLitAPI):
         h, w = pred.mask.shape
         doc = {"model": "silica-litserve", "image": {"height": h, "width": w},
                "alignment": res.alignment.to_dict(), "fusion": res.fusion}
-        return Response(wire.encode_result(doc, metas, blobs, "binary"), media_type=wire.MEDIA_TYPES["binary"])
+        if hasattr(wire, "ResultDocument"):  # the typed document (issue 28)
+            body = wire.encode_result(wire.ResultDocument(**doc, outputs=metas), blobs, "binary")
+        else:  # a tree before it (ceiling.py --baseline)
+            body = wire.encode_result(doc, metas, blobs, "binary")
+        return Response(body, media_type="application/x-silica")
 
 
 def main() -> None:

@@ -69,7 +69,9 @@ class PredictResult:
         alignment: the depth fit, None when no depth was sent.
         timings: server stages and client round trip, ms.
         meta: per-output metadata as sent (encoding, dtype, shape, units).
-        header: the whole response document without the array data.
+        header: the whole response document without the array data, as sent.
+        document: the same, typed (:class:`silica_protocol.wire.ResultDocument`, whose fields say what each
+            holds; an edge-fused result's is an :class:`~silica_protocol.wire.EdgeResult`).
         format: ``"binary"``, ``"json"`` or ``"msgpack"``; ``nbytes``: response body size; ``attempts``: tries made.
     """
 
@@ -87,6 +89,7 @@ class PredictResult:
     format: str = "binary"
     nbytes: int = 0
     attempts: int = 1
+    document: Optional[wire.ResultDocument] = None
 
     def _get(self, name: str) -> Optional[np.ndarray]:
         return self.outputs.get(name)
@@ -96,7 +99,7 @@ class PredictResult:
     disparity = property(lambda self: self._get("disparity"), doc="float32 [H, W] in [0, 1], affine-invariant")
     depth_map = property(lambda self: self._get("depth_map"),
                          doc="float32 [H, W] in [0, 1], the depth head's map as predicted (see depth_kind)")
-    depth_kind = property(lambda self: self.header.get("depth_kind", "disparity"),
+    depth_kind = property(lambda self: self.document.depth_kind if self.document else "disparity",
                           doc="'disparity' or 'depth': what the model's depth map holds")
     fusion = property(lambda self: self.header.get("fusion"),
                       doc="{'mode', 'kept', 'replaced', 'filled', 'invalidated'}: what fusion did to the pixels "
@@ -108,23 +111,25 @@ class PredictResult:
     @classmethod
     def from_document(cls, header: dict, blobs: dict[str, bytes], *, fmt: str, nbytes: int = 0,
                       attempts: int = 1, round_trip_ms: float = math.nan) -> "PredictResult":
+        """A received document (``header``, its outputs' metadata; typed by
+        :meth:`silica_protocol.wire.ResultDocument.parse`) and its blobs, decoded."""
         t0 = time.perf_counter()
+        doc = wire.ResultDocument.parse(header)
         outputs = {}
         meta = {}
         for name, m in (header.get("outputs") or {}).items():
             meta[name] = {k: v for k, v in m.items() if k != "data"}
             outputs[name] = _as_documented(name, wire.decode_output(name, m, blobs[name]))
         decode_ms = (time.perf_counter() - t0) * 1000.0
-        img = header.get("image") or {}
         head = {k: v for k, v in header.items() if k != "outputs"}
         head["outputs"] = meta
         return cls(
-            request_id=header.get("request_id"), model=header.get("model"), height=img.get("height"),
-            width=img.get("width"), outputs=outputs, alignment=Alignment.from_dict(header.get("alignment")),
-            glass_fraction=header.get("glass_fraction"),
+            request_id=doc.request_id, model=doc.model, height=doc.image.height, width=doc.image.width,
+            outputs=outputs, alignment=Alignment.from_dict(doc.alignment.model_dump() if doc.alignment else None),
+            glass_fraction=doc.glass_fraction,
             timings=Timings.from_dict(header.get("timings_ms"), round_trip=round_trip_ms, client_decode=decode_ms),
-            frame=FrameInfo.from_dict(header.get("frame") or header), meta=meta, header=head, format=fmt,
-            nbytes=nbytes, attempts=attempts)
+            frame=FrameInfo(doc.frame.frame_id, doc.frame.seq, doc.frame.stamp), meta=meta, header=head, format=fmt,
+            nbytes=nbytes, attempts=attempts, document=doc)
 
     @classmethod
     def from_body(cls, body: bytes, fmt: str = "binary", **kw) -> "PredictResult":

@@ -265,8 +265,8 @@ def test_a_connection_dropped_mid_answer_is_retried(dropped):
         calls.append(request.url.path)
         if len(calls) == 1:
             raise dropped
-        body = wire.encode_result({"request_id": "r", "frame": {"frame_id": None, "seq": None, "stamp": None},
-                                   "model": "m", "image": {"height": 2, "width": 2}, "alignment": None}, {}, {})
+        body = wire.encode_result(wire.ResultDocument(request_id="r", model="m", image={"height": 2, "width": 2},
+                                                      outputs={}), {})
         return httpx.Response(200, content=body, headers={"content-type": wire.MEDIA_TYPES["binary"]})
 
     from silica_client.retry import RetryPolicy

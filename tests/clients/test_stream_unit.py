@@ -186,7 +186,7 @@ def result_body(header: dict, blobs: dict, flat: bool = False) -> bytes:
            "image": {"height": rgb.shape[0], "width": rgb.shape[1]}, "alignment": None,
            "timings_ms": {"compute": 2.0}}
     meta, blob = wire.encode_output("mask", rgb[..., 0] > 127)
-    return wire.encode_result(doc, {"mask": meta}, {"mask": blob}, "binary")
+    return wire.pack({**doc, "outputs": {"mask": meta}}, {"mask": blob})
 
 
 def edge_body(header: dict) -> bytes:
@@ -203,7 +203,7 @@ def edge_body(header: dict) -> bytes:
     doc = {"type": "result", "frame": tags, **tags, "model": "fake", "image": {"height": 24, "width": 32},
            "depth_kind": "disparity", "alignment": None,
            "maps": {"size": [6, 8], "for_size": [24, 32], "resize": "bilinear", "mask_threshold": 0.5}}
-    return wire.encode_result(doc, metas, blobs, "binary")
+    return wire.encode_result(wire.ResultDocument(**doc, outputs=metas), blobs, "binary")
 
 
 def wait_for(cond, what: str = "condition") -> None:

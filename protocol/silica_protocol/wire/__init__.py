@@ -61,11 +61,20 @@ from silica_protocol.wire.outputs import (
     output_from_json,
     output_to_json,
 )
-from silica_protocol.wire.result import MEDIA_TYPE_ALIASES, MEDIA_TYPES, decode_outputs, decode_result, encode_result
+from silica_protocol.wire.result import (
+    MEDIA_TYPE_ALIASES,
+    MEDIA_TYPES,
+    EdgeResult,
+    ResultDocument,
+    decode_outputs,
+    decode_result,
+    encode_result,
+)
 
 __all__ = [
     "codecs", "FRAME_MAGIC", "MAX_HEADER_BYTES", "RESULT_MAGIC", "pack", "unpack",
     "ANY_MODEL", "MASK_OUTPUTS", "METRIC_OUTPUTS", "OUTPUTS", "ModelOutputs", "base_outputs", "model_outputs",
     "check_format", "decode_output", "default_format", "encode_output", "output_from_json", "output_to_json",
-    "MEDIA_TYPE_ALIASES", "MEDIA_TYPES", "decode_outputs", "decode_result", "encode_result",
+    "MEDIA_TYPE_ALIASES", "MEDIA_TYPES", "EdgeResult", "ResultDocument", "decode_outputs", "decode_result",
+    "encode_result",
 ]

@@ -102,15 +102,16 @@ def test_result_document_round_trips_in_every_kind(rng, kind):
     metas, blobs = {}, {}
     for name, arr, fmt in (("mask", mask, "rle"), ("fused_depth", fused, "f32.zst")):
         metas[name], blobs[name] = wire.encode_output(name, arr, fmt)
-    doc = {"request_id": "r1", "frame": {"frame_id": "f", "seq": 7, "stamp": 1.5}, "model": "m",
-           "image": {"height": 24, "width": 32}, "alignment": None, "glass_fraction": 0.5}
-    body = wire.encode_result(doc, metas, blobs, kind)
+    doc = wire.ResultDocument(request_id="r1", frame={"frame_id": "f", "seq": 7, "stamp": 1.5}, model="m",
+                              image={"height": 24, "width": 32}, outputs=metas, alignment=None, glass_fraction=0.5)
+    body = wire.encode_result(doc, blobs, kind)
     if kind == "binary":
         assert body[:4] == wire.RESULT_MAGIC
     head, got = wire.decode_result(body, kind)
-    assert {k: v for k, v in head.items() if k != "outputs"} == doc and head["outputs"] == metas and got == blobs
+    assert head == doc.to_header() and head["outputs"] == metas and got == blobs
+    assert wire.ResultDocument.parse(head) == doc
     arrays = wire.decode_outputs(head, got)
     np.testing.assert_array_equal(arrays["mask"], mask)
     np.testing.assert_array_equal(arrays["fused_depth"], fused)
     with pytest.raises(InputError):
-        wire.encode_result(doc, metas, blobs, "xml")
+        wire.encode_result(doc, blobs, "xml")

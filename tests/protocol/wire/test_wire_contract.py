@@ -170,28 +170,31 @@ def test_json_form_of_one_output():
 # result documents
 
 
-def doc_and_outputs(rng, numpy_values: bool = True):
+def doc_and_outputs(rng):
     metas, blobs = {}, {}
     for name in ("mask", "fused_depth"):
         metas[name], blobs[name] = wire.encode_output(name, sample(name, rng))
-    doc = {"request_id": "r1", "n": np.int64(3), "arr": np.arange(2)}  # numpy values serialise as numbers
-    if not numpy_values:  # (msgpack takes plain values only)
-        doc = {"request_id": "r1", "n": 3, "arr": [0, 1]}
+    # numpy values (the service's counts and fractions) are plain numbers in the document, in every kind
+    doc = wire.ResultDocument(request_id="r1", model="m", image={"height": np.int64(24), "width": 32},
+                              outputs=metas, batch_size=np.int64(3), glass_fraction=np.float32(0.25),
+                              fusion={"mode": "fill", "kept": np.int64(5), "replaced": 0, "filled": 1,
+                                      "invalidated": 0})
     return doc, metas, blobs
 
 
 @pytest.mark.parametrize("kind", ["binary", "json", "msgpack"])
 def test_result_documents_round_trip(rng, kind):
-    doc, metas, blobs = doc_and_outputs(rng, numpy_values=kind != "msgpack")
-    body = wire.encode_result(doc, metas, blobs, kind)
+    doc, metas, blobs = doc_and_outputs(rng)
+    body = wire.encode_result(doc, blobs, kind)
     head, got = wire.decode_result(body, kind)
-    assert head["request_id"] == "r1" and head["n"] == 3 and head["arr"] == [0, 1]
+    assert head["request_id"] == "r1" and head["batch_size"] == 3 and head["glass_fraction"] == 0.25
+    assert head["image"] == {"height": 24, "width": 32} and head["fusion"]["kept"] == 5
     assert head["outputs"] == metas and got == blobs
 
 
 def test_the_default_kind_is_binary_and_frames_are_not_results(rng):
     doc, metas, blobs = doc_and_outputs(rng)
-    body = wire.encode_result(doc, metas, blobs)
+    body = wire.encode_result(doc, blobs)
     assert body[:4] == wire.RESULT_MAGIC and wire.decode_result(body)[1] == blobs
     frame = wire.pack({"seq": 1}, {"image": b"x"}, magic=wire.FRAME_MAGIC)
     with pytest.raises(CodecError, match="^message does not start with SLC1$"):
@@ -199,7 +202,8 @@ def test_the_default_kind_is_binary_and_frames_are_not_results(rng):
 
 
 def test_result_document_refusals():
-    for call in (lambda: wire.encode_result({}, {}, {}, "xml"), lambda: wire.decode_result(b"{}", "xml")):
+    doc = wire.ResultDocument(model="m", image={"height": 1, "width": 1}, outputs={})
+    for call in (lambda: wire.encode_result(doc, {}, "xml"), lambda: wire.decode_result(b"{}", "xml")):
         with pytest.raises(InputError) as ei:
             call()
         assert str(ei.value) == "response kind must be one of json, binary, msgpack, got 'xml'"
