@@ -12,11 +12,18 @@ import asyncio
 import logging
 import sys
 
+from pydantic import ValidationError
+
+from .http.connection import uvicorn_config
+from .main import create_app
+from .runtime import preflight
+from .settings import Settings
+
 log = logging.getLogger("app.cli")
 
 #: seconds uvicorn waits for open connections after the drain
 GRACE_AFTER_DRAIN_S = 3.0
-#: seconds the drained server still answers (503 shutting_down; app/middleware.py's draining ``Connection:
+#: seconds the drained server still answers (503 shutting_down; app/http/middleware.py's draining ``Connection:
 #: close``) before it closes its connections: a proxy that sent a request on a kept-alive connection just as it
 #: closed would see the replica die under it (nginx does not re-send a POST); by then it has seen a 503 and
 #: stopped choosing the replica
@@ -79,12 +86,6 @@ def _server_class():
 
 
 def run(args) -> int:
-    from pydantic import ValidationError
-
-    from .main import create_app
-    from .runtime import preflight
-    from .settings import Settings
-
     overrides = {k: getattr(args, k) for k in ("host", "port", "model", "device", "dtype", "model_family",
                                                "model_variant", "processing_resolution", "log_level")
                  if getattr(args, k, None) is not None}
@@ -94,10 +95,8 @@ def run(args) -> int:
         print(f"silica serve: invalid settings:\n{exc}", file=sys.stderr)
         return 2
     preflight(settings)  # a broken --model fails here, in seconds (ModelLoadError -> exit code 1)
-    from .protocol import uvicorn_config
-
     app = create_app(settings)
-    # connection timeouts, header and connection limits, half-close: app/protocol.py
+    # connection timeouts, header and connection limits, half-close: app/http/connection.py
     config = uvicorn_config(app, settings, timeout_graceful_shutdown=GRACE_AFTER_DRAIN_S)
     server = _server_class()(config, app.state.runtime)
     log.info("settings: %s", settings.public())

@@ -37,7 +37,7 @@ STATUS_BY_CODE: dict[str, int] = {
     # 5xx
     "internal_error": 500, "queue_full": 503, "not_ready": 503, "shutting_down": 503, "resource_exhausted": 503,
     "too_many_streams": 503, "overloaded": 503, "too_many_connections": 503, "deadline_exceeded": 504,
-    # the connection layer (app/protocol.py), before the app runs
+    # the connection layer (app/http/connection.py), before the app runs
     "request_timeout": 408, "headers_too_large": 431,
 }
 #: statuses that tell the client to come back later

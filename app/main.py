@@ -11,12 +11,12 @@ from fastapi.staticfiles import StaticFiles
 
 import silica_core
 
-from .auth import ApiKeys
 from .errors import ServiceError, error_response, install_handlers, new_request_id
+from .http.auth import ApiKeys
+from .http.connection import ConnectionMetrics
+from .http.middleware import EdgeMiddleware
+from .http.openapi import install_openapi, mount_docs
 from .metrics import Metrics
-from .middleware import EdgeMiddleware
-from .openapi import install_openapi, mount_docs
-from .protocol import ConnectionMetrics
 from .routes import health, info, predict, stream, web
 from .runtime import Runtime
 from .settings import Settings
@@ -70,12 +70,12 @@ def create_app(settings: Optional[Settings] = None, *, pipeline=None) -> FastAPI
     app.state.metrics = metrics
     app.state.runtime = runtime
     app.state.api_keys = ApiKeys(settings.api_keys)
-    app.state.connection_metrics = ConnectionMetrics(metrics.registry)  # filled by app/protocol.py's layer
+    app.state.connection_metrics = ConnectionMetrics(metrics.registry)  # filled by app/http/connection.py's layer
     install_handlers(app)
     for module in (health, info, predict, stream, web):
         app.include_router(module.router)
     app.router.default = _not_found(app.router.default)
-    mount_docs(app, "/docs")  # Swagger UI from a packaged copy (no CDN): app/openapi.py
+    mount_docs(app, "/docs")  # Swagger UI from a packaged copy (no CDN): app/http/openapi.py
     install_openapi(app, settings)
     app.mount("/static", StaticFiles(directory=web.STATIC_DIR), name="static")
     if settings.cors_origins:

@@ -1,8 +1,11 @@
-"""Prometheus metrics, one :class:`~prometheus_client.CollectorRegistry` per app (tests build many apps)."""
+"""Every Prometheus metric the service exports, declared here and nowhere else, on one
+:class:`~prometheus_client.CollectorRegistry` per app (tests build many apps): the frame path's
+(:class:`Metrics`, also the scheduler's observer), admission's (:meth:`Metrics.bind_admission`) and the
+connection layer's (:class:`ConnectionMetrics`, filled by :mod:`app.http.connection`)."""
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Optional
 
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
@@ -52,6 +55,17 @@ class Metrics(SchedulerObserver):
         self.queue_depth.set_function(depth)
         self.running.set_function(running)
 
+    def bind_admission(self, admission) -> None:
+        """The gauges of :class:`app.admission.Admission` (its pixel budget) and its heap trims."""
+        r, pixels = self.registry, admission.pixels
+        Gauge("silica_pixels_in_flight", "image pixels admitted and not yet answered (SILICA_MAX_PIXELS_IN_FLIGHT)",
+              registry=r).set_function(lambda: pixels.in_flight)
+        Gauge("silica_pixels_waiting", "image pixels waiting for room", registry=r).set_function(lambda: pixels.waiting)
+        Gauge("silica_pixels_in_flight_max", "most image pixels in flight at once since the start",
+              registry=r).set_function(lambda: pixels.peak)
+        self.malloc_trims = Counter("silica_malloc_trims_total", "heap memory handed back after large frames",
+                                    registry=r)
+
     def observe_stage(self, stage: str, seconds: float) -> None:
         self.stage_seconds[stage].observe(max(0.0, seconds))
 
@@ -82,3 +96,27 @@ class Metrics(SchedulerObserver):
 
     def on_failure(self, size: int) -> None:  # noqa: ARG002 (the scheduler's observer protocol)
         self.batch_failures.inc()
+
+
+class ConnectionMetrics:
+    """``silica_connection_errors_total{reason}`` (answers written by :class:`app.http.connection.GuardMixin`) and
+    ``silica_open_connections`` (HTTP and WebSocket), on the app's registry."""
+
+    REASONS = ("idle_timeout", "header_timeout", "body_timeout", "headers_too_large", "too_many_connections",
+               "bad_framing", "half_closed_mid_request", "client_gone")
+
+    def __init__(self, registry):
+        self.errors = Counter("silica_connection_errors_total", "connections answered or closed by the connection "
+                                                                "layer (timeouts, limits, malformed framing)",
+                              ["reason"], registry=registry)
+        for reason in self.REASONS:
+            self.errors.labels(reason)
+        self._connections: Optional[set] = None
+        self.open = Gauge("silica_open_connections", "open client connections (HTTP and WebSocket)", registry=registry)
+        self.open.set_function(lambda: len(self._connections) if self._connections is not None else 0)
+
+    def on_error(self, reason: str) -> None:
+        self.errors.labels(reason).inc()
+
+    def bind(self, connections: set) -> None:
+        self._connections = connections

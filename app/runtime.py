@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import ctypes
-import ctypes.util
 import gc
 import logging
 import time
@@ -19,87 +17,10 @@ from fastapi import Depends, Request
 
 from .errors import ServiceError
 from .metrics import Metrics
-from .scheduler import PixelBudget, image_pixels
 from .service import Service
 from .settings import Settings
 
 log = logging.getLogger("app.runtime")
-
-
-def _load_malloc_trim() -> Optional[Callable[[], bool]]:
-    """glibc's ``malloc_trim(0)``: hand the heap's free pages back to the OS (None off glibc)."""
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        trim = libc.malloc_trim
-    except (OSError, AttributeError):
-        return None
-    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
-    return lambda: bool(trim(0))
-
-
-malloc_trim = _load_malloc_trim()
-
-
-class AdmittedService(Service):
-    """The frame path (:class:`app.service.Service`) behind admission by image pixels in flight
-    (``SILICA_MAX_PIXELS_IN_FLIGHT``, :class:`app.scheduler.PixelBudget`): a frame holds its pixels from
-    before it is decoded until its answer is encoded, HTTP and stream alike, so the memory of large frames
-    in flight is bounded however many arrive at once. After a frame of at least ``SILICA_TRIM_AFTER_PIXELS``
-    pixels, once no other such frame is in flight, the heap's free memory is handed back to the OS
-    (glibc ``malloc_trim``, in the CPU pool): large frames leave no RSS behind."""
-
-    def __init__(self, settings: Settings, pipeline, metrics: Metrics):
-        super().__init__(settings, pipeline, metrics)
-        self.pixels = PixelBudget(settings.max_pixels_in_flight, observer=metrics)
-        self._large = 0  # frames of at least trim_after_pixels in flight
-        self.trims = 0
-        r = metrics.registry
-        from prometheus_client import Counter, Gauge
-
-        g = Gauge("silica_pixels_in_flight", "image pixels admitted and not yet answered (SILICA_MAX_PIXELS_IN_FLIGHT)",
-                  registry=r)
-        g.set_function(lambda: self.pixels.in_flight)
-        g = Gauge("silica_pixels_waiting", "image pixels waiting for room", registry=r)
-        g.set_function(lambda: self.pixels.waiting)
-        g = Gauge("silica_pixels_in_flight_max", "most image pixels in flight at once since the start", registry=r)
-        g.set_function(lambda: self.pixels.peak)
-        self._trim_count = Counter("silica_malloc_trims_total", "heap memory handed back after large frames",
-                                   registry=r)
-
-    async def admit(self, image: bytes, deadline: Optional[float]) -> tuple[int, int]:
-        """Wait for room for ``image``'s pixels (read from its header); returns the ticket for :meth:`done`.
-        Raises :class:`~app.scheduler.Overloaded` or :class:`~app.scheduler.DeadlineExceeded`."""
-        pixels = image_pixels(image)
-        held = await self.pixels.acquire(min(pixels, self.settings.max_pixels), deadline)
-        large = bool(self.settings.trim_after_pixels) and pixels >= self.settings.trim_after_pixels
-        self._large += large
-        return held, int(large)
-
-    def done(self, ticket: tuple[int, int]) -> None:
-        """The frame is answered (or failed): give its pixels back; trim after the last large frame."""
-        held, large = ticket
-        self.pixels.release(held)
-        if large:
-            self._large -= 1
-            if self._large == 0 and malloc_trim is not None:
-                try:
-                    self.cpu.submit(self._trim)
-                except RuntimeError:  # the pool is shut down: the process is stopping
-                    pass
-
-    def _trim(self) -> None:
-        if self._large == 0:  # none started meanwhile
-            malloc_trim()
-            self.trims += 1
-            self._trim_count.inc()
-
-    async def predict(self, image, depth, options, *, kind: str, head: dict, arrival: float,
-                      lane: str = "http") -> bytes:
-        ticket = await self.admit(image, arrival + options.timeout_s)
-        try:
-            return await super().predict(image, depth, options, kind=kind, head=head, arrival=arrival, lane=lane)
-        finally:
-            self.done(ticket)
 
 
 def preflight(settings: Settings) -> None:
@@ -214,7 +135,7 @@ class Runtime:
                 log.info("loaded %s in %.1f s", self.settings.model or "the embedded default model",
                          time.perf_counter() - t0)
             self.model_info = pipe.info()
-            self.service = AdmittedService(self.settings, pipe, self.metrics)
+            self.service = Service(self.settings, pipe, self.metrics)
             await self.service.start()
             if self.settings.warmup:
                 self.phase = "warming"

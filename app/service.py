@@ -31,9 +31,12 @@ from silica_protocol.wire.codecs import (
     decode_image_at_least,
     decode_units_jxl,
     decode_units_png16,
+    encode_depth_png16,
+    encode_jpeg,
 )
 from silica_protocol.wire.options import FrameFields, PredictFields
 
+from .admission import Admission
 from .errors import ServiceError
 from .metrics import Metrics
 from .scheduler import BatchScheduler, Job
@@ -101,6 +104,32 @@ class Service:
             observer=metrics,
         )
         metrics.bind_queue(lambda: self.scheduler.depth, lambda: self.scheduler.running)
+        #: admission by image pixels in flight, for HTTP and the stream alike (:meth:`admit`, :meth:`done`)
+        self.admission = Admission(settings.max_pixels_in_flight, settings.max_pixels, settings.trim_after_pixels,
+                                   self.cpu, observer=metrics, on_trim=lambda: metrics.malloc_trims.inc())
+        metrics.bind_admission(self.admission)
+
+    # --- 0. admission (HTTP: predict does it; the stream holds a frame's ticket across its tasks)
+
+    async def admit(self, image: bytes, deadline: Optional[float]) -> tuple[int, int]:
+        """Wait for room for ``image``'s pixels (``SILICA_MAX_PIXELS_IN_FLIGHT``, from its header): a frame
+        holds them from before it is decoded until its answer is encoded. Returns the ticket for
+        :meth:`done`; raises :class:`~app.admission.Overloaded` or :class:`~app.scheduler.DeadlineExceeded`."""
+        return await self.admission.admit(image, deadline)
+
+    def done(self, ticket: tuple[int, int]) -> None:
+        """The frame is answered (or failed): its pixels back (and the heap trimmed after large frames)."""
+        self.admission.done(ticket)
+
+    @property
+    def pixels(self):
+        """The pixel budget (:class:`~app.admission.PixelBudget`): in flight, waiting, peak."""
+        return self.admission.pixels
+
+    @property
+    def trims(self) -> int:
+        """How often the heap was handed back after large frames."""
+        return self.admission.trims
 
     # --- the queue, for the runtime and the stream sessions (nobody else reaches into the scheduler)
 
@@ -231,21 +260,25 @@ class Service:
 
     async def predict(self, image: bytes, depth: Optional[bytes], options: FrameFields, *, kind: str, head: dict,
                       arrival: float, lane: str = "http") -> bytes:
-        if self.scheduler.full:  # refuse before spending CPU on decoding
-            self.metrics.on_reject("queue_full")
-            raise ServiceError("queue_full", f"the queue is full ({self.settings.max_queue} frames waiting); "
-                                             "retry later")
-        decoded = await self.decode(image, depth, options)
-        job = self.submit(decoded, lane=lane, deadline=arrival + options.timeout_s)
-        raw = await job.future
-        return await self.finish(decoded, raw, job, kind=kind, head=head, arrival=arrival)
+        """One frame, admitted, decoded, computed and encoded (an HTTP request; the stream runs the same
+        steps itself, a frame's ticket held across its tasks)."""
+        ticket = await self.admit(image, arrival + options.timeout_s)
+        try:
+            if self.scheduler.full:  # refuse before spending CPU on decoding
+                self.metrics.on_reject("queue_full")
+                raise ServiceError("queue_full", f"the queue is full ({self.settings.max_queue} frames waiting); "
+                                                 "retry later")
+            decoded = await self.decode(image, depth, options)
+            job = self.submit(decoded, lane=lane, deadline=arrival + options.timeout_s)
+            raw = await job.future
+            return await self.finish(decoded, raw, job, kind=kind, head=head, arrival=arrival)
+        finally:
+            self.done(ticket)
 
     async def warmup(self, height: int = 480, width: int = 640) -> float:
         """Synthetic frames (with depth and intrinsics) through the whole path, alone and then as a full
         batch (the first calls of each batch shape set kernels up and are several times slower); returns
         seconds."""
-        from silica_protocol.wire.codecs import encode_depth_png16, encode_jpeg
-
         t0 = time.perf_counter()
         yy, xx = np.mgrid[0:height, 0:width]
         rgb = np.stack([xx * 255 // width, yy * 255 // height, np.full_like(xx, 128)], -1).astype(np.uint8)

@@ -85,7 +85,7 @@ class Settings(BaseSettings):
                              "compressed already (JPEG, PNG, zstd) and deflating them again costs both ends CPU "
                              "for a few bytes")
 
-    # --- connections (app/protocol.py: answered before the app runs)
+    # --- connections (app/http/connection.py: answered before the app runs)
     http_parser: Literal["auto", "httptools", "h11"] = Field(
         "auto", description="uvicorn's HTTP/1.1 parser: `httptools`, `h11`; `auto` = httptools when installed")
     keepalive_timeout_s: float = Field(5.0, gt=0, description="close a kept-alive connection idle this long between requests")

@@ -101,7 +101,7 @@ def main() -> None:
     if not (Path(served.__file__).parent / "protocol.py").exists():
         uvicorn.run(app, host=a.host, port=a.port, log_level="warning", access_log=False, lifespan="on")
         return
-    from app.protocol import uvicorn_config
+    from app.http.connection import uvicorn_config
 
     uvicorn.Server(uvicorn_config(app, settings)).run()
 

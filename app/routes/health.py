@@ -7,7 +7,7 @@ import orjson
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
 
-from ..auth import require_api_key
+from ..http.auth import require_api_key
 
 router = APIRouter(tags=["health"])
 

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Depends, Request
 import silica_core
 from silica_protocol import wire
 
-from ..auth import api_key_required
+from ..http.auth import api_key_required
 from ..runtime import RuntimeDep, SettingsDep
 
 router = APIRouter(tags=["info"])

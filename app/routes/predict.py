@@ -14,8 +14,8 @@ from starlette.requests import ClientDisconnect
 from silica_protocol import wire
 from silica_protocol.wire.options import PredictFields, text_field_schema
 
-from ..auth import api_key_required, client_identity
 from ..errors import ServiceError, error_response, request_id_of, to_service_error
+from ..http.auth import api_key_required, client_identity
 from ..http.negotiation import choose_kind
 from ..runtime import RuntimeDep, SettingsDep
 

@@ -11,9 +11,9 @@ from starlette.websockets import WebSocketState
 from silica_protocol import wire
 from silica_protocol.errors import InputError
 
-from ..auth import UNAUTHORIZED_MESSAGE, ApiKeys
 from ..errors import error_doc
-from ..stream import CLOSE_POLICY, CLOSE_RESTART, CLOSE_TRY_LATER, StreamSession, parse_config
+from ..http.auth import UNAUTHORIZED_MESSAGE, ApiKeys
+from ..session import CLOSE_POLICY, CLOSE_RESTART, CLOSE_TRY_LATER, StreamSession, parse_config
 
 router = APIRouter()
 

@@ -199,3 +199,11 @@ def join_formats(formats: Union[None, str, dict]) -> Optional[str]:
     if isinstance(formats, str):
         return formats
     return ",".join(f"{k}:{v}" for k, v in formats.items())
+
+
+def check_options(options: dict, accepted: tuple[str, ...], where: str) -> None:
+    """A keyword that is no request option is a TypeError that names the accepted ones (a typo never passes)."""
+    unknown = sorted(set(options) - set(accepted))
+    if unknown:
+        raise TypeError(f"{where} got unexpected keyword arguments {unknown}; the request options are: "
+                        f"{', '.join(accepted)}")

@@ -33,7 +33,9 @@ import orjson
 
 from silica_protocol import wire
 
+from .plot import plot_report
 from .sdk import AsyncSilicaClient, PreparedRequest, build_predict_request
+from .stream import AsyncStream
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".webp"}
 
@@ -278,8 +280,6 @@ async def _run_http(cfg: LoadConfig, rate: float, duration: float) -> dict:
 
 
 async def _run_ws(cfg: LoadConfig, rate: float, duration: float) -> dict:
-    from .stream import AsyncStream
-
     images = [p.read_bytes() for p in cfg.images]
     depth = _depth_to_send(cfg)
     depth = depth.read_bytes() if isinstance(depth, Path) else depth
@@ -502,8 +502,6 @@ def main(argv: Optional[list[str]] = None) -> int:
         rep = asyncio.run(run_once(cfg))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_bytes(orjson.dumps(rep, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY))
-    from .plot import plot_report
-
     png = plot_report(rep, args.plot or args.out.with_suffix(".png"))
     _print(rep)
     print(f"wrote {args.out} and {png}", file=sys.stderr)

@@ -24,6 +24,7 @@ from . import inputs as _in
 from .errors import ConnectionFailed, SilicaClientError, error_for
 from .results import PredictResult
 from .retry import RetryPolicy, parse_retry_after
+from .stream import AsyncStream, Stream
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 #: response_format -> Accept header (the protocol's media types). Binary (SLC1) is the default: raw blobs, no base64.
@@ -50,14 +51,6 @@ class PreparedRequest:
     response_format: str
 
 
-def check_options(options: dict, accepted: tuple[str, ...], where: str) -> None:
-    """A keyword that is no request option is a TypeError that names the accepted ones (a typo never passes)."""
-    unknown = sorted(set(options) - set(accepted))
-    if unknown:
-        raise TypeError(f"{where} got unexpected keyword arguments {unknown}; the request options are: "
-                        f"{', '.join(accepted)}")
-
-
 def build_predict_request(
     image, depth=None, intrinsics=None, *, timeout: Optional[float] = None, depth_units: Optional[str] = None,
     depth_scale: Optional[float] = None, depth_encoding: str = "png16", image_encoding: str = "png",
@@ -65,7 +58,7 @@ def build_predict_request(
 ) -> PreparedRequest:
     """Validate and encode the caller's arguments into multipart fields (no I/O besides reading files).
     ``options``: any of :data:`OPTIONS`, as the service declares them."""
-    check_options(options, OPTIONS, "predict()")
+    _in.check_options(options, OPTIONS, "predict()")
     if response_format not in RESPONSE_MEDIA_TYPES:
         raise ValueError(f"response_format must be one of {', '.join(RESPONSE_MEDIA_TYPES)}, not {response_format!r}")
     img, media, ext = _in.encode_image(image, image_encoding=image_encoding)
@@ -309,8 +302,6 @@ class SilicaClient(_Base):
 
     def stream(self, **kw):
         """A robot streaming session run on a background thread; see :class:`silica_client.stream.Stream`."""
-        from .stream import Stream
-
         kw.setdefault("api_key", self.api_key)
         return Stream(self.base_url, **kw)
 
@@ -377,7 +368,5 @@ class AsyncSilicaClient(_Base):
 
     def stream(self, **kw):
         """``async with client.stream(outputs=[...]) as s: s.send(frame); async for ev in s: ...``"""
-        from .stream import AsyncStream
-
         kw.setdefault("api_key", self.api_key)
         return AsyncStream(self.base_url, **kw)

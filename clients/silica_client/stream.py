@@ -43,9 +43,9 @@ from silica_protocol.wire import codecs
 from silica_protocol.wire.options import StreamConfig, describe
 
 from . import inputs as _in
+from .edge import edge_formats, fuse_locally
 from .errors import SilicaClientError
 from .results import PredictResult, StreamEvent
-from .sdk import check_options
 
 log = logging.getLogger("silica.stream")
 
@@ -129,7 +129,7 @@ class AsyncStream:
                  on_event: Optional[Callable[[StreamEvent], Any]] = None, api_key: Optional[str] = None,
                  reconnect: bool = True, max_backoff: float = 2.0, connect_timeout: float = 10.0,
                  extra_config: Optional[dict] = None, **options):
-        check_options(options, OPTIONS, "stream()")
+        _in.check_options(options, OPTIONS, "stream()")
         if options.get("intrinsics") is not None:
             options["intrinsics"] = _in.intrinsics_list(options["intrinsics"])
         if depth_encoding not in _in.DEPTH_ENCODINGS:
@@ -207,8 +207,6 @@ class AsyncStream:
             raise SilicaClientError(f"edge fusion needs {base}/v1/info: {r.status_code} {r.text[:200]}")
         available = r.json().get("outputs") or {}
         maps = [o for o in ("glass_prob", "depth_map") if o in available]
-        from .edge import edge_formats
-
         self.config.update(outputs=maps, formats={o: edge_formats()[o] for o in maps}, resolution="model")
 
     async def start(self, wait: bool = True) -> None:
@@ -362,8 +360,6 @@ class AsyncStream:
         return m
 
     def _fuse_here(self, p: _Pending, res: PredictResult) -> PredictResult:
-        from .edge import fuse_locally
-
         e = self._edge
         return fuse_locally(res, self._sensor_metres(p.depth), e["intrinsics"], outputs=e["outputs"],
                             fusion=e["fusion"])

@@ -487,7 +487,7 @@ def ws_cases() -> list[WsCase]:
 
 
 # ----------------------------------------------------------------------------------------------
-# raw-socket cases: what the connection layer (app/protocol.py) answers, sent with
+# raw-socket cases: what the connection layer (app/http/connection.py) answers, sent with
 # silica_harness.rawhttp.exchange (no HTTP library would send them)
 
 #: the connection settings the raw cases are written for (tests start the app with them)

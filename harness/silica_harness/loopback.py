@@ -38,8 +38,8 @@ class LoopbackServer:
         test_kw = dict(host="127.0.0.1", port=self.port, log_level="warning", access_log=False, lifespan="on",
                        ws_ping_interval=5, ws_ping_timeout=5, timeout_graceful_shutdown=2)
         settings = getattr(getattr(app, "state", None), "settings", None)
-        if settings is not None:  # the service's app: the connection layer of `silica serve` (app/protocol.py)
-            from app.protocol import uvicorn_config
+        if settings is not None:  # the service's app: the connection layer of `silica serve` (app/http/connection.py)
+            from app.http.connection import uvicorn_config
 
             cfg = uvicorn_config(app, settings, **test_kw)
         else:

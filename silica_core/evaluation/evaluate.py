@@ -27,6 +27,8 @@ from typing import Optional
 
 import numpy as np
 
+from silica_core.datasets import load_item
+from silica_core.evaluation.visualize import colorize_depth, colorize_disparity, grid, overlay_mask
 from silica_protocol.maths.geometry import DEFAULT_MIN_POINTS, aligned_depth, fit_scale_shift, fuse_depth
 from silica_protocol.maths.metrics import (
     DepthAccumulator,
@@ -127,8 +129,6 @@ def evaluate_records(pipe, records, *, options: EvalOptions | None = None, progr
     """Predict every record with ``pipe`` and score it; optionally save a picture grid."""
     from tqdm import tqdm
 
-    from silica_core.datasets import load_item
-
     opt = options or EvalOptions()
     seg = SegmentationAccumulator()
     dep = DepthAccumulator()
@@ -187,8 +187,6 @@ def evaluate_records(pipe, records, *, options: EvalOptions | None = None, progr
     if grid_path is not None and rows:
         from PIL import Image
 
-        from silica_core.evaluation.visualize import grid
-
         Image.fromarray(grid(rows, height=140)).save(grid_path)
     return result
 
@@ -196,8 +194,6 @@ def evaluate_records(pipe, records, *, options: EvalOptions | None = None, progr
 def _grid_row(it, p, fused) -> list:
     """input | gt mask | predicted mask | gt depth | predicted disparity | fused depth (glass images with
     sensor depth only: table III; blank otherwise)."""
-    from silica_core.evaluation.visualize import colorize_depth, colorize_disparity, overlay_mask
-
     blank = np.zeros_like(it.rgb)
     row = [it.rgb, it.mask if it.mask is not None else blank, overlay_mask(it.rgb, p.mask) if p.mask is not None
            else blank]

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 from PIL import Image
 
+from silica_core.datasets import load_item, open_records
 from silica_core.training.config import TrainConfig
 from silica_protocol.errors import InputError
 
@@ -44,8 +45,6 @@ def load_pairs(records, task: str, h: int, w: int, limit: int = 0):
 
     ``task`` = "segmentation" (mask) or "depth" (normalised disparity of the depth label).
     """
-    from silica_core.datasets import load_item
-
     recs = list(records)[: limit or None]
     imgs = np.empty((len(recs), 3, h, w), np.uint8)
     tgts = np.empty((len(recs), h, w), np.float16)
@@ -92,8 +91,6 @@ class TrainData:
 def _records(cfg: TrainConfig) -> tuple[list, list]:
     """The segmentation and depth records of the run's datasets (the glass scenes with a depth label
     join the depth records with ``depth_with_glass``); refuses a wanted task without any."""
-    from silica_core.datasets import open_records
-
     want_seg, want_depth = wants(cfg)
     seg_recs = [r for d in cfg.seg_data for r in open_records(d)]
     depth_recs = [r for d in cfg.depth_data for r in open_records(d)]
@@ -108,8 +105,6 @@ def _records(cfg: TrainConfig) -> tuple[list, list]:
 
 def load_data(cfg: TrainConfig) -> TrainData:
     """Every pair the run trains on, resized to ``cfg.height x cfg.width``."""
-    from silica_core.datasets import open_records
-
     seg_recs, depth_recs = _records(cfg)
     H, W = cfg.height, cfg.width
     data = TrainData()

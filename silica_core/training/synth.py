@@ -31,6 +31,7 @@ import numpy as np
 
 from silica_protocol.errors import InputError
 from silica_protocol.maths.geometry import Intrinsics
+from silica_protocol.wire.codecs import encode_depth_png16, encode_mask_png1, encode_png_rgb
 
 _EPS = 1e-9
 
@@ -576,8 +577,6 @@ def render(seed: int, *, height: int = 192, width: int = 256, glass: bool | None
 def write_sample(root: str | Path, name: str, s: SynthSample) -> None:
     """Write one sample in the folder format: images/, masks/, depth/, background_depth/,
     sensor_depth/ (16-bit PNG, millimetres, 0 = invalid) and intrinsics/NAME.json."""
-    from silica_protocol.wire.codecs import encode_depth_png16, encode_mask_png1, encode_png_rgb
-
     root = Path(root)
     for sub in ("images", "masks", "depth", "background_depth", "sensor_depth", "intrinsics"):
         (root / sub).mkdir(parents=True, exist_ok=True)

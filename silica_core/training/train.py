@@ -34,6 +34,7 @@ from typing import Optional
 
 import numpy as np
 
+from silica_core.datasets import open_records
 from silica_core.training.config import TrainConfig
 from silica_core.training.data import TrainData, _resize, load_data, load_pairs, normalize_disparity, to_unit
 from silica_core.training.export import build_pipeline, export, export_state, ship
@@ -143,8 +144,6 @@ def _resume(run: Run, u: UNetStage, summary: dict) -> tuple[int, list]:
 
 
 def _val_records(cfg: TrainConfig) -> list:
-    from silica_core.datasets import open_records
-
     return open_records(cfg.val_data)[: cfg.val_samples] if cfg.val_data else []
 
 

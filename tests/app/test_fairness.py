@@ -13,7 +13,7 @@ from PIL import Image
 from service_helpers import ProxyPipeline, async_wait_until, make_settings
 from starlette.requests import Request
 
-from app.auth import ApiKeys, client_identity
+from app.http.auth import ApiKeys, client_identity
 from app.main import create_app
 
 

@@ -1,4 +1,4 @@
-"""One WebSocket session (app/stream.py) message by message: what every reply says, word for word, for each
+"""One WebSocket session (app/session.py) message by message: what every reply says, word for word, for each
 way a frame can end (result, superseded, expired, refused before or after decoding, a failed batch), and
 the drain. The real app and model (64 px); a gate on the model keeps frames inside it instead of sleeping.
 The broader stream behaviour (latest wins, deadlines, two streams, closing) is tests/app/test_ws_stream.py."""
@@ -225,7 +225,7 @@ def test_closing_with_a_frame_queued_is_logged_and_counted(c, small_jpeg, caplog
     import logging
 
     c.proxy.hold()
-    with caplog.at_level(logging.INFO, logger="app.stream"):
+    with caplog.at_level(logging.INFO, logger="app.session"):
         with c.websocket_connect("/v1/stream") as busy:
             start(busy)
             busy.send_bytes(frame(0, small_jpeg))
@@ -289,7 +289,7 @@ def test_a_frame_waiting_for_the_decoder_when_the_socket_closes_is_cancelled(sma
     gate, entered = held_decoding(proxy)
     with TestClient(create_app(make_settings(), pipeline=proxy)) as c:
         wait_ready(c)
-        with caplog.at_level(logging.INFO, logger="app.stream"):
+        with caplog.at_level(logging.INFO, logger="app.session"):
             with c.websocket_connect("/v1/stream") as ws:
                 sid = start(ws)["session_id"]
                 ws.send_bytes(frame(1, small_jpeg))

@@ -1,4 +1,4 @@
-"""One stream session (app/stream.py) against a scripted socket and a scripted service, so that the order
+"""One stream session (app/session.py) against a scripted socket and a scripted service, so that the order
 of events is the test's: a frame held in decoding, a reply held in the socket, a job the test answers.
 What is checked is what the robot receives and what the session asks of the service (pixel tickets taken
 and given back, lanes cancelled). The same session through the real app and model:
@@ -21,7 +21,7 @@ from starlette.websockets import WebSocketState
 from app.errors import ServiceError
 from app.metrics import Metrics
 from app.scheduler import Cancelled, DeadlineExceeded, Superseded
-from app.stream import StreamSession, parse_config
+from app.session import StreamSession, parse_config
 from silica_core.model.pipeline import ResourceExhaustedError
 from silica_protocol import wire
 from silica_protocol.errors import InputError, SilicaError
@@ -392,7 +392,7 @@ async def test_the_decoder_goes_on_after_a_wake_up_that_finds_no_frame():
 
 
 async def test_the_newest_frame_is_not_superseded_by_its_own_arrival_on_a_slow_socket():
-    # app/stream.py _on_frame once cancelled the lane after the superseded reply of the older waiting frame was
+    # app/session.py _on_frame once cancelled the lane after the superseded reply of the older waiting frame was
     # sent; while that send was slow the decoder took the new frame and queued it, and the cancel dropped it
     async with session() as (ws, svc, rt, s):
         await _frame_3_overtakes_frame_2s_slow_reply(ws, svc, s)
@@ -472,7 +472,7 @@ async def test_the_drain_polls_every_10_ms(monkeypatch):
     async with session() as (ws, svc, rt, s):
         ws.push_frame(11)
         await until(lambda: len(svc.jobs) == 1)
-        monkeypatch.setattr("app.stream.asyncio.sleep", sleep)
+        monkeypatch.setattr("app.session.asyncio.sleep", sleep)
         s.begin_drain()
         await until(lambda: slept.count(0.01) >= 2, "the drain waiting for the frame")
         svc.compute(b"img")
@@ -499,7 +499,7 @@ async def test_closing_stops_the_answering_tasks_and_gives_their_pixels_back_at_
 
 
 async def test_closing_counts_the_waiting_and_the_queued_frames(caplog):
-    with caplog.at_level(logging.INFO, logger="app.stream"):
+    with caplog.at_level(logging.INFO, logger="app.session"):
         async with session() as (ws, svc, rt, s):
             ws.push_frame(1, b"one")
             await until(lambda: len(svc.jobs) == 1, "frame 1 queued")
@@ -541,7 +541,7 @@ async def test_after_a_result_fails_to_send_the_session_sends_nothing_more():
 
 
 async def test_a_receive_error_ends_the_session_quietly_with_a_debug_line(caplog):
-    with caplog.at_level(logging.DEBUG, logger="app.stream"):
+    with caplog.at_level(logging.DEBUG, logger="app.session"):
         async with session() as (ws, svc, rt, s):
             ws.inbox.put_nowait(RuntimeError('Cannot call "receive" once a disconnect message has been received.'))
             await until(lambda: not rt.sessions)

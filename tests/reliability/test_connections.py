@@ -1,4 +1,4 @@
-"""The connection layer (app/protocol.py) on a real uvicorn, with both of uvicorn's HTTP/1.1 parsers
+"""The connection layer (app/http/connection.py) on a real uvicorn, with both of uvicorn's HTTP/1.1 parsers
 (httptools and h11), over raw sockets: every raw-socket case of the corpus (half-closed requests
 answered, heads and bodies that never finish answered 408 or closed at their timeout, oversized heads
 431, malformed framing a JSON 400, WebSocket handshakes on unknown paths a JSON 404), the keep-alive

@@ -49,7 +49,8 @@ def test_bombs_leave_no_memory_behind():
 async def test_pixel_budget_admits_in_order_refuses_beyond_waiting_and_times_out():
     import asyncio
 
-    from app.scheduler import DeadlineExceeded, Overloaded, PixelBudget
+    from app.admission import Overloaded, PixelBudget
+    from app.scheduler import DeadlineExceeded
 
     b = PixelBudget(100)
     loop = asyncio.get_running_loop()

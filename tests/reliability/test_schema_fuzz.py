@@ -76,7 +76,7 @@ def test_no_5xx_from_fuzzed_requests(case, served, seen):
 
 
 def test_schema_says_what_the_service_accepts():
-    """The document carries what the service accepts, field by field (app/openapi.py): the 200 JSON
+    """The document carries what the service accepts, field by field (app/http/openapi.py): the 200 JSON
     document, timeout_ms's bounds as configured, choices and comma-list patterns, JSON error bodies."""
     doc = create_app(Settings(warmup=False, max_timeout_ms=120_000)).openapi()
     op = doc["paths"]["/v1/predict"]["post"]

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from silica_protocol.errors import InputError
-from silica_protocol.wire.codecs import decode_depth_npy, decode_depth_png16, decode_image
+from silica_protocol.wire.codecs import decode_depth_npy, decode_depth_png16, decode_image, decode_mask_png
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -27,6 +27,5 @@ def read_depth(path: str | Path, scale: float = 1000.0) -> np.ndarray:
 
 
 def read_mask(path: str | Path) -> np.ndarray:
-    from silica_protocol.wire.codecs import decode_mask_png
-
+    """A mask image -> bool ``[H, W]`` (any non-zero pixel is glass)."""
     return decode_mask_png(Path(path).read_bytes())

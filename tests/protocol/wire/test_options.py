@@ -94,7 +94,7 @@ def test_the_route_publishes_the_declared_schema(small_pipeline):
     published = {k: v for k, v in form["properties"].items() if k not in ("image", "depth")}
     declared = text_field_schema(PredictFields)
     assert set(published) == set(declared)
-    for name, schema in declared.items():  # the declaration, plus what app/openapi.py adds (choices, patterns;
+    for name, schema in declared.items():  # the declaration, plus what app/http/openapi.py adds (choices, patterns;
         # examples that make a request valid together)
         assert {k: published[name].get(k) for k in schema if k != "example"} == \
             {k: v for k, v in schema.items() if k != "example"}, name

@@ -8,7 +8,7 @@ from typing import Iterable, Mapping, Optional
 
 from fastapi import Request
 
-from .errors import ServiceError
+from ..errors import ServiceError
 
 
 def _digest(key: str) -> bytes:

@@ -30,7 +30,7 @@ from silica_protocol.wire.options import FrameMeta, StreamConfig
 from .errors import ServiceError, error_doc, to_service_error
 from .scheduler import Cancelled, DeadlineExceeded, Job, Superseded
 
-log = logging.getLogger("app.stream")
+log = logging.getLogger("app.session")
 
 #: WebSocket close codes
 CLOSE_NORMAL, CLOSE_POLICY, CLOSE_RESTART, CLOSE_TRY_LATER = 1000, 1008, 1012, 1013

@@ -7,8 +7,8 @@ from typing import Callable
 
 from silica_protocol.errors import TooLargeError
 
-from .errors import ServiceError, error_response, new_request_id
-from .metrics import Metrics
+from ..errors import ServiceError, error_response, new_request_id
+from ..metrics import Metrics
 
 
 class EdgeMiddleware:

@@ -26,7 +26,8 @@ What each connection gets, whichever parser reads it (``SILICA_HTTP_PARSER``):
 
 Every such answer is the service's JSON error document with ``Connection: close``; they are written
 here, before (or instead of) the app, so they carry a fresh request id and are counted in
-``silica_connection_errors_total{reason}``, not in ``silica_requests_total``.
+``silica_connection_errors_total{reason}`` (:class:`app.metrics.ConnectionMetrics`), not in
+``silica_requests_total``.
 """
 
 from __future__ import annotations
@@ -41,9 +42,10 @@ from typing import Any, Callable, Optional
 
 import orjson
 
-from .errors import error_body, new_request_id
+from ..errors import error_body, new_request_id
+from ..metrics import ConnectionMetrics
 
-log = logging.getLogger("app.protocol")
+log = logging.getLogger("app.http.connection")
 
 _HEAD_END = re.compile(rb"\r?\n\r?\n")
 #: longest a refused connection is read (and dropped) after its answer, before it is closed
@@ -52,32 +54,6 @@ LINGER_S = 2.0
 PROBE_AFTER_S = (0.02, 0.1, 0.3, 1.0)
 #: the same for a connection refused by the cap (it has sent little or nothing yet): its fd is freed sooner
 CAP_LINGER_S = 0.5
-
-
-class ConnectionMetrics:
-    """``silica_connection_errors_total{reason}`` (answers written by :class:`GuardMixin`) and
-    ``silica_open_connections`` (HTTP and WebSocket), on the app's registry."""
-
-    REASONS = ("idle_timeout", "header_timeout", "body_timeout", "headers_too_large", "too_many_connections",
-               "bad_framing", "half_closed_mid_request", "client_gone")
-
-    def __init__(self, registry):
-        from prometheus_client import Counter, Gauge
-
-        self.errors = Counter("silica_connection_errors_total", "connections answered or closed by the connection "
-                                                                "layer (timeouts, limits, malformed framing)",
-                              ["reason"], registry=registry)
-        for reason in self.REASONS:
-            self.errors.labels(reason)
-        self._connections: Optional[set] = None
-        self.open = Gauge("silica_open_connections", "open client connections (HTTP and WebSocket)", registry=registry)
-        self.open.set_function(lambda: len(self._connections) if self._connections is not None else 0)
-
-    def on_error(self, reason: str) -> None:
-        self.errors.labels(reason).inc()
-
-    def bind(self, connections: set) -> None:
-        self._connections = connections
 
 
 @dataclass(frozen=True)
