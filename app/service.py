@@ -221,7 +221,8 @@ class Service:
                 loop_now) -> bytes:
         t0 = time.perf_counter()
         at_model = decoded.options.resolution == "model"
-        pred = self.pipe.finish(decoded.prepared, raw, at="model") if at_model else self.pipe.finish(decoded.prepared, raw)
+        pred = self.pipe.finish(decoded.prepared, raw, at=decoded.options.resolution,
+                                mask_threshold=decoded.options.mask_threshold)
         want_points = "points" in decoded.outputs
         res = process_frame(pred.depth_map, pred.mask, None if at_model else decoded.sensor,
                             decoded.options.intrinsics_obj(),
@@ -243,7 +244,8 @@ class Service:
         extra = {}
         if at_model:  # how the robot brings the maps to the image size (silica_protocol.maths.resize.enlarge)
             extra["maps"] = {"size": list(pred.depth_map.shape), "for_size": [decoded.height, decoded.width],
-                             "resize": self.pipe.map_resize, "mask_threshold": self.pipe.profile.mask_threshold}
+                             "resize": self.pipe.map_resize,
+                             "mask_threshold": self.pipe.resolve_mask_threshold(decoded.options.mask_threshold)}
         doc = wire.ResultDocument(
             **head, model=self.model_name, image={"height": decoded.height, "width": decoded.width}, outputs=metas,
             alignment=res.alignment.to_dict() if res.alignment is not None else None, fusion=res.fusion,

@@ -130,6 +130,9 @@ class FrameFields(_Fields):
         "input", description="`input`: outputs at the image's (or the depth's) size; `model`: the maps (mask, "
         "glass_prob, disparity, depth_map) at the model's processing size, with `maps` in the answer saying how to "
         "enlarge them (edge fusion: the robot aligns and fuses itself); metric outputs need `input`")
+    mask_threshold: Optional[float] = Field(
+        None, gt=0, lt=1, allow_inf_nan=False, description="glass where glass_prob > mask_threshold, in (0, 1); "
+        "default: the checkpoint's (/v1/info model.mask_threshold); with resolution=model, `maps.mask_threshold`")
 
     @field_validator("outputs", mode="before")
     @classmethod
