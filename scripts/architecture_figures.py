@@ -8,7 +8,8 @@
   the line between the shared protocol and the server);
 - import names shipped by more than one distribution (every ``pyproject.toml`` of the tree, read with
   setuptools' own package finder);
-- cycles between sub-packages, and modules of the protocol or the model that import the SDK;
+- cycles between sub-packages, and shared code that imports what it must not: the protocol (or the ROS glue,
+  where the model held it) the SDK, the model or the service; the model (but its command line) the SDK;
 - ``--option NAME``: the files of the shipped code that mention a request option;
 - ``--option-commit SHA``: the files and the edits (diff hunks) a commit that added an option made.
 
@@ -147,13 +148,22 @@ def measure(root: Path, options: tuple[str, ...] = ()) -> dict:
             for t in targets:
                 if t.split(".")[0] in packages and _room(t, packages) != _room(module, packages):
                     graph[_room(module, packages)].add(_room(t, packages))
-            if name in ("silica_core", "silica_protocol") and any(t.split(".")[0] == "silica_client" for t in targets):
+            # the shared protocol may import neither the SDK nor the model (nor the service); the model (all of
+            # silica_core but its command line, the composition root) not the SDK
+            banned = {"silica_core", "silica_client", "app"} if name == "silica_protocol" else \
+                {"silica_client"} if name == "silica_core" and not module.startswith("silica_core.cli") else set()
+            ros_in_core = module.startswith("silica_core.ros")  # before issue 28 the ROS glue was the model's
+            if ros_in_core:
+                banned = {"silica_client"}
+            if any(t.split(".")[0] in banned for t in targets):
                 sdk_importers.append(str(p.relative_to(root)))
     harness_mods = [p for h in harness for p in _modules(h)]
     harness_largest = max(((len(p.read_text().splitlines()), str(p.relative_to(root))) for p in harness_mods),
                           default=(0, None))
     out = {
         "largest_shipped_module": {"path": max(largest)[1], "lines": max(largest)[0]},
+        "largest_module_per_package": {name: max((n, path) for n, path in largest if path.startswith(
+            str(folder.relative_to(root)) + "/"))[::-1] for name, folder in packages.items()},
         "largest_harness_module": {"path": harness_largest[1], "lines": harness_largest[0]},
         "lines": lines,
         "harness_lines": sum(len(p.read_text().splitlines()) for p in harness_mods),
@@ -163,7 +173,7 @@ def measure(root: Path, options: tuple[str, ...] = ()) -> dict:
         "inner_imports_of_own_packages": sum(v["own"] for v in inner.values()),
         "import_names_in_several_distributions": _distributions(root),
         "subpackage_cycles": [list(c) for c in _cycles(graph)],
-        "protocol_or_model_modules_importing_the_sdk": sorted(sdk_importers),
+        "shared_code_importing_what_it_must_not": sorted(sdk_importers),
     }
     for option in options:
         word = re.compile(rf"\b{re.escape(option)}\b")
@@ -174,7 +184,7 @@ def measure(root: Path, options: tuple[str, ...] = ()) -> dict:
 
 
 def commit_edits(root: Path, sha: str) -> dict:
-    """Files and diff hunks of one commit, split into code, tests and docs."""
+    """Files and diff hunks of one commit, split into code, docs, tests and tooling (scripts/, bench/)."""
     diff = subprocess.run(["git", "-C", str(root), "show", "--format=", "-U0", sha], capture_output=True, text=True,
                           check=True).stdout
     files: dict[str, int] = {}
@@ -188,7 +198,11 @@ def commit_edits(root: Path, sha: str) -> dict:
             files[current] += 1
 
     def kind(path: str) -> str:
-        return "tests" if path.startswith("tests/") else "docs" if path.endswith(".md") else "code"
+        if path.startswith("tests/"):
+            return "tests"
+        if path.endswith(".md"):
+            return "docs"
+        return "tooling" if path.startswith(("scripts/", "bench/")) else "code"
 
     by = collections.defaultdict(dict)
     for path, hunks in files.items():

@@ -5,9 +5,9 @@ tests/reliability/test_memory.py)."""
 from __future__ import annotations
 
 import asyncio
-import time
 
 import pytest
+from service_helpers import async_wait_until as until
 
 from app.scheduler import SchedulerObserver
 
@@ -24,15 +24,6 @@ class Recorder(SchedulerObserver):
 
     def on_reject(self, reason):
         self.rejects.append(reason)
-
-
-async def until(cond, what: str = "condition") -> None:
-    """Wait (polling the loop) until ``cond()`` holds; fails after BOUND_S."""
-    end = time.monotonic() + BOUND_S
-    while not cond():
-        if time.monotonic() > end:
-            raise AssertionError(f"{what}: not reached in {BOUND_S} s")
-        await asyncio.sleep(0.001)
 
 
 async def settle(future):

@@ -279,3 +279,21 @@ def test_a_connection_dropped_mid_answer_is_retried(dropped):
                       retry=RetryPolicy(max_retries=1, backoff_base=0.01, backoff_max=0.02))
     with pytest.raises(ConnectionFailed, match="dropped the connection"):
         c2.predict(np.zeros((2, 2, 3), np.uint8))
+
+
+def test_the_sdks_keywords_are_the_request_fields():
+    """predict(**options) and stream(**options) list no option by hand: they are the service's fields, a
+    typo is a TypeError that names them, and each is in the docstring with the field's own description."""
+    from silica_client import sdk, stream
+    from silica_protocol.wire.options import PredictFields, StreamConfig
+
+    assert set(sdk.OPTIONS) == set(PredictFields.model_fields) - {"intrinsics", "depth_scale", "timeout_ms"}
+    assert set(stream.OPTIONS) == set(StreamConfig.model_fields) - {"type", "depth_scale"}
+    with pytest.raises(TypeError, match=r"unexpected keyword arguments \['fusoin'\]; the request options are: .*fusion"):
+        sdk.build_predict_request(np.zeros((2, 2, 3), np.uint8), fusoin="fill")
+    with pytest.raises(TypeError, match=r"\['outptus'\]"):
+        stream.AsyncStream("http://x", outptus=["mask"])
+    for name in sdk.OPTIONS:
+        assert f"{name}: {PredictFields.model_fields[name].description}" in SilicaClient.predict.__doc__
+    for name in stream.OPTIONS:
+        assert f"{name}: {StreamConfig.model_fields[name].description}" in stream.AsyncStream.__doc__

@@ -119,3 +119,44 @@ def test_what_used_to_pass_silently_is_refused(fields, code):
 def test_names_with_underscores_are_still_names():
     f = PredictFields.parse({"outputs": "fused_depth", "formats": "fused_depth:f32.zst", "frame_id": "cam_0"})
     assert f.outputs == ("fused_depth",) and f.frame_id == "cam_0"
+
+
+# ----------------------------------------------------------------------------------------------
+# the rules between fields and what the options resolve to (one object for app, the stream and the SDK)
+
+
+def test_the_rules_between_fields_and_against_the_model():
+    from silica_protocol.wire import ModelOutputs
+
+    depth_only = ModelOutputs.of(has_mask=False, depth_kind="depth")
+    with pytest.raises(InputError, match="no glass head") as ei:
+        PredictFields.parse({"outputs": "mask"}).check(depth_only)
+    assert ei.value.code == "output_unavailable"
+    for fields, code in (({"outputs": "points"}, "intrinsics_required"),
+                         ({"resolution": "model"}, "bad_parameter"),
+                         ({"outputs": "mask,fused_depth", "resolution": "model"}, "bad_parameter")):
+        with pytest.raises(InputError) as ei:
+            PredictFields.parse(fields).check()
+        assert ei.value.code == code, fields
+    with pytest.raises(InputError) as ei:
+        PredictFields.parse({"outputs": "fused_depth"}).outputs_for(has_depth=False)
+    assert ei.value.code == "depth_required"
+    k = {"intrinsics": "1,1,0.5,0.5"}
+    assert PredictFields.parse(k).outputs_for(True) == ("mask", "disparity", "fused_depth", "points")
+    assert PredictFields.parse(k).outputs_for(True, depth_only) == ("depth_map", "fused_depth", "points")
+    assert PredictFields.parse({}).outputs_for(False, depth_only) == ("depth_map",)
+
+
+def test_the_stream_echo_is_every_frame_field_with_the_deadline_resolved():
+    cfg = StreamConfig.parse({"outputs": ["mask"], "intrinsics": [1, 2, 0.5, 0.5]}).with_deadline(1000, 60000)
+    echo = cfg.echo()
+    assert set(echo) == set(FrameFields.model_fields) | {"deadline_ms"}
+    assert echo["outputs"] == ["mask"] and echo["intrinsics"] == [1.0, 2.0, 0.5, 0.5] and echo["deadline_ms"] == 1000
+    assert cfg.timeout_s == 1.0 and StreamConfig.parse({"deadline_ms": 250.0}).with_deadline(1, 1e6).timeout_s == 0.25
+    with pytest.raises(ValueError, match="no deadline yet"):
+        StreamConfig.parse({}).timeout_s
+
+
+def test_numeric_fields_are_read_off_their_types():
+    assert PredictFields.numeric() == {"seq", "stamp", "intrinsics", "depth_scale", "timeout_ms", "mask_threshold"}
+    assert StreamConfig.numeric() == {"intrinsics", "depth_scale", "deadline_ms", "mask_threshold"}
