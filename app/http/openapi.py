@@ -1,5 +1,11 @@
 """The OpenAPI document says exactly what the service answers and accepts, and ``/docs`` works offline.
 
+The predict operation is assembled here and only here, from the protocol's declarations: the form's and
+the query string's text fields from :class:`~silica_protocol.wire.options.PredictFields`
+(:func:`~silica_protocol.wire.options.text_field_schema`), the 200 JSON answer from
+:class:`~silica_protocol.wire.ResultDocument`.
+
+- :func:`predict_operation`: the route's declaration (parameters, request bodies, responses);
 - :func:`complete_schema`: what the routes' declarations cannot know: the 200 JSON document of
   ``POST /v1/predict`` (its schema, generated from the protocol's
   :class:`~silica_protocol.wire.ResultDocument`, beside the binary and msgpack media types), the JSON error document
@@ -23,7 +29,7 @@ from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
 
 from silica_protocol import wire
-from silica_protocol.wire.options import PredictFields
+from silica_protocol.wire.options import PredictFields, text_field_schema
 from silica_protocol.wire.result import http_json_schema
 
 #: where the Swagger UI files are served
@@ -36,6 +42,42 @@ ERROR_SCHEMA = {
         "properties": {"code": {"type": "string"}, "message": {"type": "string"},
                        "request_id": {"type": ["string", "null"]}, "retryable": {"type": "boolean"}}}},
 }
+
+
+_FILE_SCHEMA = {
+    "image": {"type": "string", "format": "binary", "description": "JPEG, PNG or WebP"},
+    "depth": {"type": "string", "format": "binary",
+              "description": "raw sensor depth registered to the image, same size: 16-bit PNG in depth_scale "
+                             "units per metre (0 = invalid) or .npy float32 metres (NaN/0 = invalid)"},
+}
+_ERROR = {"content": {"application/json": {"example": {"error": {"code": "…", "message": "…", "request_id": "…"}}}}}
+
+
+def predict_operation(file_fields: tuple[str, ...], raw_image_types: tuple[str, ...]) -> tuple[dict, dict]:
+    """``POST /v1/predict``'s ``openapi_extra`` (the form, the raw bodies, the same text fields as query
+    parameters) and its ``responses``."""
+    text = text_field_schema(PredictFields)
+    form = {"type": "object", "required": ["image"], "additionalProperties": False,
+            "properties": {**{k: _FILE_SCHEMA[k] for k in file_fields}, **text}}
+    extra = {
+        # the raw-body form takes the same text fields as query parameters
+        "parameters": [{"name": k, "in": "query", "required": False, "schema": v} for k, v in text.items()],
+        "requestBody": {"required": True, "content": {
+            "multipart/form-data": {"schema": form},
+            **{t: {"schema": {"type": "string", "format": "binary"}} for t in raw_image_types}}},
+    }
+    responses = {
+        200: {"description": "the outputs; JSON by default, `application/x-silica` (SLC1 container) or "
+                             "`application/msgpack` by Accept",
+              "content": {wire.MEDIA_TYPES["binary"]: {}, wire.MEDIA_TYPES["msgpack"]: {}}},
+        400: {"description": "malformed request", **_ERROR}, 401: {"description": "API key missing or wrong", **_ERROR},
+        406: {"description": "Accept names no supported type", **_ERROR},
+        413: {"description": "body or image too large", **_ERROR}, 415: {"description": "unsupported format", **_ERROR},
+        422: {"description": "invalid values", **_ERROR},
+        503: {"description": "queue full, not ready or draining (Retry-After)", **_ERROR},
+        504: {"description": "deadline passed while queued", **_ERROR},
+    }
+    return extra, responses
 
 
 def _names(names) -> str:

@@ -12,11 +12,12 @@ from starlette.datastructures import UploadFile
 from starlette.requests import ClientDisconnect
 
 from silica_protocol import wire
-from silica_protocol.wire.options import PredictFields, text_field_schema
+from silica_protocol.wire.options import PredictFields
 
 from ..errors import ServiceError, error_response, request_id_of, to_service_error
 from ..http.auth import api_key_required, client_identity
 from ..http.negotiation import choose_kind
+from ..http.openapi import predict_operation
 from ..runtime import RuntimeDep, SettingsDep
 
 router = APIRouter(tags=["predict"])
@@ -25,38 +26,7 @@ RAW_IMAGE_TYPES = ("image/jpeg", "image/png", "image/webp")
 FILE_FIELDS = ("image", "depth")
 TEXT_FIELDS = tuple(PredictFields.model_fields)  # declared once, in silica_protocol.wire.options
 
-_FILE_SCHEMA = {
-    "image": {"type": "string", "format": "binary", "description": "JPEG, PNG or WebP"},
-    "depth": {"type": "string", "format": "binary",
-              "description": "raw sensor depth registered to the image, same size: 16-bit PNG in depth_scale "
-                             "units per metre (0 = invalid) or .npy float32 metres (NaN/0 = invalid)"},
-}
-_TEXT_SCHEMA = text_field_schema(PredictFields)
-_FORM_SCHEMA = {"type": "object", "required": ["image"], "additionalProperties": False,
-                "properties": {**_FILE_SCHEMA, **_TEXT_SCHEMA}}
-_OPENAPI = {
-    # the raw-body form takes the same text fields as query parameters
-    "parameters": [{"name": k, "in": "query", "required": False, "schema": v} for k, v in _TEXT_SCHEMA.items()],
-    "requestBody": {
-        "required": True,
-        "content": {
-            "multipart/form-data": {"schema": _FORM_SCHEMA},
-            **{t: {"schema": {"type": "string", "format": "binary"}} for t in RAW_IMAGE_TYPES},
-        },
-    }
-}
-_ERROR = {"content": {"application/json": {"example": {"error": {"code": "…", "message": "…", "request_id": "…"}}}}}
-_RESPONSES = {
-    200: {"description": "the outputs; JSON by default, `application/x-silica` (SLC1 container) or "
-                         "`application/msgpack` by Accept",
-          "content": {wire.MEDIA_TYPES["binary"]: {}, wire.MEDIA_TYPES["msgpack"]: {}}},
-    400: {"description": "malformed request", **_ERROR}, 401: {"description": "API key missing or wrong", **_ERROR},
-    406: {"description": "Accept names no supported type", **_ERROR},
-    413: {"description": "body or image too large", **_ERROR}, 415: {"description": "unsupported format", **_ERROR},
-    422: {"description": "invalid values", **_ERROR},
-    503: {"description": "queue full, not ready or draining (Retry-After)", **_ERROR},
-    504: {"description": "deadline passed while queued", **_ERROR},
-}
+_OPENAPI, _RESPONSES = predict_operation(FILE_FIELDS, RAW_IMAGE_TYPES)
 
 
 async def _until_disconnect(receive) -> None:
