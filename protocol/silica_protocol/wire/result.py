@@ -16,6 +16,7 @@ blobs follow).
 from __future__ import annotations
 
 import copy
+import typing
 from typing import Any, Literal, Optional
 
 import msgpack
@@ -35,9 +36,31 @@ MEDIA_TYPE_ALIASES = {"application/x-msgpack": "msgpack", "application/vnd.msgpa
 
 
 class _Part(BaseModel):
-    # fields a newer service adds are left aside when an older SDK reads them (the OpenAPI schema, and the
-    # tests that hold real answers to it, forbid any the declaration lacks)
-    model_config = ConfigDict(extra="ignore", frozen=True)
+    # built with a field the declaration lacks, any part raises: the service cannot grow one unseen;
+    # ResultDocument.parse leaves a newer service's fields aside before it validates (the SDK's side)
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _known(data: Any, model: type[BaseModel]) -> Any:
+    """``data`` without the keys ``model`` (and the parts inside it) does not declare."""
+    if not isinstance(data, dict):
+        return data
+    out = {}
+    for name, value in data.items():
+        field = model.model_fields.get(name)
+        if field is None:
+            continue
+        if typing.get_origin(field.annotation) is dict:  # outputs: name -> part
+            item = typing.get_args(field.annotation)[1]
+            if isinstance(value, dict) and isinstance(item, type) and issubclass(item, BaseModel):
+                value = {k: _known(v, item) for k, v in value.items()}
+        else:  # a part, or an optional one
+            kinds = [a for a in (typing.get_args(field.annotation) or (field.annotation,)) if a is not type(None)]
+            part = next((k for k in kinds if isinstance(k, type) and issubclass(k, BaseModel)), None)
+            if part is not None:
+                value = _known(value, part)
+        out[name] = value
+    return out
 
 
 class ImageSize(_Part):
@@ -111,10 +134,8 @@ class ResultDocument(_Part):
     repeat the frame's tags flat (deprecated: read ``frame``). Every other field is in every answer but
     ``maps`` (``resolution=model`` only).
 
-    Built with an unknown field it raises (the service cannot grow a field this declaration lacks);
-    :meth:`parse` leaves a newer service's fields aside."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    Built with an unknown field, here or in any part, it raises (the service cannot grow a field this
+    declaration lacks); :meth:`parse` leaves a newer service's fields aside."""
 
     request_id: Optional[str] = Field(None, description="HTTP: the request's id (X-Request-ID)")
     type: Optional[Literal["result"]] = Field(None, description="stream results: always `result`")
@@ -142,7 +163,7 @@ class ResultDocument(_Part):
         that breaks the declaration raises :class:`~silica_protocol.errors.CodecError`."""
         if not isinstance(header, dict):
             raise CodecError("a result document must be an object")
-        known = {k: v for k, v in header.items() if k in cls.model_fields}
+        known = _known(header, cls)
         if not isinstance(known.get("frame"), dict):
             known["frame"] = {k: header.get(k) for k in FrameMeta.model_fields}
         try:

@@ -27,6 +27,10 @@ def test_the_service_cannot_build_a_document_with_a_field_the_declaration_lacks(
     wire.ResultDocument(**full())
     with pytest.raises(ValidationError, match="extra"):
         wire.ResultDocument(**full(), mapz={"size": [1, 1]})
+    maps = {"size": [1, 1], "for_size": [2, 3], "resize": "bilinear", "mask_threshold": 0.5}
+    wire.ResultDocument(**full(maps=maps))
+    with pytest.raises(ValidationError, match="extra"):  # in a part too: a new maps field is declared first
+        wire.ResultDocument(**full(maps={**maps, "fit_select": "release"}))
 
 
 def test_what_is_set_is_what_travels():
@@ -40,9 +44,11 @@ def test_what_is_set_is_what_travels():
 
 
 def test_the_sdk_reads_a_newer_services_document_and_an_older_streams_flat_tags():
-    newer = {**full(), "brand_new": {"x": 1}, "image": {"height": 2, "width": 3, "depth": 1}}
+    newer = {**full(), "brand_new": {"x": 1}, "image": {"height": 2, "width": 3, "depth": 1},
+             "outputs": {"mask": {**MASK_META, "quality": 1}}, "timings_ms": {"gpu": 1.0, "total": 2.0}}
     doc = wire.ResultDocument.parse(newer)
-    assert doc.image.height == 2 and not hasattr(doc, "brand_new")
+    assert doc.image.height == 2 and not hasattr(doc, "brand_new") and doc.timings_ms.total == 2.0
+    assert doc.outputs["mask"].encoding == "png1"
     flat = {k: v for k, v in full(type="result", seq=4, frame_id="f", stamp=2.5).items() if k != "frame"}
     assert wire.ResultDocument.parse(flat).frame.seq == 4 and wire.ResultDocument.parse(flat).frame.frame_id == "f"
 
