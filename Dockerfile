@@ -46,13 +46,14 @@ RUN --mount=type=secret,id=ca_bundle,required=false --mount=type=secret,id=pip_c
 WORKDIR /src
 # dependency layer: only changes when the pins change
 COPY pyproject.toml constraints.txt README.md ./
+COPY protocol ./protocol
 COPY silica_core ./silica_core
 COPY app ./app
 COPY clients ./clients
 RUN --mount=type=secret,id=ca_bundle,required=false --mount=type=secret,id=pip_conf,required=false \
     . /usr/local/lib/silica-build/image-pip-env.sh \
- && pip install -q -c constraints.txt ".[server,client]" \
- && python -c "import torch, diffusers, fastapi, app, silica_core; print('torch', torch.__version__, 'cuda', torch.version.cuda)" \
+ && pip install -q -c constraints.txt ./protocol ./clients ".[server,client]" \
+ && python -c "import torch, diffusers, fastapi, app, silica_core, silica_protocol; print('torch', torch.__version__, 'cuda', torch.version.cuda)" \
  && if [ "$TORCH_VARIANT" = cpu ]; then python /usr/local/lib/silica-build/check_no_cuda.py; fi
 
 # ---------------------------------------------------------------------------------------------

@@ -23,16 +23,16 @@ NO_CUDA := $(if $(filter cpu,$(TORCH_VARIANT)),$(PY) scripts/check_no_cuda.py,tr
 
 .PHONY: run test lint mutation install install-test system-deps image-deps image image-check clean
 
-$(VENV)/.installed: pyproject.toml constraints.txt scripts/install-torch.sh
+$(VENV)/.installed: pyproject.toml protocol/pyproject.toml clients/pyproject.toml constraints.txt scripts/install-torch.sh
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 	$(TORCH_ENV) bash scripts/install-torch.sh $(PY)
-	$(PIP) install -q -c constraints.txt -e '.[server,client]'
+	$(PIP) install -q -c constraints.txt -e ./protocol -e ./clients -e '.[server,client]'
 	$(NO_CUDA)
 	touch $@
 
-$(VENV)/.installed-test: $(VENV)/.installed
-	$(PIP) install -q -c constraints.txt -e '.[server,client,test]'
+$(VENV)/.installed-test: $(VENV)/.installed harness/pyproject.toml
+	$(PIP) install -q -c constraints.txt -e ./protocol -e ./clients -e ./harness -e '.[server,client,test]'
 	$(NO_CUDA)
 	touch $@
 
@@ -59,7 +59,7 @@ lint: install-test
 ## mutation testing of the core maths, codecs, wire, scheduler, stream session and SDK (docs/testing.md;
 ## about 40 minutes on 2 cores, under nice; not part of CI): bench/results/mutation.json
 mutation: install-test
-	$(PIP) install -q -c constraints.txt -e '.[server,client,test,mutation]'
+	$(PIP) install -q -c constraints.txt -e ./protocol -e ./clients -e ./harness -e '.[server,client,test,mutation]'
 	$(PY) scripts/mutation.py $(MUTATION_ARGS)
 
 ## Debian buildah and mmdebstrap (the image is built and run without a Docker engine)

@@ -1,7 +1,7 @@
 """Error codes -> HTTP status, the JSON error body, request ids, and the exception handlers.
 
 Every error a client sees is ``{"error": {"code", "message", "request_id", "retryable"}}`` with a stable ``code``.
-Core code raises typed :mod:`silica_core.errors`; they are mapped here, at the edge.
+Core code raises typed :mod:`silica_protocol.errors`; they are mapped here, at the edge.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from fastapi.exceptions import RequestValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 
-from silica_core.errors import CodecError, InputError, SilicaError, TooLargeError, UnsupportedFormatError
+from silica_protocol.errors import CodecError, InputError, SilicaError, TooLargeError, UnsupportedFormatError
 
 log = logging.getLogger("app.errors")
 
@@ -37,7 +37,7 @@ STATUS_BY_CODE: dict[str, int] = {
     # 5xx
     "internal_error": 500, "queue_full": 503, "not_ready": 503, "shutting_down": 503, "resource_exhausted": 503,
     "too_many_streams": 503, "overloaded": 503, "too_many_connections": 503, "deadline_exceeded": 504,
-    # the connection layer (app/protocol.py), before the app runs
+    # the connection layer (app/http/connection.py), before the app runs
     "request_timeout": 408, "headers_too_large": 431,
 }
 #: statuses that tell the client to come back later

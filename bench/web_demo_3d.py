@@ -68,8 +68,8 @@ def main() -> None:
 
     from app.main import create_app
     from app.settings import Settings
-    from app.testing.loopback import LoopbackServer
     from silica_core.model.pipeline import SilicaPipeline
+    from silica_harness.loopback import LoopbackServer
 
     app = create_app(Settings(warmup=False, access_log=False, log_level="warning"),
                      pipeline=SilicaPipeline.from_pretrained(device="cpu"))

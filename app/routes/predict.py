@@ -11,51 +11,22 @@ from fastapi.responses import Response
 from starlette.datastructures import UploadFile
 from starlette.requests import ClientDisconnect
 
-from silica_core.wire.options import PredictFields, text_field_schema
+from silica_protocol import wire
+from silica_protocol.wire.options import PredictFields
 
-from ..auth import api_key_required, client_identity
 from ..errors import ServiceError, error_response, request_id_of, to_service_error
+from ..http.auth import api_key_required, client_identity
+from ..http.negotiation import choose_kind
+from ..http.openapi import predict_operation
 from ..runtime import RuntimeDep, SettingsDep
-from ..service import MEDIA_TYPES, FrameOptions, choose_kind
 
 router = APIRouter(tags=["predict"])
 
 RAW_IMAGE_TYPES = ("image/jpeg", "image/png", "image/webp")
 FILE_FIELDS = ("image", "depth")
-TEXT_FIELDS = tuple(PredictFields.model_fields)  # declared once, in silica_core.wire.options
+TEXT_FIELDS = tuple(PredictFields.model_fields)  # declared once, in silica_protocol.wire.options
 
-_FILE_SCHEMA = {
-    "image": {"type": "string", "format": "binary", "description": "JPEG, PNG or WebP"},
-    "depth": {"type": "string", "format": "binary",
-              "description": "raw sensor depth registered to the image, same size: 16-bit PNG in depth_scale "
-                             "units per metre (0 = invalid) or .npy float32 metres (NaN/0 = invalid)"},
-}
-_TEXT_SCHEMA = text_field_schema(PredictFields)
-_FORM_SCHEMA = {"type": "object", "required": ["image"], "additionalProperties": False,
-                "properties": {**_FILE_SCHEMA, **_TEXT_SCHEMA}}
-_OPENAPI = {
-    # the raw-body form takes the same text fields as query parameters
-    "parameters": [{"name": k, "in": "query", "required": False, "schema": v} for k, v in _TEXT_SCHEMA.items()],
-    "requestBody": {
-        "required": True,
-        "content": {
-            "multipart/form-data": {"schema": _FORM_SCHEMA},
-            **{t: {"schema": {"type": "string", "format": "binary"}} for t in RAW_IMAGE_TYPES},
-        },
-    }
-}
-_ERROR = {"content": {"application/json": {"example": {"error": {"code": "…", "message": "…", "request_id": "…"}}}}}
-_RESPONSES = {
-    200: {"description": "the outputs; JSON by default, `application/x-silica` (SLC1 container) or "
-                         "`application/msgpack` by Accept",
-          "content": {MEDIA_TYPES["binary"]: {}, MEDIA_TYPES["msgpack"]: {}}},
-    400: {"description": "malformed request", **_ERROR}, 401: {"description": "API key missing or wrong", **_ERROR},
-    406: {"description": "Accept names no supported type", **_ERROR},
-    413: {"description": "body or image too large", **_ERROR}, 415: {"description": "unsupported format", **_ERROR},
-    422: {"description": "invalid values", **_ERROR},
-    503: {"description": "queue full, not ready or draining (Retry-After)", **_ERROR},
-    504: {"description": "deadline passed while queued", **_ERROR},
-}
+_OPENAPI, _RESPONSES = predict_operation(FILE_FIELDS, RAW_IMAGE_TYPES)
 
 
 async def _until_disconnect(receive) -> None:
@@ -130,9 +101,8 @@ async def _answer(request: Request, rt, settings, rid: str, arrival: float) -> R
         service = rt.require_ready()
         kind = choose_kind(request.headers.get("accept"))
         image, depth, f = await _read_request(request)
-        fields = PredictFields.parse(f)
-        options = FrameOptions.from_fields(fields, settings.default_timeout_ms, settings.max_timeout_ms)
-        head = {"request_id": rid, "frame": {"frame_id": fields.frame_id, "seq": fields.seq, "stamp": fields.stamp}}
+        options = PredictFields.parse(f).with_deadline(settings.default_timeout_ms, settings.max_timeout_ms)
+        head = {"request_id": rid, "frame": options.tags()}
         lane = f"http:{client_identity(request)}" if settings.http_fairness == "client" else "http"
         work = asyncio.create_task(service.predict(image, depth, options, kind=kind, head=head, arrival=arrival,
                                                    lane=lane))
@@ -149,7 +119,7 @@ async def _answer(request: Request, rt, settings, rid: str, arrival: float) -> R
                 pass
             return Response(status_code=499)
         body = work.result()
-        return Response(body, media_type=MEDIA_TYPES[kind])
+        return Response(body, media_type=wire.MEDIA_TYPES[kind])
     except ClientDisconnect:  # gone while uploading: nobody to answer
         return Response(status_code=499)
     except Exception as exc:

@@ -335,9 +335,9 @@ def export_release(source, out) -> Path:
 
     from diffusers import UNet2DConditionModel
 
-    from silica_core.errors import ModelLoadError
     from silica_core.model.checkpoint import check_modules, resolve_source
     from silica_core.model.profile import _SILICA_RELEASE, RELEASE_PARAMETERS, resolve_profile
+    from silica_protocol.errors import ModelLoadError
 
     src = resolve_source(source)
     profile = resolve_profile(src)

@@ -2,7 +2,7 @@
 at load time and written down, never guessed.
 
 Three families are served (measured against each family's own code; see the README's "Loading real
-weights", docs/models.md and ``tests/core/test_conformance.py``):
+weights", docs/models.md and ``tests/core/model/test_conformance.py``):
 
 - ``silica``: the paper's method (section III): CLIP prompts as Stable Diffusion encodes them (padded to 77
   tokens), the U-Net's output at t = T decoded as the clean latent, glass segmentation and disparity from one
@@ -34,8 +34,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Optional
 
-from silica_core.errors import ModelLoadError
 from silica_core.model.config import DEPTH_PROMPT, SEGMENTATION_PROMPT
+from silica_protocol.errors import ModelLoadError
 
 FAMILIES = ("silica", "lotus-d", "marigold")
 #: whose folder layout (and so whose conventions) a checkpoint has: the family's own, or, for ``silica``,

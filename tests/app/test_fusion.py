@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from silica_core import wire
-from silica_core.wire import codecs
+from silica_protocol import wire
+from silica_protocol.wire import codecs
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +21,7 @@ def _post(client, frame, **fields):
     r = client.post("/v1/predict", files={"image": ("a.jpg", frame["image"], "image/jpeg"),
                                           "depth": ("d.png", frame["depth"], "image/png")},
                     data={"outputs": "mask,fused_depth", "formats": "fused_depth:f32.zst", **fields},
-                    headers={"accept": wire.BINARY_MEDIA_TYPE})
+                    headers={"accept": wire.MEDIA_TYPES["binary"]})
     assert r.status_code == 200, r.text
     doc, blobs = wire.decode_result(r.content)
     return doc, wire.decode_outputs(doc, blobs)

@@ -14,10 +14,10 @@ from service_helpers import make_settings, wait_ready
 from app.main import create_app
 from silica_client.edge import fuse_locally
 from silica_client.results import PredictResult
-from silica_core import wire
 from silica_core.model.factory import build_release_checkpoint
 from silica_core.model.pipeline import SilicaPipeline
-from silica_core.wire import codecs
+from silica_protocol import wire
+from silica_protocol.wire import codecs
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +41,7 @@ def _post(client, image, depth=None, **fields):
     files = {"image": ("image.jpg", image, "image/jpeg")}
     if depth is not None:
         files["depth"] = ("depth.png", depth, "image/png")
-    r = client.post("/v1/predict", files=files, data=fields, headers={"accept": wire.BINARY_MEDIA_TYPE})
+    r = client.post("/v1/predict", files=files, data=fields, headers={"accept": wire.MEDIA_TYPES["binary"]})
     assert r.status_code == 200, r.text
     doc, blobs = wire.unpack(r.content)
     return doc, {k: wire.decode_output(k, doc["outputs"][k], blobs[k]) for k in doc["outputs"]}, r.content

@@ -1,6 +1,6 @@
 """The web demo in a real headless Chromium (Debian `chromium`, WebGL on SwiftShader) against a real uvicorn
 on loopback, with every request off this host refused (browser_helpers.browser_page). Each view is checked
-against the service's own arrays, decoded here with silica_core.wire from the response the page received:
+against the service's own arrays, decoded here with silica_protocol.wire from the response the page received:
 the depth views' pixels against Turbo at the returned (or sent) depth, the fusion view against the classes
 worked out from the sent depth and the returned mask and depth (which must add up to the response's
 counts), the hover readout against the depths in metres, the 3D view as a drawn WebGL frame, and the PLY
@@ -32,8 +32,8 @@ from service_helpers import make_settings
 
 from app.main import create_app
 from app.routes.web import STATIC_DIR
-from silica_core import wire
-from silica_core.wire import codecs
+from silica_protocol import wire
+from silica_protocol.wire import codecs
 
 EXAMPLES = STATIC_DIR / "examples"
 NONE, KEPT, REPLACED, FILLED, DROPPED = range(5)

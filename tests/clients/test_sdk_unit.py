@@ -21,7 +21,7 @@ from silica_client import (
 )
 from silica_client.asgi import SyncASGITransport
 from silica_client.retry import parse_retry_after
-from silica_core.wire import codecs
+from silica_protocol.wire import codecs
 
 RNG = np.random.default_rng(0)
 IMG = RNG.integers(0, 256, size=(48, 64, 3), dtype=np.uint8)
@@ -257,7 +257,7 @@ def test_retryable_comes_from_the_server_flag_else_the_status():
 def test_a_connection_dropped_mid_answer_is_retried(dropped):
     """A replica killed behind nginx can cut a response short: predict is idempotent, so the SDK tries
     again (it used to raise httpx's error straight to the caller)."""
-    from silica_core import wire
+    from silica_protocol import wire
 
     calls = []
 
@@ -265,9 +265,9 @@ def test_a_connection_dropped_mid_answer_is_retried(dropped):
         calls.append(request.url.path)
         if len(calls) == 1:
             raise dropped
-        body = wire.encode_result({"request_id": "r", "frame": {"frame_id": None, "seq": None, "stamp": None},
-                                   "model": "m", "image": {"height": 2, "width": 2}, "alignment": None}, {}, {})
-        return httpx.Response(200, content=body, headers={"content-type": wire.BINARY_MEDIA_TYPE})
+        body = wire.encode_result(wire.ResultDocument(request_id="r", model="m", image={"height": 2, "width": 2},
+                                                      outputs={}), {})
+        return httpx.Response(200, content=body, headers={"content-type": wire.MEDIA_TYPES["binary"]})
 
     from silica_client.retry import RetryPolicy
 
@@ -279,3 +279,21 @@ def test_a_connection_dropped_mid_answer_is_retried(dropped):
                       retry=RetryPolicy(max_retries=1, backoff_base=0.01, backoff_max=0.02))
     with pytest.raises(ConnectionFailed, match="dropped the connection"):
         c2.predict(np.zeros((2, 2, 3), np.uint8))
+
+
+def test_the_sdks_keywords_are_the_request_fields():
+    """predict(**options) and stream(**options) list no option by hand: they are the service's fields, a
+    typo is a TypeError that names them, and each is in the docstring with the field's own description."""
+    from silica_client import sdk, stream
+    from silica_protocol.wire.options import PredictFields, StreamConfig
+
+    assert set(sdk.OPTIONS) == set(PredictFields.model_fields) - {"intrinsics", "depth_scale", "timeout_ms"}
+    assert set(stream.OPTIONS) == set(StreamConfig.model_fields) - {"type", "depth_scale"}
+    with pytest.raises(TypeError, match=r"unexpected keyword arguments \['fusoin'\]; the request options are: .*fusion"):
+        sdk.build_predict_request(np.zeros((2, 2, 3), np.uint8), fusoin="fill")
+    with pytest.raises(TypeError, match=r"\['outptus'\]"):
+        stream.AsyncStream("http://x", outptus=["mask"])
+    for name in sdk.OPTIONS:
+        assert f"{name}: {PredictFields.model_fields[name].description}" in SilicaClient.predict.__doc__
+    for name in stream.OPTIONS:
+        assert f"{name}: {StreamConfig.model_fields[name].description}" in stream.AsyncStream.__doc__

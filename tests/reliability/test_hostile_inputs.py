@@ -8,7 +8,7 @@ import orjson
 import pytest
 from starlette.websockets import WebSocketDisconnect
 
-from app.testing.corpus import H, W, check_response, frame, http_cases, png, send_case, ws_cases
+from silica_harness.corpus import H, W, check_response, frame, http_cases, png, send_case, ws_cases
 
 from .conftest import five_xx
 
@@ -62,7 +62,7 @@ def test_ws_case(client, case):
         ws.send_bytes(frame(png(), seq=42))
         msg = ws.receive()
         assert msg.get("bytes") is not None, msg
-        from silica_core import wire
+        from silica_protocol import wire
 
         head, blobs = wire.unpack(msg["bytes"])
         assert head["type"] == "result" and head["seq"] == 42 and head["outputs"]["mask"]["shape"] == [H, W]
