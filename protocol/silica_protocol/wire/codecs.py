@@ -21,16 +21,17 @@ from __future__ import annotations
 
 import io
 import math
+import re
 import struct
 import zlib
-from typing import Iterable
+from typing import Iterable, Optional
 
 import numpy as np
 from PIL import ExifTags, Image, ImageOps
 
 from silica_protocol.errors import CodecError, InputError, TooLargeError, UnsupportedFormatError, depth_size_mismatch
 from silica_protocol.maths import units as depth_units
-from silica_protocol.wire import png_grey
+from silica_protocol.wire import jxl_header, png_grey
 
 try:  # zstandard is a hard dependency of the package; keep import errors readable
     import zstandard
@@ -42,6 +43,11 @@ try:  # the service always has imagecodecs (libpng, libjxl); a client install ma
 except ImportError:  # pragma: no cover - depends on the install
     imagecodecs = None
 
+try:  # libjpeg-turbo's TurboJPEG, which says when a JPEG's data is corrupt or cut short (Pillow's libjpeg fills the
+    import simplejpeg  # rest grey and says nothing); the service always has it, a client install may not
+except ImportError:  # pragma: no cover - depends on the install
+    simplejpeg = None
+
 ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 NPY_MAGIC = b"\x93NUMPY"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -50,6 +56,11 @@ JXL_MAGICS = (b"\xff\x0a", b"\x00\x00\x00\x0cJXL \r\n\x87\n")
 
 DEFAULT_MAX_PIXELS = 40_000_000
 IMAGE_FORMATS = ("JPEG", "PNG", "WEBP")
+#: most scans a JPEG may have: each costs libjpeg a pass over the whole image's coefficients (about 30 ms at
+#: 40 Mpx on this 2-core machine, however few bytes the scan has), and a few bytes of markers can repeat one
+#: thousands of times. A progressive JPEG from libjpeg, mozjpeg or jpegli has 6 to 12; a baseline one 1 per
+#: component at most (bench/results/hostile.json: 32 flat scans at 40 Mpx cost about 1 s)
+MAX_JPEG_SCANS = 32
 
 # ----------------------------------------------------------------------------------------------
 # images
@@ -87,6 +98,9 @@ def decode_image(
     to 8-bit RGB (alpha is dropped). The pixel limit is checked from the header, before decoding.
     """
     img = _open_image(data, max_pixels=max_pixels, formats=formats)
+    strict = _strict_jpeg(img, data)
+    if strict is not None:
+        return strict(1)
     try:
         ImageOps.exif_transpose(img, in_place=True)  # without in_place, a copy of every image
         return pil_to_rgb_array(img)
@@ -112,6 +126,14 @@ def decode_image_at_least(
     consumer that resizes it with PIL anyway; other modes still come back as arrays."""
     img = _open_image(data, max_pixels=max_pixels, formats=formats)
     full = (img.height, img.width)
+    strict = _strict_jpeg(img, data)
+    if strict is not None:  # libjpeg-turbo's scale 1/2, 1/4 or 1/8, as Pillow's draft picks it (the same pixels)
+        scale = 1
+        if _orientation(img) == 1:
+            h, w = min_size(*full)
+            scale = next((s for s in (8, 4, 2) if min(full[1] // max(w, 1), full[0] // max(h, 1)) >= s), 1)
+        rgb = strict(scale)
+        return (Image.fromarray(rgb) if keep_pil else rgb), (full if scale > 1 else rgb.shape[:2])
     drafted = False
     try:
         if img.format == "JPEG" and img.mode in ("RGB", "L") and \
@@ -131,6 +153,93 @@ def decode_image_at_least(
     except Exception as exc:  # truncated files fail here, at decode time
         raise CodecError(f"cannot decode image: {exc}") from exc
     return rgb, (full if drafted else (img.height, img.width))
+
+
+def _orientation(img: Image.Image) -> int:
+    try:
+        value = int(img.getexif().get(ExifTags.Base.Orientation, 1))
+    except Exception:  # noqa: BLE001 (an unreadable EXIF block: as Pillow's exif_transpose, no orientation)
+        return 1
+    return value if 1 <= value <= 8 else 1
+
+
+#: EXIF orientation -> what makes the stored picture upright (as Pillow's ``ImageOps.exif_transpose``)
+_UPRIGHT = {2: lambda a: a[:, ::-1], 3: lambda a: a[::-1, ::-1], 4: lambda a: a[::-1],
+            5: lambda a: a.transpose(1, 0, 2), 6: lambda a: np.rot90(a, -1), 7: lambda a: a.transpose(1, 0, 2)[::-1, ::-1],
+            8: lambda a: np.rot90(a, 1)}
+
+_MARKER = re.compile(rb"\xff[^\x00\xd0-\xd7\xff]")  # in entropy-coded data: a marker, not a stuffed 0 or an RST
+
+
+def jpeg_scans(data: bytes, *, stop_after: int = MAX_JPEG_SCANS) -> int:
+    """How many scans (SOS markers) a JPEG has, from its markers alone (nothing is decoded): the segments are
+    skipped by their lengths (so an EXIF thumbnail's markers are not counted) and each scan's entropy-coded
+    data to the next marker. Stops counting past ``stop_after``.
+
+    >>> from PIL import Image; import io; b = io.BytesIO(); Image.new("RGB", (8, 8)).save(b, "JPEG", progressive=True)
+    >>> jpeg_scans(b.getvalue())
+    10
+    """
+    n, i, end = 0, 2, len(data)
+    while i + 4 <= end and n <= stop_after:
+        if data[i] != 0xFF:
+            raise CodecError(f"corrupt JPEG data: no marker at byte {i}")
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill bytes before a marker
+            i += 1
+            continue
+        if marker == 0xD9:  # EOI
+            break
+        if 0xD0 <= marker <= 0xD7 or marker == 0x01:  # RSTn, TEM: no length
+            i += 2
+            continue
+        i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
+        if marker == 0xDA:
+            n += 1
+            m = _MARKER.search(data, i)
+            if m is None:
+                break
+            i = m.start()
+    return n
+
+
+_BENIGN_JPEG_WARNINGS = ("extraneous bytes before marker", "unknown JFIF revision", "Unknown Adobe color transform")
+
+
+def _strict_jpeg(img: Image.Image, data: bytes):
+    """For a JPEG: its scans counted (more than :data:`MAX_JPEG_SCANS`: :class:`TooLargeError`, before any
+    decoding), then, for the colour spaces TurboJPEG converts (YCbCr, RGB, greyscale), a decoder
+    ``decode(scale) -> [H, W, 3]`` that refuses corrupt or truncated entropy-coded data (``decode_error``) and
+    applies the EXIF orientation. None for other formats and modes (CMYK, YCCK: Pillow decodes those), or
+    without simplejpeg. Its pixels are Pillow's (the same libjpeg-turbo, the same IDCT and upsampling; at
+    1/2, 1/4 and 1/8 scale too: ``tests/protocol/wire/test_codecs_hostile.py``)."""
+    if img.format != "JPEG":
+        return None
+    scans = jpeg_scans(data)
+    if scans > MAX_JPEG_SCANS:
+        raise TooLargeError(f"the JPEG has more than {MAX_JPEG_SCANS} scans (a progressive JPEG has about 10): each "
+                            "costs a pass over the whole image, and none was decoded")
+    if simplejpeg is None or img.mode not in ("RGB", "L"):
+        return None
+    orientation = _orientation(img)
+
+    def decode(scale: int) -> np.ndarray:
+        kw = {} if scale == 1 else dict(min_factor=scale, min_height=-(-img.height // scale),
+                                        min_width=-(-img.width // scale))
+        try:
+            try:
+                rgb = simplejpeg.decode_jpeg(data, colorspace="RGB", **kw)
+            except ValueError as exc:
+                if not any(w in str(exc) for w in _BENIGN_JPEG_WARNINGS):
+                    raise
+                rgb = simplejpeg.decode_jpeg(data, colorspace="RGB", strict=False, **kw)  # harmless: decode as it is
+        except ValueError as exc:
+            raise CodecError(f"cannot decode image: corrupt or truncated JPEG data: {exc}") from exc
+        if orientation != 1:
+            rgb = np.ascontiguousarray(_UPRIGHT[orientation](rgb))
+        return rgb
+
+    return decode
 
 
 def pil_to_rgb_array(img: Image.Image) -> np.ndarray:
@@ -259,6 +368,30 @@ def decode_depth_u16zst(data: bytes, scale: float = 1000.0, *, shape: tuple[int,
     return _units_to_metres(units.reshape(units.shape[:2]), scale)
 
 
+def depth_size(data: bytes) -> Optional[tuple[int, int]]:
+    """``(H, W)`` of a depth payload from its header alone (PNG, JPEG XL, ``.npy`` plain or zstd), nothing
+    decoded or inflated past the header; None when the header cannot be read (decoding says why). The
+    service admits a frame by the larger of its image and its depth: its outputs are made at the depth's
+    size."""
+    try:
+        if data.startswith(PNG_MAGIC) and len(data) >= 24:
+            w, h = struct.unpack_from(">II", data, 16)
+            return int(h), int(w)
+        if data.startswith(JXL_MAGICS):
+            head = jxl_header.read(data, max_frames=0)
+            w, h = (head.width, head.height) if head is not None else _jxl_size(data)
+            return h, w
+        if data.startswith((ZSTD_MAGIC, NPY_MAGIC)):
+            compressed = data.startswith(ZSTD_MAGIC)
+            src = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)) if compressed else io.BytesIO(data)
+            with src:
+                shape = _read_npy_header(src, compressed)[0]
+            return (int(shape[0]), int(shape[1])) if len(shape) >= 2 else None
+    except (InputError, ValueError, zstandard.ZstdError):
+        return None
+    return None
+
+
 def _need_imagecodecs(what: str):
     if imagecodecs is None:
         raise UnsupportedFormatError(f"{what} needs the 'imagecodecs' package (pip install 'silica[codecs]')")
@@ -283,15 +416,30 @@ def decode_depth_jxl(data: bytes, scale: float = 1000.0, *, max_pixels: int = DE
 
 
 def decode_units_jxl(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
-    """A lossless single-channel 8/16-bit JPEG XL -> its integer units (the pixel limit checked first)."""
+    """A lossless single-channel 8/16-bit JPEG XL of one frame -> its integer units.
+
+    Before anything is decoded, libjxl reads the headers (:mod:`silica_protocol.wire.jxl_header`: any
+    container layout, ``jxlp`` parts split anywhere): more than ``max_pixels`` is :class:`TooLargeError`, more
+    than one frame (an animation, or layers) or other than one integer channel of at most 16 bits is
+    ``bad_depth``. Only the first frame is ever decoded. Without libjxl to ask, the SizeHeader is read here."""
     if not data.startswith(JXL_MAGICS):
         raise UnsupportedFormatError("JPEG XL payload does not start with a JPEG XL signature")
     codec = _need_imagecodecs("JPEG XL")
-    w, h = _jxl_size(data)
+    head = jxl_header.read(data, max_frames=1, max_pixels=max_pixels)
+    w, h = (head.width, head.height) if head is not None else _jxl_size(data)
     if w * h > max_pixels:
         raise TooLargeError(f"JPEG XL is {w}x{h} = {w * h} pixels, above the limit of {max_pixels}")
+    if head is not None:
+        if head.frames != 1:
+            raise CodecError("a JPEG XL of depth units holds one frame; this one holds "
+                             + ("none" if not head.frames else "more (an animation or layers), none was decoded"),
+                             code="bad_depth")
+        if head.colour_channels != 1 or head.extra_channels or head.float_samples or head.bits > 16:
+            raise CodecError(f"a JPEG XL of units must be single-channel integers of at most 16 bits, got "
+                             f"{head.colour_channels}+{head.extra_channels} channels of "
+                             f"{head.bits}-bit {'float' if head.float_samples else 'integer'} samples", code="bad_depth")
     try:
-        units = codec.jpegxl_decode(data)
+        units = codec.jpegxl_decode(data, 0)  # the first frame only, whatever the headers said
     except Exception as exc:
         raise CodecError(f"cannot decode depth JPEG XL: {exc}") from exc
     if units.ndim != 2 or units.dtype.kind not in "u":
@@ -302,23 +450,27 @@ def decode_units_jxl(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np
     return units
 
 
-def _jxl_codestream(data: bytes) -> bytes:
-    """The start of the JPEG XL codestream: the data itself, or the first ``jxlc`` / ``jxlp`` box's payload."""
+def _jxl_codestream(data: bytes, need: int = 64) -> bytes:
+    """The start of the JPEG XL codestream (``need`` bytes): the data itself, the ``jxlc`` box's payload, or the
+    ``jxlp`` parts' payloads joined (a codestream may be split anywhere, even right after its signature)."""
     if data.startswith(JXL_MAGICS[0]):
         return data
-    pos = 0
-    while pos + 8 <= len(data):
+    pos, parts = 0, b""
+    while pos + 8 <= len(data) and len(parts) < need:
         size, kind = int.from_bytes(data[pos:pos + 4], "big"), data[pos + 4:pos + 8]
         head = 8
         if size == 1:  # a 64-bit size follows
             size, head = int.from_bytes(data[pos + 8:pos + 16], "big"), 16
+        end = len(data) if size == 0 else pos + size  # 0 = "to the end of the file"
         if kind == b"jxlc":
-            return data[pos + head:pos + head + 64]
+            return data[pos + head:min(end, pos + head + need)]
         if kind == b"jxlp":
-            return data[pos + head + 4:pos + head + 68]  # after the part's 4-byte index
-        if size < head:  # 0 = "to the end of the file": no codestream box before it
+            parts += data[pos + head + 4:end]  # after the part's 4-byte index
+        if size and size < head:
             break
-        pos += size
+        pos = end
+    if parts:
+        return parts[:need]
     raise CodecError("the JPEG XL container has no codestream box")
 
 
@@ -536,11 +688,14 @@ def _read_full(src, n: int) -> bytes:
     return b"".join(parts)
 
 
-def _read_npy_header(src) -> tuple[tuple, bool, np.dtype]:
-    """Read a ``.npy`` preamble and header from ``src``: ``(shape, fortran_order, dtype)``."""
+def _read_npy_header(src, compressed: bool = False) -> tuple[tuple, bool, np.dtype]:
+    """Read a ``.npy`` preamble and header from ``src``: ``(shape, fortran_order, dtype)``. A zstd stream that
+    ends before the preamble is cut short or corrupt (``decode_error``), not another format."""
     from numpy.lib import format as npy_format
 
     pre = _read_full(src, 8)
+    if compressed and len(pre) < 8:
+        raise CodecError("the zstd payload ends before its .npy header: it is cut short or corrupt")
     if len(pre) < 8 or not pre.startswith(NPY_MAGIC):
         raise UnsupportedFormatError("payload is not .npy bytes (bad magic)")
     major, minor = pre[6], pre[7]
@@ -558,8 +713,11 @@ def _read_npy_header(src) -> tuple[tuple, bool, np.dtype]:
     reader = npy_format.read_array_header_1_0 if major == 1 else npy_format.read_array_header_2_0
     try:
         shape, fortran, dtype = reader(f)
-    except ValueError as exc:
-        raise CodecError(f"cannot read .npy payload: {exc}") from exc
+    except ValueError as exc:  # numpy's reason, but never a parser object's repr, and not the whole header
+        why = str(exc)
+        if "malformed node" in why or " at 0x" in why:
+            why = "the header dictionary holds something other than literals"
+        raise CodecError(f"cannot read .npy payload: {why[:200]}") from exc
     return tuple(shape), bool(fortran), dtype
 
 
@@ -575,7 +733,7 @@ def decode_npy(data: bytes, *, max_bytes: int = 1 << 30, check_header=None) -> n
     try:
         src = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data)) if compressed else io.BytesIO(data)
         with src:
-            shape, fortran, dtype = _read_npy_header(src)
+            shape, fortran, dtype = _read_npy_header(src, compressed)
             if dtype.hasobject:
                 raise CodecError("pickled / object .npy payloads are refused", code="pickle_refused")
             count = math.prod(shape)  # Python ints: a crafted shape cannot wrap around

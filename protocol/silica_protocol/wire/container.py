@@ -33,7 +33,9 @@ def pack(header: dict, blobs: dict[str, bytes], *, magic: bytes = RESULT_MAGIC) 
 
 
 def unpack(data: bytes, *, magic: bytes | tuple[bytes, ...] = (RESULT_MAGIC, FRAME_MAGIC)) -> tuple[dict, dict[str, bytes]]:
-    """Inverse of :func:`pack`; every length and offset is checked."""
+    """Inverse of :func:`pack`; every length and offset is checked: integers, inside the body, and no two blobs
+    overlapping, so that the blobs copied out are at most the body (one range named a thousand times would
+    be copied a thousand times)."""
     magics = (magic,) if isinstance(magic, bytes) else magic
     mv = memoryview(data)
     if len(mv) < 8 or bytes(mv[:4]) not in magics:
@@ -51,13 +53,21 @@ def unpack(data: bytes, *, magic: bytes | tuple[bytes, ...] = (RESULT_MAGIC, FRA
     if not isinstance(table, dict):
         raise CodecError("header 'blobs' must be an object", code="bad_frame")
     body = mv[8 + n:]
-    blobs: dict[str, bytes] = {}
+    spans = []
     for name, loc in table.items():
-        try:
-            o, ln = int(loc["offset"]), int(loc["length"])
-        except Exception as exc:
-            raise CodecError(f"blob {name!r} needs integer offset and length", code="bad_frame") from exc
+        o, ln = (loc.get("offset"), loc.get("length")) if isinstance(loc, dict) else (None, None)
+        if type(o) is not int or type(ln) is not int:  # (not a bool, a float or a string)
+            raise CodecError(f"blob {str(name)[:64]!r} needs integer offset and length", code="bad_frame")
         if o < 0 or ln < 0 or o + ln > len(body):
-            raise CodecError(f"blob {name!r} ({o}+{ln}) lies outside the {len(body)}-byte body", code="bad_frame")
-        blobs[name] = bytes(body[o:o + ln])
-    return header, blobs
+            raise CodecError(f"blob {str(name)[:64]!r} ({o}+{ln}) lies outside the {len(body)}-byte body",
+                             code="bad_frame")
+        spans.append((o, o + ln, name))
+    spans.sort(key=lambda span: span[:2])
+    reach, last = 0, None  # the furthest end so far, and whose
+    for start, end, name in spans:
+        if start < reach:
+            raise CodecError(f"blobs {str(last)[:64]!r} and {str(name)[:64]!r} overlap: each byte of the body "
+                             "belongs to one blob at most", code="bad_frame")
+        if end > reach:
+            reach, last = end, name
+    return header, {name: bytes(body[o:end]) for o, end, name in spans}

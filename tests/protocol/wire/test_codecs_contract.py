@@ -54,7 +54,8 @@ def test_opening_refusals():
     assert str(e).startswith("image rejected as a decompression bomb: ")
     j = codecs.encode_jpeg(np.random.default_rng(0).integers(0, 255, (40, 60, 3), dtype=np.uint8))
     e = refused(lambda: codecs.decode_image(j[: len(j) * 7 // 10]), CodecError)  # the header reads, the pixels do not
-    assert e.code == "decode_error" and str(e).startswith("cannot decode image: image file is truncated")
+    assert e.code == "decode_error" and str(e) == "cannot decode image: corrupt or truncated JPEG data: Premature end " \
+        "of JPEG file"  # libjpeg-turbo's own words (simplejpeg's strict decoding)
     flat = codecs.encode_jpeg(np.zeros((40, 60, 3), np.uint8))
     e = refused(lambda: codecs.decode_image(flat[: len(flat) // 2]), CodecError)  # not even the header
     assert e.code == "decode_error" and str(e).startswith("cannot read image: ")
@@ -260,7 +261,8 @@ def test_jpeg_xl_depth_and_its_refusals():
     assert str(e) == "JPEG XL payload does not start with a JPEG XL signature"
     rgb = ic.jpegxl_encode(np.zeros((4, 5, 3), np.uint8), lossless=True)
     e = refused(lambda: codecs.decode_units_jxl(rgb), CodecError)
-    assert (e.code, str(e)) == ("bad_depth", "a JPEG XL of units must be single-channel 8/16-bit, got (4, 5, 3) uint8")
+    assert (e.code, str(e)) == ("bad_depth", "a JPEG XL of units must be single-channel integers of at most 16 bits, "
+                                             "got 3+0 channels of 8-bit integer samples")  # from libjxl's header
     e = refused(lambda: codecs.decode_units_jxl(data[:-3]), CodecError)
     assert str(e).startswith("cannot decode depth JPEG XL: ")
 
@@ -598,7 +600,7 @@ def test_jpeg_xl_whose_pixels_disagree_with_its_header(monkeypatch):
     data = codecs.encode_units_jxl(np.zeros((3, 5), np.uint16))
     real = ic.jpegxl_decode
     monkeypatch.setattr(codecs, "imagecodecs", type("Fake", (), {"jpegxl_decode": staticmethod(
-        lambda d: real(d).T.copy())}))
+        lambda d, index=None: real(d, index).T.copy())}))
     e = refused(lambda: codecs.decode_units_jxl(data), CodecError)
     assert str(e) == "the JPEG XL header says 5x3 but 3x5 was decoded"
 
