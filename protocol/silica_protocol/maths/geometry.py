@@ -43,9 +43,16 @@ RELEASE_FIT_MIN = np.float32(1e-3)
 ALIGNMENT_RULES = ("checked", "release")
 
 
+#: the smallest focal length accepted, in pixels: with it, a point 100 m away at the far side of the widest image
+#: accepted is still ~1e13 m, finite in float32 (a real camera's is hundreds to thousands of pixels)
+MIN_FOCAL_PX = 1e-3
+
+
 @dataclass(frozen=True)
 class Intrinsics:
-    """Pinhole intrinsics in pixels of the image as sent."""
+    """Pinhole intrinsics in pixels of the image as sent. The focal lengths are at least :data:`MIN_FOCAL_PX`:
+    a point is ``(u - cx) * z / fx``, and a positive but tiny focal length (``1e-308``, ``5e-324``) makes it
+    infinite."""
 
     fx: float
     fy: float
@@ -58,14 +65,20 @@ class Intrinsics:
             raise InputError("intrinsics must be finite numbers", code="bad_intrinsics")
         if self.fx <= 0 or self.fy <= 0:
             raise InputError("intrinsics fx and fy must be positive", code="bad_intrinsics")
+        if self.fx < MIN_FOCAL_PX or self.fy < MIN_FOCAL_PX:
+            raise InputError(f"intrinsics fx and fy must be at least {MIN_FOCAL_PX:g} pixels (a camera's focal length "
+                             f"in pixels; got {self.fx:g}, {self.fy:g})", code="bad_intrinsics")
 
     @classmethod
     def parse(cls, text: str) -> "Intrinsics":
-        """Parse ``"fx,fy,cx,cy"``."""
+        """Parse ``"fx,fy,cx,cy"``: plain ASCII numbers (``float()`` alone would read ``"1_0"`` as 10, and
+        Arabic-Indic or full-width digits as numbers)."""
         parts = [p.strip() for p in str(text).split(",")]
-        if len(parts) != 4 or any("_" in p for p in parts):  # float() would read "1_0" as 10
+        if len(parts) != 4 or any("_" in p for p in parts):
             raise InputError("intrinsics must be four numbers 'fx,fy,cx,cy'", code="bad_intrinsics")
         try:
+            if not all(p.isascii() for p in parts):
+                raise ValueError("not ASCII")
             return cls(*(float(p) for p in parts))
         except ValueError as exc:
             raise InputError(f"intrinsics are not numbers: {text!r}", code="bad_intrinsics") from exc

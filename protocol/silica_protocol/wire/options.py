@@ -10,7 +10,10 @@ type, bounds and description: the rule), the code that uses its value, and its l
 
 Every field is parsed from text as a form sends it or from JSON as the stream config sends it; a bad
 value raises :class:`~silica_protocol.errors.InputError` with the field's stable error code
-(:data:`ERROR_CODES`, ``bad_parameter`` when not listed), never a generic validation error.
+(:data:`ERROR_CODES`, ``bad_parameter`` when not listed), never a generic validation error. Numbers are
+plain: as text, ASCII digits only (Python's ``int()`` / ``float()`` also read ``"1_0"``, Arabic-Indic and
+full-width digits); from JSON (``parse(..., json=True)``: the stream's config and frame tags), JSON numbers
+only (pydantic's strict mode: not ``true`` for 1, not ``"7"``); never a boolean.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import math
 import typing
 from typing import Any, ClassVar, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from silica_protocol.errors import InputError
 from silica_protocol.maths.geometry import Intrinsics
@@ -58,20 +61,32 @@ class _Fields(BaseModel):
             setattr(cls, "_numeric", found)
         return found
 
+    #: where :meth:`parse` reads from when not told: text (form fields, query parameters, the SDK's keywords)
+    json_source: ClassVar[bool] = False
+
     @classmethod
-    def parse(cls, data: dict):
-        """Validate text / JSON fields; a bad one raises :class:`InputError` with its stable code."""
+    def parse(cls, data: dict, *, json: Optional[bool] = None):
+        """Validate text (``json=False``) or JSON (``json=True``) fields; a bad one raises :class:`InputError`
+        with its stable code."""
+        json = cls.json_source if json is None else json
         unknown = sorted(set(data) - set(cls.model_fields))
         if unknown:
             raise InputError(f"unknown fields {unknown}; accepted: {', '.join(cls.model_fields)}",
                              code=cls.unknown_code)
         numeric = cls.numeric()
         for name, value in data.items():
-            if name in numeric and isinstance(value, str) and "_" in value:
-                raise InputError(f"{name}: {value!r} is not a plain number (no '_' separators)",
-                                 code=ERROR_CODES.get(name, "bad_parameter"))
+            if name not in numeric:
+                continue
+            code = ERROR_CODES.get(name, "bad_parameter")
+            if isinstance(value, bool):
+                raise InputError(f"{name}: {value!r} is not a number", code=code)
+            if isinstance(value, str) and "_" in value:
+                raise InputError(f"{name}: {value!r} is not a plain number (no '_' separators)", code=code)
+            if isinstance(value, str) and not value.isascii():
+                raise InputError(f"{name}: {value[:64]!r} is not a plain number (ASCII digits only)", code=code)
         try:
-            return cls.model_validate({k: v for k, v in data.items() if v is not None})
+            return cls.model_validate({k: v for k, v in data.items() if v is not None}, strict=json,
+                                      context={"json": json})
         except ValidationError as exc:
             e = exc.errors()[0]
             name = str(e["loc"][0]) if e.get("loc") else ""
@@ -187,16 +202,15 @@ class FrameFields(_Fields):
             return i.fx, i.fy, i.cx, i.cy
         if not isinstance(value, (list, tuple)) or len(value) != 4:
             raise InputError("intrinsics must be four numbers [fx, fy, cx, cy]", code="bad_intrinsics")
-        try:
-            i = Intrinsics(*(float(v) for v in value))
-        except (TypeError, ValueError) as exc:
-            raise InputError(f"intrinsics are not numbers: {value!r}", code="bad_intrinsics") from exc
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+            raise InputError(f"intrinsics are not numbers: {value!r}", code="bad_intrinsics")
+        i = Intrinsics(*(float(v) for v in value))
         return i.fx, i.fy, i.cx, i.cy
 
     @field_validator("depth_scale", mode="before")
     @classmethod
-    def _depth_scale(cls, value):
-        scale = _positive(value, "depth_scale", "units per metre", "bad_depth_scale")
+    def _depth_scale(cls, value, info: ValidationInfo):
+        scale = _positive(value, "depth_scale", "units per metre", "bad_depth_scale", _from_json(info))
         return 1000.0 if scale is None else scale
 
     # --- the rules between fields, and against the model: what holds for every frame of these options
@@ -286,11 +300,18 @@ def _is_numeric(annotation) -> bool:
     return typing.get_origin(kind) is tuple and all(a in (int, float) for a in typing.get_args(kind))
 
 
-def _positive(value, name: str, unit: str, code: str) -> Optional[float]:
-    """A finite number > 0 from text or JSON (None when not given), else :class:`InputError` ``code``."""
-    if value is None or value == "":
+def _from_json(info: ValidationInfo) -> bool:
+    return bool((info.context or {}).get("json"))
+
+
+def _positive(value, name: str, unit: str, code: str, json: bool = False) -> Optional[float]:
+    """A finite number > 0 from text or JSON (None when not given), else :class:`InputError` ``code``. From
+    JSON, only a JSON number; never a boolean."""
+    if value is None or (value == "" and not json):
         return None
     try:
+        if isinstance(value, bool) or (json and not isinstance(value, (int, float))):
+            raise TypeError(f"{type(value).__name__} is not a number")
         x = float(value)
     except (TypeError, ValueError):
         raise InputError(f"{name} must be a number ({unit}), got {value!r}", code=code)
@@ -299,8 +320,8 @@ def _positive(value, name: str, unit: str, code: str) -> Optional[float]:
     return x
 
 
-def _finite_ms(value, name: str) -> Optional[float]:
-    return _positive(value, name, "milliseconds", "bad_timeout")
+def _finite_ms(value, name: str, json: bool = False) -> Optional[float]:
+    return _positive(value, name, "milliseconds", "bad_timeout", json)
 
 
 class PredictFields(FrameFields, FrameMeta):
@@ -312,8 +333,8 @@ class PredictFields(FrameFields, FrameMeta):
 
     @field_validator("timeout_ms", mode="before")
     @classmethod
-    def _timeout(cls, value):
-        return _finite_ms(value, "timeout_ms")
+    def _timeout(cls, value, info: ValidationInfo):
+        return _finite_ms(value, "timeout_ms", _from_json(info))
 
 
 class StreamConfig(FrameFields):
@@ -321,6 +342,7 @@ class StreamConfig(FrameFields):
 
     timeout_field: ClassVar[str] = "deadline_ms"
     unknown_code: ClassVar[str] = "bad_config"
+    json_source: ClassVar[bool] = True  # the first message of a stream
 
     type: Literal["config"] = Field("config", description="always `config`")
     deadline_ms: Optional[float] = Field(
@@ -328,16 +350,16 @@ class StreamConfig(FrameFields):
 
     @field_validator("deadline_ms", mode="before")
     @classmethod
-    def _deadline(cls, value):
-        return _finite_ms(value, "deadline_ms")
+    def _deadline(cls, value, info: ValidationInfo):
+        return _finite_ms(value, "deadline_ms", _from_json(info))
 
     @classmethod
-    def parse(cls, data: Any) -> "StreamConfig":
+    def parse(cls, data: Any, *, json: Optional[bool] = None) -> "StreamConfig":
         if not isinstance(data, dict):
             raise InputError("the first message must be a JSON object (the session config)", code="bad_config")
         if data.get("type", "config") != "config":
             raise InputError("the first message must be the session config", code="bad_config")
-        return super().parse(data)  # type: ignore[return-value]
+        return super().parse(data, json=json)  # type: ignore[return-value]
 
     def to_message(self) -> dict:
         """The config message, as JSON-ready values (what the SDK's stream sends)."""
