@@ -26,8 +26,9 @@ STATUS_BY_CODE: dict[str, int] = {
     # 400: the request itself is malformed
     "bad_request": 400, "decode_error": 400, "empty_payload": 400, "bad_frame": 400, "pickle_refused": 400,
     "missing_image": 400, "unknown_field": 400, "bad_multipart": 400,
-    # 401 / 404 / 405 / 406
-    "unauthorized": 401, "not_found": 404, "method_not_allowed": 405, "not_acceptable": 406,
+    # 401 / 403 / 404 / 405 / 406
+    "unauthorized": 401, "origin_not_allowed": 403, "not_found": 404, "method_not_allowed": 405,
+    "not_acceptable": 406, "cors_refused": 400,
     # 413 / 415
     "too_large": 413, "unsupported_format": 415, "unsupported_media_type": 415,
     # 422: well-formed but invalid values

@@ -44,6 +44,8 @@ class Runtime:
         self.warmup_s: Optional[float] = None
         self._frozen = False  # gc.freeze() was called once the model was ready
         self.sessions: set = set()
+        #: WebSocket handshakes accepted and waiting for their config: they count against SILICA_MAX_STREAMS
+        self.stream_handshakes = 0
         self.inflight = 0
         self.started_at = time.time()
         #: called with the exception when the background load fails (the CLI exits non-zero)

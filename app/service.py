@@ -31,15 +31,16 @@ from silica_protocol.wire.codecs import (
     decode_image_at_least,
     decode_units_jxl,
     decode_units_png16,
+    depth_size,
     encode_depth_png16,
     encode_jpeg,
 )
 from silica_protocol.wire.options import FrameFields, PredictFields
 
-from .admission import Admission
+from .admission import Admission, image_pixels
 from .errors import ServiceError
 from .metrics import Metrics
-from .scheduler import BatchScheduler, Job
+from .scheduler import BatchScheduler, DeadlineExceeded, Job
 from .settings import Settings
 
 log = logging.getLogger("app.service")
@@ -67,6 +68,11 @@ def frame_size(image_hw: tuple[int, int], depth_hw: tuple[int, int]) -> tuple[in
         return H, W
     raise depth_size_mismatch(depth_hw, image_hw)
 
+
+
+def _in_time(until: Optional[float]) -> None:
+    if until is not None and time.monotonic() >= until:
+        raise DeadlineExceeded("the deadline passed before the frame could be decoded (it waited for a CPU worker)")
 
 
 @dataclass
@@ -111,11 +117,16 @@ class Service:
 
     # --- 0. admission (HTTP: predict does it; the stream holds a frame's ticket across its tasks)
 
-    async def admit(self, image: bytes, deadline: Optional[float]) -> tuple[int, int]:
-        """Wait for room for ``image``'s pixels (``SILICA_MAX_PIXELS_IN_FLIGHT``, from its header): a frame
-        holds them from before it is decoded until its answer is encoded. Returns the ticket for
-        :meth:`done`; raises :class:`~app.admission.Overloaded` or :class:`~app.scheduler.DeadlineExceeded`."""
-        return await self.admission.admit(image, deadline)
+    async def admit(self, image: bytes, deadline: Optional[float], depth: Optional[bytes] = None) -> tuple[int, int]:
+        """Wait for room for the frame's pixels (``SILICA_MAX_PIXELS_IN_FLIGHT``, from the headers): its
+        image's, or its depth's when that is larger (the outputs are made at the depth's size, the image may
+        be sent downsized). A frame holds them from before it is decoded until its answer is encoded. Returns
+        the ticket for :meth:`done`; raises :class:`~app.admission.Overloaded` or
+        :class:`~app.scheduler.DeadlineExceeded`."""
+        at = depth_size(depth) if depth else None
+        # (a depth more than MAX_DOWNSIZE times the image per side is refused at decoding: never counted beyond)
+        at_least = min(at[0] * at[1], image_pixels(image) * MAX_DOWNSIZE ** 2) if at else 0
+        return await self.admission.admit(image, deadline, at_least=at_least)
 
     def done(self, ticket: tuple[int, int]) -> None:
         """The frame is answered (or failed): its pixels back (and the heap trimmed after large frames)."""
@@ -179,9 +190,13 @@ class Service:
                                      "metre), a uint16 .npy(.zst) of the same units, or a float32 .npy(.zst) in "
                                      "metres")
 
-    def _decode(self, image: bytes, depth: Optional[bytes], options: FrameFields) -> Decoded:
+    def _decode(self, image: bytes, depth: Optional[bytes], options: FrameFields, until: Optional[float] = None
+                ) -> Decoded:
+        """``until``: the frame's deadline in ``time.monotonic()``; a frame past it when its decoding would
+        begin (it waited for a CPU worker) is not decoded: the worker is free for the next."""
         t0 = time.perf_counter()
         outputs = options.outputs_for(depth is not None, self.model_outputs)
+        _in_time(until)
         draft = getattr(self.pipe, "draft_size", None) if self.settings.jpeg_draft else None
         if draft is not None:  # only the model looks at the RGB: a JPEG needs no more than its input size
             margin = self.settings.jpeg_draft_margin
@@ -195,6 +210,7 @@ class Service:
         if depth is not None:
             if not depth:
                 raise CodecError("the depth part is empty", code="empty_payload")
+            _in_time(until)
             sensor = self._decode_depth(depth, options.depth_scale, (H, W))
             H, W = frame_size((H, W), sensor.shape[:2])  # the depth's, when the image was sent downsized
             sensor = check_sensor_depth(sensor, (H, W), copy=False)
@@ -206,8 +222,12 @@ class Service:
         self.metrics.observe_stage("decode", dt)
         return Decoded(prepared, H, W, sensor, outputs, options, dt)
 
-    async def decode(self, image: bytes, depth: Optional[bytes], options: FrameFields) -> Decoded:
-        return await self._in_pool(self._decode, image, depth, options)
+    async def decode(self, image: bytes, depth: Optional[bytes], options: FrameFields,
+                     deadline: Optional[float] = None) -> Decoded:
+        """Decoded in the CPU pool; ``deadline`` (``loop.time()``): not started past it
+        (:class:`~app.scheduler.DeadlineExceeded`)."""
+        until = None if deadline is None else time.monotonic() + (deadline - asyncio.get_running_loop().time())
+        return await self._in_pool(self._decode, image, depth, options, until)
 
     # --- 2. schedule
 
@@ -265,13 +285,13 @@ class Service:
                       arrival: float, lane: str = "http") -> bytes:
         """One frame, admitted, decoded, computed and encoded (an HTTP request; the stream runs the same
         steps itself, a frame's ticket held across its tasks)."""
-        ticket = await self.admit(image, arrival + options.timeout_s)
+        ticket = await self.admit(image, arrival + options.timeout_s, depth)
         try:
             if self.scheduler.full:  # refuse before spending CPU on decoding
                 self.metrics.on_reject("queue_full")
                 raise ServiceError("queue_full", f"the queue is full ({self.settings.max_queue} frames waiting); "
                                                  "retry later")
-            decoded = await self.decode(image, depth, options)
+            decoded = await self.decode(image, depth, options, deadline=arrival + options.timeout_s)
             job = self.submit(decoded, lane=lane, deadline=arrival + options.timeout_s)
             raw = await job.future
             return await self.finish(decoded, raw, job, kind=kind, head=head, arrival=arrival)

@@ -67,7 +67,7 @@ def _tagged(kind: str, meta: dict) -> dict:
 def _frame_meta(header: dict) -> dict:
     """The frame's seq / frame_id / stamp, validated as HTTP's are (:class:`FrameMeta`): only values that
     survive the echo (int64, finite, short strings) are accepted."""
-    m = FrameMeta.parse({k: header.get(k) for k in FrameMeta.model_fields})
+    m = FrameMeta.parse({k: header.get(k) for k in FrameMeta.model_fields}, json=True)  # JSON numbers only
     return {"seq": m.seq, "frame_id": m.frame_id, "stamp": m.stamp}
 
 
@@ -129,10 +129,11 @@ class StreamSession:
     async def _error(self, frame: Frame, exc: BaseException) -> None:
         await self._status(frame, "error", to_service_error(exc, self.id))
 
-    def _spawn(self, coro) -> None:
+    def _spawn(self, coro) -> asyncio.Task:
         task = asyncio.create_task(coro)
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
+        return task
 
     # --- the session
 
@@ -222,8 +223,8 @@ class StreamSession:
             self.metrics.on_drop("expired")
             await self._status(frame, "expired")
             return
-        try:  # room for its pixels (SILICA_MAX_PIXELS_IN_FLIGHT), held until its answer is encoded
-            ticket = await self.service.admit(frame.image, frame.deadline)
+        try:  # room for its pixels (SILICA_MAX_PIXELS_IN_FLIGHT: its outputs' size), held until its answer is encoded
+            ticket = await self.service.admit(frame.image, frame.deadline, depth=frame.depth)
         except DeadlineExceeded:
             await self._status(frame, "expired")
             return
@@ -233,7 +234,11 @@ class StreamSession:
         handed_over = False
         try:
             try:
-                decoded = await self.service.decode(frame.image, frame.depth, self.options)
+                decoded = await self.service.decode(frame.image, frame.depth, self.options, deadline=frame.deadline)
+            except DeadlineExceeded:  # it waited for a CPU worker past its deadline: never decoded
+                self.metrics.on_drop("expired")
+                await self._status(frame, "expired")
+                return
             except SilicaError as exc:
                 await self._error(frame, exc)
                 return
@@ -246,17 +251,19 @@ class StreamSession:
                 await self._error(frame, exc)
                 return
             frame.job = job
-            self._spawn(self._finish(frame, decoded, job, ticket))
+            # the pixels come back when the answering task ends, however it ends: a task cancelled before its
+            # first step never runs a ``finally`` of its own (a socket closed in this very turn of the loop)
+            self._spawn(self._answer(frame, decoded, job)).add_done_callback(lambda _: self._give_back(ticket))
             handed_over = True
         finally:
             if not handed_over:
                 self.service.done(ticket)
 
-    async def _finish(self, frame: Frame, decoded, job: Job, ticket) -> None:
+    def _give_back(self, ticket) -> None:
         try:
-            await self._answer(frame, decoded, job)
-        finally:
             self.service.done(ticket)
+        except Exception as exc:  # (a callback's exception would only reach asyncio's log)
+            to_service_error(exc, self.id)
 
     async def _answer(self, frame: Frame, decoded, job: Job) -> None:
         try:

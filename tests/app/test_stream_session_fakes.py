@@ -133,7 +133,7 @@ class FakeService:
     def let_decode(self, image):
         self._decode_gates.pop(image).set()
 
-    async def admit(self, image, deadline):
+    async def admit(self, image, deadline, depth=None):  # noqa: ARG002 (the service's signature)
         self.admitted.append((image, deadline))
         self._raise("admit")
         self.tickets += 1
@@ -143,7 +143,7 @@ class FakeService:
         self.done_calls.append(ticket)
         self._raise("done")
 
-    async def decode(self, image, depth, options):  # noqa: ARG002 (the service's signature)
+    async def decode(self, image, depth, options, deadline=None):  # noqa: ARG002 (the service's signature)
         self.decoding.append(image)
         gate = self._decode_gates.get(image)
         if gate is not None:
@@ -559,3 +559,30 @@ async def test_a_disconnect_ends_the_session_without_another_receive():
 
 def test_errors_outside_silica_are_not_silica_errors():  # (what the tests above rely on)
     assert not issubclass(RuntimeError, SilicaError) and issubclass(ResourceExhaustedError, SilicaError)
+
+
+async def test_a_frame_whose_answering_task_is_cancelled_before_it_starts_gives_its_pixels_back():
+    """The socket closes in the very turn of the event loop in which the frame was handed to the model: its
+    answering task is cancelled before it ever runs (a coroutine that never starts never reaches its
+    ``finally``). Its pixels used to stay taken for good (issue 26: ``silica_pixels_in_flight`` grew by a
+    frame's worth every few dozen sessions that sent a frame and closed within 0.6 s)."""
+    ws, svc = FakeSocket(), FakeService()
+    submit = svc.submit
+
+    def submit_then_close(*args, **kw):  # the disconnect is read before the new task's first step
+        job = submit(*args, **kw)
+        ws.push_disconnect()
+        return job
+
+    svc.submit = submit_then_close
+    rt = FakeRuntime(svc)
+    s = StreamSession(ws, rt, StreamConfig.parse({}).model_copy(update={"deadline_ms": 30_000.0}))
+    ws.push_frame(1)
+    await asyncio.wait_for(s.run(), BOUND_S)
+    try:
+        await until(lambda: len(svc.done_calls) == svc.tickets == 1, "the frame's pixels given back")
+        assert svc.done_calls == [("ticket", 1)]
+    finally:
+        for job in svc.jobs:
+            if job.future.done() and not job.future.cancelled():
+                job.future.exception()
