@@ -6,7 +6,6 @@ from contextlib import asynccontextmanager
 from typing import Optional
 
 from fastapi import FastAPI
-from fastapi.middleware.cors import CORSMiddleware
 from fastapi.staticfiles import StaticFiles
 
 import silica_core
@@ -14,7 +13,7 @@ import silica_core
 from .errors import ServiceError, error_response, install_handlers, new_request_id
 from .http.auth import ApiKeys
 from .http.connection import ConnectionMetrics
-from .http.middleware import EdgeMiddleware
+from .http.middleware import EdgeMiddleware, HeadMiddleware, JsonCORSMiddleware
 from .http.openapi import install_openapi, mount_docs
 from .metrics import Metrics
 from .routes import health, info, predict, stream, web
@@ -78,8 +77,9 @@ def create_app(settings: Optional[Settings] = None, *, pipeline=None) -> FastAPI
     mount_docs(app, "/docs")  # Swagger UI from a packaged copy (no CDN): app/http/openapi.py
     install_openapi(app, settings)
     app.mount("/static", StaticFiles(directory=web.STATIC_DIR), name="static")
+    app.add_middleware(HeadMiddleware)  # inside CORS and the edge: they see the HEAD, the routes a GET
     if settings.cors_origins:
-        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
+        app.add_middleware(JsonCORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
                            allow_headers=["Authorization", "X-API-Key", "Content-Type", "Accept", "X-Request-ID"],
                            expose_headers=["X-Request-ID", "Retry-After"], max_age=600)
     app.add_middleware(EdgeMiddleware, metrics=metrics, max_body=settings.max_upload_bytes,

@@ -1,9 +1,12 @@
-"""Optional API keys: ``Authorization: Bearer <key>`` or ``X-API-Key: <key>``, compared in constant time."""
+"""Optional API keys: ``Authorization: Bearer <key>`` or ``X-API-Key: <key>``, compared in constant time; a key
+given in the query string (``?api_key=``, for browsers' WebSockets) never reaches a log (:class:`RedactKeys`)."""
 
 from __future__ import annotations
 
 import hashlib
 import hmac
+import logging
+import re
 from typing import Iterable, Mapping, Optional
 
 from fastapi import Request
@@ -77,3 +80,37 @@ def client_identity(request: Request) -> str:
         return "key:" + _digest(key).hex()[:16]
     host = request.client.host if request.client else None
     return f"addr:{host or 'unknown'}"
+
+
+#: a query parameter carrying a key, as uvicorn's access log and its WebSocket lines write the path
+_KEY_IN_QUERY = re.compile(r"([?&]api_key=)[^&\s\"']*", re.IGNORECASE)
+#: the loggers whose lines hold request paths with their query strings
+PATH_LOGGERS = ("uvicorn.access", "uvicorn.error")
+
+
+def redact_keys(text: str) -> str:
+    """``text`` with the value of every ``api_key`` query parameter replaced by ``[redacted]``.
+
+    >>> redact_keys('"GET /v1/stream?api_key=s3cret&x=1 HTTP/1.1" 401')
+    '"GET /v1/stream?api_key=[redacted]&x=1 HTTP/1.1" 401'
+    """
+    return _KEY_IN_QUERY.sub(r"\1[redacted]", text)
+
+
+class RedactKeys(logging.Filter):
+    """A log filter that writes every record's message with its ``api_key`` values redacted (uvicorn logs the
+    path with its query string: the access log, ``"WebSocket /v1/stream?api_key=..." [accepted]``)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        if "api_key=" in message.lower():
+            record.msg, record.args = redact_keys(message), None
+        return True
+
+
+def redact_keys_in_logs(names=PATH_LOGGERS) -> None:
+    """Put :class:`RedactKeys` on the loggers ``names`` (once each)."""
+    for name in names:
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, RedactKeys) for f in logger.filters):
+            logger.addFilter(RedactKeys())

@@ -22,7 +22,11 @@ What each connection gets, whichever parser reads it (``SILICA_HTTP_PARSER``):
   answered 503 ``too_many_connections`` (+ ``Retry-After``) at once and closed, so file descriptors stay
   bounded.
 - **Malformed framing** (what the parser refuses) is answered 400 ``bad_request`` in the JSON error
-  format, not uvicorn's plain text.
+  format, not uvicorn's plain text, after the answers to the requests the client sent before it. httptools
+  parses a whole read at once: a valid request pipelined before a malformed one in one write was still
+  waiting for its answer when the parser refused the second, and the 400 and its end of the stream went
+  out first (the first answer was lost, its write logged a traceback). h11 parses one request at a time
+  and never did this; now the 400 waits for the earlier answers with either parser.
 
 Every such answer is the service's JSON error document with ``Connection: close``; they are written
 here, before (or instead of) the app, so they carry a fresh request id and are counted in
@@ -44,6 +48,7 @@ import orjson
 
 from ..errors import error_body, new_request_id
 from ..metrics import ConnectionMetrics
+from .auth import redact_keys_in_logs
 
 log = logging.getLogger("app.http.connection")
 
@@ -99,8 +104,23 @@ class GuardMixin:
 
     limits: Limits = Limits()
 
+    # uvicorn's protocols keep the latest request's cycle in ``self.cycle``; an assignment is seen here, so that
+    # the requests still waiting for their answers are known (httptools queues pipelined ones in its own way)
+    @property
+    def cycle(self):
+        return self.__dict__.get("_cycle")
+
+    @cycle.setter
+    def cycle(self, value) -> None:
+        self.__dict__["_cycle"] = value
+        cycles = self.__dict__.setdefault("_cycles", [])
+        cycles[:] = [c for c in cycles if not c.response_complete]
+        if value is not None:
+            cycles.append(value)
+
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
+        self._deferred_400: Optional[str] = None  # a malformed request's 400, written once the earlier are answered
         self._head_len = 0  # bytes of the current, incomplete request head
         self._tail = b""  # its last bytes (a head end split between two reads)
         self._head_timer: Optional[asyncio.TimerHandle] = None
@@ -213,7 +233,7 @@ class GuardMixin:
         return cycle is not None and cycle is self._seen_cycle and cycle.more_body
 
     def data_received(self, data: bytes) -> None:
-        if self._lingering:
+        if self._lingering or self._deferred_400 is not None:  # nothing after a malformed request is read
             return
         if self._done:
             super().data_received(data)
@@ -255,6 +275,9 @@ class GuardMixin:
         if self._lingering:
             self._close_now()
             return None
+        if self._deferred_400 is not None:
+            self._peer_eof = True
+            return True  # half-open: the earlier answers, then the 400, then the close
         if self._done:
             return None
         if self._head_len or self._tail:
@@ -305,8 +328,20 @@ class GuardMixin:
             return
         self._next_probe(cycle)
 
+    def _unanswered(self) -> list:
+        """The requests received whole and not yet answered, in order (not the one being parsed)."""
+        latest = self.cycle
+        parsing = latest if latest is not None and latest.more_body and not latest.response_complete else None
+        return [c for c in self.__dict__.get("_cycles", ()) if c is not parsing and not c.response_complete
+                and not c.disconnected]
+
     def on_response_complete(self) -> None:
         super().on_response_complete()
+        if self._deferred_400 is not None:
+            if not self._unanswered():
+                msg, self._deferred_400 = self._deferred_400, None
+                self._refuse(400, "bad_request", f"malformed HTTP request: {msg}", "bad_framing")
+            return
         if self._peer_eof and (self.cycle is None or self.cycle.response_complete) and not self.transport.is_closing():
             self.transport.close()  # the client can send nothing more: every request it sent is answered
 
@@ -321,7 +356,20 @@ class GuardMixin:
         super().handle_websocket_upgrade(*args)
 
     def send_400_response(self, msg: str) -> None:
-        """What the parser refuses (malformed request line, headers, chunked framing): the JSON error."""
+        """What the parser refuses (malformed request line, headers, chunked framing): the JSON error, once
+        every request received before the malformed one is answered (see the module)."""
+        if self._unanswered():
+            latest = self.cycle
+            if latest is not None and latest.more_body and not latest.response_complete:  # malformed in its body:
+                latest.disconnected = True  # never answered (and never started, when httptools had queued it)
+                pipeline = getattr(self, "pipeline", None)
+                if pipeline is not None:
+                    for item in [i for i in pipeline if i[0] is latest]:
+                        pipeline.remove(item)
+            self._deferred_400 = msg
+            self._cancel("_head_timer")
+            self._cancel("_body_timer")
+            return
         self._refuse(400, "bad_request", f"malformed HTTP request: {msg}", "bad_framing")
 
 
@@ -362,4 +410,6 @@ def uvicorn_config(app, settings, **overrides):
         h11_max_incomplete_event_size=settings.max_header_bytes + 4096,
     )
     kw.update(overrides)
-    return uvicorn.Config(app, **kw)
+    config = uvicorn.Config(app, **kw)  # (configures uvicorn's loggers: the filter goes on after)
+    redact_keys_in_logs()
+    return config

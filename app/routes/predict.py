@@ -27,6 +27,8 @@ FILE_FIELDS = ("image", "depth")
 TEXT_FIELDS = tuple(PredictFields.model_fields)  # declared once, in silica_protocol.wire.options
 
 _OPENAPI, _RESPONSES = predict_operation(FILE_FIELDS, RAW_IMAGE_TYPES)
+#: the answer's type is chosen by `Accept` (JSON, binary, msgpack): a cache must key on it
+VARY = {"Vary": "Accept"}
 
 
 async def _until_disconnect(receive) -> None:
@@ -63,6 +65,8 @@ async def _read_request(request: Request) -> tuple[bytes, Optional[bytes], dict]
                         raise ServiceError("bad_request", f"{k} was sent twice")
                     files[k] = await v.read()
                 else:
+                    if k not in TEXT_FIELDS:  # (a file part under another name, e.g. `Image`, is no text field)
+                        raise _unknown([k])
                     if k in in_form:
                         raise ServiceError("bad_request", f"{k} was sent twice")
                     in_form.add(k)
@@ -82,8 +86,12 @@ async def _read_request(request: Request) -> tuple[bytes, Optional[bytes], dict]
                            f"a raw {', '.join(RAW_IMAGE_TYPES)} body")
     unknown = sorted(set(fields) - set(TEXT_FIELDS))
     if unknown:
-        raise ServiceError("unknown_field", f"unknown fields {unknown}; accepted: {', '.join(FILE_FIELDS + TEXT_FIELDS)}")
+        raise _unknown(unknown)
     return image, depth, fields
+
+
+def _unknown(names) -> ServiceError:
+    return ServiceError("unknown_field", f"unknown fields {sorted(names)}; accepted: {', '.join(FILE_FIELDS + TEXT_FIELDS)}")
 
 
 @router.post("/v1/predict", operation_id="predict", summary="Glass mask, disparity and metric depth for one frame",
@@ -119,8 +127,10 @@ async def _answer(request: Request, rt, settings, rid: str, arrival: float) -> R
                 pass
             return Response(status_code=499)
         body = work.result()
-        return Response(body, media_type=wire.MEDIA_TYPES[kind])
+        return Response(body, media_type=wire.MEDIA_TYPES[kind], headers=VARY)
     except ClientDisconnect:  # gone while uploading: nobody to answer
         return Response(status_code=499)
     except Exception as exc:
-        return error_response(to_service_error(exc, rid, retry_after_s=settings.retry_after_s), rid)
+        resp = error_response(to_service_error(exc, rid, retry_after_s=settings.retry_after_s), rid)
+        resp.headers.update(VARY)
+        return resp
