@@ -60,7 +60,7 @@ def http_worker(url: str, k: int, stop: threading.Event, hostile_every: int, out
     from silica_client import SilicaClient
     from silica_harness.corpus import check_response, http_cases, jpeg, send_case
 
-    cases = [c for c in http_cases() if not c.valid and c.kind != "get"]
+    cases = [c for c in http_cases() if not c.valid and c.kind != "get" and not c.settings]  # (default settings)
     image = jpeg(240, 320)
     i = 0
     with SilicaClient(url, timeout=30) as c, httpx.Client(base_url=url, timeout=60) as raw:

@@ -27,10 +27,16 @@ from PIL import Image
 
 from silica_protocol import wire
 
+from . import bombs
+
 # the size of the regular test image: small so the tiny model stays cheap on CPU
 H, W = 48, 64
 #: the service limit the corpus is built for (tests start the app with this SILICA_MAX_UPLOAD_BYTES)
 CORPUS_MAX_UPLOAD = 2 * 1024 * 1024
+#: the one browser origin the corpus's server allows (CORS and the stream's Origin check)
+ALLOWED_ORIGIN = "https://robot-console.example"
+#: the settings some cases need (:attr:`Case.settings`); the corpus's own servers are started with them all
+CORPUS_SETTINGS = {"cors_origins": [ALLOWED_ORIGIN]}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -156,9 +162,16 @@ def _raw_pickle_as_depth() -> bytes:
 class Case:
     """One request and its contract answer.
 
-    kind: ``multipart`` (files + data), ``raw`` (``body`` with ``content_type``), ``get``.
+    kind: ``multipart`` (files + data), ``raw`` (``body`` with ``content_type``), ``get``, ``head``, ``options``.
     expect: the status; codes: acceptable error codes (None = any JSON error doc; unused for 200).
     size: for 200, the expected ``(height, width)`` of the outputs.
+    expect_headers: header -> a value the answer's header must hold (case-insensitive, as one of its comma
+    items for ``vary``); forbid: text the answer's body must not contain.
+    max_s: the answer must come within this many seconds (a CPU bound: generous for a loaded 2-core
+    machine, far below what the attack cost before it was refused); max_rss_mb: what the answer may add to
+    the server's RSS at its peak (``tests/reliability/test_memory.py`` checks it on a real replica).
+    settings: what the server must be started with for this case (:data:`CORPUS_SETTINGS` holds them all;
+    a server without them skips the case).
     """
 
     name: str
@@ -173,10 +186,16 @@ class Case:
     path: str = "/v1/predict"
     size: Optional[tuple[int, int]] = None
     note: str = ""
+    expect_headers: dict = field(default_factory=dict)
+    forbid: tuple[str, ...] = ()
+    max_s: Optional[float] = None
+    max_rss_mb: Optional[float] = None
+    settings: dict = field(default_factory=dict)
 
     @property
     def valid(self) -> bool:
-        return self.expect == 200
+        """A valid-but-unusual input: 200 with its outputs."""
+        return self.expect == 200 and self.kind in ("multipart", "raw")
 
     @property
     def statuses(self) -> tuple[int, ...]:
@@ -347,6 +366,65 @@ def http_cases() -> list[Case]:
         Case("accept_unsupported", 406, ("not_acceptable",), files=_img(png), headers={"Accept": "text/html"}),
         Case("method_get_on_predict", 405, ("method_not_allowed",), kind="get"),
         Case("unknown_route", 404, ("not_found",), kind="get", path="/v1/nothing-here"),
+        # --- issue 26: bombs that pass the size checks, refused from their headers before the work
+        Case("depth_jxl_many_frames", 422, ("bad_depth",), files=_img_depth(bombs.jxl_frames, dname="d.jxl"),
+             max_s=0.5, max_rss_mb=60, note="16 flat 2000x2000 frames in 4 KB: every frame used to be decoded "
+             "(128 MB) before the 422; now libjxl's frame headers are counted first"),
+        Case("depth_jxl_jxlp_split_49mpx", 413, ("too_large",),
+             files=_img_depth(bombs.jxl_split_container, dname="d.jxl"), max_s=0.5, max_rss_mb=60,
+             note="7000x7000 in 5 KB, its codestream split into jxlp boxes after the signature: the size was "
+                  "read as 267x1 and 49 Mpx decoded; now libjxl reads the size from any container layout"),
+        Case("image_progressive_scan_bomb", 413, ("too_large",),
+             files=_img(lambda: bombs.progressive_scan_bomb(4000, 600), "a.jpg", "image/jpeg"), max_s=1.0,
+             note="a flat 4000x4000 progressive JPEG with 600 scans in 60 KB: about 12 ms a scan, all decoded; "
+                  "now the scans are counted from the markers"),
+        Case("image_jpeg_cut_eoi_appended", 400, ("decode_error",),
+             files=_img(bombs.jpeg_cut_with_eoi, "a.jpg", "image/jpeg"),
+             note="used to be 200, the missing 95 % filled grey"),
+        Case("image_jpeg_header_says_3000x3000", 400, ("decode_error",),
+             files=_img(bombs.jpeg_header_lies, "a.jpg", "image/jpeg"),
+             note="a 64x48 JPEG whose frame header says 3000x3000: used to be 200 at 3000x3000, nearly all grey"),
+        Case("intrinsics_tiny_focal", 422, ("bad_intrinsics",), files=_img_depth(depth_png16),
+             data={"intrinsics": "1e-308,1e-308,32,24", "outputs": "points"},
+             note="used to be 200 with non-finite points"),
+        Case("intrinsics_subnormal_focal", 422, ("bad_intrinsics",), files=_img_depth(depth_png16),
+             data={"intrinsics": "5e-324,5e-324,32,24", "outputs": "points"}),
+        # --- numbers are plain ASCII numbers
+        Case("seq_arabic_indic_digits", 422, ("bad_parameter",), files=_img(png), data={"seq": "\u0661\u0660\u0660\u0660"},
+             note="Python's int() reads Arabic-Indic digits as 1000"),
+        Case("depth_scale_fullwidth_digits", 422, ("bad_depth_scale",), files=_img_depth(depth_png16),
+             data={"depth_scale": "\uff11\uff10\uff10\uff10"}),
+        Case("timeout_fullwidth_digits", 422, ("bad_timeout",), files=_img(png), data={"timeout_ms": "\uff15\uff10\uff10"}),
+        Case("intrinsics_fullwidth_digits", 422, ("bad_intrinsics",), files=_img_depth(depth_png16),
+             data={"intrinsics": "\uff15\uff10\uff10,500,32,24"}),
+        # --- the contract's smaller promises
+        Case("file_part_named_Image", 400, ("unknown_field",), files=lambda: {
+            "image": ("a.png", png(), "image/png"), "Image": ("b.png", png(), "image/png")},
+             note="used to be bad_request (a file where a text field was expected)"),
+        Case("depth_u16zst_truncated", 400, ("decode_error",), files=_img_depth(bombs.u16zst_truncated,
+                                                                             dname="d.u16.zst"),
+             note="used to be 415 unsupported_format: a zstd stream cut short is corrupt data, not another format"),
+        Case("depth_npy_header_holds_a_call", 400, ("decode_error",),
+             files=_img_depth(bombs.npy_header_with_call, dname="d.npy"), forbid=("object at 0x", "ast."),
+             note="the message used to echo the parser's node and its address"),
+        Case("accept_json_q0_uppercase", 406, ("not_acceptable",), files=_img(png),
+             headers={"Accept": "application/json;Q=0"}, note="q=0 means not acceptable, in any case"),
+        Case("accept_only_json_q0_and_html", 406, ("not_acceptable",), files=_img(png),
+             headers={"Accept": "text/html, application/json; q=0"}),
+        Case("cors_preflight_other_origin", 400, ("cors_refused",), kind="options", settings=CORPUS_SETTINGS,
+             headers={"Origin": "http://evil.example", "Access-Control-Request-Method": "POST"},
+             note="Starlette's refusal was plain text"),
+        Case("redirect_location_ignores_host", 307, kind="get", path="/v1/info/", headers={"Host": "evil.example"},
+             expect_headers={"location": "/v1/info"}, note="the Host header used to go verbatim into Location"),
+        Case("head_healthz", 200, kind="head", path="/healthz", note="RFC 9110: HEAD wherever GET is; was 405"),
+        Case("head_readyz", 200, kind="head", path="/readyz"),
+        Case("head_web_demo", 200, kind="head", path="/"),
+        Case("head_metrics", 200, kind="head", path="/metrics"),
+        Case("head_docs", 200, kind="head", path="/docs"),
+        Case("head_info", 200, kind="head", path="/v1/info"),
+        Case("head_predict", 405, ("method_not_allowed",), kind="head", path="/v1/predict"),
+        Case("valid_answer_varies_by_accept", 200, files=_img(png), size=(H, W), expect_headers={"vary": "accept"},
+             note="the answer's type depends on Accept: caches must know (used to carry no Vary)"),
         # --- valid but unusual: 200 with outputs at the (displayed) input size
         Case("valid_grey16_png", 200, files=_img(_grey16), size=(H, W), note="16-bit greyscale, rescaled to 8-bit"),
         Case("valid_cmyk_jpeg", 200, files=_img(_cmyk, "a.jpg", "image/jpeg"), size=(H, W)),
@@ -379,8 +457,8 @@ def send_case(client, case: Case, timeout: Optional[float] = None):
     """Send one case with an httpx-compatible client; returns the response."""
     headers = dict(case.headers)
     kw = {} if timeout is None else {"timeout": timeout}
-    if case.kind == "get":
-        return client.get(case.path, headers=headers, **kw)
+    if case.kind in ("get", "head", "options"):
+        return client.request(case.kind.upper(), case.path, headers=headers, follow_redirects=False, **kw)
     if case.kind == "multipart":
         return client.post(case.path, files=case.files(), data=case.data, headers=headers, **kw)
     if case.content_type is not None:
@@ -393,6 +471,20 @@ def check_response(case: Case, resp) -> list[str]:
     problems = []
     if resp.status_code not in case.statuses:
         problems.append(f"status {resp.status_code}, expected {case.expect}: {resp.text[:200]}")
+    for name, want in case.expect_headers.items():
+        got = resp.headers.get(name, "")
+        items = [v.strip().lower() for v in got.split(",")] if name.lower() == "vary" else [got.lower()]
+        if want.lower() not in items:
+            problems.append(f"header {name}: {got!r}, expected {want!r}")
+    for text in case.forbid:
+        if text in resp.text:
+            problems.append(f"the answer holds {text!r}: {resp.text[:200]}")
+    if case.kind == "head":
+        if resp.content:
+            problems.append(f"a HEAD answer with a body: {resp.content[:100]!r}")
+        return problems
+    if 300 <= resp.status_code < 400:
+        return problems
     if case.expect == 200:
         if resp.status_code == 200:
             doc = resp.json()
@@ -440,6 +532,13 @@ class WsCase:
     config: Any
     codes: tuple[str, ...]
     then: Optional[Callable[[], Any]] = None
+    headers: dict = field(default_factory=dict)  # of the handshake
+    own_origin: bool = False  # the handshake carries the server's own origin (``Origin`` = its ``Host``)
+    denied: Optional[int] = None  # the handshake itself is refused with this HTTP status (and ``codes``)
+    max_s: Optional[float] = None  # the reply to ``then`` comes within this (as :attr:`Case.max_s`)
+    max_rss_mb: Optional[float] = None
+    settings: dict = field(default_factory=dict)
+    note: str = ""
 
 
 _OK_CONFIG = orjson.dumps({"outputs": ["mask"], "deadline_ms": 30000}).decode()
@@ -483,6 +582,39 @@ def ws_cases() -> list[WsCase]:
         WsCase("ws_text_unknown_type", _OK_CONFIG, ("bad_frame",), then=lambda: '{"type": "reboot"}'),
         WsCase("ws_text_json_array", _OK_CONFIG, ("bad_frame",), then=lambda: "[1, 2]"),
         WsCase("ws_text_huge_type", _OK_CONFIG, ("bad_frame",), then=lambda: orjson.dumps({"type": "x" * 100_000}).decode()),
+        # --- issue 26
+        WsCase("ws_frame_blob_table_overlapping", _OK_CONFIG, ("bad_frame",),
+               then=lambda: bombs.overlapping_blob_frame(png(), copies=300), max_s=1.0, max_rss_mb=60,
+               note="one 1 MB range named 300 times: used to be copied 300 times on the event loop (+300 MB)"),
+        WsCase("ws_frame_blobs_overlap_partly", _OK_CONFIG, ("bad_frame",),
+               then=lambda: (lambda h: b"SLF1" + struct.pack("<I", len(h)) + h + png())(orjson.dumps(
+                   {"seq": 1, "blobs": {"image": {"offset": 0, "length": len(png())},
+                                        "depth": {"offset": 10, "length": 20}}}))),
+        WsCase("ws_config_deadline_true", orjson.dumps({"deadline_ms": True}).decode(), ("bad_timeout",),
+               note="JSON true used to be taken as 1 ms"),
+        WsCase("ws_config_deadline_a_string", orjson.dumps({"deadline_ms": "7000"}).decode(), ("bad_timeout",)),
+        WsCase("ws_config_depth_scale_true", orjson.dumps({"depth_scale": True}).decode(), ("bad_depth_scale",)),
+        WsCase("ws_config_intrinsics_booleans", orjson.dumps({"intrinsics": [True, True, 1, 1]}).decode(),
+               ("bad_intrinsics",)),
+        WsCase("ws_config_intrinsics_strings", orjson.dumps({"intrinsics": ["500", "500", "32", "24"]}).decode(),
+               ("bad_intrinsics",)),
+        WsCase("ws_config_tiny_focal", orjson.dumps({"outputs": ["points"],
+                                                     "intrinsics": [1e-308, 1e-308, 32, 24]}).decode(),
+               ("bad_intrinsics",)),
+        WsCase("ws_frame_seq_true", _OK_CONFIG, ("bad_frame",),
+               then=lambda: wire.pack({"seq": True}, {"image": png()}, magic=wire.FRAME_MAGIC)),
+        WsCase("ws_frame_seq_a_string", _OK_CONFIG, ("bad_frame",),
+               then=lambda: wire.pack({"seq": "7"}, {"image": png()}, magic=wire.FRAME_MAGIC)),
+        WsCase("ws_frame_stamp_a_string", _OK_CONFIG, ("bad_frame",),
+               then=lambda: wire.pack({"seq": 1, "stamp": "1.5"}, {"image": png()}, magic=wire.FRAME_MAGIC)),
+        WsCase("ws_origin_cross_site", _OK_CONFIG, ("origin_not_allowed",), headers={"Origin": "http://evil.example"},
+               denied=403, note="cross-site WebSocket hijacking: any page could open sessions"),
+        WsCase("ws_origin_lookalike", _OK_CONFIG, ("origin_not_allowed",),
+               headers={"Origin": ALLOWED_ORIGIN + ".evil.example"}, denied=403),
+        WsCase("ws_origin_allowed_by_cors", _OK_CONFIG, ("bad_frame",), headers={"Origin": ALLOWED_ORIGIN},
+               then=lambda: "{{ nope", settings=CORPUS_SETTINGS, note="an origin SILICA_CORS_ORIGINS names: a session"),
+        WsCase("ws_origin_same_site", _OK_CONFIG, ("bad_frame",), own_origin=True, then=lambda: "{{ nope",
+               note="the service's own page (Origin = Host): a session"),
     ]
 
 
@@ -535,12 +667,19 @@ class RawCase:
 
     name: str
     request: Callable[[], Any]  # bytes, or an iterable of chunks
-    expect: Optional[int]
+    expect: Any  # a status, a tuple of acceptable ones, or None
     codes: tuple[str, ...] = ()
     half_close: bool = False
     pace_s: float = 0.0
     waits_for: Optional[str] = None
     note: str = ""
+    #: pipelined requests: the status of every answer, in order (``expect`` is the last one's)
+    expect_all: tuple[int, ...] = ()
+    no_body: bool = False  # a HEAD: headers only
+
+    @property
+    def statuses(self) -> tuple:
+        return self.expect if isinstance(self.expect, tuple) else (self.expect,)
 
 
 def raw_cases() -> list[RawCase]:
@@ -597,6 +736,22 @@ def raw_cases() -> list[RawCase]:
         # --- WebSocket handshakes the app does not take: a 404 JSON error, not an empty 403
         RawCase("ws_unknown_path", lambda: H_("GET", "/v1/nothing-here", _WS_HEADERS), 404, ("not_found",)),
         RawCase("ws_upgrade_on_predict", lambda: H_("GET", "/v1/predict", _WS_HEADERS), 404, ("not_found",)),
+        # --- issue 26
+        RawCase("pipelined_get_then_malformed_line", lambda: H_("GET", "/healthz") + b"THIS IS NOT HTTP\r\n\r\n",
+                400, ("bad_request",), expect_all=(200, 400),
+                note="httptools: only the 400 came back (the first answer lost, a traceback logged)"),
+        RawCase("pipelined_get_then_bad_chunked_body", lambda: H_("GET", "/healthz") + H_(
+            "POST", "/v1/predict", {"Content-Type": "image/png", "Transfer-Encoding": "chunked"}) + b"zz\r\n",
+                400, ("bad_request",), expect_all=(200, 400)),
+        RawCase("pipelined_two_gets_then_malformed_header", lambda: H_("GET", "/healthz") + H_("GET", "/readyz")
+                + b"GET /healthz HTTP/1.1\r\nHost corpus\r\n\r\n", 400, ("bad_request",), expect_all=(200, 200, 400)),
+        RawCase("method_unknown_token", lambda: H_("FROBNICATE", "/healthz", {"Connection": "close"}), (400, 405),
+                ("bad_request", "method_not_allowed"),
+                note="h11 takes any token as a method (405), httptools only the registered ones (400)"),
+        RawCase("head_healthz", lambda: H_("HEAD", "/healthz", {"Connection": "close"}), 200, no_body=True),
+        RawCase("ws_handshake_cross_site_origin", lambda: H_("GET", "/v1/stream", {
+            **_WS_HEADERS, "Origin": "http://evil.example", "Connection": "Upgrade"}), 403, ("origin_not_allowed",),
+                note="cross-site WebSocket hijacking: refused at the handshake"),
     ]
     names = [c.name for c in cases]
     assert len(names) == len(set(names)), "case names must be unique"
@@ -610,11 +765,22 @@ def check_raw(case: RawCase, reply, *, slack_s: float = 5.0, settings: Optional[
     problems = []
     if reply.timed_out:
         problems.append(f"no answer and not closed after {reply.elapsed_s} s")
+    if case.expect_all:  # pipelined: every answer in order; the last one is checked below
+        from .rawhttp import RawReply, parse_responses
+
+        answers = parse_responses(reply.raw)
+        if tuple(a[0] for a in answers) != case.expect_all:
+            problems.append(f"answers {[a[0] for a in answers]}, expected {list(case.expect_all)}: "
+                            f"{reply.raw[:400]!r}")
+        if answers:
+            reply = RawReply(*answers[-1], elapsed_s=reply.elapsed_s, closed=reply.closed, raw=reply.raw)
     if case.expect is None:
         if reply.status is not None:
             problems.append(f"answered {reply.status}, expected a close without an answer")
-    elif reply.status != case.expect:
+    elif reply.status not in case.statuses:
         problems.append(f"status {reply.status}, expected {case.expect}: {reply.body[:200]!r}")
+    if case.no_body and reply.body:
+        problems.append(f"a body where none may be: {reply.body[:100]!r}")
     wait = settings[case.waits_for] if case.waits_for else 0.0
     if reply.elapsed_s > wait + slack_s:
         problems.append(f"took {reply.elapsed_s} s, more than {wait} s + {slack_s} s")
@@ -622,7 +788,7 @@ def check_raw(case: RawCase, reply, *, slack_s: float = 5.0, settings: Optional[
         problems.append(f"answered after {reply.elapsed_s} s, before its {case.waits_for} ({wait} s)")
     if case.expect is None or reply.status is None:
         return problems
-    if case.expect >= 400:
+    if reply.status >= 400 and not case.no_body:
         if not reply.headers.get("content-type", "").startswith("application/json"):
             problems.append(f"content-type {reply.headers.get('content-type')!r} is not JSON: {reply.body[:200]!r}")
             return problems

@@ -20,7 +20,8 @@ def free_port() -> int:
 class LoopbackServer:
     """``with LoopbackServer(app) as srv: httpx.get(srv.url + "/healthz")``; or ``start()`` / ``stop()``."""
 
-    def __init__(self, app, port: int | None = None, *, ready_timeout: float = 60.0):
+    def __init__(self, app, port: int | None = None, *, ready_timeout: float = 60.0, **overrides):
+        """``overrides``: uvicorn settings over the test defaults (e.g. ``access_log=True, log_level="info"``)."""
         import uvicorn
 
         self.app = app
@@ -37,6 +38,7 @@ class LoopbackServer:
         self.ready_timeout = ready_timeout
         test_kw = dict(host="127.0.0.1", port=self.port, log_level="warning", access_log=False, lifespan="on",
                        ws_ping_interval=5, ws_ping_timeout=5, timeout_graceful_shutdown=2)
+        test_kw.update(overrides)
         settings = getattr(getattr(app, "state", None), "settings", None)
         if settings is not None:  # the service's app: the connection layer of `silica serve` (app/http/connection.py)
             from app.http.connection import uvicorn_config

@@ -25,6 +25,37 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
+class RssPeak:
+    """``with RssPeak(pid) as peak: ...``: process ``pid``'s RSS sampled every ``every_s`` meanwhile;
+    ``peak.start_mb``, ``peak.max_mb`` (a transient buffer of a few ms is seen: a decoded bomb lives far longer)."""
+
+    def __init__(self, pid: int, every_s: float = 0.002):
+        import threading
+
+        self.pid, self.every_s = pid, every_s
+        self.start_mb = self.max_mb = rss_mb(pid)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.max_mb = max(self.max_mb, rss_mb(self.pid))
+            self._stop.wait(self.every_s)
+
+    def __enter__(self) -> "RssPeak":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.max_mb = max(self.max_mb, rss_mb(self.pid))
+
+    @property
+    def grew_mb(self) -> float:
+        return round(self.max_mb - self.start_mb, 1)
+
+
 def pct(values: list[float], q: float) -> Optional[float]:
     if not values:
         return None

@@ -66,6 +66,23 @@ def parse_response(data: bytes) -> tuple[Optional[int], dict, bytes, bool]:
     return status, headers, rest, False  # until close
 
 
+def parse_responses(data: bytes) -> list[tuple[int, dict, bytes]]:
+    """Every whole response in ``data`` (pipelined answers on one connection), in order; a last one without
+    a Content-Length runs to the end. Interim 1xx responses are skipped."""
+    out = []
+    while data:
+        status, headers, body, complete = parse_response(data)
+        if status is None:
+            break
+        out.append((status, headers, body))
+        if not complete or "content-length" not in headers:
+            break
+        while data.startswith(b"HTTP/1.1 1") and not data.startswith(b"HTTP/1.1 101"):
+            data = data.partition(b"\r\n\r\n")[2]
+        data = data.partition(b"\r\n\r\n")[2][len(body):]
+    return out
+
+
 Chunks = Union[bytes, Iterable[bytes]]
 
 

@@ -29,10 +29,12 @@ def wait_ready(client, timeout: float = 30.0) -> None:
 
 @pytest.fixture(scope="module")
 def client(small_pipeline):
-    """The real app (64 px processing) through starlette's TestClient, lifespan included."""
+    """The real app (64 px processing, the corpus's settings) through starlette's TestClient, lifespan included."""
     from fastapi.testclient import TestClient
 
-    with TestClient(make_app(small_pipeline), raise_server_exceptions=False) as c:
+    from silica_harness.corpus import CORPUS_SETTINGS
+
+    with TestClient(make_app(small_pipeline, **CORPUS_SETTINGS), raise_server_exceptions=False) as c:
         wait_ready(c)
         yield c
 

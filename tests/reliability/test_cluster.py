@@ -97,7 +97,7 @@ def test_websocket_upgrade_through_nginx_reaches_both_replicas(cluster):
 def test_corpus_through_nginx_keeps_the_contract(cluster):
     """Every HTTP corpus case through the proxy: the same 4xx + JSON error (oversize bodies are now
     refused by nginx itself, in the service's JSON format), 200s intact, zero 5xx anywhere."""
-    cases = http_cases()
+    cases = [c for c in http_cases() if not c.settings]  # the cluster's replicas run with the default settings
     before = {n.name: five_xx(httpx.get(n.url + "/metrics").text) for n in cluster.nodes}
     failures = {}
     tag = "corpus-" + uuid.uuid4().hex[:8]

@@ -7,6 +7,7 @@ or closed within its timeout + slack, file descriptors back down, /readyz fast t
 
 from __future__ import annotations
 
+import logging
 import socket
 import time
 
@@ -49,11 +50,14 @@ def raw_seen():
 
 
 @pytest.mark.parametrize("case", RAW_CASES, ids=lambda c: c.name)
-def test_raw_case(served, case, raw_seen):
+def test_raw_case(served, case, raw_seen, caplog):
     before_499 = _count(served, "silica_requests_total", '{route="/v1/predict",method="POST",status="499"}')
-    reply = exchange(served.port, case.request(), half_close=case.half_close, pace_s=case.pace_s,
-                     timeout=RAW_SETTINGS.get(case.waits_for, 0) + SLACK_S + 10)
+    with caplog.at_level(logging.ERROR):
+        reply = exchange(served.port, case.request(), half_close=case.half_close, pace_s=case.pace_s,
+                         timeout=RAW_SETTINGS.get(case.waits_for, 0) + SLACK_S + 10)
+        time.sleep(0.05)  # (what the server logs after its answer, e.g. a write after the stream's end)
     problems = check_raw(case, reply, slack_s=SLACK_S)
+    problems += [f"logged: {r.getMessage()[:200]}" for r in caplog.records if r.levelno >= logging.ERROR]
     raw_seen[(served.parser, reply.status)] = raw_seen.get((served.parser, reply.status), 0) + 1
     assert not problems, (served.parser, case.name, problems)
     if case.expect == 200 and "predict" in case.name:

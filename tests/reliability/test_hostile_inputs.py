@@ -4,8 +4,12 @@ correctly afterwards."""
 
 from __future__ import annotations
 
+import dataclasses
+import time
+
 import orjson
 import pytest
+from starlette.testclient import WebSocketDenialResponse
 from starlette.websockets import WebSocketDisconnect
 
 from silica_harness.corpus import H, W, check_response, frame, http_cases, png, send_case, ws_cases
@@ -24,8 +28,14 @@ def test_corpus_is_large_enough():
 
 @pytest.mark.parametrize("case", HTTP_CASES, ids=lambda c: c.name)
 def test_http_case(client, case):
+    if case.max_s is not None and case.files is not None:
+        case.files()  # built (and cached) before the clock starts: only the answer is timed
+    t0 = time.perf_counter()
     resp = send_case(client, case)
+    took = time.perf_counter() - t0
     assert not check_response(case, resp), check_response(case, resp)
+    if case.max_s is not None:  # refused before the work: a CPU bound (generous for a loaded 2-core machine)
+        assert took < case.max_s, (case.name, took)
 
 
 def _recv_json(ws):
@@ -36,7 +46,16 @@ def _recv_json(ws):
 
 @pytest.mark.parametrize("case", WS_CASES, ids=lambda c: c.name)
 def test_ws_case(client, case):
-    with client.websocket_connect("/v1/stream") as ws:
+    if case.own_origin:  # the TestClient's requests go to Host: testserver
+        case = dataclasses.replace(case, headers={**case.headers, "Origin": "http://testserver"})
+    if case.denied is not None:  # the handshake is refused before the socket is accepted, as JSON
+        with pytest.raises(WebSocketDenialResponse) as denied:
+            with client.websocket_connect("/v1/stream", headers=case.headers):
+                pass
+        assert denied.value.status_code == case.denied, denied.value
+        assert denied.value.json()["error"]["code"] in case.codes, denied.value.json()
+        return
+    with client.websocket_connect("/v1/stream", headers=case.headers) as ws:
         if isinstance(case.config, bytes):
             ws.send_bytes(case.config)
         else:
@@ -50,9 +69,12 @@ def test_ws_case(client, case):
             assert closed.value.code in (1008, 1003, 1011) and closed.value.code != 1011
             return
         assert first["type"] == "ready", first
-        bad = case.then()
+        bad = case.then()  # built before the clock starts
+        t0 = time.perf_counter()
         ws.send_bytes(bad) if isinstance(bad, bytes) else ws.send_text(bad)
         reply = _recv_json(ws)
+        if case.max_s is not None:
+            assert time.perf_counter() - t0 < case.max_s, (case.name, time.perf_counter() - t0)
         assert reply["type"] == "error" and reply["error"]["code"] in case.codes, reply
         assert set(reply["frame"]) == {"seq", "frame_id", "stamp"}, reply  # tagged, null when not a frame at all
         assert reply["error"]["retryable"] is False, reply

@@ -38,9 +38,44 @@ def test_bombs_leave_no_memory_behind():
             while (end := rss_mb(node.proc.pid) - base) >= 60 and time.monotonic() < deadline:
                 time.sleep(0.05)
             assert http.post("/v1/predict", files={"image": ("a.png", png(), "image/png")}).status_code == 200
-    print(f"\nRSS growth after each of {len(after)} bombs (MB): {after}; at the end {end:.1f} MB")
+            peaks = _bounded_cases(node, http)
+    print(f"\nRSS growth after each of {len(after)} bombs (MB): {after}; at the end {end:.1f} MB; peak growth "
+          f"while each bounded case was answered (MB): {peaks}")
     assert max(after) < 400, after  # one bomb's transient buffer at most, never several held at once
     assert end < 60, after
+
+
+def _bounded_cases(node, http) -> dict:
+    """Every corpus case with an RSS bound (``max_rss_mb``: bombs that passed the size checks, issue 26), on the
+    same replica: its answer as the contract says, and the replica's RSS at its peak while it was answered
+    within the bound (a few KB of JPEG XL decoded 16 frames, 128 MB, before the 422; a 1 MB stream frame was
+    copied 300 times, 300 MB)."""
+    import orjson
+    from websockets.sync.client import connect
+
+    from silica_harness.corpus import check_response, http_cases, send_case, ws_cases
+    from silica_harness.overload import RssPeak
+
+    peaks, failures = {}, {}
+    for case in [c for c in http_cases() if c.max_rss_mb]:
+        with RssPeak(node.proc.pid) as peak:
+            problems = check_response(case, send_case(http, case))
+        peaks[case.name] = peak.grew_mb
+        if problems or peak.grew_mb >= case.max_rss_mb:
+            failures[case.name] = (problems, peak.grew_mb, case.max_rss_mb)
+    for case in [c for c in ws_cases() if c.max_rss_mb]:
+        with connect(node.url.replace("http", "ws") + "/v1/stream", max_size=None) as ws:
+            ws.send(case.config)
+            assert orjson.loads(ws.recv(20))["type"] == "ready"
+            with RssPeak(node.proc.pid) as peak:
+                ws.send(case.then())
+                msg = ws.recv(30)
+            reply = orjson.loads(msg) if isinstance(msg, str) else {"type": "result (binary)"}
+        peaks[case.name] = peak.grew_mb
+        if reply.get("error", {}).get("code") not in case.codes or peak.grew_mb >= case.max_rss_mb:
+            failures[case.name] = (reply.get("error") or reply.get("type"), peak.grew_mb, case.max_rss_mb)
+    assert not failures, failures
+    return peaks
 
 
 # --- admission by pixels in flight (SILICA_MAX_PIXELS_IN_FLIGHT) --------------------------------------
