@@ -113,6 +113,19 @@ def test_corpus_through_nginx_keeps_the_contract(cluster):
         assert five_xx(httpx.get(node.url + "/metrics").text) == before[node.name], node.name
 
 
+def test_a_key_in_the_query_string_is_not_in_nginx_access_log(cluster):
+    """nginx logs the request line with its query string: the template's map writes `api_key` values as
+    `[redacted]` (the replicas' uvicorn logs do the same: tests/reliability/test_limits.py)."""
+    tag = "redact-" + uuid.uuid4().hex[:8]
+    httpx.get(cluster.url + f"/v1/info?api_key=k3y-{tag}&x=1", headers={"X-Request-ID": tag})
+    deadline = time.monotonic() + 10
+    while not (lines := [ln for ln in cluster.access_log.read_text().splitlines() if tag in ln]) and \
+            time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert lines and all(f"k3y-{tag}" not in ln for ln in lines), lines
+    assert "/v1/info?api_key=[redacted]&x=1" in lines[0], lines
+
+
 def _raw_http(port: int, request: bytes, timeout: float = 5.0) -> tuple[int, dict, bytes]:
     with socket.create_connection(("127.0.0.1", port), timeout=timeout) as s:
         s.sendall(request)
