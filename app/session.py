@@ -37,9 +37,9 @@ CLOSE_NORMAL, CLOSE_POLICY, CLOSE_RESTART, CLOSE_TRY_LATER = 1000, 1008, 1012, 1
 
 
 def parse_config(msg: Any, settings, model: wire.ModelOutputs = wire.ANY_MODEL) -> StreamConfig:
-    """The session's first message (:class:`silica_protocol.wire.options.StreamConfig`), its deadline resolved
+    """The session's first message (:class:`silica_protocol.wire.options.StreamConfig`, JSON numbers only), its deadline resolved
     and its rules checked against ``model`` (raises InputError ``bad_config``, ``output_unavailable``, ...)."""
-    options = StreamConfig.parse(msg).with_deadline(settings.stream_deadline_ms, settings.max_timeout_ms)
+    options = StreamConfig.parse(msg, json=True).with_deadline(settings.stream_deadline_ms, settings.max_timeout_ms)
     options.check(model)
     return options
 

@@ -12,16 +12,19 @@ Every field is parsed from text as a form sends it or from JSON as the stream co
 value raises :class:`~silica_protocol.errors.InputError` with the field's stable error code
 (:data:`ERROR_CODES`, ``bad_parameter`` when not listed), never a generic validation error. Numbers are
 plain: as text, ASCII digits only (Python's ``int()`` / ``float()`` also read ``"1_0"``, Arabic-Indic and
-full-width digits); from JSON (``parse(..., json=True)``: the stream's config and frame tags), JSON numbers
-only (pydantic's strict mode: not ``true`` for 1, not ``"7"``); never a boolean.
+full-width digits); from JSON (``parse(..., json=True)``: what the service reads off a stream, its config and
+frame tags), JSON numbers only (pydantic's strict mode: not ``true`` for 1, not ``"7"``); never a boolean. The
+SDK's keyword arguments are Python values, read as text is (a numpy scalar is a number).
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 import typing
 from typing import Any, ClassVar, Literal, Optional
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from silica_protocol.errors import InputError
@@ -61,14 +64,11 @@ class _Fields(BaseModel):
             setattr(cls, "_numeric", found)
         return found
 
-    #: where :meth:`parse` reads from when not told: text (form fields, query parameters, the SDK's keywords)
-    json_source: ClassVar[bool] = False
-
     @classmethod
-    def parse(cls, data: dict, *, json: Optional[bool] = None):
-        """Validate text (``json=False``) or JSON (``json=True``) fields; a bad one raises :class:`InputError`
-        with its stable code."""
-        json = cls.json_source if json is None else json
+    def parse(cls, data: dict, *, json: bool = False):
+        """Validate text or Python values (``json=False``: form fields, query parameters, the SDK's keywords) or
+        JSON (``json=True``: what the service reads off a stream); a bad one raises :class:`InputError` with
+        its stable code."""
         unknown = sorted(set(data) - set(cls.model_fields))
         if unknown:
             raise InputError(f"unknown fields {unknown}; accepted: {', '.join(cls.model_fields)}",
@@ -202,7 +202,7 @@ class FrameFields(_Fields):
             return i.fx, i.fy, i.cx, i.cy
         if not isinstance(value, (list, tuple)) or len(value) != 4:
             raise InputError("intrinsics must be four numbers [fx, fy, cx, cy]", code="bad_intrinsics")
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        if not all(isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_)) for v in value):  # (numpy too)
             raise InputError(f"intrinsics are not numbers: {value!r}", code="bad_intrinsics")
         i = Intrinsics(*(float(v) for v in value))
         return i.fx, i.fy, i.cx, i.cy
@@ -342,7 +342,6 @@ class StreamConfig(FrameFields):
 
     timeout_field: ClassVar[str] = "deadline_ms"
     unknown_code: ClassVar[str] = "bad_config"
-    json_source: ClassVar[bool] = True  # the first message of a stream
 
     type: Literal["config"] = Field("config", description="always `config`")
     deadline_ms: Optional[float] = Field(
@@ -354,7 +353,7 @@ class StreamConfig(FrameFields):
         return _finite_ms(value, "deadline_ms", _from_json(info))
 
     @classmethod
-    def parse(cls, data: Any, *, json: Optional[bool] = None) -> "StreamConfig":
+    def parse(cls, data: Any, *, json: bool = False) -> "StreamConfig":
         if not isinstance(data, dict):
             raise InputError("the first message must be a JSON object (the session config)", code="bad_config")
         if data.get("type", "config") != "config":
