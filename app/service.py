@@ -227,7 +227,8 @@ class Service:
         res = process_frame(pred.depth_map, pred.mask, None if at_model else decoded.sensor,
                             decoded.options.intrinsics_obj(),
                             want_points=want_points, point_stride=self.settings.point_stride, space=pred.depth_kind,
-                            fusion=decoded.options.fusion, fit_select=self.pipe.profile.fit_select)
+                            fusion=decoded.options.fusion, fit_select=self.pipe.profile.fit_select,
+                            alignment=decoded.options.alignment)
         t1 = time.perf_counter()
         arrays = {"mask": lambda: pred.mask, "glass_prob": lambda: pred.glass_prob, "disparity": lambda: pred.disparity,
                   "depth_map": lambda: pred.depth_map, "aligned_depth": lambda: res.aligned_depth,
@@ -246,7 +247,7 @@ class Service:
             extra["maps"] = {"size": list(pred.depth_map.shape), "for_size": [decoded.height, decoded.width],
                              "resize": self.pipe.map_resize,
                              "mask_threshold": self.pipe.resolve_mask_threshold(decoded.options.mask_threshold),
-                             "fit_select": self.pipe.profile.fit_select}
+                             "fit_select": self.pipe.profile.fit_select, "alignment": decoded.options.alignment}
         doc = wire.ResultDocument(
             **head, model=self.model_name, image={"height": decoded.height, "width": decoded.width}, outputs=metas,
             alignment=res.alignment.to_dict() if res.alignment is not None else None, fusion=res.fusion,

@@ -58,7 +58,7 @@ def fuse_locally(result: PredictResult, sensor_m: Optional[np.ndarray], intrinsi
     if sensor_m is not None:
         res = process_frame(depth_map, mask, np.asarray(sensor_m, np.float32), intrinsics, want_points="points" in want,
                             point_stride=point_stride, space=kind, fusion=fusion,
-                            fit_select=maps.fit_select)
+                            fit_select=maps.fit_select, alignment=maps.alignment)
         arrays.update(aligned_depth=res.aligned_depth, fused_depth=res.fused_depth, points=res.points)
         alignment = res.alignment
         fused = {"alignment": res.alignment.to_dict(), "fusion": res.fusion}

@@ -74,3 +74,9 @@ def test_fusion_fits_depth_to_metres_and_fills_only_holes(depth_client, small_jp
     np.testing.assert_allclose(aligned, 2.5 * d + 0.4, rtol=1e-4)  # depth space: no inversion
     np.testing.assert_array_equal(fused[valid], sensor[valid])  # no reading replaced: nothing says glass
     np.testing.assert_allclose(fused[~valid], (2.5 * d + 0.4)[~valid], rtol=1e-4)  # holes filled by the model
+
+
+def test_the_releases_alignment_rule_is_for_disparity_models(depth_client, small_jpeg, small_depth_png):
+    r = _post(depth_client, small_jpeg, small_depth_png, alignment="release")
+    assert r.status_code == 422, r.text
+    assert r.json()["error"]["code"] == "bad_parameter" and "disparity" in r.json()["error"]["message"]

@@ -96,3 +96,32 @@ def test_edge_fusion_on_the_robot_fits_as_the_service_does(release_client, frame
     local = fuse_locally(small, sensor_m, outputs=("fused_depth",))
     assert local.alignment.points_used == server_doc["alignment"]["points_used"]
     np.testing.assert_allclose(local.outputs["fused_depth"], server["fused_depth"], rtol=1e-5, equal_nan=True)
+
+
+def test_the_releases_own_alignment_rule_per_request_and_on_the_edge(release_client, frame):
+    """``alignment=release`` on a frame whose sensor runs against the model's map (a negative scale): the service
+    gives what the release's steps give, pixel for pixel; the default refuses the fit; edge fusion follows
+    ``maps.alignment``."""
+    _, maps, _ = _post(release_client, frame, outputs="mask,depth_map", formats="depth_map:f32.zst")
+    mask, depth = maps["mask"], maps["depth_map"]
+    mm = np.round(1000.0 / (0.2 + 1.6 * (1.0 - depth))).astype(np.uint16)  # nearer where the model says farther
+    mm[mask] = 6000
+    png = codecs.encode_depth_png16(mm.astype(np.float32) / 1000.0)
+    ref, scale, _ = release_fusion(depth, mask, mm.astype(np.float32) / 1000.0)
+    assert scale < 0
+    checked, out, _ = _post(release_client, frame, png, outputs="fused_depth", formats="fused_depth:f32.zst")
+    assert not checked["alignment"]["ok"] and "non-positive scale" in checked["alignment"]["reason"]
+    assert np.isnan(out["fused_depth"][mask]).all()
+    doc, out, _ = _post(release_client, frame, png, outputs="fused_depth", formats="fused_depth:f32.zst",
+                        alignment="release")
+    assert doc["alignment"]["ok"] and "used anyway" in doc["alignment"]["reason"]
+    np.testing.assert_allclose(np.nan_to_num(out["fused_depth"]), ref, rtol=2e-5, atol=0)
+    _, _, body = _post(release_client, frame, outputs="glass_prob,depth_map", resolution="model", alignment="release",
+                       formats="glass_prob:f32.zst,depth_map:f32.zst")
+    small = PredictResult.from_binary(body)
+    assert small.header["maps"]["alignment"] == "release"
+    local = fuse_locally(small, codecs.decode_depth_png16(png, 1000.0), outputs=("fused_depth",))
+    np.testing.assert_allclose(local.outputs["fused_depth"], out["fused_depth"], rtol=1e-5, equal_nan=True)
+    r = release_client.post("/v1/predict", files={"image": ("i.jpg", frame, "image/jpeg")},
+                            data={"alignment": "exact"})
+    assert r.status_code == 422 and r.json()["error"]["code"] == "bad_parameter"

@@ -133,6 +133,11 @@ class FrameFields(_Fields):
     mask_threshold: Optional[float] = Field(
         None, gt=0, lt=1, allow_inf_nan=False, description="glass where glass_prob > mask_threshold, in (0, 1); "
         "default: the checkpoint's (/v1/info model.mask_threshold); with resolution=model, `maps.mask_threshold`")
+    alignment: Literal["checked", "release"] = Field(
+        "checked", description="`checked`: a fit with a non-positive scale is refused and a pixel whose aligned "
+        "disparity is not positive has no depth; `release`: the paper authors' release's rule (its pixel selection, "
+        "any fitted scale used, the aligned disparity clipped at >= 1e-3: every glass pixel gets a depth, up to "
+        "1000 m); disparity models only (docs/models.md)")
 
     @field_validator("outputs", mode="before")
     @classmethod
@@ -213,6 +218,9 @@ class FrameFields(_Fields):
                              + f"available: {', '.join(model.available)}", code="output_unavailable")
         if self.outputs is not None and "points" in self.outputs and self.intrinsics is None:
             raise InputError("points need intrinsics 'fx,fy,cx,cy'", code="intrinsics_required")
+        if self.alignment == "release" and "disparity" not in model.available:
+            raise InputError("alignment=release is the paper's release's rule for a disparity map; this model "
+                             "predicts depth", code="bad_parameter")
         if self.resolution == "model":
             metric = [o for o in (self.outputs or ()) if o in METRIC_OUTPUTS]
             if self.outputs is None or metric:

@@ -130,6 +130,9 @@ class MapsDoc(_Part):
     fit_select: Literal["valid", "release"] = Field(
         "valid", description="which pixels the service's fit would use (the checkpoint's: `release` for the paper's "
         "release: sensor > 1e-3 m and prediction > 1e-3); edge fusion fits the same pixels")
+    alignment: Literal["checked", "release"] = Field(
+        "checked", description="the rule the service's fit would follow (the request's `alignment`); edge fusion "
+        "follows it too")
 
 
 class ResultDocument(_Part):

@@ -81,7 +81,7 @@ def test_the_http_schema_is_the_document_minus_the_streams_fields():
     assert output["required"] == ["encoding", "dtype", "shape", "units", "data"] and not output["additionalProperties"]
     assert "$ref" not in str(schema) and "$defs" not in schema  # inlined: OpenAPI resolves refs from its root
     maps = schema["properties"]["maps"]["anyOf"][0]
-    assert set(maps["properties"]) == {"size", "for_size", "resize", "mask_threshold", "fit_select"}
+    assert set(maps["properties"]) == {"size", "for_size", "resize", "mask_threshold", "fit_select", "alignment"}
     assert all(p.get("description") for p in schema["properties"].values() if "anyOf" not in p)
 
 
