@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import pytest
 from ros_helpers import PROCESSING
 
 from silica_harness.loopback import LoopbackServer
+
+#: the node package's pure-Python modules (silica_ros.sync, .settings) are tested without rclpy
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "clients" / "ros2"))
 
 
 @pytest.fixture(scope="session")

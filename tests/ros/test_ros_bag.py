@@ -254,3 +254,13 @@ def test_process_bag_refuses_bad_options(tmp_path, shots169, ros_pipeline):
     with pytest.raises(InputError, match="slop must be >= 0"):
         process_bag(rec.path, tmp_path / "o", LocalBackend(ros_pipeline), BagOptions(rh.COLOR, rh.DEPTH, rh.INFO,
                                                                                      slop_s=-1))
+
+
+@pytest.mark.parametrize("lag, paired", [(50_000_000, 2), (50_000_001, 0), (-50_000_000, 2), (-50_000_001, 0)])
+def test_bag_pairing_at_both_edges_of_the_slop(tmp_path, shots169, lag, paired):
+    from silica_core.ros.bag import BagJob
+
+    rec = rh.write_recording(tmp_path / "in", shots169, depth_lag=lag, period=500_000_000)
+    with BagJob(rec.path, tmp_path / "out", BagOptions(rh.COLOR, rh.DEPTH, rh.INFO, slop_s=0.05)) as job:
+        s = job.summary
+    assert (s.paired, s.unused_depth, sum(s.skipped.values())) == (paired, 2 - paired, 2 - paired)

@@ -39,3 +39,11 @@ def test_nearest_camera_info():
     stamps = [10, 20, 40]
     assert [nearest(stamps, s) for s in (0, 10, 14, 15, 16, 35, 100)] == [0, 0, 0, 0, 1, 2, 2]
     assert nearest([], 5) == -1
+
+
+@pytest.mark.parametrize("offset, paired", [(50 * MS, True), (50 * MS + 1, False), (-50 * MS, True),
+                                            (-50 * MS - 1, False)])
+def test_both_edges_of_the_slop_window(offset, paired):
+    p = pair_by_stamp([("c", 10**9)], [("d", 10**9 + offset)], 50 * MS)
+    assert p.pairs == ([("c", "d", abs(offset))] if paired else [])
+    assert p.unpaired_depth == ([] if paired else ["d"])
