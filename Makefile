@@ -5,6 +5,7 @@
 # The service image: `make image` builds it with buildah (no Docker engine needed), `make image-check` runs it.
 PYTHON ?= python3
 VENV ?= .venv
+VENV_ROS ?= .venv-ros
 HOST ?= 127.0.0.1
 PORT ?= 8000
 TORCH_VARIANT ?= cpu
@@ -21,7 +22,7 @@ TORCH_ENV := TORCH_VARIANT=$(TORCH_VARIANT) TORCH_VERSION=$(TORCH_VERSION) \
 # the CPU install must hold no nvidia-* package, after torch and after everything else
 NO_CUDA := $(if $(filter cpu,$(TORCH_VARIANT)),$(PY) scripts/check_no_cuda.py,true)
 
-.PHONY: run test lint mutation install install-test system-deps image-deps image image-check clean
+.PHONY: run test lint mutation install install-test install-ros2 system-deps image-deps image image-check clean
 
 $(VENV)/.installed: pyproject.toml protocol/pyproject.toml clients/pyproject.toml constraints.txt scripts/install-torch.sh
 	$(PYTHON) -m venv $(VENV)
@@ -40,6 +41,14 @@ install: $(VENV)/.installed
 
 install-test: $(VENV)/.installed-test
 
+## ROS 2 (Kilted wheels from PyPI) for the rclpy node's tests, in a venv of its own (scripts/install-ros2.sh)
+$(VENV_ROS)/.installed: pyproject.toml protocol/pyproject.toml clients/pyproject.toml constraints.txt \
+  scripts/install-ros2.sh clients/ros2/setup.py
+	bash scripts/install-ros2.sh $(VENV_ROS)
+	touch $@
+
+install-ros2: $(VENV_ROS)/.installed
+
 ## run the service on the embedded default model (http://$(HOST):$(PORT)/); the `silica` command is
 ## $(VENV)/bin/silica (or `source $(VENV)/bin/activate`)
 run: install
@@ -49,7 +58,7 @@ system-deps:
 	bash scripts/install-system-deps.sh
 
 ## install everything the tests need (Python packages, Debian chromium and nginx) and run them all
-test: install-test system-deps
+test: install-test install-ros2 system-deps
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 ## the linter (ruff, configured in pyproject.toml), as .ci/run runs it
@@ -76,4 +85,4 @@ image-check: install image-deps
 	$(PY) scripts/check_image.py --image $(IMAGE) $(if $(IMAGE_REPORT),--report $(IMAGE_REPORT))
 
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) $(VENV_ROS) .pytest_cache
