@@ -12,7 +12,7 @@ from silica_core.cli.model_args import add_model_arguments
 
 def configure(p):
     from silica_protocol.ros.bag import COPY_MODES, DEFAULT_SLOP_S
-    from silica_protocol.ros.frames import OUTPUTS
+    from silica_protocol.ros.frames import OUTPUT_TYPES, OUTPUTS, POINT_COLORS
 
     p.add_argument("input", metavar="IN", help="rosbag2 directory (sqlite3 or MCAP), .mcap file, or ROS 1 .bag")
     p.add_argument("output", metavar="OUT", help="new rosbag2 directory to write (MCAP); must not exist")
@@ -26,7 +26,8 @@ def configure(p):
     p.add_argument("--api-key", default=os.environ.get("SILICA_API_KEY"), help="service API key (env SILICA_API_KEY)")
     p.add_argument("--slop", type=float, default=DEFAULT_SLOP_S,
                    help=f"largest colour / depth stamp difference paired, seconds (default {DEFAULT_SLOP_S})")
-    p.add_argument("--outputs", default=",".join(OUTPUTS), help=f"comma list of {', '.join(OUTPUTS)} (default all)")
+    p.add_argument("--outputs", default=",".join(OUTPUTS),
+                   help=f"comma list of {', '.join(OUTPUT_TYPES)} (default {','.join(OUTPUTS)})")
     p.add_argument("--depth-encoding", choices=["input", "16UC1", "32FC1"], default="input",
                    help="encoding of fused / aligned depth (default: the input depth's)")
     p.add_argument("--copy", choices=COPY_MODES, default="inputs",
@@ -35,6 +36,8 @@ def configure(p):
     p.add_argument("--rectified", action="store_true",
                    help="images are rectified: use CameraInfo P instead of K (distortion then does not apply)")
     p.add_argument("--point-stride", type=int, default=1, help="keep every N-th row and column in the point cloud")
+    p.add_argument("--point-color", choices=POINT_COLORS, default="none",
+                   help="a packed rgb field in the point cloud: from the overlay (the paper's node) or the image")
     p.add_argument("--fusion", choices=["replace", "fill"], default="replace",
                    help="inside glass: replace the sensor's readings (the paper's) or fill its holes only")
     p.add_argument("--image-encoding", choices=["png", "jpeg"], default="png",
@@ -68,7 +71,7 @@ def run(args) -> int:
     opts = BagOptions(args.color, args.depth, args.info, slop_s=args.slop, outputs=outputs,
                       depth_encoding=None if args.depth_encoding == "input" else args.depth_encoding,
                       copy=args.copy, prefix=args.prefix, rectified=args.rectified, point_stride=args.point_stride,
-                      progress=not args.no_progress)
+                      point_color=args.point_color, progress=not args.no_progress)
     with BagJob(args.input, args.output, opts) as job:  # the input is checked before a model loads
         with _backend(args, outputs) as backend:
             print(f"silica bag: {args.input} -> {args.output} with the {backend.describe()}")

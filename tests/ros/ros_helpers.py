@@ -262,3 +262,56 @@ def image_array(msg) -> np.ndarray:
 
 def stamp_ns(msg) -> int:
     return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+
+
+# ------------------------------------------------------------------------- distortion, restated here
+
+#: plumb_bob coefficients of the size a RealSense D435 colour camera publishes (k1 k2 p1 p2 k3)
+D435_PLUMB_BOB = (-0.0556, 0.0652, -0.0006, 0.0009, -0.0211)
+#: rational_polynomial (k1 k2 p1 p2 k3 k4 k5 k6) of a wider lens
+RATIONAL = (0.12, -0.08, 0.0015, -0.001, 0.01, 0.05, -0.03, 0.006)
+
+
+def distorted_source(hw: tuple, k: tuple, d: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """For each pixel of the undistorted image (camera matrix ``k`` kept), the raw image's pixel it shows:
+    the plumb_bob / rational_polynomial forward model, written out here from its definition."""
+    fx, fy, cx, cy = k
+    d = list(d) + [0.0] * (8 - len(d))
+    k1, k2, p1, p2, k3, k4, k5, k6 = d
+    v, u = np.mgrid[0:hw[0], 0:hw[1]].astype(np.float64)
+    x, y = (u - cx) / fx, (v - cy) / fy
+    r2 = x * x + y * y
+    radial = (1 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return fx * xd + cx, fy * yd + cy
+
+
+def undistorted_depth(depth_m: np.ndarray, k: tuple, d: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """The sensor depth seen through the undistortion with nearest-neighbour, and the pixels where the
+    nearest source pixel is too close to call (within 0.001 px of half-way) to hold the result to it."""
+    sx, sy = distorted_source(depth_m.shape, k, d)
+    rx, ry = np.rint(sx), np.rint(sy)
+    inside = (rx >= 0) & (ry >= 0) & (rx < depth_m.shape[1]) & (ry < depth_m.shape[0])
+    out = np.full(depth_m.shape, np.nan, np.float32)
+    out[inside] = depth_m[ry[inside].astype(int), rx[inside].astype(int)]
+    close = (np.abs(np.abs(sx - np.floor(sx)) - 0.5) < 1e-3) | (np.abs(np.abs(sy - np.floor(sy)) - 0.5) < 1e-3)
+    return out, close
+
+
+def tinted(rgb: np.ndarray, glass: np.ndarray) -> np.ndarray:
+    """The overlay's rule, restated: glass at 0.6 * colour + 0.4 * red (truncated), a green ring from a 9x9
+    dilation (``cv2.dilate``), the rest untouched."""
+    import cv2
+
+    out = rgb.copy()
+    out[glass] = (0.6 * rgb[glass].astype(np.float64) + 0.4 * np.array([255.0, 0.0, 0.0])).astype(np.uint8)
+    ring = (cv2.dilate(glass.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0) & ~glass
+    out[ring] = (0, 255, 0)
+    return out
+
+
+def unpack_rgb(values: np.ndarray) -> np.ndarray:
+    """PCL's packed rgb float32 -> [N, 3] uint8."""
+    bits = np.asarray(values, "<f4").view("<u4")
+    return np.stack([(bits >> 16) & 255, (bits >> 8) & 255, bits & 255], axis=1).astype(np.uint8)

@@ -53,9 +53,11 @@ def to_metres(raw: np.ndarray, encoding: str) -> np.ndarray:
     return raw
 
 
-def check_output(rec: rh.Recording, out_dir, encoding: str, *, copied=(rh.COLOR, rh.DEPTH, rh.INFO)) -> list:
+def check_output(rec: rh.Recording, out_dir, encoding: str, *, copied=(rh.COLOR, rh.DEPTH, rh.INFO), sensor_m=None,
+                 model: str = "plumb_bob", n_d: int = 5, undecided=None) -> list:
     """Check every output message of a run against the recording; returns (mask, fused raw, number of glass
-    pixels given model depth) per frame."""
+    pixels given model depth) per frame. ``sensor_m``: the sensor depth as the outputs see it (undistorted),
+    per frame, with ``undecided`` pixels (nearest source too close to call) left out of the comparison."""
     got = rh.read_mcap(out_dir)
     n = len(rec.shots)
     schemas = {"glass_mask": "sensor_msgs/msg/Image", "fused_depth": "sensor_msgs/msg/Image",
@@ -83,24 +85,31 @@ def check_output(rec: rh.Recording, out_dir, encoding: str, *, copied=(rh.COLOR,
             assert (msg.encoding, msg.height, msg.width, msg.step, msg.is_bigendian) == (encoding, h, w, w * size, 0)
             depth[name] = rh.image_array(msg)
         fused, aligned = depth["fused_depth"], depth["aligned_depth"]
-        sensor = expected_raw(rec.sensor_m[i], encoding)
-        valid = np.isfinite(rec.sensor_m[i])
+        seen = rec.sensor_m[i] if sensor_m is None else sensor_m[i]
+        sensor = expected_raw(seen, encoding)
+        valid = np.isfinite(seen)
+        if undecided is not None:
+            valid &= ~undecided[i]
         outside = ~glass & valid
         assert np.array_equal(fused[outside], sensor[outside])  # the sensor, untouched, outside the glass
-        blind = ~glass & ~valid  # no reading and no glass: still invalid (0 / NaN)
+        blind = ~glass & ~np.isfinite(seen)  # no reading and no glass: still invalid (0 / NaN)
+        if undecided is not None:
+            blind &= ~undecided[i]
         assert (fused[blind] == 0).all() if encoding == "16UC1" else np.isnan(fused[blind]).all()
         assert np.array_equal(fused[glass], aligned[glass], equal_nan=True)  # the model's depth inside it
         glass_seen += int(glass.any())
         clear_seen += int(outside.any())
         # the cloud: x y z float32, dense, one point per valid fused pixel, row-major, from K
         pc = msgs["points"][2]
-        assert [(f.name, f.offset, f.datatype, f.count) for f in pc.fields] == [("x", 0, 7, 1), ("y", 4, 7, 1),
-                                                                                ("z", 8, 7, 1)]
+        layout = [(f.name, f.offset, f.datatype, f.count) for f in pc.fields]
+        assert layout in ([("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1)],
+                          [("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1), ("rgb", 12, 7, 1)])
+        step = 4 * len(layout)
         z = to_metres(fused, encoding)
         keep = np.isfinite(z) & (z > 0)
         assert (pc.height, pc.width, pc.point_step, pc.row_step, pc.is_bigendian, pc.is_dense) == (
-            1, int(keep.sum()), 12, 12 * int(keep.sum()), False, True)
-        pts = np.frombuffer(bytes(pc.data), "<f4").reshape(-1, 3)
+            1, int(keep.sum()), step, step * int(keep.sum()), False, True)
+        pts = np.frombuffer(bytes(pc.data), "<f4").reshape(-1, len(layout))[:, :3]
         assert len(bytes(pc.data)) == pc.row_step
         fx, fy, cx, cy = shot.k
         v, u = np.nonzero(keep)
@@ -109,7 +118,8 @@ def check_output(rec: rh.Recording, out_dir, encoding: str, *, copied=(rh.COLOR,
         assert np.allclose(pts[:, 1], (v - cy) * z[keep] / fy, rtol=1e-5, atol=1e-6)
         info = msgs["camera_info"][2]
         assert list(info.k) == [fx, 0, cx, 0, fy, cy, 0, 0, 1] and (info.height, info.width) == (h, w)
-        assert info.distortion_model == "plumb_bob" and list(info.d) == [0.0] * 5
+        assert info.distortion_model == model and list(info.d) == [0.0] * n_d  # zero: the outputs' geometry
+        assert list(info.r) == [1, 0, 0, 0, 1, 0, 0, 0, 1] and list(info.p) == [fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0]
         repaired = int((fused[glass] > 0).sum()) if encoding == "16UC1" else int(np.isfinite(fused[glass]).sum())
         frames.append((glass, fused, repaired))
     assert glass_seen and clear_seen, "the model found no glass, or only glass: these checks would be vacuous"
@@ -202,12 +212,46 @@ def test_ros1_bag_in_gives_a_ros2_mcap_out(tmp_path, shots169, ros_pipeline):
     assert list(info.k)[:3] == [shots169[0].k[0], 0, shots169[0].k[2]]
 
 
-def test_a_distorted_camera_fails_every_frame_with_the_reason(tmp_path, shots169, served, capsys):
-    rec = rh.write_recording(tmp_path / "in", shots169, info_kwargs={"d": (0.1, 0.0, 0.0, 0.0, 0.0)})
+@pytest.mark.parametrize("model, d", [("plumb_bob", rh.D435_PLUMB_BOB), ("rational_polynomial", rh.RATIONAL)])
+def test_a_distorted_camera_is_undistorted_and_described(tmp_path, shots169, model, d):
+    import cv2
+
+    rec = rh.write_recording(tmp_path / "in", shots169, info_kwargs={"d": d, "model": model})
+    rc = main(["bag", str(rec.path), str(tmp_path / "out"), *TOPIC_ARGS, "--local", "--processing-resolution",
+               str(PROCESSING), "--no-progress", "--outputs", ",".join(OUT + ("overlay",)), "--point-color", "overlay"])
+    assert rc == 0
+    # the depth through the undistortion with nearest-neighbour, from the distortion model written out in the test
+    seen, undecided = zip(*(rh.undistorted_depth(sensor, shot.k, d) for sensor, shot in zip(rec.sensor_m, shots169)))
+    assert all(u.mean() < 0.01 for u in undecided)
+    frames = check_output(rec, tmp_path / "out", "16UC1", sensor_m=seen, undecided=undecided, model=model, n_d=len(d))
+    got = rh.read_mcap(tmp_path / "out")
+    for i, (shot, (glass, fused, _)) in enumerate(zip(shots169, frames)):
+        fx, fy, cx, cy = shot.k
+        kk = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+        undistorted = cv2.undistort(shot.rgb, kk, np.array(d))  # what the paper's node feeds its model
+        ov = got["/silica/overlay"][i][2]
+        assert (ov.encoding, ov.height, ov.width, ov.step, rh.stamp_ns(ov)) == ("rgb8", 90, 160, 480,
+                                                                                rec.color_stamps[i])
+        shown = np.frombuffer(bytes(ov.data), np.uint8).reshape(90, 160, 3)
+        assert np.array_equal(shown, rh.tinted(undistorted, glass))
+        pc = got["/silica/points"][i][2]  # coloured from the overlay, packed rgb at offset 12
+        assert [(f.name, f.offset) for f in pc.fields] == [("x", 0), ("y", 4), ("z", 8), ("rgb", 12)]
+        assert pc.point_step == 16 and pc.row_step == 16 * pc.width
+        rows = np.frombuffer(bytes(pc.data), "<f4").reshape(-1, 4)
+        keep = fused > 0
+        assert np.array_equal(rh.unpack_rgb(rows[:, 3]), shown[keep])
+        assert np.array_equal(rows[:, 2], fused[keep].astype(np.float32) / np.float32(1000.0))
+    # the input camera info is copied as it came (distorted): only the outputs' own is undistorted
+    assert list(got[rh.INFO][0][2].d) == list(d)
+
+
+def test_fisheye_is_refused_with_the_reason_and_rectified_images_use_p(tmp_path, shots169, served, capsys):
+    rec = rh.write_recording(tmp_path / "in", shots169, info_kwargs={"d": (0.1, 0.0, 0.0, 0.0),
+                                                                     "model": "equidistant"})
     rc = main(["bag", str(rec.path), str(tmp_path / "out"), *TOPIC_ARGS, "--url", served.url, "--no-progress"])
     out = capsys.readouterr().out
     assert rc == 1
-    assert "failed 2: unsupported_distortion: camera info has plumb_bob distortion with non-zero" in out
+    assert "failed 2: unsupported_distortion: camera info has equidistant distortion with non-zero" in out
     assert "no frame was processed" in out
     # the same recording as rectified images: P is used and every frame goes through
     assert main(["bag", str(rec.path), str(tmp_path / "rect"), *TOPIC_ARGS, "--url", served.url, "--rectified",
@@ -258,7 +302,7 @@ def test_process_bag_refuses_bad_options(tmp_path, shots169, ros_pipeline):
 
 @pytest.mark.parametrize("lag, paired", [(50_000_000, 2), (50_000_001, 0), (-50_000_000, 2), (-50_000_001, 0)])
 def test_bag_pairing_at_both_edges_of_the_slop(tmp_path, shots169, lag, paired):
-    from silica_core.ros.bag import BagJob
+    from silica_protocol.ros.bag import BagJob
 
     rec = rh.write_recording(tmp_path / "in", shots169, depth_lag=lag, period=500_000_000)
     with BagJob(rec.path, tmp_path / "out", BagOptions(rh.COLOR, rh.DEPTH, rh.INFO, slop_s=0.05)) as job:

@@ -192,3 +192,64 @@ def test_header_stamp_arithmetic(ts):
     h = m.Header.of(hdr(ts, 1_700_000_000_123_456_789, "x"))
     assert (h.sec, h.nanosec, h.frame_id, h.ns) == (1_700_000_000, 123_456_789, "x", 1_700_000_000_123_456_789)
     assert abs(h.seconds - 1_700_000_000.123456789) < 1e-6
+
+
+def test_read_frame_undistorts_both_images_and_describes_the_result(ts, shot):
+    import cv2
+
+    from silica_protocol.ros.frames import read_frame
+
+    h = hdr(ts)
+    color = rh.color_message(ts, h, shot.rgb, "rgb8")
+    depth, sensor = rh.depth_message(ts, h, shot.depth_mm, "16UC1")
+    info = rh.camera_info(ts, h, shot.k, (90, 160), d=rh.D435_PLUMB_BOB)
+    frame = read_frame(color, depth, info)
+    fx, fy, cx, cy = shot.k
+    kk = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    assert np.array_equal(frame.rgb, cv2.undistort(shot.rgb, kk, np.array(rh.D435_PLUMB_BOB)))  # bit for bit
+    want, undecided = rh.undistorted_depth(sensor, shot.k, rh.D435_PLUMB_BOB)
+    assert np.array_equal(frame.depth_m[~undecided], want[~undecided], equal_nan=True)
+    assert not np.array_equal(frame.depth_m, sensor, equal_nan=True)  # the coefficients did something
+    assert list(frame.info.d) == [0.0] * 5 and list(frame.info.k) == list(kk.reshape(-1))
+    assert (frame.intrinsics.fx, frame.intrinsics.cx) == (fx, cx)
+    # rectified: nothing is undone, P is used
+    assert np.array_equal(read_frame(color, depth, info, rectified=True).rgb, shot.rgb)
+
+
+def test_undistortion_refuses_what_it_cannot_do(ts, shot):
+    from silica_protocol.ros.undistort import undistortion
+
+    h = hdr(ts)
+    assert undistortion(rh.camera_info(ts, h, shot.k, (90, 160)), (90, 160)) is None  # zero: nothing to undo
+    assert undistortion(rh.camera_info(ts, h, shot.k, (90, 160), d=(0.1,) * 4, model="equidistant"), (90, 160)) is None
+    binned = rh.camera_info(ts, h, shot.k, (90, 160), d=rh.D435_PLUMB_BOB)
+    binned.binning_x = 2
+    with pytest.raises(InputError, match="binned or ROI") as err:
+        undistortion(binned, (90, 160))
+    assert err.value.code == "unsupported_distortion"
+    with pytest.raises(InputError, match="3 plumb_bob coefficients"):
+        undistortion(rh.camera_info(ts, h, shot.k, (90, 160), d=(0.1, 0.0, 0.0)), (90, 160))
+    with pytest.raises(InputError, match="non-finite"):
+        undistortion(rh.camera_info(ts, h, shot.k, (90, 160), d=(np.nan, 0.0, 0.0, 0.0, 0.0)), (90, 160))
+    with pytest.raises(InputError, match="describes a 160x90 image"):
+        undistortion(rh.camera_info(ts, h, shot.k, (90, 160), d=rh.D435_PLUMB_BOB), (180, 320))
+
+
+def test_overlay_rgb8_and_a_coloured_cloud():
+    from silica_protocol.ros.overlay import overlay
+
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, (30, 40, 3), dtype=np.uint8)
+    glass = np.zeros((30, 40), bool)
+    glass[10:14, 0:6] = True
+    assert np.array_equal(overlay(rgb, glass), rh.tinted(rgb, glass))
+    f = m.image_fields(m.Header(1, 2, "cam"), rgb, "rgb8")
+    assert (f["encoding"], f["step"], f["height"], f["width"]) == ("rgb8", 120, 30, 40)
+    with pytest.raises(InputError, match=r"rgb8 image array must be \[H, W, 3\]"):
+        m.image_fields(m.Header(1, 2, "cam"), rgb[..., 0], "rgb8")
+    colors = np.array([[255, 0, 0], [1, 2, 3]], np.uint8)
+    pc = m.pointcloud_fields(m.Header(1, 2, "cam"), np.ones((2, 3)), colors)
+    assert pc["point_step"] == 16 and [x["name"] for x in pc["fields"]] == ["x", "y", "z", "rgb"]
+    rows = pc["data"].view("<f4").reshape(2, 4)
+    assert np.array_equal(rh.unpack_rgb(rows[:, 3]), colors)
+    assert rows[1, 3:].view("<u4")[0] == 0x010203

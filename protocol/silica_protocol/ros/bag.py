@@ -38,6 +38,7 @@ class BagOptions:
     prefix: str = "/silica"
     rectified: bool = False
     point_stride: int = 1
+    point_color: str = "none"
     progress: bool = True
 
 
@@ -290,7 +291,7 @@ def _compute(out: _Output, backend, opts: BagOptions, color, depth, info, t: int
         frame = read_frame(color, depth, info, rectified=opts.rectified)
         res = backend.process(frame)
         msgs = output_messages(frame, res, outputs=opts.outputs, depth_encoding=opts.depth_encoding,
-                               point_stride=opts.point_stride)
+                               point_stride=opts.point_stride, point_color=opts.point_color)
     except SilicaError as exc:
         summary.failed[_reason(exc)] += 1
         return

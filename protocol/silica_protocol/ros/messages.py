@@ -8,10 +8,11 @@ upper-case ``D K R P`` too). What is built comes back as plain dicts of field va
 Depth follows REP 118: ``16UC1`` millimetres with 0 invalid, ``32FC1`` metres with NaN invalid. Arrays in
 metres are float32 with NaN invalid, as everywhere in ``silica_core``.
 
-Camera models honoured: a pinhole ``K`` with no distortion (``plumb_bob`` / ``rational_polynomial`` whose
-coefficients are all zero, or an empty ``D``). Non-zero distortion, ``equidistant`` (fisheye even with zero
-coefficients) and any other model are refused unless the images are rectified (``rectified=True``), in
-which case the projection matrix ``P`` is used and ``D`` does not apply.
+Camera models honoured here: a pinhole ``K`` with no distortion (``plumb_bob`` / ``rational_polynomial`` whose
+coefficients are all zero, or an empty ``D``); non-zero ``plumb_bob`` / ``rational_polynomial`` images are
+undistorted first (:mod:`.undistort`, called by :func:`silica_protocol.ros.frames.read_frame`). ``equidistant``
+(fisheye even with zero coefficients) and any other model are refused unless the images are rectified
+(``rectified=True``), in which case the projection matrix ``P`` is used and ``D`` does not apply.
 """
 
 from __future__ import annotations
@@ -31,8 +32,9 @@ COLOR_ENCODINGS = {"rgb8": (3, (0, 1, 2)), "bgr8": (3, (2, 1, 0)), "rgba8": (4, 
                    "bgra8": (4, (2, 1, 0)), "mono8": (1, (0, 0, 0))}
 #: depth ``Image`` encodings (REP 118) and their dtypes
 DEPTH_ENCODINGS = {"16UC1": np.dtype("uint16"), "32FC1": np.dtype("float32")}
-#: encodings this module writes
-OUTPUT_ENCODINGS = {"mono8": np.dtype("uint8"), **DEPTH_ENCODINGS}
+#: encodings this module writes (and their channels)
+OUTPUT_ENCODINGS = {"mono8": np.dtype("uint8"), "rgb8": np.dtype("uint8"), **DEPTH_ENCODINGS}
+_CHANNELS = {"rgb8": 3}
 #: distortion models that are a plain pinhole when every coefficient is zero
 PINHOLE_MODELS = ("", "plumb_bob", "rational_polynomial")
 #: ``sensor_msgs/PointField`` FLOAT32
@@ -205,8 +207,9 @@ def camera_info_to_intrinsics(info, image_hw: tuple[int, int], *, rectified: boo
         d = np.asarray(_field(info, "d", "D"), dtype=np.float64).reshape(-1)
         if np.any(d != 0):
             raise InputError(f"camera info has {model or 'unnamed'} distortion with non-zero coefficients "
-                             f"{[round(float(x), 6) for x in d]}: the image is not a pinhole image, so the point "
-                             "cloud would be wrong. Use rectified images and their P (--rectified)",
+                             f"{[round(float(x), 6) for x in d]}: the image is not a pinhole image and only "
+                             "plumb_bob and rational_polynomial are undistorted here. Use rectified images and their "
+                             "P (--rectified)",
                              code="unsupported_distortion")
         if model not in PINHOLE_MODELS:
             raise InputError(f"camera info distortion model {model!r} is not a pinhole (only plumb_bob / "
@@ -232,18 +235,21 @@ def camera_info_to_intrinsics(info, image_hw: tuple[int, int], *, rectified: boo
 
 
 def image_fields(header: Header, array: np.ndarray, encoding: str) -> dict:
-    """A 2-D array -> ``Image`` fields in ``encoding`` (``mono8``, ``16UC1`` or ``32FC1``), little-endian, no padding."""
+    """An array -> ``Image`` fields in ``encoding`` (``mono8``, ``16UC1``, ``32FC1``: [H, W]; ``rgb8``:
+    [H, W, 3]), little-endian, no padding."""
     if encoding not in OUTPUT_ENCODINGS:
         raise InputError(f"cannot write encoding {encoding!r}; one of {', '.join(OUTPUT_ENCODINGS)}",
                          code="bad_encoding")
     a = np.asarray(array)
-    if a.ndim != 2:
-        raise InputError(f"image array must be 2-D [H, W], got shape {a.shape}", code="bad_image")
+    channels = _CHANNELS.get(encoding, 1)
+    if a.ndim != (3 if channels > 1 else 2) or (channels > 1 and a.shape[2] != channels):
+        want = f"[H, W, {channels}]" if channels > 1 else "2-D [H, W]"
+        raise InputError(f"{encoding} image array must be {want}, got shape {a.shape}", code="bad_image")
     dt = OUTPUT_ENCODINGS[encoding].newbyteorder("<")
     data = np.ascontiguousarray(a, dtype=dt).view(np.uint8).reshape(-1)
-    h, w = a.shape
+    h, w = a.shape[:2]
     return {"header": header, "height": h, "width": w, "encoding": encoding, "is_bigendian": 0,
-            "step": w * dt.itemsize, "data": data}
+            "step": w * channels * dt.itemsize, "data": data}
 
 
 def mask_fields(header: Header, mask: np.ndarray) -> dict:
@@ -275,15 +281,28 @@ def depth_fields(header: Header, metres: np.ndarray, encoding: str) -> dict:
     return image_fields(header, encode_depth(metres, encoding), encoding)
 
 
-def pointcloud_fields(header: Header, points: np.ndarray) -> dict:
-    """``[N, 3]`` points -> an unorganised ``PointCloud2`` (x y z float32, point_step 12, dense)."""
+def pack_rgb(colors: np.ndarray) -> np.ndarray:
+    """``[N, 3]`` uint8 RGB -> PCL's packed ``rgb`` float32: the bits of ``0x00RRGGBB`` (what RViz and PCL read)."""
+    c = np.asarray(colors, dtype=np.uint32)
+    return ((c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]).astype("<u4").view("<f4")
+
+
+def pointcloud_fields(header: Header, points: np.ndarray, colors: Optional[np.ndarray] = None) -> dict:
+    """``[N, 3]`` points -> an unorganised ``PointCloud2``: x y z float32 (point_step 12, dense), and with
+    ``colors`` (``[N, 3]`` uint8 RGB) a packed ``rgb`` float32 field at offset 12 (point_step 16)."""
     p = np.asarray(points, dtype="<f4")
     if p.ndim != 2 or p.shape[1] != 3:
         raise InputError(f"points must be [N, 3], got {p.shape}", code="bad_points")
     n = len(p)
-    fields = [{"name": name, "offset": 4 * i, "datatype": FLOAT32, "count": 1} for i, name in enumerate("xyz")]
-    return {"header": header, "height": 1, "width": n, "fields": fields, "is_bigendian": False, "point_step": 12,
-            "row_step": 12 * n, "data": np.ascontiguousarray(p).view(np.uint8).reshape(-1), "is_dense": True}
+    names = "xyz" if colors is None else ("x", "y", "z", "rgb")
+    if colors is not None:
+        if np.shape(colors) != (n, 3):
+            raise InputError(f"colors must be [N, 3] for {n} points, got {np.shape(colors)}", code="bad_points")
+        p = np.concatenate([p, pack_rgb(colors)[:, None]], axis=1)
+    step = 4 * len(names)
+    fields = [{"name": name, "offset": 4 * i, "datatype": FLOAT32, "count": 1} for i, name in enumerate(names)]
+    return {"header": header, "height": 1, "width": n, "fields": fields, "is_bigendian": False, "point_step": step,
+            "row_step": step * n, "data": np.ascontiguousarray(p).view(np.uint8).reshape(-1), "is_dense": True}
 
 
 def camera_info_fields(header: Header, info) -> dict:
