@@ -35,15 +35,19 @@ class LiveBridge:
                  outputs: Iterable[str] = fr.OUTPUTS, depth_encoding: Optional[str] = None, rectified: bool = False,
                  point_stride: int = 1, image_encoding: str = "jpeg", deadline_ms: Optional[float] = None,
                  fusion: Optional[str] = None, clock: Callable[[], float] = time.time, max_age_s: float = 1.0,
-                 window: int = 50, connect_timeout: float = 5.0):
+                 window: int = 50, connect_timeout: float = 5.0, point_color: str = "none",
+                 stream_options: Optional[dict] = None):
         self.url, self.api_key, self.publish, self.clock = url, api_key, publish, clock
         self.outputs = fr.check_outputs(outputs)
         self.depth_encoding, self.rectified, self.point_stride = depth_encoding, rectified, point_stride
+        self.point_color = fr.check_point_color(point_color)
         self.max_age_s = max_age_s
         self._config = dict(outputs=fr.service_outputs(self.outputs), fusion=fusion, image_encoding=image_encoding,
                             deadline_ms=deadline_ms or None, depth_units="m", depth_encoding="npy",
                             connect_timeout=connect_timeout,
                             formats={k: "f32.zst" for k in fr.service_outputs(self.outputs) if k.endswith("_depth")})
+        self._config.update(stream_options or {})  # the SDK stream's own options (the uplink, ...)
+        self.service_model: dict = {}  # the service's /v1/info model facts, once connected
         self._frames: dict = {}
         self._seq = itertools.count()
         self._lock = threading.Lock()
@@ -68,6 +72,10 @@ class LiveBridge:
             self._client.close()
             self._stream = None
             raise
+        try:
+            self.service_model = self._client.info().get("model") or {}
+        except Exception:  # an older or locked-down service: the stream works without it
+            self.service_model = {}
 
     def try_start(self) -> bool:
         """:meth:`start` unless started; False (the reason in ``last_error``) when the service cannot be reached."""
@@ -118,9 +126,12 @@ class LiveBridge:
         if ev.kind != "result" or frame is None:
             return
         msgs = fr.output_messages(frame, fr.outputs_from_result(ev.result), outputs=self.outputs,
-                               depth_encoding=self.depth_encoding, point_stride=self.point_stride)
-        for name, fields in msgs.items():
-            self.publish(name, fields)
+                                  depth_encoding=self.depth_encoding, point_stride=self.point_stride,
+                                  point_color=self.point_color)
+        # the small camera info before the images: over DDS a small sample sent right after large ones is the
+        # one a receive buffer full of their fragments drops, and it waits for the writer's next heartbeat
+        for name in sorted(msgs, key=lambda n: n != "camera_info"):
+            self.publish(name, msgs[name])
         age = self.clock() - frame.header.seconds
         with self._lock:
             self.counts["published"] += 1
