@@ -12,11 +12,13 @@
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
-  <exec_depend>message_filters</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-opencv</exec_depend>
+  <!-- paper.launch.py starts realsense2_camera and rviz2 when asked (camera:=true, rviz:=true) -->
   <!-- the SILICA SDK and silica_protocol.ros are pip packages, not rosdep keys: see docs/ros2.md -->
 
   <export>

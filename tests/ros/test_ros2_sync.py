@@ -90,3 +90,34 @@ def test_bad_settings_are_refused():
     for args, match in [((1, 0.1, 2), "two topics"), ((2, -0.1, 2), "slop"), ((2, 0.1, 0), "queue_size")]:
         with pytest.raises(ValueError, match=match):
             ApproximateTime(*args, on_set=print)
+
+
+def test_the_handoff_never_waits_and_the_worker_gets_the_newest():
+    import threading
+
+    from silica_ros.handoff import LatestHandoff
+
+    gate, done, got = threading.Event(), threading.Event(), []
+
+    def work(item):
+        gate.wait(5)
+        got.append(item)
+        if item == "boom":
+            raise RuntimeError("bad triple")
+        if item == 3:
+            done.set()
+
+    h = LatestHandoff(work)
+    h.put(0)  # taken by the worker, which then waits on the gate
+    while h.counts["taken"] < 1:
+        pass
+    for i in (1, 2, 3):  # put() returns at once; 1 and 2 are replaced by 3 before the worker is free
+        h.put(i)
+    gate.set()
+    assert done.wait(5)
+    assert got == [0, 3] and h.counts == {"taken": 2, "replaced": 2, "failed": 0}
+    h.put("boom")  # a failing item is counted and the worker goes on
+    while h.counts["failed"] < 1:
+        pass
+    assert "RuntimeError: bad triple" in h.last_error
+    h.close()
