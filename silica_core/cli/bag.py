@@ -11,7 +11,7 @@ from silica_core.cli.model_args import add_model_arguments
 
 
 def configure(p):
-    from silica_protocol.ros.bag import COPY_MODES, DEFAULT_SLOP_S
+    from silica_protocol.ros.bag import COPY_MODES, DEFAULT_ROS_DISTRO, DEFAULT_SLOP_S, ROS_DISTROS
     from silica_protocol.ros.frames import OUTPUT_TYPES, OUTPUTS, POINT_COLORS
 
     p.add_argument("input", metavar="IN", help="rosbag2 directory (sqlite3 or MCAP), .mcap file, or ROS 1 .bag")
@@ -33,6 +33,9 @@ def configure(p):
     p.add_argument("--copy", choices=COPY_MODES, default="inputs",
                    help="input topics copied to OUT: the three inputs (default), all, or none")
     p.add_argument("--prefix", default="/silica", help="namespace of the output topics (default /silica)")
+    p.add_argument("--ros-distro", choices=ROS_DISTROS, default=DEFAULT_ROS_DISTRO,
+                   help="the ros2 bag that reads OUT: humble (default; rosbag2 metadata version 5, which Jazzy and "
+                        "Kilted read too) or jazzy / kilted (version 9)")
     p.add_argument("--rectified", action="store_true",
                    help="images are rectified: use CameraInfo P instead of K (distortion then does not apply)")
     p.add_argument("--point-stride", type=int, default=1, help="keep every N-th row and column in the point cloud")
@@ -57,7 +60,19 @@ def _backend(args, outputs):
     from silica_core.cli.model_args import load_pipeline
     from silica_core.local_backend import LocalBackend
 
+    if args.no_progress:
+        _quiet_loading()
     return LocalBackend(load_pipeline(args), fusion=args.fusion)
+
+
+def _quiet_loading() -> None:
+    """No loading bars from the libraries the model loads with (transformers' "Loading weights", diffusers')."""
+    os.environ["HF_HUB_DISABLE_PROGRESS_BARS"] = "1"
+    for name in ("transformers", "diffusers"):
+        try:
+            __import__(f"{name}.utils.logging", fromlist=["disable_progress_bar"]).disable_progress_bar()
+        except ImportError:
+            pass
 
 
 def run(args) -> int:
@@ -71,7 +86,7 @@ def run(args) -> int:
     opts = BagOptions(args.color, args.depth, args.info, slop_s=args.slop, outputs=outputs,
                       depth_encoding=None if args.depth_encoding == "input" else args.depth_encoding,
                       copy=args.copy, prefix=args.prefix, rectified=args.rectified, point_stride=args.point_stride,
-                      point_color=args.point_color, progress=not args.no_progress)
+                      point_color=args.point_color, progress=not args.no_progress, ros_distro=args.ros_distro)
     with BagJob(args.input, args.output, opts) as job:  # the input is checked before a model loads
         with _backend(args, outputs) as backend:
             print(f"silica bag: {args.input} -> {args.output} with the {backend.describe()}")
@@ -81,6 +96,9 @@ def run(args) -> int:
     if args.summary:
         Path(args.summary).write_text(json.dumps(summary.to_dict(), indent=2) + "\n")
     if summary.processed == 0:
-        print("silica bag: no frame was processed")
+        print(f"silica bag: no frame was processed; {args.output} was not written")
         return 1
+    if summary.failed:
+        print(f"silica bag: {args.output} is partial: {sum(summary.failed.values())} of {summary.paired} paired frames "
+              "failed (custom_data silica.partial in its metadata)")
     return 1 if summary.failed else 0

@@ -118,6 +118,15 @@ def _header(ts, ns: int, frame_id: str, ros1: bool):
     return t["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
 
 
+def _tf(ts, ns: int, parent: str, child: str, ros1: bool):
+    t = ts.types
+    tr = t["geometry_msgs/msg/Transform"](translation=t["geometry_msgs/msg/Vector3"](x=0.1, y=0.0, z=0.0),
+                                          rotation=t["geometry_msgs/msg/Quaternion"](x=-0.5, y=0.5, z=-0.5, w=0.5))
+    stamped = t["geometry_msgs/msg/TransformStamped"](header=_header(ts, ns, parent, ros1), child_frame_id=child,
+                                                      transform=tr)
+    return t["tf2_msgs/msg/TFMessage"](transforms=[stamped])
+
+
 def _image(ts, hdr, arr: np.ndarray, encoding: str, *, pad: int = 0, bigendian: bool = False):
     h, w = arr.shape[:2]
     a = np.ascontiguousarray(arr.astype(arr.dtype.newbyteorder(">" if bigendian else "<")))
@@ -176,12 +185,13 @@ def camera_info(ts, hdr, k: tuple, hw: tuple, *, ros1: bool = False, d=(0.0, 0.0
 def write_recording(path: Path, shots: list, *, storage: str = "mcap", color: str = "rgb8", depth: str = "16UC1",
                     ros1: bool = False, t0: int = 1_700_000_000 * 10**9, period: int = 100_000_000,
                     depth_lag: int = 3_000_000, unpaired: bool = False, chatter: bool = False,
-                    info_messages: bool = True, info_kwargs: dict | None = None, corrupt: bool = False) -> Recording:
+                    info_messages: bool = True, info_kwargs: dict | None = None, corrupt: bool = False,
+                    tf: bool = False) -> Recording:
     """Write ``shots`` as a recording: colour, registered depth (``depth_lag`` ns later) and camera info.
 
     ``unpaired`` adds a colour frame with no depth near it and a depth frame with no colour near it;
     ``chatter`` adds a ``/chatter`` std_msgs/String topic (for ``--copy all``); ``corrupt`` a truncated
-    colour message.
+    colour message; ``tf`` a ``/tf_static`` (camera_link -> optical frame) and a ``/tf`` message per frame.
     """
     ts = _typestore(ros1)
     serialize = ts.serialize_ros1 if ros1 else ts.serialize_cdr
@@ -203,6 +213,10 @@ def write_recording(path: Path, shots: list, *, storage: str = "mcap", color: st
         ic = writer.add_connection(INFO, "sensor_msgs/msg/CameraInfo", typestore=ts)
         if chatter:
             sc = writer.add_connection("/chatter", "std_msgs/msg/String", typestore=ts)
+        if tf:
+            tfs = writer.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=ts)
+            tfc = writer.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=ts)
+            writer.write(tfs, t0, serialize(_tf(ts, t0, "camera_link", OPTICAL, ros1), "tf2_msgs/msg/TFMessage"))
         for i, stamp in plan:
             s = shots[i]
             hdr = _header(ts, stamp, OPTICAL, ros1)
@@ -212,6 +226,8 @@ def write_recording(path: Path, shots: list, *, storage: str = "mcap", color: st
             if info_messages:
                 info = camera_info(ts, hdr, s.k, s.depth_mm.shape, ros1=ros1, **(info_kwargs or {}))
                 writer.write(ic, stamp + 1_000_000, serialize(info, "sensor_msgs/msg/CameraInfo"))
+            if tf:
+                writer.write(tfc, stamp, serialize(_tf(ts, stamp, "odom", "camera_link", ros1), "tf2_msgs/msg/TFMessage"))
             if chatter:
                 writer.write(sc, stamp + 2_000_000, serialize(ts.types["std_msgs/msg/String"](data=f"frame {i}"),
                                                               "std_msgs/msg/String"))

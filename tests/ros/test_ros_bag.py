@@ -14,6 +14,7 @@ import sys
 import numpy as np
 import pytest
 import ros_helpers as rh
+import yaml
 from ros_helpers import PROCESSING
 
 from silica_client.ros.backend import ServiceBackend
@@ -54,7 +55,7 @@ def to_metres(raw: np.ndarray, encoding: str) -> np.ndarray:
 
 
 def check_output(rec: rh.Recording, out_dir, encoding: str, *, copied=(rh.COLOR, rh.DEPTH, rh.INFO), sensor_m=None,
-                 model: str = "plumb_bob", n_d: int = 5, undecided=None) -> list:
+                 model: str = "plumb_bob", n_d: int = 5, undecided=None, glass_needed: bool = True) -> list:
     """Check every output message of a run against the recording; returns (mask, fused raw, number of glass
     pixels given model depth) per frame. ``sensor_m``: the sensor depth as the outputs see it (undistorted),
     per frame, with ``undecided`` pixels (nearest source too close to call) left out of the comparison."""
@@ -122,7 +123,7 @@ def check_output(rec: rh.Recording, out_dir, encoding: str, *, copied=(rh.COLOR,
         assert list(info.r) == [1, 0, 0, 0, 1, 0, 0, 0, 1] and list(info.p) == [fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0]
         repaired = int((fused[glass] > 0).sum()) if encoding == "16UC1" else int(np.isfinite(fused[glass]).sum())
         frames.append((glass, fused, repaired))
-    assert glass_seen and clear_seen, "the model found no glass, or only glass: these checks would be vacuous"
+    assert glass_seen and clear_seen or not glass_needed, "no glass, or only glass: these checks would be vacuous"
     for topic in copied:  # copied through: every message, same bag times and stamps
         times = [t for t, _, _ in got[topic]]
         assert times == sorted(times) and len(times) >= n
@@ -252,7 +253,8 @@ def test_fisheye_is_refused_with_the_reason_and_rectified_images_use_p(tmp_path,
     out = capsys.readouterr().out
     assert rc == 1
     assert "failed 2: unsupported_distortion: camera info has equidistant distortion with non-zero" in out
-    assert "no frame was processed" in out
+    assert "no frame was processed" in out and "wrote nothing" in out
+    assert not (tmp_path / "out").exists()  # no output bag of copied inputs only
     # the same recording as rectified images: P is used and every frame goes through
     assert main(["bag", str(rec.path), str(tmp_path / "rect"), *TOPIC_ARGS, "--url", served.url, "--rectified",
                  "--no-progress"]) == 0
@@ -269,8 +271,9 @@ def test_bad_inputs_are_refused_before_any_model_or_stream(tmp_path, shots169, c
     e = err(rec.path, tmp_path / "o1", "--color", "/camera/rgb", "--depth", rh.DEPTH, "--info", rh.INFO)
     assert "colour topic '/camera/rgb' is not in the bag; it has /camera/aligned_depth_to_color/image_raw " \
            "(sensor_msgs/msg/Image)" in e
-    e = err(rec.path, tmp_path / "o2", "--color", rh.COLOR, "--depth", rh.DEPTH, "--info", rh.COLOR)
-    assert "camera info topic /camera/color/image_raw is sensor_msgs/msg/Image, expected sensor_msgs/msg/CameraInfo" in e
+    e = err(rec.path, tmp_path / "o2", "--color", rh.INFO, "--depth", rh.DEPTH, "--info", rh.COLOR)
+    assert "colour topic /camera/color/camera_info is sensor_msgs/msg/CameraInfo, expected sensor_msgs/msg/Image or " \
+           "sensor_msgs/msg/CompressedImage" in e
     no_info = rh.write_recording(tmp_path / "noinfo", shots169[:1], info_messages=False)
     e = err(no_info.path, tmp_path / "o3", *TOPIC_ARGS)
     assert "camera info topic /camera/color/camera_info has no messages" in e
@@ -308,3 +311,75 @@ def test_bag_pairing_at_both_edges_of_the_slop(tmp_path, shots169, lag, paired):
     with BagJob(rec.path, tmp_path / "out", BagOptions(rh.COLOR, rh.DEPTH, rh.INFO, slop_s=0.05)) as job:
         s = job.summary
     assert (s.paired, s.unused_depth, sum(s.skipped.values())) == (paired, 2 - paired, 2 - paired)
+
+
+def test_colour_depth_and_info_must_be_three_topics(tmp_path, shots169, capsys):
+    rec = rh.write_recording(tmp_path / "in", shots169[:1])
+    for args in (["--color", rh.COLOR, "--depth", rh.COLOR, "--info", rh.INFO],
+                 ["--color", rh.COLOR, "--depth", rh.DEPTH, "--info", rh.DEPTH]):
+        assert main(["bag", str(rec.path), str(tmp_path / "out"), *args, "--local", "--no-progress"]) == 1
+        err = capsys.readouterr().err
+        assert "name the same topic" in err and "three topics" in err
+        assert not (tmp_path / "out").exists()  # refused before anything was written: a rerun is not output_exists
+
+
+def test_a_partial_run_is_marked_and_reported(tmp_path, shared_data, capsys):
+    good = rh.cleargrasp(shared_data, "130")
+    unregistered = rh.Shot(good.rgb, rh.tum(shared_data).depth_mm, good.k)  # 160x120 depth for a 160x90 image
+    rec = rh.write_recording(tmp_path / "in", [good, unregistered])
+    rc = main(["bag", str(rec.path), str(tmp_path / "out"), *TOPIC_ARGS, "--local", "--processing-resolution",
+               str(PROCESSING), "--no-progress"])
+    out = capsys.readouterr().out
+    assert rc == 1 and "1 processed, 1 failed" in out and "failed 1: shape_mismatch" in out
+    assert "is partial: 1 of 2 paired frames failed" in out
+    meta = yaml.safe_load((tmp_path / "out" / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["custom_data"]["silica.partial"] == "1 of 2 paired frames failed"
+    assert json.loads(meta["custom_data"]["silica.summary"])["failed"] == {out.split("failed 1: ")[1].split("\n")[0]: 1}
+
+
+def test_transforms_are_copied_with_the_inputs(tmp_path, shots169, ros_pipeline):
+    rec = rh.write_recording(tmp_path / "in", shots169, tf=True, chatter=True)
+    s = process_bag(rec.path, tmp_path / "out", LocalBackend(ros_pipeline), BagOptions(rh.COLOR, rh.DEPTH, rh.INFO,
+                                                                                       progress=False))
+    got = rh.read_mcap(tmp_path / "out")
+    assert s.copied["/tf_static"] == 1 and s.copied["/tf"] == 2 and "/chatter" not in got
+    static = got["/tf_static"][0][2].transforms[0]
+    assert (static.header.frame_id, static.child_frame_id) == ("camera_link", rh.OPTICAL)
+    assert got["/tf"][0][1] == "tf2_msgs/msg/TFMessage"
+    s = process_bag(rec.path, tmp_path / "none", LocalBackend(ros_pipeline), BagOptions(
+        rh.COLOR, rh.DEPTH, rh.INFO, copy="none", progress=False))
+    assert "/tf" not in rh.read_mcap(tmp_path / "none")
+
+
+@pytest.mark.parametrize("distro, version", [(None, 5), ("humble", 5), ("jazzy", 9), ("kilted", 9)])
+def test_the_output_metadata_is_what_the_chosen_distro_reads(tmp_path, shots169, ros_pipeline, distro, version):
+    from rosbags.highlevel import AnyReader
+
+    rec = rh.write_recording(tmp_path / "in", shots169[:1])
+    opts = BagOptions(rh.COLOR, rh.DEPTH, rh.INFO, progress=False, **({"ros_distro": distro} if distro else {}))
+    process_bag(rec.path, tmp_path / "out", LocalBackend(ros_pipeline), opts)
+    meta = yaml.safe_load((tmp_path / "out" / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["version"] == version and meta["storage_identifier"] == "mcap"
+    assert meta["relative_file_paths"] == ["out.mcap"] and meta["files"][0]["path"] == "out.mcap"
+    for t in meta["topics_with_message_count"]:
+        qos = t["topic_metadata"]["offered_qos_profiles"]
+        if version == 5:  # as Humble writes it: a YAML string of numeric policies, no type hashes
+            assert isinstance(qos, str) and "type_description_hash" not in t["topic_metadata"]
+            assert "ros_distro" not in meta
+            for profile in yaml.safe_load(qos) or []:
+                assert all(isinstance(profile[k], int) for k in ("history", "reliability", "durability"))
+        else:  # Jazzy's: a list of profiles with named policies
+            assert isinstance(qos, list)
+    with AnyReader([tmp_path / "out"]) as reader:  # and an independent reader takes it
+        assert {c.topic for c in reader.connections} >= {"/silica/fused_depth", rh.COLOR}
+        assert sum(1 for _ in reader.messages()) == meta["message_count"]
+    check_output(rec, tmp_path / "out", "16UC1", glass_needed=False)
+
+
+def test_local_with_no_progress_prints_no_loading_bar(tmp_path, shots169, capsys):
+    rec = rh.write_recording(tmp_path / "in", shots169[:1])
+    assert main(["bag", str(rec.path), str(tmp_path / "out"), *TOPIC_ARGS, "--local", "--processing-resolution",
+                 str(PROCESSING), "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    assert "Loading" not in captured.err and "it/s" not in captured.err, captured.err
+    assert "1 paired, 0 skipped, 1 processed, 0 failed" in captured.out

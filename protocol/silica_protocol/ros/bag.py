@@ -8,6 +8,7 @@ and computes each pair as soon as both halves have been read (memory stays a few
 from __future__ import annotations
 
 import json
+import shutil
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +21,12 @@ from silica_protocol.ros.pairing import nearest, pair_by_stamp
 
 DEFAULT_SLOP_S = 0.05
 COPY_MODES = ("inputs", "all", "none")
+#: copied with the inputs (``--copy inputs``): the frame tree RViz and Foxglove need
+TRANSFORM_TOPICS = ("/tf", "/tf_static")
+#: the rosbag2 metadata each distro's ``ros2 bag`` reads; Jazzy and Kilted also read Humble's (version 5), Humble
+#: none newer (its parser expects the QoS profiles as a string: rosbag2 #1895, rqt_bag #146)
+ROS_DISTROS = {"humble": 5, "jazzy": 9, "kilted": 9}
+DEFAULT_ROS_DISTRO = "humble"
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 
@@ -40,6 +47,7 @@ class BagOptions:
     point_stride: int = 1
     point_color: str = "none"
     progress: bool = True
+    ros_distro: str = DEFAULT_ROS_DISTRO
 
 
 @dataclass
@@ -73,7 +81,7 @@ class Summary:
         if self.unused_depth:
             out.append(f"  depth frames left unpaired: {self.unused_depth}")
         out += [f"  not copied: {t}: {r}" for t, r in self.not_copied.items()]
-        out.append("  wrote " + ", ".join(f"{t} {n}" for t, n in sorted(self.written.items())))
+        out.append("  wrote " + (", ".join(f"{t} {n}" for t, n in sorted(self.written.items())) or "nothing"))
         out.append("  copied " + (", ".join(f"{t} {n}" for t, n in sorted(self.copied.items())) or "nothing"))
         return out
 
@@ -191,6 +199,14 @@ class BagJob:
         self.src, self.dst, self.opts = Path(src), Path(dst), opts
         if opts.copy not in COPY_MODES:
             raise InputError(f"copy must be one of {', '.join(COPY_MODES)}", code="bad_parameter")
+        if opts.ros_distro not in ROS_DISTROS:
+            raise InputError(f"ros distro must be one of {', '.join(ROS_DISTROS)}, not {opts.ros_distro!r}",
+                             code="bad_parameter")
+        roles = {"--color": opts.color, "--depth": opts.depth, "--info": opts.info}
+        same = [r for r, t in roles.items() if list(roles.values()).count(t) > 1]
+        if same:
+            raise InputError(f"{' and '.join(same)} name the same topic {roles[same[0]]!r}: colour, depth and camera "
+                             "info are three topics", code="bad_parameter")
         if not opts.slop_s >= 0:
             raise InputError(f"slop must be >= 0 seconds, got {opts.slop_s}", code="bad_parameter")
         if not self.src.exists():
@@ -247,15 +263,35 @@ class BagJob:
         self.is_color = {k for k, _, _ in color}
 
     def run(self, backend) -> Summary:
-        """Pass 2: copy, compute every pair with ``backend`` (entered), write ``dst``; returns the counts."""
+        """Pass 2: copy, compute every pair with ``backend`` (entered), write ``dst``; returns the counts.
+
+        When no frame could be processed, ``dst`` is not left behind; when some failed, its metadata says so
+        (``custom_data: silica.partial``). An error on the way removes what was written."""
         opts, reader, summary = self.opts, self.reader, self.summary
         info_stamps = [s for _, s, _ in self.infos]
         wanted = self.color_c + self.depth_c
-        copied = {"inputs": wanted + self.info_c, "all": list(reader.connections), "none": []}[opts.copy]
+        transforms = [c for c in reader.connections if c.topic in TRANSFORM_TOPICS]
+        copied = {"inputs": wanted + self.info_c + transforms, "all": list(reader.connections), "none": []}[opts.copy]
         reads = list({id(c): c for c in copied + wanted}.values())
         copy_ids = {id(c) for c in copied}
+        try:
+            self._write(backend, reads, copy_ids, info_stamps)
+        except BaseException:
+            shutil.rmtree(self.dst, ignore_errors=True)  # never a bag without its metadata left behind
+            raise
+        if summary.processed == 0:  # nothing of this run's own: no output bag
+            shutil.rmtree(self.dst, ignore_errors=True)
+            summary.written.clear()
+            summary.copied.clear()
+        elif opts.ros_distro == "humble":
+            _humble_metadata(self.dst / "metadata.yaml")
+        return summary
+
+    def _write(self, backend, reads, copy_ids, info_stamps) -> None:
+        opts, reader, summary = self.opts, self.reader, self.summary
+        version = 8 if opts.ros_distro == "humble" else ROS_DISTROS[opts.ros_distro]  # 8: QoS as Humble writes it
         with _progress(summary.paired, opts.progress) as bar, \
-                self._Writer(self.dst, version=9, storage_plugin=self._StoragePlugin.MCAP) as writer:
+                self._Writer(self.dst, version=version, storage_plugin=self._StoragePlugin.MCAP) as writer:
             out = _Output(writer, self.ts, reader, summary, {_topic(opts, n) for n in opts.outputs})
             keys, pending = _Keys(), {}
             for conn, t, raw in reader.messages(connections=reads):
@@ -272,8 +308,27 @@ class BagJob:
                 info = self.infos[nearest(info_stamps, m.Header.of(color_msg.header).ns)][2]
                 _compute(out, backend, opts, color_msg, depth_msg, info, ck[1], summary)
                 bar.update(1)
+            if summary.failed:  # marked: some paired frames have no outputs
+                writer.set_custom_data("silica.partial", f"{sum(summary.failed.values())} of {summary.paired} paired "
+                                                         "frames failed")
             writer.set_custom_data("silica.summary", json.dumps(summary.to_dict()))
-        return summary
+
+
+def _humble_metadata(path: Path) -> None:
+    """Rewrite a version 8 metadata.yaml as the version 5 Humble's rosbag2 writes and reads (QoS profiles as a
+    string already; no type hashes or distro name); Jazzy and Kilted read version 5 too."""
+    from ruamel.yaml import YAML
+
+    yaml = YAML(typ="safe")
+    yaml.default_flow_style = False
+    doc = yaml.load(path.read_text())
+    info = doc["rosbag2_bagfile_information"]
+    info["version"] = 5
+    info.pop("ros_distro", None)
+    for t in info["topics_with_message_count"]:
+        t["topic_metadata"].pop("type_description_hash", None)
+    with path.open("w") as f:
+        yaml.dump(doc, f)
 
 
 def process_bag(src, dst, backend, opts: BagOptions) -> Summary:
