@@ -32,13 +32,37 @@ CHOICES = [
      {"input_qos.reliability": "best_effort", "input_qos.depth": 5}, SENSOR_DATA),
     ("inputs reliable depth 1; camera reliable 10", {"input_qos.depth": 1}, RELIABLE10),
     ("inputs reliable depth 5; camera reliable 10", {"input_qos.depth": 5}, RELIABLE10),
-    ("inputs reliable depth 10, queue_size 5 (the defaults); camera reliable 10", {}, RELIABLE10),
+    ("inputs reliable depth 10, queue_size 10, outputs reliable depth 10 (the defaults); camera reliable 10", {},
+     RELIABLE10),
+    ("the defaults, but queue_size 5", {"queue_size": 5}, RELIABLE10),
+    ("the defaults, but outputs reliable depth 5", {"output_qos.depth": 5}, RELIABLE10),
     ("the defaults, but queue_size 2 (the paper's node's); camera reliable 10", {"queue_size": 2}, RELIABLE10),
     ("the defaults, but outputs best_effort depth 5", {"output_qos.reliability": "best_effort"}, RELIABLE10),
     ("inputs reliable; camera best_effort 5: incompatible, nothing arrives", {}, SENSOR_DATA),
 ]
 OUTPUTS = {"glass_mask": "Image", "fused_depth": "Image", "aligned_depth": "Image", "points": "PointCloud2",
            "camera_info": "CameraInfo"}
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.0f}"
+
+
+def table(doc: dict) -> str:
+    """The Markdown table of ``doc`` (docs/ros2.md shows exactly this): each run's shares in %."""
+    lines = ["| choice | camera publishes | colour taken | depth taken | camera info taken | triples paired | "
+             "results | each output delivered |", "|---|---|---|---|---|---|---|---|"]
+    for r in doc["rows"]:
+        cam = f"{r['camera_qos']['reliability']} {r['camera_qos']['depth']}"
+        if "error" in r:
+            what = "incompatible QoS: nothing taken" if r.get("incompatible_qos") else "nothing paired: " + r["error"]
+            lines.append(f"| {r['choice'].split(';')[0]} | {cam} | {what} | | | | | |")
+            continue
+        outs = r["output_share"].values()
+        lines.append(f"| {r['choice'].split(';')[0]} | {cam} | {_pct(r['color_in_share'])} | {_pct(r['depth_in_share'])} "
+                     f"| {_pct(r['info_in_share'])} | {_pct(r['synced_share'])} | {r['results']} | "
+                     f"{_pct(min(outs))}-{_pct(max(outs))} |")
+    return "\n".join(lines)
 
 
 def main() -> None:
@@ -55,6 +79,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--count", type=int, default=45)
+    ap.add_argument("--repeat", type=int, default=2, help="runs of each choice (the load here varies)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "ros2_qos.json"))
     args = ap.parse_args()
 
@@ -70,7 +95,7 @@ def main() -> None:
         topics = {"color": f"{ns}/camera/color/image_raw", "depth": f"{ns}/camera/aligned_depth_to_color/image_raw",
                   "info": f"{ns}/camera/color/camera_info"}
         outputs = {n: (f"{ns}/silica/{n}", kind) for n, kind in OUTPUTS.items()}
-        for label, extra, camera_qos in CHOICES:
+        for label, extra, camera_qos in [c for c in CHOICES for _ in range(args.repeat)]:
             run = tmp / f"run{len(rows)}"
             run.mkdir()
             params = {"url": served.url, "color_topic": topics["color"], "depth_topic": topics["depth"],
@@ -83,12 +108,13 @@ def main() -> None:
             row = {"choice": label, "node_parameters": extra, "camera_qos": camera_qos, "published": args.count}
             with t.node(ros_env, run / "node.log", "--params-file", str(run / "params.yaml")):
                 try:
+                    (run / "camera").mkdir()
                     s = t.camera(ros_env, run, frames, topics=topics, outputs=outputs, hardware_id=served.url,
                                  camera_qos=camera_qos, output_qos=out_qos, keep=0, count=args.count,
                                  ready_timeout_s=20.0)
                 except (AssertionError, pytest.fail.Exception) as exc:  # nothing arrived: the camera never warmed up
-                    lines = [x for x in str(exc).splitlines() if "not ready" in x or "never received" in x]
-                    row.update(error=(lines or str(exc).splitlines())[-1][:300])
+                    why = run / "camera" / "failed.txt"
+                    row.update(error=why.read_text().strip()[:300] if why.exists() else str(exc).splitlines()[-1][:300])
                     s = None
             if s is not None:
                 v, b = s["diagnostics"][-1]["values"], s["baseline"]["values"]
@@ -97,8 +123,8 @@ def main() -> None:
                 row.update(rate_hz=round(s["rate_hz"], 2), **{f"{k}_share": round(n[k] / args.count, 3)
                                                               for k in ("color_in", "depth_in", "info_in", "synced")},
                            results=n["published"],
-                           output_share={k: round(len(a) / len(results), 3) for k, a in s["arrivals"].items()},
-                           incompatible_qos="incompatible QoS" in (run / "node.log").read_text())
+                           output_share={k: round(len(a) / len(results), 3) for k, a in s["arrivals"].items()})
+            row["incompatible_qos"] = "incompatible QoS" in (run / "node.log").read_text()
             row["wall_s"] = round(time.monotonic() - t0, 1)
             rows.append(row)
             print(json.dumps(row))
@@ -109,6 +135,7 @@ def main() -> None:
            "Fast DDS 3.2.3), localhost only", "machine": f"{platform.machine()}, 2 shared cores",
            "rate_hz": 15, "image": "640x480 rgb8 + 16UC1", "rows": rows}
     Path(args.out).write_text(json.dumps(doc, indent=2) + "\n")
+    print(table(doc))
     print(f"wrote {args.out}")
 
 

@@ -156,7 +156,7 @@ class Camera:
                 self.pub[name].publish(msg)
             i += 1
             time.sleep(period)
-        time.sleep(0.5)
+        time.sleep(1.0)  # the warm-up's last messages counted before the baseline
         with self.lock:
             start = len(self.diagnostics)
         while True:
@@ -198,6 +198,7 @@ class Camera:
                     break
             time.sleep(0.05)
         ex.shutdown(timeout_sec=2.0)
+        spinner.join(5.0)  # a thread still in the executor at rclpy.shutdown aborts the process
         with self.lock:
             return {"published": published, "rate_hz": rate, "arrivals": self.arrivals, "baseline": baseline,
                     "warmup_triples": i,
@@ -213,7 +214,17 @@ def main() -> None:
     try:
         cam = Camera(cfg)
         summary, saved = cam.run()
+    except SystemExit as exc:  # the reason, where the caller finds it (rclpy's shutdown may abort the process)
+        (out / "failed.txt").write_text(str(exc))
+        raise
+    except Exception:
+        import traceback
+
+        (out / "failed.txt").write_text(traceback.format_exc())
+        raise
     finally:
+        if "cam" in locals():
+            cam.node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
     for (name, stamp), f in saved.items():

@@ -22,14 +22,14 @@ silica:
     point_stride: 1                       # keep every N-th row and column in the point cloud
     point_color: "none"                   # none (x y z), overlay or image: a packed rgb field
     slop: 0.1                             # seconds: colour and depth stamps paired at most this far apart
-    queue_size: 5                         # messages per topic waiting for a partner (the paper's node: 2)
+    queue_size: 10                        # messages per topic waiting for a partner (the paper's node: 2)
     input_qos:                            # the three subscriptions (keep-last history)
       reliability: "reliable"             # reliable or best_effort (best effort loses most VGA images: docs/ros2.md)
       depth: 10
       durability: "volatile"              # volatile or transient_local
     output_qos:                           # the outputs' publishers
       reliability: "reliable"
-      depth: 5
+      depth: 10                           # a sample lost on the way is repaired only while the writer keeps it
       durability: "volatile"
     image_encoding: "jpeg"                # how colour frames travel to the service: jpeg or png
     deadline_ms: 500                      # a frame not computed by then is dropped by the service (0: its default)

@@ -92,6 +92,7 @@ class SilicaNode(Node):
         self.bridge = LiveBridge(s["url"], self._publish, clock=self._now,
                                  **st.bridge_options(s, os.environ.get("SILICA_API_KEY")))
         self._handoff = LatestHandoff(self._process)
+        self._failed_seen = 0
         self._sync = ApproximateTime(2, s["slop"], s["queue_size"], self._paired)
         self._infos: deque = deque(maxlen=INFOS)
         in_qos = qos_profile(st.qos(s, "input_qos"))
@@ -168,8 +169,11 @@ class SilicaNode(Node):
         values["replaced"] = self._handoff.counts["replaced"]
         values["service_model"] = self.bridge.service_model.get("name")
         problems = self.qos_problems + st.model_mismatches(self.s, self.bridge.service_model)
-        if self._handoff.last_error:
+        failed = self._handoff.counts["failed"]
+        values["worker_failed"] = failed
+        if failed > self._failed_seen:  # a pair the worker could not hand on since the last report
             problems.append(f"worker: {self._handoff.last_error}")
+        self._failed_seen = failed
         if problems and level == "OK":
             level, message = "WARN", "; ".join(problems)
         elif problems:
