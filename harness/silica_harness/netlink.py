@@ -42,9 +42,13 @@ Usage::
 ``python -m silica_harness.netlink verify [PROFILE ...]`` builds each profile's link and measures it (TCP
 rate each way, connect round trip, UDP loss each way).
 
-Everything the harness creates is named ``silica-link-<pid>-<n>-...`` and removed on exit (context
+Everything the harness creates is named ``silica-link-<pid>-<n>-...`` (``SILICA_LINK_PREFIX`` instead of
+``silica-link-``: runs sharing a machine keep apart, e.g. ``silica31-link-``) and removed on exit (context
 manager, ``atexit`` and SIGTERM / SIGHUP); :func:`cleanup_stale` removes what a killed run left behind
-(namespaces whose owner pid is gone). Root and ``ip`` are needed: :func:`unavailable_reason` says why
+(namespaces of this prefix whose owner pid is gone).
+
+``link.set_rate("up", 5.0)`` changes a direction's cap mid-run (``tc qdisc change``), as a robot's Wi-Fi rate
+changes when it drives away from the access point. Root and ``ip`` are needed: :func:`unavailable_reason` says why
 not, for tests to skip with.
 
 Stdlib only: this file is also the relay's and the namespace helper's program
@@ -76,7 +80,15 @@ import time
 from dataclasses import asdict, dataclass, replace
 from typing import Optional
 
-PREFIX = "silica-link-"
+
+def _prefix() -> str:
+    p = os.environ.get("SILICA_LINK_PREFIX", "silica-link-")
+    if not re.fullmatch(r"[a-z][a-z0-9-]{0,30}-", p):
+        raise ValueError(f"SILICA_LINK_PREFIX must be lowercase letters, digits and '-', ending in '-'; got {p!r}")
+    return p
+
+
+PREFIX = _prefix()
 MTU = 1500
 ETH_FRAME_MAX = MTU + 14  # the largest frame a 1500-byte MTU allows on veth (no FCS, no VLAN)
 
@@ -352,6 +364,7 @@ class Link:
         self.server_addr = f"10.77.{self.subnet}.1"
         self.robot_addr = f"10.77.{self.subnet}.2"
         self.dev = {"server": "srv0", "robot": "rob0", "relay_robot": "rr0", "relay_server": "rs0"}
+        self.rates = {"up": self.profile.up_mbit, "down": self.profile.down_mbit}  # the caps now (set_rate)
         self._procs: list[subprocess.Popen] = []
         self._relay: Optional[subprocess.Popen] = None
         self._relay_lock = threading.Lock()
@@ -457,6 +470,27 @@ class Link:
     def relay_pid(self) -> Optional[int]:
         """The relay process (``ip netns exec`` execs it: the same pid); None without relay."""
         return self._relay.pid if self._relay is not None else None
+
+    def set_rate(self, direction: str, mbit: Optional[float]) -> None:
+        """Change the cap of ``up`` (robot -> service), ``down`` or ``both`` now (``tc qdisc change``; a
+        direction without a cap gets one, None takes it away), the buffer staying ``queue_ms`` deep."""
+        if not self.profile.relay:
+            raise LinkError("the loopback profile has no relay and no caps to change")
+        if direction == "both":
+            self.set_rate("up", mbit)
+            self.set_rate("down", mbit)
+            return
+        dev = {"up": "rs0", "down": "rr0"}.get(direction)
+        if dev is None:
+            raise ValueError("direction is 'up', 'down' or 'both'")
+        rly, had = self.ns["relay"], self.rates[direction] is not None
+        if mbit is None:
+            if had:
+                _tc(["-n", rly, "qdisc", "del", "dev", dev, "root"])
+        else:
+            _tc(["-n", rly, "qdisc", "change" if had else "replace", "dev", dev, "root",
+                 *tbf_args(mbit, self.profile.queue_ms)])
+        self.rates[direction] = mbit
 
     def tcp_cc(self, side: str = "robot") -> str:
         r = self.run(side, ["cat", "/proc/sys/net/ipv4/tcp_congestion_control"], timeout=10)
