@@ -33,7 +33,14 @@ their receive time, frames by their send time):
   headers, TCP acks and retransmissions included) per result and per sent frame, the frame message size
   (what the SDK's encode returned) and the result message size; TCP segments retransmitted by the robot;
 - client CPU (user + system of this process, all threads) per sent frame and per result;
-- the stream's counts: sent, result, superseded, expired, error, dropped (client), lost.
+- the stream's counts: sent, result, superseded, expired, error, dropped (client), lost, the results of each
+  uplink rung (``modes``: ``full``, ``lean_depth``, ``model_image``, ``edge_fusion``), rung switches and probes;
+- with ``--timeline``: every event (receive time, kind, rung, age), the adaptive uplink's estimates every
+  0.1 s (``AsyncStream.uplink``) and its switches (``AsyncStream.uplink_switches``), wall times, for the whole
+  run (warm-up included).
+
+The line ``LINK_ROBOT_START <wall time>`` is printed when the measured window starts (``bench/link.py``
+changes the link's rate at times relative to it).
 """
 
 from __future__ import annotations
@@ -52,6 +59,7 @@ from typing import Optional
 import numpy as np
 
 RESULT_PREFIX = "LINK_ROBOT_RESULT "
+START_PREFIX = "LINK_ROBOT_START "
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -149,8 +157,24 @@ def summary(values: list[float]) -> dict:
             "max": float(max(v))}
 
 
+def flat_stats(stats: dict) -> dict:
+    """The stream's counts with the per-rung results as ``modes.<rung>`` keys."""
+    out = {k: v for k, v in stats.items() if not isinstance(v, dict)}
+    out.update({f"modes.{m}": n for m, n in (stats.get("modes") or {}).items()})
+    return out
+
+
+async def sample_uplink(s, into: list, every: float = 0.1) -> None:
+    while True:
+        u = s.uplink
+        into.append({"t": time.time(), "mode": u.get("mode"), "up_mbit_s": u.get("up_mbit_s"),
+                     "down_mbit_s": u.get("down_mbit_s"), "service_ms": u.get("service_ms"),
+                     "costs_ms": u.get("costs_ms")})
+        await asyncio.sleep(every)
+
+
 async def session(url: str, frames, kwargs: dict, *, rate: float, duration: float, warmup: float,
-                  iface: Optional[str], drain: float) -> dict:
+                  iface: Optional[str], drain: float, timeline: bool = False) -> dict:
     from silica_client.stream import AsyncStream
 
     events = []
@@ -193,8 +217,13 @@ async def session(url: str, frames, kwargs: dict, *, rate: float, duration: floa
     t_end = t0 + duration
     marks: dict = {}
 
+    estimates: list[dict] = []
+    sampler = asyncio.create_task(sample_uplink(s, estimates)) if timeline and hasattr(s, "uplink") else None
+
     def mark(name: str) -> None:
-        marks[name] = {"t": time.time(), "cpu": cpu_s(), "stats": dict(s.stats),
+        if name == "start":
+            print(START_PREFIX + repr(time.time()), flush=True)
+        marks[name] = {"t": time.time(), "cpu": cpu_s(), "stats": flat_stats(s.stats),
                        "net": read_netdev(iface) if iface else None, "tcp": read_tcp_snmp()}
 
     measuring = warmup <= 0
@@ -214,6 +243,8 @@ async def session(url: str, frames, kwargs: dict, *, rate: float, duration: floa
         k += 1
     await asyncio.sleep(max(0.0, t_end - time.time()))
     mark("end")
+    if sampler is not None:
+        sampler.cancel()
     await s.close(drain=drain)
 
     w0, w1 = marks["start"]["t"], marks["end"]["t"]
@@ -271,7 +302,14 @@ async def session(url: str, frames, kwargs: dict, *, rate: float, duration: floa
                 "ms_per_offered_frame": 1000 * cpu / offered if offered else None,
                 "ms_per_result": 1000 * cpu / n_res if n_res else None},
         "load_average": os.getloadavg(),
+        "uplink": getattr(s, "uplink", None),
     }
+    if timeline:
+        doc["timeline"] = {
+            "window": [w0, w1],
+            "events": [{"t": e.received_at, "stamp": e.stamp, "kind": e.kind, "mode": getattr(e, "mode", None),
+                        "seq": e.seq, "age_ms": None if e.age is None else e.age * 1000.0} for e in events],
+            "estimates": estimates, "switches": list(getattr(s, "uplink_switches", []))}
     if iface:
         n0, n1 = marks["start"]["net"], marks["end"]["net"]
         d = {key: n1[key] - n0[key] for key in n0}
@@ -312,6 +350,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--iface", default=None, help="this namespace's link interface, counted in /proc/net/dev")
     ap.add_argument("--wait-ready", type=float, default=0.0, help="first wait up to this long for /readyz")
     ap.add_argument("--ready-only", action="store_true", help="only wait for /readyz, then exit")
+    ap.add_argument("--timeline", action="store_true", help="also report every event and the uplink's estimates")
     a = ap.parse_args(argv)
 
     if a.wait_ready or a.ready_only:
@@ -330,7 +369,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         print(f"link_robot: {exc}", file=sys.stderr, flush=True)
         return 2
     doc = asyncio.run(session(a.url, frames, kwargs, rate=a.rate, duration=a.duration, warmup=a.warmup,
-                              iface=a.iface, drain=a.drain))
+                              iface=a.iface, drain=a.drain, timeline=a.timeline))
     print(RESULT_PREFIX + json.dumps(doc), flush=True)
     return 0
 
