@@ -19,20 +19,11 @@ from pathlib import Path
 import pytest
 
 from silica_harness import link_robot
-from silica_harness.netlink import Link, cleanup_stale, list_namespaces, unavailable_reason
+from silica_harness.netlink import Link, cleanup_stale, list_namespaces
 
 pytestmark = pytest.mark.netns
 REPO = Path(__file__).resolve().parents[2]
 OUR_DEVS = {"rob0", "srv0", "rr0", "rs0"}
-
-
-@pytest.fixture(scope="module")
-def netns():
-    """Skip where namespaces cannot be made (not root, no iproute2, no veth / tbf); else clear dead runs'."""
-    reason = unavailable_reason()
-    if reason:
-        pytest.skip(f"network namespaces unavailable: {reason}")
-    cleanup_stale()
 
 
 def root_ns_devices() -> set[str]:
@@ -53,6 +44,23 @@ def test_caps_hold_both_ways_on_wifi_poor():
     for d in ("up", "down"):  # real frames, never a GSO super-frame, and the relay kept up
         assert relay[d]["max_frame"] <= 1514 and relay[d]["oversize"] == 0, relay
         assert relay[d]["rx_kernel_drops"] == 0, relay
+
+
+@pytest.mark.usefixtures("netns")
+def test_set_rate_changes_the_cap_of_a_live_link():
+    """``tc qdisc change`` mid-run: 20 Mbit/s up, then 4, then no cap, each measured by a bulk transfer."""
+    with Link("up=20,down=20,delay=2") as link:
+        fast = link.tcp_throughput("up", seconds=2.0)
+        link.set_rate("up", 4.0)
+        slow = link.tcp_throughput("up", seconds=2.0)
+        link.set_rate("both", None)
+        free = link.tcp_throughput("up", seconds=2.0)
+        assert link.rates == {"up": None, "down": None}
+        with pytest.raises(ValueError):
+            link.set_rate("sideways", 1.0)
+    assert 16.0 <= fast["mbit_s"] <= 24.0, fast
+    assert 3.2 <= slow["mbit_s"] <= 4.8, slow
+    assert free["mbit_s"] > 40.0, free  # (the relay's own speed: far above any cap here)
 
 
 @pytest.mark.usefixtures("netns")
