@@ -33,10 +33,12 @@ def edge_formats() -> dict[str, str]:
 
 
 def fuse_locally(result: PredictResult, sensor_m: Optional[np.ndarray], intrinsics: Optional[Intrinsics] = None, *,
-                 outputs=None, fusion: str = "replace", point_stride: int = 1) -> PredictResult:
+                 outputs=None, fusion: str = "replace", point_stride: int = 1,
+                 size: Optional[tuple[int, int]] = None) -> PredictResult:
     """``result`` (maps at the model's size, ``header["maps"]``) + the sensor depth in metres (NaN / 0
-    invalid; None: the maps only, enlarged) -> the full-resolution result. ``outputs``: which outputs to
-    keep (default: mask, fused_depth, and points with intrinsics)."""
+    invalid; None: the maps only, enlarged to ``size``, else to the size the service decoded) -> the
+    full-resolution result. ``outputs``: which outputs to keep (default: mask, fused_depth, and points with
+    intrinsics)."""
     doc = result.document or wire.ResultDocument.parse(result.header)
     maps = doc.maps
     if maps is None:
@@ -44,7 +46,7 @@ def fuse_locally(result: PredictResult, sensor_m: Optional[np.ndarray], intrinsi
     prob, dmap = result.outputs.get("glass_prob"), result.outputs.get("depth_map")
     if dmap is None:
         raise ValueError("edge fusion needs the depth_map output")
-    size = tuple(sensor_m.shape) if sensor_m is not None else tuple(maps.for_size)
+    size = tuple(sensor_m.shape) if sensor_m is not None else tuple(size or maps.for_size)
     depth_map = enlarge(dmap, size, maps.resize)
     glass_prob = enlarge(prob, size, maps.resize) if prob is not None else None
     mask = glass_prob > float(maps.mask_threshold) if glass_prob is not None else None

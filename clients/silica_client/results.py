@@ -168,7 +168,9 @@ class StreamEvent:
     compute), ``"expired"`` (its deadline passed before compute), ``"error"`` (the service refused the
     frame; :attr:`error` says why), ``"dropped"`` (never sent: a newer frame was queued on this client
     before the link could take it) or ``"lost"`` (sent, but the connection dropped before a reply).
-    ``age`` is seconds from the frame's capture ``stamp`` to the moment the event was received.
+    ``age`` is seconds from the frame's capture ``stamp`` to the moment the event was received. ``mode`` is
+    the uplink rung the frame travelled in (``full``, ``lean_depth``, ``model_image`` or ``edge_fusion``:
+    :mod:`silica_client.uplink`), None for a frame never sent.
     """
 
     kind: str
@@ -178,6 +180,7 @@ class StreamEvent:
     received_at: float
     result: Optional[PredictResult] = None
     error: Optional[dict] = None
+    mode: Optional[str] = None
 
     @property
     def age(self) -> Optional[float]:

@@ -8,6 +8,11 @@ async iterator or an ``on_event`` callback: ``result``, ``superseded``, ``expire
 ``dropped`` and ``lost`` (sent, but the connection went down before the reply). The connection is
 re-opened automatically with jittered exponential backoff and the session config is sent again.
 
+By default (``uplink="auto"``) each frame travels in the leanest representation the link needs, chosen from what
+the stream measures of its own sends and of the answers (:mod:`silica_client.uplink`): full frames, the depth as
+lossless JPEG XL, the image at the model's size, edge fusion (a second session). Every event says its ``mode``;
+``stats["modes"]`` counts the results of each, :attr:`AsyncStream.uplink` says what the stream measured.
+
 Async::
 
     async with AsyncSilicaClient(url).stream(outputs=["mask", "fused_depth"]) as s:
@@ -26,23 +31,30 @@ from __future__ import annotations
 import asyncio
 import itertools
 import logging
+import math
+import os
 import queue
 import random
 import threading
 import time
 from collections import deque
+from pathlib import Path
 from typing import Any, Callable, Optional
 
 import numpy as np
 import orjson
+from PIL import Image
 
 from silica_protocol import wire
 from silica_protocol.errors import InputError
 from silica_protocol.maths.geometry import Intrinsics
+from silica_protocol.maths.units import units_to_metres
 from silica_protocol.wire import codecs
 from silica_protocol.wire.options import StreamConfig, describe
+from silica_protocol.wire.outputs import ModelOutputs
 
 from . import inputs as _in
+from . import uplink as _up
 from .edge import edge_formats, fuse_locally
 from .errors import SilicaClientError
 from .results import PredictResult, StreamEvent
@@ -57,6 +69,12 @@ OPTIONS = tuple(n for n in StreamConfig.model_fields if n not in ("type", "depth
 EDGE_LOCAL = ("outputs", "formats", "intrinsics", "fusion")
 #: handshake refusals worth reconnecting for when the server does not say (servers before ``retryable``)
 TRANSIENT_CODES = frozenset({"not_ready", "shutting_down", "too_many_streams"})
+#: auto uplink: edge fusion's session not tried again for this long after it failed
+EDGE_RETRY_S = 30.0
+#: auto uplink: every part of every rung is encoded (and its size kept) with one frame this often
+MEASURE_EVERY_S = 3.0
+#: auto uplink: how often the kernel's acknowledgement count is read while bytes are unacknowledged
+TICK_S = 0.005
 
 
 def _is_transient(err: dict) -> bool:
@@ -93,10 +111,40 @@ def ws_url(base_url: str) -> str:
 
 
 class _Pending:
-    __slots__ = ("seq", "frame_id", "stamp", "image", "depth")
+    __slots__ = ("seq", "frame_id", "stamp", "image", "depth", "mode", "conn", "probe", "measure", "size",
+                 "parts", "nbytes", "written", "acked", "end_offset")
 
     def __init__(self, seq, frame_id, stamp, image, depth):
         self.seq, self.frame_id, self.stamp, self.image, self.depth = seq, frame_id, stamp, image, depth
+        self.mode: Optional[str] = None    # the uplink rung it travels in
+        self.conn: Optional[_Conn] = None  # the session it was sent on
+        self.probe = self.measure = False  # edge fusion's link probe; every part's size measured with it
+        self.size: Optional[tuple[int, int]] = None  # the image's own (H, W), when it went downsized
+        self.parts: dict = {}              # bytes of each part sent (and measured)
+        self.nbytes = 0
+        self.written: Optional[float] = None  # monotonic s: handed to the socket
+        self.acked: Optional[float] = None    # ... and acknowledged by the service's TCP (TcpMeter)
+        self.end_offset: Optional[int] = None  # its last byte's offset in the socket's byte stream
+
+
+class _Conn:
+    """One WebSocket session of the stream: the main one, and (``uplink="auto"``) edge fusion's."""
+
+    def __init__(self, name: str, config: dict):
+        self.name, self.config = name, config
+        self.ws = None
+        self.session_id: Optional[str] = None
+        self.server_config: Optional[dict] = None
+        self.server_model: dict = {}
+        self.connects = 0
+        self.connected = asyncio.Event()
+        self.task: Optional[asyncio.Task] = None
+        self.meter: Optional[_up.TcpMeter] = None
+        self.busy: Optional[_up.BusyPeriods] = None
+        self.kick = asyncio.Event()  # bytes written: the meter watches their acknowledgement
+
+
+_UNSET: Any = object()
 
 
 class AsyncStream:
@@ -107,15 +155,21 @@ class AsyncStream:
             them, a bad value is ValueError naming its code; ``intrinsics`` in any four-number form):
 {options}
         depth_units / depth_scale: units of depth arrays passed to :meth:`send` (PNG bytes: scale).
+        uplink: ``"auto"`` (default): each frame travels in the leanest representation the link needs, chosen
+            from the stream's own measurements (:mod:`silica_client.uplink`): full frames, then the depth as
+            lossless JPEG XL, then the image at the model's size, then edge fusion; never anything lossy to
+            the depth. ``"fixed"``: as the settings below say (the default when ``image_size`` or
+            ``edge_fusion`` is given).
         depth_encoding: how depth arrays travel: ``"png16"`` (default), ``"u16.zst"`` (the cheapest to
-            encode), ``"jxl16"`` (lossless JPEG XL, the fewest bytes; needs ``imagecodecs``) or ``"npy"``.
+            encode), ``"jxl16"`` (lossless JPEG XL, the fewest bytes; needs ``imagecodecs``) or ``"npy"``
+            (float32 metres); with ``uplink="auto"`` this is the full frames' encoding.
         image_encoding: how arrays are sent: ``"jpeg"`` (default, what robots stream) or ``"png"``;
-            ``jpeg_quality`` its quality.
+            ``jpeg_quality`` its quality (the uplink never changes either).
         image_size: ``"model"``: send the image downsized to the model's processing size (the service
             says it in the ready message); outputs stay at the depth's size. None (default): as given.
-        max_in_flight: at most this many frames sent but unanswered (default 2); a newer frame waits in the
-            one-slot outbox (and replaces an older one there), so frames do not age in socket buffers.
-            None: no bound (each frame is written as soon as the socket takes it).
+        max_in_flight: at most this many frames sent but unanswered on a session (default 2); a newer frame
+            waits in the one-slot outbox (and replaces an older one there), so frames do not age in socket
+            buffers. None: no bound (each frame is written as soon as the socket takes it).
         edge_fusion: the service returns the model's maps at its processing size only, and alignment,
             fusion and the point cloud run here, on the depth you pass to :meth:`send` (which then never
             crosses the link; the image goes downsized); see :mod:`silica_client.edge`.
@@ -124,11 +178,11 @@ class AsyncStream:
     """
 
     def __init__(self, base_url: str, *, depth_units: Optional[str] = None, depth_scale: Optional[float] = None,
-                 depth_encoding: str = "png16", image_encoding: str = "jpeg", jpeg_quality: int = 90,
-                 image_size: Optional[str] = None, max_in_flight: Optional[int] = 2, edge_fusion: bool = False,
-                 on_event: Optional[Callable[[StreamEvent], Any]] = None, api_key: Optional[str] = None,
-                 reconnect: bool = True, max_backoff: float = 2.0, connect_timeout: float = 10.0,
-                 extra_config: Optional[dict] = None, **options):
+                 uplink: Optional[str] = None, depth_encoding: str = "png16", image_encoding: str = "jpeg",
+                 jpeg_quality: int = 90, image_size: Optional[str] = None, max_in_flight: Optional[int] = 2,
+                 edge_fusion: bool = False, on_event: Optional[Callable[[StreamEvent], Any]] = None,
+                 api_key: Optional[str] = None, reconnect: bool = True, max_backoff: float = 2.0,
+                 connect_timeout: float = 10.0, extra_config: Optional[dict] = None, **options):
         _in.check_options(options, OPTIONS, "stream()")
         if options.get("intrinsics") is not None:
             options["intrinsics"] = _in.intrinsics_list(options["intrinsics"])
@@ -138,13 +192,20 @@ class AsyncStream:
             raise ValueError(f"image_size must be None or 'model', not {image_size!r}")
         if max_in_flight is not None and int(max_in_flight) < 1:
             raise ValueError("max_in_flight must be at least 1 (or None for no bound)")
+        if uplink not in (None, "auto", "fixed"):
+            raise ValueError(f"uplink must be 'auto' or 'fixed', not {uplink!r}")
+        if uplink == "auto" and (edge_fusion or image_size is not None):
+            raise ValueError("uplink='auto' chooses the image size and edge fusion itself: give image_size / "
+                             "edge_fusion with uplink='fixed' (or leave uplink out)")
+        self.uplink_setting = uplink or ("fixed" if edge_fusion or image_size is not None else "auto")
+        self.auto = self.uplink_setting == "auto"
         self.url = ws_url(base_url)
         self.max_in_flight = None if max_in_flight is None else int(max_in_flight)
         self.edge_fusion = bool(edge_fusion)
         self._image_size = "model" if edge_fusion else image_size
         self._edge = None
-        if edge_fusion:  # kept here, on the robot (the service sees the downsized image only); the rest goes
-            local = {k: options.pop(k, None) for k in EDGE_LOCAL}
+        if edge_fusion or self.auto:  # kept here, on the robot (the service sees the downsized image only)
+            local = {k: (options.pop if edge_fusion else options.get)(k, None) for k in EDGE_LOCAL}
             self._edge = {"intrinsics": Intrinsics(*local["intrinsics"]) if local["intrinsics"] else None,
                           "fusion": local["fusion"] or "replace",
                           "outputs": tuple(local["outputs"]) if local["outputs"] is not None else None}
@@ -156,6 +217,8 @@ class AsyncStream:
             config["depth_scale"] = 1000.0 if depth_units is not None else self._depth_scale
         try:  # the service's own declaration of the config (silica_protocol.wire.options): bad values fail here
             self.config: dict[str, Any] = StreamConfig.parse(config).to_message()
+            edge_config = StreamConfig.parse({k: v for k, v in config.items() if k not in EDGE_LOCAL}).to_message() \
+                if self.auto else None
         except InputError as exc:
             raise ValueError(f"{exc} [{exc.code}]") from exc
         self.config.update(extra_config or {})
@@ -165,20 +228,28 @@ class AsyncStream:
         self._headers = {"Authorization": f"Bearer {api_key}", "X-API-Key": api_key} if api_key else {}
         self.reconnect, self.max_backoff, self.connect_timeout = reconnect, max_backoff, connect_timeout
 
-        self.session_id: Optional[str] = None
-        self.server_config: Optional[dict] = None
-        self.server_model: dict = {}  # the ready message's model facts (processing_resolution, map_resize, ...)
-        self.connects = 0
-        self.stats = {k: 0 for k in ("sent", "result", "superseded", "expired", "error", "dropped", "lost")}
+        self._main = _Conn("main", self.config)
+        self._edge_conn: Optional[_Conn] = None
+        if edge_config is not None:
+            edge_config.update(extra_config or {})
+            self._edge_conn = _Conn("edge", edge_config)
+        # auto: edge fusion is a rung unless the session asks for the maps at the model's size itself
+        self._edge_ok = self.auto and self.config.get("resolution") != "model"
+        self._edge_retry_at = -math.inf  # its /v1/info or session failed: not tried again before this
+        self._edge_info: dict = {}
+        self.estimator = _up.Estimator()
+        self.policy = _up.Policy(self.estimator)
+        self._last_measure = -math.inf
+        self.stats: dict[str, Any] = {k: 0 for k in ("sent", "result", "superseded", "expired", "error", "dropped",
+                                                     "lost")}
+        self.stats.update(modes=dict.fromkeys(_up.MODES, 0), switches=0, probes=0)
         self._seq = itertools.count()
         self._outbox: deque[_Pending] = deque()
         self._inflight: dict[int, _Pending] = {}
         self._encoding: Optional[_Pending] = None  # taken from the outbox, not sent yet
         self._events: asyncio.Queue = asyncio.Queue()
         self._wake = asyncio.Event()
-        self._connected = asyncio.Event()
         self._closing = False
-        self._ws = None
         self._task: Optional[asyncio.Task] = None
         self._loop: Optional[asyncio.AbstractEventLoop] = None
         self._fatal: Optional[BaseException] = None
@@ -186,6 +257,31 @@ class AsyncStream:
 
     if __doc__:  # (python -OO drops docstrings)
         __doc__ = __doc__.format(options=describe(StreamConfig, OPTIONS, indent=12))
+
+    # ------------------------------------------------------------------ the main session's facts
+
+    session_id = property(lambda self: self._main.session_id)
+    server_config = property(lambda self: self._main.server_config, doc="the config as the service took it")
+    server_model = property(lambda self: self._main.server_model,
+                            doc="the ready message's model facts (processing_resolution, map_resize, ...)")
+    connects = property(lambda self: self._main.connects)
+    _ws = property(lambda self: self._main.ws)
+    _connected = property(lambda self: self._main.connected)
+
+    @property
+    def uplink(self) -> dict:
+        """The adaptive uplink's state: ``setting`` (auto / fixed), ``mode`` (the rung it aims at), and what
+        the stream has measured (:meth:`silica_client._up.Estimator.snapshot`: throughput each way in
+        Mbit/s, the service's time per frame, each rung's cost in ms)."""
+        return {"setting": self.uplink_setting, "mode": self.policy.mode if self.auto else self._fixed_mode(),
+                **self.estimator.snapshot(), "edge_session": self._edge_conn is not None and
+                self._edge_conn.connected.is_set()}
+
+    @property
+    def uplink_switches(self) -> list[dict]:
+        """Every change of rung: wall time ``t``, ``from``, ``to``, ``why`` (leave / climb / unavailable) and
+        the estimates it was made on."""
+        return list(self.policy.switches)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -196,8 +292,7 @@ class AsyncStream:
     async def __aexit__(self, *exc) -> None:
         await self.close()
 
-    async def _edge_config(self) -> None:
-        """The edge-fusion session asks for the maps the model has, at its processing size."""
+    async def _info(self) -> dict:
         import httpx
 
         base = self.url[:-len("/v1/stream")].replace("wss://", "https://", 1).replace("ws://", "http://", 1)
@@ -205,18 +300,23 @@ class AsyncStream:
             r = await http.get(base + "/v1/info")
         if r.status_code != 200:
             raise SilicaClientError(f"edge fusion needs {base}/v1/info: {r.status_code} {r.text[:200]}")
-        available = r.json().get("outputs") or {}
+        return r.json()
+
+    async def _edge_config(self, config: dict) -> None:
+        """The edge-fusion session asks for the maps the model has, at its processing size."""
+        self._edge_info = await self._info()
+        available = self._edge_info.get("outputs") or {}
         maps = [o for o in ("glass_prob", "depth_map") if o in available]
-        self.config.update(outputs=maps, formats={o: edge_formats()[o] for o in maps}, resolution="model")
+        config.update(outputs=maps, formats={o: edge_formats()[o] for o in maps}, resolution="model")
 
     async def start(self, wait: bool = True) -> None:
         """Open the session; with ``wait`` return once the server said ``ready`` (raises if refused)."""
         self._loop = asyncio.get_running_loop()
         if self.edge_fusion:
-            await self._edge_config()
-        self._task = asyncio.create_task(self._run(), name="silica-stream")
+            await self._edge_config(self.config)
+        self._task = self._main.task = asyncio.create_task(self._run(self._main), name="silica-stream")
         if wait:
-            waiter = asyncio.create_task(self._connected.wait())
+            waiter = asyncio.create_task(self._main.connected.wait())
             done, _ = await asyncio.wait({waiter, self._task}, timeout=self.connect_timeout,
                                          return_when=asyncio.FIRST_COMPLETED)
             if self._task in done:
@@ -234,13 +334,15 @@ class AsyncStream:
             await asyncio.sleep(0.01)
         self._closing = True
         self._wake.set()
-        if self._ws is not None:
-            await self._ws.close()
-        if self._task is not None:
-            try:
-                await asyncio.wait_for(self._task, 5.0)
-            except (asyncio.TimeoutError, Exception):
-                self._task.cancel()
+        for conn in (self._main, self._edge_conn):
+            if conn is not None and conn.ws is not None:
+                await conn.ws.close()
+        for conn in (self._main, self._edge_conn):
+            if conn is not None and conn.task is not None:
+                try:
+                    await asyncio.wait_for(conn.task, 5.0)
+                except (asyncio.TimeoutError, Exception):
+                    conn.task.cancel()
         for p in list(self._outbox):
             self._emit("dropped", p)
         self._outbox.clear()
@@ -251,7 +353,7 @@ class AsyncStream:
 
     @property
     def connected(self) -> bool:
-        return self._connected.is_set()
+        return self._main.connected.is_set()
 
     @property
     def in_flight(self) -> int:
@@ -305,14 +407,18 @@ class AsyncStream:
         await asyncio.wait_for(self._pong, timeout)
         return time.perf_counter() - t0
 
-    # ------------------------------------------------------------------ internals
+    # ------------------------------------------------------------------ events
 
     def _emit(self, kind: str, p: Optional[_Pending] = None, *, seq=None, frame_id=None, stamp=None,
               result: Optional[PredictResult] = None, error: Optional[dict] = None) -> None:
+        mode = None
         if p is not None:
             seq, frame_id, stamp = p.seq, p.frame_id, p.stamp
-        ev = StreamEvent(kind, seq, frame_id, stamp, time.time(), result, error)
+            mode = p.mode if kind != "dropped" else None
+        ev = StreamEvent(kind, seq, frame_id, stamp, time.time(), result, error, mode)
         self.stats[kind] = self.stats.get(kind, 0) + 1
+        if kind == "result" and mode is not None:
+            self.stats["modes"][mode] = self.stats["modes"].get(mode, 0) + 1
         if self._on_event is not None:
             try:
                 self._on_event(ev)
@@ -321,21 +427,167 @@ class AsyncStream:
         else:
             self._events.put_nowait(ev)
 
+    # ------------------------------------------------------------------ which rung, which session
+
+    def _fixed_mode(self) -> str:
+        if self.edge_fusion:
+            return "edge_fusion"
+        if self._image_size == "model":
+            return "model_image"
+        return "lean_depth" if self._depth_encoding == "jxl16" else "full"
+
+    def _lean_possible(self) -> bool:
+        """Whether depth arrays have a lossless encoding leaner than the configured one."""
+        if self._depth_encoding == "npy":
+            return True  # JPEG XL / zstd of exact units, else zstd of the float32 metres
+        return self._depth_encoding != "jxl16" and codecs.imagecodecs is not None
+
+    def _possible(self) -> list[str]:
+        """The rungs this stream can use now, for frames like the last one."""
+        rungs = ["full"]
+        has_res = bool(self.server_model.get("processing_resolution"))
+        if self._last_depth is not None:
+            if self._last_depth == "array" and self._lean_possible():
+                rungs.append("lean_depth")
+            if has_res:
+                rungs.append("model_image")
+        if has_res and self._edge_ok and time.monotonic() >= self._edge_retry_at:
+            rungs.append("edge_fusion")
+        return rungs
+
+    _last_depth: Optional[str] = None  # "array", "bytes" or None: what the last frame's depth was
+
+    def _route(self, p: _Pending) -> tuple[str, _Conn, bool]:
+        """The rung and session for frame ``p`` (auto: the policy's rung where this frame can take it), and
+        whether it is edge fusion's probe of the link (:mod:`silica_client.uplink`)."""
+        if not self.auto:
+            return self._fixed_mode(), self._main, False
+        d = p.depth
+        self._last_depth = None if d is None else "array" if isinstance(d, np.ndarray) or (
+            not isinstance(d, (str, bytes, bytearray, memoryview)) and not hasattr(d, "__fspath__")) else "bytes"
+        before = len(self.policy.switches)
+        possible = self._possible()
+        target = self.policy.decide(possible)
+        self.stats["switches"] += len(self.policy.switches) - before
+        usable = set(possible)
+        edge = self._edge_conn
+        if not edge.connected.is_set() and "edge_fusion" in usable:
+            if target == "edge_fusion" or self.policy.prepare_edge(possible):
+                self._open_edge()
+            usable.discard("edge_fusion")
+        order = _up.MODES
+        i = order.index(target)
+        for m in order[i:] + tuple(reversed(order[:i])):  # the target, else the nearest leaner, else richer
+            if m in usable:
+                if m == "edge_fusion" and self.policy.want_probe():
+                    probe = "model_image" if "model_image" in usable else "full"
+                    return probe, self._main, True
+                return m, (edge if m == "edge_fusion" else self._main), False
+        return "full", self._main, False
+
+    def _open_edge(self) -> None:
+        edge = self._edge_conn
+        if edge.task is None or edge.task.done():
+            edge.task = asyncio.create_task(self._run_edge(), name="silica-stream-edge")
+
+    async def _run_edge(self) -> None:
+        edge = self._edge_conn
+        try:
+            if not self._edge_info:
+                await self._edge_config(edge.config)
+            await self._run(edge)
+        except Exception as exc:  # no edge fusion from this service for now: the other rungs go on
+            if not self._closing:
+                log.warning("auto uplink: no edge fusion session (%s); tried again in %g s", exc, EDGE_RETRY_S)
+            self._edge_retry_at = time.monotonic() + EDGE_RETRY_S
+
+    # ------------------------------------------------------------------ encoding
+
     def _encode(self, p: _Pending) -> bytes:
+        if self.auto:
+            return self._encode_auto(p)
         long_edge = self.server_model.get("processing_resolution") if self._image_size == "model" else None
         img, _, _ = _in.encode_image(p.image, image_encoding=self._image_encoding, jpeg_quality=self._jpeg_quality,
                                      max_long_edge=long_edge or None)
         blobs = {"image": img}
         d = None if self.edge_fusion else p.depth  # edge fusion: the depth stays on the robot
-        if isinstance(d, (str, bytes, bytearray, memoryview)) or hasattr(d, "__fspath__"):
+        if _is_file(d):
             blobs["depth"], _, _ = _in.encode_depth(d)  # a file's bytes, untouched
         elif d is not None:
-            metres = self._metres(d)
-            if self._depth_encoding == "npy":
-                blobs["depth"], _, _ = _in.encode_depth(metres, depth_units="m", depth_encoding="npy")
-            else:  # integer units in the session's depth_scale
-                units = codecs.depth_to_units(metres, float(self.config.get("depth_scale", 1000.0)))
-                blobs["depth"], _, _ = _in.encode_depth(units, depth_scale=1.0, depth_encoding=self._depth_encoding)
+            blobs["depth"] = self._depth_blob(d, self._depth_encoding)
+        p.parts = {"image_small" if long_edge else "image": len(img), "depth": len(blobs.get("depth", b""))}
+        return wire.pack({"seq": p.seq, "frame_id": p.frame_id, "stamp": p.stamp}, blobs, magic=wire.FRAME_MAGIC)
+
+    def _depth_blob(self, d, encoding: str) -> bytes:
+        """A depth array, encoded as the stream's ``depth_encoding`` says."""
+        metres = self._metres(d)
+        if encoding == "npy":
+            return _in.encode_depth(metres, depth_units="m", depth_encoding="npy")[0]
+        units = codecs.depth_to_units(metres, float(self.config.get("depth_scale", 1000.0)))  # the session's scale
+        return _in.encode_depth(units, depth_scale=1.0, depth_encoding=encoding)[0]
+
+    def _lean_blob(self, d) -> bytes:
+        """A depth array in fewer bytes than ``depth_encoding`` gives, and exactly the same values at the
+        service: JPEG XL (else zstd) of the same integer units; for float metres, of units when they hold
+        the metres exactly, else zstd of the float32 metres."""
+        scale = float(self.config.get("depth_scale", 1000.0))
+        metres = self._metres(d)
+        units = codecs.depth_to_units(metres, scale)
+        if self._depth_encoding == "npy":  # float32 metres, NaN invalid, as the npy path sends them
+            m32 = metres.astype(np.float32)
+            m32[~np.isfinite(m32) | (m32 <= 0)] = np.nan
+            back = units_to_metres(units, scale)
+            if not np.array_equal(back, m32, equal_nan=True):
+                return codecs.encode_npy(m32, dtype="float32", compress=True, level=1)
+        enc = "jxl16" if codecs.imagecodecs is not None else "u16.zst"
+        return _in.encode_depth(units, depth_scale=1.0, depth_encoding=enc)[0]
+
+    def _encode_auto(self, p: _Pending) -> bytes:
+        mode, res = p.mode, self.server_model.get("processing_resolution")
+        image = p.image
+        small = mode in ("model_image", "edge_fusion")
+        if res and (small or p.measure):  # the image's own size (edge fusion enlarges the maps to it)
+            if _is_file(image):
+                data = Path(image).read_bytes() if isinstance(image, (str, os.PathLike)) else bytes(image)
+                image = codecs.decode_image(data)
+            p.size = (image.size[1], image.size[0]) if isinstance(image, Image.Image) else \
+                tuple(np.asarray(image).shape[:2])
+
+        def img(long_edge):
+            return _in.encode_image(image, image_encoding=self._image_encoding, jpeg_quality=self._jpeg_quality,
+                                    max_long_edge=long_edge)[0]
+
+        blobs = {"image": img(res if small else None)}
+        parts = {("image_small" if small else "image"): len(blobs["image"])}
+        d = p.depth
+        if d is not None and mode != "edge_fusion":
+            if _is_file(d):
+                blobs["depth"] = _in.encode_depth(d)[0]  # a file's bytes, untouched, in every rung
+                parts["depth"] = parts["depth_lean"] = len(blobs["depth"])
+            elif mode == "full":
+                blobs["depth"] = self._depth_blob(d, self._depth_encoding)
+                parts["depth"] = len(blobs["depth"])
+            else:
+                blobs["depth"] = self._lean_blob(d)
+                parts["depth_lean"] = len(blobs["depth"])
+        if p.measure:  # the parts this frame does not send, for the other rungs' sizes
+            if "image" not in parts:
+                parts["image"] = len(img(None))
+            if "image_small" not in parts and res:
+                parts["image_small"] = len(img(res))
+            if d is not None and not _is_file(d):
+                if "depth" not in parts:
+                    parts["depth"] = len(self._depth_blob(d, self._depth_encoding))
+                if "depth_lean" not in parts and self._lean_possible():
+                    parts["depth_lean"] = len(self._lean_blob(d))
+            if p.size is not None and res:
+                h, w = p.size
+                k = res / max(h, w)
+                self.estimator.pixels = (h * w, int(h * k) * int(w * k))
+        if d is None:
+            parts.setdefault("depth", 0)
+            parts.setdefault("depth_lean", 0)
+        p.parts = parts
         return wire.pack({"seq": p.seq, "frame_id": p.frame_id, "stamp": p.stamp}, blobs, magic=wire.FRAME_MAGIC)
 
     def _metres(self, d) -> np.ndarray:
@@ -348,7 +600,7 @@ class AsyncStream:
         """The depth of a frame, for edge fusion: arrays in the stream's units, or a file's / bytes' content."""
         if d is None:
             return None
-        if isinstance(d, (str, bytes, bytearray, memoryview)) or hasattr(d, "__fspath__"):
+        if _is_file(d):
             data, scale, _ = _in.encode_depth(d, depth_scale=self._depth_scale)
             if data.startswith(codecs.PNG_MAGIC):
                 return codecs.decode_depth_png16(data, scale)
@@ -359,15 +611,32 @@ class AsyncStream:
         m[~np.isfinite(m) | (m <= 0)] = np.nan
         return m
 
+    def _edge_outputs(self, has_depth: bool) -> Optional[tuple]:
+        """What an auto stream's edge-fused frame keeps: the outputs asked for, else those the service
+        would have given the frame (its rules, with the model's facts)."""
+        e = self._edge
+        if e["outputs"] is not None or not self.auto:
+            return e["outputs"]
+        available = tuple((self._edge_info.get("outputs") or {}).keys()) or None
+        kind = (self._edge_conn.server_model or self.server_model).get("depth_kind") or "disparity"
+        try:
+            model = ModelOutputs.of(has_mask=available is None or "mask" in available, depth_kind=kind)
+            return StreamConfig.parse(self.config).outputs_for(has_depth, model)
+        except (InputError, ValueError):
+            return None
+
     def _fuse_here(self, p: _Pending, res: PredictResult) -> PredictResult:
         e = self._edge
-        return fuse_locally(res, self._sensor_metres(p.depth), e["intrinsics"], outputs=e["outputs"],
-                            fusion=e["fusion"])
+        return fuse_locally(res, self._sensor_metres(p.depth), e["intrinsics"],
+                            outputs=self._edge_outputs(p.depth is not None), fusion=e["fusion"], size=p.size)
 
-    async def _run(self) -> None:
+    # ------------------------------------------------------------------ the sessions
+
+    async def _run(self, conn: _Conn) -> None:
         import websockets
         from websockets.asyncio.client import connect
 
+        main = conn is self._main
         attempt = 0
         while not self._closing:
             try:
@@ -375,7 +644,7 @@ class AsyncStream:
                 async with connect(self.url, additional_headers=self._headers, max_size=64 << 20, compression=None,
                                    open_timeout=self.connect_timeout, ping_interval=10, ping_timeout=20) as ws:
                     try:
-                        await ws.send(orjson.dumps(self.config).decode())
+                        await ws.send(orjson.dumps(conn.config).decode())
                     except websockets.exceptions.ConnectionClosed:
                         pass  # refused before the config arrived (a wrong API key, not ready): the reason comes next
                     hello = orjson.loads(await asyncio.wait_for(ws.recv(), self.connect_timeout))
@@ -384,18 +653,30 @@ class AsyncStream:
                         if _is_transient(err):  # warming up, restarting, full: try again
                             raise _Transient(err)
                         raise StreamConfigError(err)
-                    self._ws, self.session_id, self.server_config = ws, hello.get("session_id"), hello.get("config")
-                    self.server_model = hello.get("model") or {}
-                    self.connects += 1
+                    conn.ws, conn.session_id, conn.server_config = ws, hello.get("session_id"), hello.get("config")
+                    conn.server_model = hello.get("model") or {}
+                    conn.connects += 1
                     attempt = 0
-                    self._connected.set()
-                    sender = asyncio.create_task(self._sender(ws))
+                    helpers = []
+                    if self.auto:
+                        conn.meter = _up.TcpMeter.of(ws)
+                        if conn.meter is not None:
+                            self.estimator.kernel = True
+                            conn.busy = _up.BusyPeriods(self.estimator.up)
+                            helpers.append(asyncio.create_task(self._watch(conn)))
+                    conn.connected.set()
+                    self._wake.set()
+                    if main:
+                        helpers.append(asyncio.create_task(self._sender()))
                     try:
                         await self._receiver(ws)
                     finally:
-                        sender.cancel()
-                        await asyncio.gather(sender, return_exceptions=True)
+                        for h in helpers:
+                            h.cancel()
+                        await asyncio.gather(*helpers, return_exceptions=True)
             except StreamConfigError as exc:
+                if not main:
+                    raise
                 self._fatal = exc
                 self._emit("error", error=exc.error)
                 self._events.put_nowait(None)
@@ -404,14 +685,15 @@ class AsyncStream:
                 if not self._closing:
                     log.info("stream connection to %s failed or dropped: %s", self.url, exc)
             finally:
-                self._connected.clear()
-                self._ws = None
-                if self._encoding is not None:  # never sent: first in line for the next connection (or dropped)
+                conn.connected.clear()
+                conn.ws = conn.meter = conn.busy = None
+                if main and self._encoding is not None:  # never sent: first in line for the next connection
                     self._outbox.appendleft(self._encoding)
                     self._encoding = None
-                for p in list(self._inflight.values()):  # their replies died with the socket
+                for p in [p for p in self._inflight.values() if p.conn is conn]:  # their replies died with it
+                    self._inflight.pop(p.seq, None)
                     self._emit("lost", p)
-                self._inflight.clear()
+                self._wake.set()
             if self._closing or not self.reconnect:
                 break
             delay = min(self.max_backoff, 0.05 * 2 ** attempt) * self._rng.uniform(0.5, 1.0)
@@ -426,18 +708,37 @@ class AsyncStream:
             self._wake.clear()
             await self._wake.wait()
 
-    def _window_full(self) -> bool:
-        return self.max_in_flight is not None and len(self._inflight) >= self.max_in_flight
+    def _window_full(self, conn: _Conn) -> bool:
+        if self.max_in_flight is None:
+            return False
+        return sum(1 for p in self._inflight.values() if p.conn is conn) >= self.max_in_flight
 
-    async def _sender(self, ws) -> None:
+    def _next(self) -> Optional[tuple[str, _Conn, bool]]:
+        """The rung and session of the frame first in the outbox (and whether it probes the link), when that
+        session can take it now."""
+        if not self._outbox:
+            return None
+        mode, conn, probe = self._route(self._outbox[0])
+        return None if conn.ws is None or self._window_full(conn) else (mode, conn, probe)
+
+    async def _sender(self) -> None:
+        import websockets
+
         while True:
-            # a frame goes out only when the window has room: until then the newest one waits in the outbox
-            while not self._outbox or self._window_full():
+            # a frame goes out only when its session's window has room: until then the newest one waits
+            while (route := self._next()) is None:
                 self._wake.clear()
                 await self._wake.wait()
                 if self._closing:
                     return
+            mode, conn, probe = route
             p = self._encoding = self._outbox.popleft()
+            p.mode, p.conn, p.probe = mode, conn, probe
+            now = time.monotonic()
+            if self.auto:
+                p.measure = now - self._last_measure >= MEASURE_EVERY_S
+                if p.measure:
+                    self._last_measure = now
             try:
                 msg = await asyncio.to_thread(self._encode, p)
             except asyncio.CancelledError:
@@ -447,12 +748,67 @@ class AsyncStream:
                 self._emit("error", p, error={"code": "client_encode_error", "message": str(exc)})
                 continue
             self._encoding = None
+            self.estimator.on_parts(p.parts)
+            if conn.ws is None:  # its session went down while the frame was encoded: the next one takes it
+                self._outbox.appendleft(p)
+                continue
             self._inflight[p.seq] = p  # if the send fails, the connection teardown reports it as lost
-            await ws.send(msg)
+            p.nbytes = len(msg)
+            if conn.meter is not None:
+                try:
+                    acked, delivered, pending, _ = conn.meter.read()
+                    p.end_offset = acked + pending + len(msg)
+                    conn.busy.start(time.monotonic(), delivered)
+                except OSError:
+                    pass
+            p.written = time.monotonic()
+            if p.probe:
+                self.policy.probed()
+                self.stats["probes"] += 1
+            conn.kick.set()  # the meter watches while the send waits for the socket (on a slow link, long)
+            try:
+                await conn.ws.send(msg)
+            except websockets.exceptions.ConnectionClosed:
+                if conn is self._main:
+                    raise
+                if self._inflight.pop(p.seq, None) is not None:  # edge fusion's session went down with it
+                    self._emit("lost", p)
+                continue
             self.stats["sent"] += 1
+
+    async def _watch(self, conn: _Conn) -> None:
+        """While bytes written on ``conn`` are unacknowledged: the kernel's count every few ms, for the
+        throughput (busy periods) and each frame's acknowledgement time."""
+        meter, busy = conn.meter, conn.busy
+        while True:
+            await conn.kick.wait()
+            while True:
+                now = time.monotonic()
+                try:
+                    acked, delivered, pending, min_rtt = meter.read()
+                except OSError:
+                    return
+                for p in self._inflight.values():
+                    if p.conn is conn and p.acked is None and p.end_offset is not None and acked >= p.end_offset:
+                        p.acked = now
+                busy.sample(now, delivered, pending, min_rtt)
+                if not busy.busy:
+                    conn.kick.clear()
+                    break
+                await asyncio.sleep(TICK_S)
+
+    def _answered(self, p: _Pending, res: Optional[PredictResult], nbytes: int, received: float,
+                  fusion_s: Optional[float] = None) -> None:
+        if not self.auto or p.written is None or p.mode is None:
+            return
+        total = res.timings.total if res is not None else math.nan
+        self.estimator.on_answer(p.mode, up_bytes=p.nbytes, down_bytes=nbytes, written=p.written, acked=p.acked,
+                                 received=received, service_s=total / 1000.0 if math.isfinite(total) else None,
+                                 fusion_s=fusion_s)
 
     async def _receiver(self, ws) -> None:
         async for msg in ws:
+            received = time.monotonic()
             if isinstance(msg, (bytes, bytearray, memoryview)):
                 header, blobs = wire.decode_result(bytes(msg), "binary")
                 res = await asyncio.to_thread(PredictResult.from_document, header, blobs, fmt="binary",
@@ -461,12 +817,16 @@ class AsyncStream:
                 p = self._inflight.pop(tags["seq"], None)
                 self._wake.set()  # room in the window
                 if p is not None:
-                    if self.edge_fusion:
+                    fusion_s = None
+                    if p.mode == "edge_fusion":
+                        t0 = time.perf_counter()
                         try:
                             res = await asyncio.to_thread(self._fuse_here, p, res)
                         except Exception as exc:
                             self._emit("error", p, error={"code": "client_fusion_error", "message": str(exc)})
                             continue
+                        fusion_s = time.perf_counter() - t0
+                    self._answered(p, res, len(msg), received, fusion_s)
                     self._emit("result", p, result=res)
                 else:
                     self._emit("result", **tags, result=res)
@@ -487,6 +847,11 @@ class AsyncStream:
                     self._emit(kind, **tags, error=doc.get("error"))
             else:
                 log.debug("ignoring stream message %r", doc)
+
+
+def _is_file(x) -> bool:
+    """A path or bytes (sent as they are), not an array."""
+    return isinstance(x, (str, bytes, bytearray, memoryview)) or hasattr(x, "__fspath__")
 
 
 class Stream:
@@ -540,7 +905,13 @@ class Stream:
 
     @property
     def stats(self) -> dict:
-        return dict(self._astream.stats)
+        st = dict(self._astream.stats)
+        st["modes"] = dict(st.get("modes") or {})
+        return st
+
+    @property
+    def uplink(self) -> dict:
+        return self._astream.uplink
 
     @property
     def session_id(self) -> Optional[str]:

@@ -56,6 +56,7 @@ class FakeService:
         self.held: list = []
         self.pings = 0
         self.connections = 0
+        self.auto_edge = False  # answer a session that asks resolution=model with maps (an auto stream's edge one)
         self._ready = threading.Event()
         self._thread = threading.Thread(target=self._serve, daemon=True)
 
@@ -117,6 +118,7 @@ class FakeService:
         self.connections += 1
         self.headers.append({k.lower(): v for k, v in ws.request.headers.raw_items()})
         self.configs.append(orjson.loads(await ws.recv()))
+        maps_session = self.auto_edge and self.configs[-1].get("resolution") == "model"
         hello = self.hellos.pop(0) if self.hellos else {
             "type": "ready", "session_id": f"s{self.connections}", "config": {"echo": self.configs[-1]}}
         if hello.get("type") == "silent":  # never answers the config
@@ -137,7 +139,7 @@ class FakeService:
                 continue
             header, blobs = wire.unpack(msg, magic=wire.FRAME_MAGIC)
             self.frames.append((header, blobs))
-            action = self.script.pop(0) if self.script else "result"
+            action = self.script.pop(0) if self.script else "edge" if maps_session else "result"
             tags = {k: header.get(k) for k in ("seq", "frame_id", "stamp")}
             if action == "result":
                 await ws.send(result_body(header, blobs))
@@ -289,7 +291,9 @@ def test_the_session_config_is_the_services_own_declaration():
     assert AsyncStream("http://h").config == {"type": "config"}
     assert AsyncStream("http://h", extra_config={"surprise": 1}).config == {"type": "config", "surprise": 1}
     assert (s.session_id, s.server_config, s.connects, s.in_flight, s.connected) == (None, None, 0, 0, False)
-    assert s.stats == dict.fromkeys(("sent", "result", "superseded", "expired", "error", "dropped", "lost"), 0)
+    assert s.stats == {**dict.fromkeys(("sent", "result", "superseded", "expired", "error", "dropped", "lost"), 0),
+                       "modes": dict.fromkeys(("full", "lean_depth", "model_image", "edge_fusion"), 0),
+                       "switches": 0, "probes": 0}
     assert (s.reconnect, s.max_backoff, s.connect_timeout) == (True, 2.0, 10.0)
 
 
@@ -406,7 +410,9 @@ async def test_status_replies_are_events_of_their_kind(service):
                      ("result", 999, "stray"), ("result", 5, "f5"), ("lost", 4, "f4")]
     assert events[2].error == {"code": "bad_frame", "message": "no", "retryable": False}
     assert events[0].error is None and events[4].stamp == 1.5 and events[4].result.mask.shape == (24, 32)
-    assert s.stats == {"sent": 6, "result": 3, "superseded": 1, "expired": 1, "error": 1, "dropped": 0, "lost": 1}
+    assert s.stats == {"sent": 6, "result": 3, "superseded": 1, "expired": 1, "error": 1, "dropped": 0, "lost": 1,
+                       "modes": {"full": 2, "lean_depth": 0, "model_image": 0, "edge_fusion": 0}, "switches": 0,
+                       "probes": 0}  # (the stray result came for no frame of this stream: no mode)
 
 
 async def test_ping_round_trip(service):

@@ -1,0 +1,248 @@
+"""The robot stream's adaptive uplink (``uplink="auto"``, the default) against the scripted service of
+test_stream_unit.py: what each rung sends (and that the depth arrives exactly as the full frame's would), edge
+fusion's own session, the fallbacks, the events' modes and the counts. Which rung the policy picks is
+tests/clients/test_uplink.py (scripted link) and tests/link/test_uplink_link.py (a real capped link); here the
+policy is told the rung where a test needs one."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+from test_stream_unit import RGB, FakeService, next_event, until
+
+from silica_client import uplink as up
+from silica_client.stream import EDGE_RETRY_S, AsyncStream, Stream
+from silica_protocol.maths.units import units_to_metres
+from silica_protocol.wire import codecs
+
+READY = {"type": "ready", "session_id": "s1", "config": {}, "model": {"processing_resolution": 16}}
+MAPS_INFO = {"outputs": {"glass_prob": {}, "depth_map": {}, "mask": {}, "disparity": {}, "fused_depth": {}}}
+
+
+@pytest.fixture
+def service():
+    with FakeService() as srv:
+        srv.auto_edge = True
+        yield srv
+
+
+def ready_with_size(service, n: int = 4) -> None:
+    service.hellos = [dict(READY, session_id=f"s{i + 1}") for i in range(n)]
+
+
+def on_rung(s: AsyncStream, mode: str) -> None:
+    """The policy aims at ``mode`` from now on (its choice is tested on its own)."""
+    s.policy.decide = lambda _possible: mode
+    s.policy.mode = mode
+
+
+def depth_mm() -> np.ndarray:
+    d = np.linspace(500, 3000, 24 * 32).reshape(24, 32).round()
+    d[0, 0] = 0
+    return d
+
+
+def test_auto_is_the_default_and_the_lean_settings_make_it_fixed():
+    assert AsyncStream("http://h").uplink_setting == "auto"
+    assert AsyncStream("http://h", depth_encoding="jxl16").uplink_setting == "auto"  # the full frames' encoding
+    assert AsyncStream("http://h", image_size="model").uplink_setting == "fixed"
+    assert AsyncStream("http://h", edge_fusion=True).uplink_setting == "fixed"
+    assert AsyncStream("http://h", uplink="fixed").uplink_setting == "fixed"
+    with pytest.raises(ValueError, match="^uplink='auto' chooses the image size and edge fusion itself"):
+        AsyncStream("http://h", uplink="auto", edge_fusion=True)
+    with pytest.raises(ValueError, match=r"^uplink must be 'auto' or 'fixed', not 'fast'$"):
+        AsyncStream("http://h", uplink="fast")
+    s = AsyncStream("http://h", outputs=["mask", "fused_depth"], intrinsics=(30, 30, 16, 12), depth_units="mm")
+    assert s.config["intrinsics"] == [30.0, 30.0, 16.0, 12.0]  # auto's full frames: the whole config goes
+    assert "intrinsics" not in s._edge_conn.config and "outputs" not in s._edge_conn.config  # kept here for edge
+
+
+async def test_at_loopback_the_defaults_stay_full_frames_on_one_session(service):
+    ready_with_size(service)
+    async with AsyncStream(service.url, depth_units="mm") as s:
+        for i in range(6):
+            s.send(RGB, depth_mm(), frame_id=f"f{i}")
+            ev = await next_event(s)
+            assert (ev.kind, ev.mode) == ("result", "full")
+        assert s.uplink["mode"] == "full" and s.uplink["setting"] == "auto"
+    assert s.stats["modes"] == {"full": 6, "lean_depth": 0, "model_image": 0, "edge_fusion": 0}
+    assert s.stats["switches"] == 0 and s.stats["probes"] == 0
+    assert service.connections == 1 and not service.info_headers  # no second session, no /v1/info asked
+    for header, blobs in service.frames:
+        assert blobs["depth"].startswith(codecs.PNG_MAGIC)  # the configured encoding
+        assert codecs.decode_image(blobs["image"]).shape == (24, 32, 3)
+
+
+@pytest.mark.skipif(codecs.imagecodecs is None, reason="JPEG XL needs imagecodecs")
+async def test_lean_depth_sends_the_same_millimetres_as_jpeg_xl(service):
+    ready_with_size(service)
+    async with AsyncStream(service.url, depth_units="mm") as s:
+        on_rung(s, "lean_depth")
+        s.send(RGB, depth_mm())
+        ev = await next_event(s)
+    assert ev.mode == "lean_depth"
+    blob = service.frames[0][1]["depth"]
+    assert blob.startswith(codecs.JXL_MAGICS)
+    np.testing.assert_array_equal(codecs.decode_units_jxl(blob), depth_mm().astype(np.uint16))  # lossless
+    assert codecs.decode_image(service.frames[0][1]["image"]).shape == (24, 32, 3)  # the image as given
+
+
+@pytest.mark.parametrize("exact", [True, False])
+async def test_lean_depth_of_float_metres_is_bit_exact_at_the_service(service, exact):
+    """``depth_encoding="npy"`` (float32 metres, what the ROS node and ``silica bag`` send): units when they
+    give back exactly these float32 metres, else zstd of the float32 metres themselves."""
+    ready_with_size(service)
+    metres = (depth_mm() / 1000.0).astype(np.float32)
+    metres[0, 0] = np.nan
+    if not exact:
+        metres[3, 3] += np.float32(0.0004)  # a sub-millimetre reading
+    async with AsyncStream(service.url, depth_units="m", depth_encoding="npy") as s:
+        on_rung(s, "lean_depth")
+        s.send(RGB, metres)
+        assert (await next_event(s)).mode == "lean_depth"
+    blob = service.frames[0][1]["depth"]
+    if exact:
+        units = codecs.decode_units_jxl(blob) if blob.startswith(codecs.JXL_MAGICS) else codecs.decode_npy(blob)
+        assert units.dtype == np.uint16
+        got = units_to_metres(units, 1000.0)  # what the service makes of them
+    else:
+        assert blob.startswith(codecs.ZSTD_MAGIC)
+        got = codecs.decode_depth_npy(blob)
+    np.testing.assert_array_equal(got, metres)  # bit for bit, NaN where no reading
+    full = codecs.encode_npy(metres, dtype="float32", compress=False)
+    assert len(blob) < len(full)
+
+
+async def test_model_image_sends_the_image_at_the_models_size_and_the_depth_lean(service):
+    ready_with_size(service)
+    async with AsyncStream(service.url, depth_units="mm", image_encoding="png") as s:
+        on_rung(s, "model_image")
+        s.send(RGB, depth_mm())
+        ev = await next_event(s)
+    assert ev.mode == "model_image"
+    header, blobs = service.frames[0]
+    assert codecs.decode_image(blobs["image"]).shape == (12, 16, 3)
+    want = codecs.JXL_MAGICS if codecs.imagecodecs is not None else (codecs.ZSTD_MAGIC,)
+    assert blobs["depth"].startswith(want)
+
+
+async def test_without_the_models_size_the_image_rungs_are_not_used(service):
+    """An older service that does not say its processing size: full and lean frames only."""
+    async with AsyncStream(service.url, depth_units="mm") as s:
+        on_rung(s, "edge_fusion")
+        s.send(RGB, depth_mm())
+        ev = await next_event(s)
+    assert ev.mode in ("full", "lean_depth") and service.connections == 1
+
+
+async def test_edge_fusion_has_its_own_session_fuses_here_and_probes_the_link(service):
+    ready_with_size(service)
+    service.info = MAPS_INFO
+    async with AsyncStream(service.url, depth_units="mm", intrinsics=(30, 30, 16, 12)) as s:
+        on_rung(s, "edge_fusion")
+        s.send(RGB, depth_mm(), frame_id="opening")  # edge fusion's session is not open yet: the nearest rung
+        first = await next_event(s)
+        await until(lambda: s._edge_conn.connected.is_set(), "edge fusion's session open")
+        events = []
+        for i in range(3):
+            s.send(RGB, depth_mm(), frame_id=f"e{i}")
+            events.append(await next_event(s))
+    assert first.mode == "model_image" and first.ok
+    # the first edge fusion frame probes the link: it goes in the next richer rung, on the main session
+    assert [(e.kind, e.mode) for e in events] == [("result", "model_image")] + [("result", "edge_fusion")] * 2
+    assert service.connections == 2 and len(service.info_headers) == 1
+    edge_config = service.configs[1]
+    assert edge_config["resolution"] == "model" and edge_config["outputs"] == ["glass_prob", "depth_map"]
+    assert "intrinsics" not in edge_config and edge_config["depth_scale"] == 1000.0
+    ev = events[1]
+    assert ev.result.fused_depth.shape == (24, 32) and ev.result.header["edge_fusion"] is True
+    # outputs not named: those the service would have given (mask, disparity, fused_depth, points)
+    assert set(ev.result.outputs) == {"mask", "disparity", "fused_depth", "points"}
+    np.testing.assert_allclose(ev.result.fused_depth.ravel()[1:], depth_mm().ravel()[1:] / 1000.0, atol=1e-6)
+    sent = {h["frame_id"]: b for h, b in service.frames}
+    assert "depth" in sent["e0"] and "depth" not in sent["e1"] and "depth" not in sent["e2"]
+    assert all(codecs.decode_image(sent[f]["image"]).shape == (12, 16, 3) for f in ("e0", "e1", "e2"))
+    assert s.stats["probes"] == 1 and s.stats["modes"]["edge_fusion"] == 2 and s.stats["modes"]["model_image"] == 2
+
+
+async def test_a_frame_without_depth_in_edge_fusion_comes_back_at_its_images_size(service):
+    ready_with_size(service)
+    service.info = MAPS_INFO
+    async with AsyncStream(service.url) as s:
+        on_rung(s, "edge_fusion")
+        s.policy.last_probe = float("inf")  # (no probe: the frame as edge fusion sends it)
+        s._open_edge()
+        await until(lambda: s._edge_conn.connected.is_set(), "edge fusion's session open")
+        s.send(RGB)
+        ev = await next_event(s)
+    assert ev.mode == "edge_fusion" and ev.result.mask.shape == (24, 32)  # enlarged to the image, not the maps
+    assert set(ev.result.outputs) == {"mask", "disparity"}
+    assert codecs.decode_image(service.frames[-1][1]["image"]).shape == (12, 16, 3)
+
+
+async def test_no_edge_fusion_from_a_service_without_info_the_other_rungs_go_on(service, caplog):
+    ready_with_size(service)
+    with caplog.at_level(logging.WARNING, logger="silica.stream"):
+        async with AsyncStream(service.url, depth_units="mm") as s:
+            on_rung(s, "edge_fusion")
+            s.send(RGB, depth_mm())
+            assert (await next_event(s)).mode == "model_image"
+            await until(lambda: s._edge_retry_at > 0, "edge fusion given up for now")
+            assert "edge_fusion" not in s._possible()
+            s.send(RGB, depth_mm())
+            assert (await next_event(s)).mode == "model_image"
+    assert service.connections == 1 and len(service.info_headers) == 1  # not asked again within EDGE_RETRY_S
+    assert EDGE_RETRY_S >= 10
+    assert any("no edge fusion session" in r.getMessage() for r in caplog.records)
+
+
+async def test_depth_files_keep_their_bytes_in_every_rung(service):
+    ready_with_size(service)
+    png = codecs.encode_depth_png16(depth_mm() / 1000.0)
+    async with AsyncStream(service.url) as s:
+        on_rung(s, "lean_depth")  # no lean form of a file's bytes: the nearest leaner rung that takes them
+        s.send(RGB, png)
+        ev = await next_event(s)
+    assert ev.mode == "model_image" and service.frames[0][1]["depth"] == png
+
+
+async def test_the_real_policy_leaves_full_frames_on_a_slow_link_and_counts_the_switch(service):
+    """The estimator told of a 2 Mbit/s uplink and a 0.3 s service: the stream's next frame goes lean, the
+    switch is on record with the estimates it was made on."""
+    ready_with_size(service)
+    async with AsyncStream(service.url, depth_units="mm") as s:
+        s.send(RGB, depth_mm())
+        assert (await next_event(s)).mode == "full"
+        est = s.estimator
+        est.kernel = True
+        est.up.add(up.Segment(est.clock(), 2e6 / 8 * 0.5, 0.5, whole=True))
+        est.on_parts({"image": 177_000, "image_small": 19_000, "depth": 141_000, "depth_lean": 123_000})
+        for _ in range(3):
+            est.service["results"].add(0.3, est.clock())
+        s.send(RGB, depth_mm())
+        ev = await next_event(s)
+    assert ev.mode in ("model_image", "lean_depth")  # (edge fusion needs its session: none from this service)
+    (sw,) = s.uplink_switches
+    assert sw["from"] == "full" and sw["why"] == "leave" and sw["up_mbit_s"] == pytest.approx(2.0)
+    assert s.stats["switches"] == 1
+
+
+def test_the_sync_stream_reports_the_modes_and_the_uplink(service):
+    ready_with_size(service)
+    with Stream(service.url, depth_units="mm") as s:
+        s.send(RGB, depth_mm())
+        ev = s.get(timeout=10)
+        st = s.stats
+        assert ev.mode == "full" and st["modes"]["full"] == 1 and st["modes"] is not s.stream.stats["modes"]
+        assert s.uplink["setting"] == "auto" and set(s.uplink["costs_ms"]) == set(up.MODES)
+
+
+async def test_fixed_streams_say_their_mode_too(service):
+    ready_with_size(service)
+    async with AsyncStream(service.url, image_size="model", depth_units="mm") as s:
+        s.send(RGB, depth_mm())
+        ev = await next_event(s)
+    assert ev.mode == "model_image" and s.uplink["setting"] == "fixed" and s.uplink["mode"] == "model_image"
+    assert service.frames[0][1]["depth"].startswith(codecs.PNG_MAGIC)  # fixed: the configured encoding
