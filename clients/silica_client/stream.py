@@ -112,7 +112,7 @@ def ws_url(base_url: str) -> str:
 
 class _Pending:
     __slots__ = ("seq", "frame_id", "stamp", "image", "depth", "mode", "conn", "probe", "measure", "size",
-                 "parts", "nbytes", "written", "acked", "end_offset")
+                 "parts", "nbytes", "written", "acked", "end_offset", "epoch")
 
     def __init__(self, seq, frame_id, stamp, image, depth):
         self.seq, self.frame_id, self.stamp, self.image, self.depth = seq, frame_id, stamp, image, depth
@@ -125,6 +125,7 @@ class _Pending:
         self.written: Optional[float] = None  # monotonic s: handed to the socket
         self.acked: Optional[float] = None    # ... and acknowledged by the service's TCP (TcpMeter)
         self.end_offset: Optional[int] = None  # its last byte's offset in the socket's byte stream
+        self.epoch = 0                         # the stream's rung changes when it was sent
 
 
 class _Conn:
@@ -167,9 +168,10 @@ class AsyncStream:
             ``jpeg_quality`` its quality (the uplink never changes either).
         image_size: ``"model"``: send the image downsized to the model's processing size (the service
             says it in the ready message); outputs stay at the depth's size. None (default): as given.
-        max_in_flight: at most this many frames sent but unanswered on a session (default 2); a newer frame
-            waits in the one-slot outbox (and replaces an older one there), so frames do not age in socket
-            buffers. None: no bound (each frame is written as soon as the socket takes it).
+        max_in_flight: at most this many frames sent but unanswered (default 2; with ``uplink="auto"``, of
+            those sent since the last change of rung); a newer frame waits in the one-slot outbox (and replaces
+            an older one there), so frames do not age in socket buffers. None: no bound (each frame is written
+            as soon as the socket takes it).
         edge_fusion: the service returns the model's maps at its processing size only, and alignment,
             fusion and the point cloud run here, on the depth you pass to :meth:`send` (which then never
             crosses the link; the image goes downsized); see :mod:`silica_client.edge`.
@@ -240,6 +242,7 @@ class AsyncStream:
         self.estimator = _up.Estimator()
         self.policy = _up.Policy(self.estimator)
         self._last_measure = -math.inf
+        self._epoch = 0  # the uplink's rung changes counted (the window counts the frames of the current one)
         self.stats: dict[str, Any] = {k: 0 for k in ("sent", "result", "superseded", "expired", "error", "dropped",
                                                      "lost")}
         self.stats.update(modes=dict.fromkeys(_up.MODES, 0), switches=0, probes=0)
@@ -468,7 +471,9 @@ class AsyncStream:
         before = len(self.policy.switches)
         possible = self._possible()
         target = self.policy.decide(possible)
-        self.stats["switches"] += len(self.policy.switches) - before
+        switched = len(self.policy.switches) - before
+        self.stats["switches"] += switched
+        self._epoch += switched
         usable = set(possible)
         edge = self._edge_conn
         if not edge.connected.is_set() and "edge_fusion" in usable:
@@ -708,10 +713,12 @@ class AsyncStream:
             self._wake.clear()
             await self._wake.wait()
 
-    def _window_full(self, conn: _Conn) -> bool:
+    def _window_full(self) -> bool:
+        """``max_in_flight`` frames sent and unanswered, counting those sent since the uplink last changed
+        rung only: frames still on their way in a rung the link no longer carries must not hold the new one's."""
         if self.max_in_flight is None:
             return False
-        return sum(1 for p in self._inflight.values() if p.conn is conn) >= self.max_in_flight
+        return sum(1 for p in self._inflight.values() if p.epoch == self._epoch) >= self.max_in_flight
 
     def _next(self) -> Optional[tuple[str, _Conn, bool]]:
         """The rung and session of the frame first in the outbox (and whether it probes the link), when that
@@ -719,7 +726,7 @@ class AsyncStream:
         if not self._outbox:
             return None
         mode, conn, probe = self._route(self._outbox[0])
-        return None if conn.ws is None or self._window_full(conn) else (mode, conn, probe)
+        return None if conn.ws is None or self._window_full() else (mode, conn, probe)
 
     async def _sender(self) -> None:
         import websockets
@@ -733,7 +740,7 @@ class AsyncStream:
                     return
             mode, conn, probe = route
             p = self._encoding = self._outbox.popleft()
-            p.mode, p.conn, p.probe = mode, conn, probe
+            p.mode, p.conn, p.probe, p.epoch = mode, conn, probe, self._epoch
             now = time.monotonic()
             if self.auto:
                 p.measure = now - self._last_measure >= MEASURE_EVERY_S
@@ -801,10 +808,12 @@ class AsyncStream:
                   fusion_s: Optional[float] = None) -> None:
         if not self.auto or p.written is None or p.mode is None:
             return
-        total = res.timings.total if res is not None else math.nan
+        t = res.timings if res is not None else None
+        total = t.total if t is not None else math.nan
+        work = total - t.queue if t is not None and math.isfinite(t.queue) else total  # its own, not its wait
         self.estimator.on_answer(p.mode, up_bytes=p.nbytes, down_bytes=nbytes, written=p.written, acked=p.acked,
-                                 received=received, service_s=total / 1000.0 if math.isfinite(total) else None,
-                                 fusion_s=fusion_s)
+                                 received=received, service_s=work / 1000.0 if math.isfinite(work) else None,
+                                 link_s=total / 1000.0 if math.isfinite(total) else None, fusion_s=fusion_s)
 
     async def _receiver(self, ws) -> None:
         async for msg in ws:

@@ -22,8 +22,8 @@ What it measures (:class:`Estimator`):
   ``TCP_INFO`` it is the answers' bytes both ways over their link time (below), a conservative stand-in;
 - per answer, its link time (answer received - frame written - the service's ``timings_ms.total``) and, with
   the frame's acknowledgement time, its download time (answer received - frame acknowledged - service time);
-- the service's time per frame: ``timings_ms.total`` of the answers, per kind of answer (full-size results,
-  and edge fusion's maps);
+- the service's time per frame: its work on the answers (``timings_ms`` total less queue: what a frame costs
+  it, not what it waited behind others), per kind of answer (full-size results, and edge fusion's maps);
 - the bytes of every part a rung sends (the image as given and downsized, the depth as configured and lean), as
   encoded; every few seconds the parts a frame does not send are encoded too (a few ms), so every rung's size is
   known; edge fusion's time on the robot.
@@ -86,7 +86,7 @@ JUMP_MIN_S = 0.08  # ... and lasted this long, or was a whole busy period (a sho
 #                    burst of acknowledgements after a loss, not the rate)
 ALPHA = 0.3        # the weight of a new sample in the sizes' moving averages
 RECENT = 7         # the times (service, fusion, download rate) are the median of this many newest samples
-DOWN_FRESH_S = 3.0  # a downlink rate older than this: taken as at least the uplink's
+DOWN_FRESH_S = 1.5  # the downlink's rate: the fastest answer of this long (older: at least the uplink's)
 
 
 class TcpMeter:
@@ -291,11 +291,16 @@ class Estimator:
                 getattr(self.parts, name).add(float(n), now)
 
     def on_answer(self, mode: str, *, up_bytes: int, down_bytes: int, written: float, acked: Optional[float],
-                  received: float, service_s: Optional[float], fusion_s: Optional[float] = None) -> None:
+                  received: float, service_s: Optional[float], fusion_s: Optional[float] = None,
+                  link_s: Optional[float] = None) -> None:
+        """An answer to a frame sent in ``mode``: ``service_s`` the service's work on it (its ``timings_ms``
+        total less the queue), ``link_s`` the total (arrival to encoded, what the link time is net of; default
+        ``service_s``)."""
         kind = ANSWER_KIND[mode]
         now = self.clock()
         if service_s is not None and math.isfinite(service_s) and service_s >= 0:
             self.service[kind].add(service_s, now)
+        service_s = service_s if link_s is None else link_s
         self.down_bytes[kind].add(float(down_bytes), now)
         if fusion_s is not None:
             self.fusions += 1

@@ -137,7 +137,9 @@ async def test_without_the_models_size_the_image_rungs_are_not_used(service):
     assert ev.mode in ("full", "lean_depth") and service.connections == 1
 
 
-async def test_edge_fusion_has_its_own_session_fuses_here_and_probes_the_link(service):
+async def test_edge_fusion_has_its_own_session_fuses_here_and_probes_the_link(service, monkeypatch):
+    monkeypatch.setattr(up, "RISE", 1e9)  # (loopback's rate jumps about: no sooner probe here, and no later one
+    monkeypatch.setattr(up, "PROBE_EVERY_S", 600.0)  # while the first fusion compiles its kernels)
     ready_with_size(service)
     service.info = MAPS_INFO
     async with AsyncStream(service.url, depth_units="mm", intrinsics=(30, 30, 16, 12)) as s:
@@ -246,3 +248,39 @@ async def test_fixed_streams_say_their_mode_too(service):
         ev = await next_event(s)
     assert ev.mode == "model_image" and s.uplink["setting"] == "fixed" and s.uplink["mode"] == "model_image"
     assert service.frames[0][1]["depth"].startswith(codecs.PNG_MAGIC)  # fixed: the configured encoding
+
+
+def switch_to(s: AsyncStream, mode: str) -> None:
+    """As :func:`on_rung`, through a recorded switch (as the policy's own)."""
+    def decide(_possible):
+        if s.policy.mode != mode:
+            s.policy._switch(mode, s.policy.clock(), "leave")
+        return mode
+
+    s.policy.decide = decide
+
+
+async def test_frames_still_on_their_way_in_an_old_rung_do_not_hold_the_new_ones(service):
+    """Two full frames held (on a link that just got slow they would take seconds to arrive): a switch of
+    rung lets the next frame go at once; without one, it waits for room in the window."""
+    import asyncio
+
+    ready_with_size(service)
+    service.script = ["hold", "hold"]
+    async with AsyncStream(service.url, depth_units="mm") as s:
+        switch_to(s, "full")
+        for i, fid in enumerate(("a", "b")):
+            s.send(RGB, depth_mm(), frame_id=fid)
+            await until(lambda: len(service.frames) == i + 1)
+        s.send(RGB, depth_mm(), frame_id="c")
+        waited = asyncio.ensure_future(until(lambda: len(service.frames) == 3))
+        done, _ = await asyncio.wait({waited}, timeout=0.3)
+        assert not done and s.in_flight == 2  # the window is full
+        switch_to(s, "model_image")
+        s._wake.set()
+        await waited
+        ev = await next_event(s)
+        assert (ev.frame_id, ev.mode) == ("c", "model_image") and s.in_flight == 2 and s.stats["switches"] == 1
+        await asyncio.to_thread(service.release)
+        got = sorted([(await next_event(s)).frame_id for _ in range(2)])
+    assert got == ["a", "b"]
