@@ -39,6 +39,9 @@ def configure(p):
                    help="inside glass: replace the sensor's readings (the paper's) or fill its holes only")
     p.add_argument("--image-encoding", choices=["png", "jpeg"], default="png",
                    help="how colour frames travel to the service (default png: lossless)")
+    p.add_argument("--uplink", choices=["auto", "fixed"], default="auto",
+                   help="--url: how frames travel, the SDK stream's setting: auto (default) chooses from the link, "
+                        "down to the image at the model's size or edge fusion on a slow one; fixed: whole frames")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the service per frame")
     p.add_argument("--summary", help="also write the run's counts as JSON to this file")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -50,7 +53,7 @@ def _backend(args, outputs):
         from silica_client.ros.backend import ServiceBackend
 
         return ServiceBackend(args.url, api_key=args.api_key, outputs=outputs, fusion=args.fusion,
-                              image_encoding=args.image_encoding, timeout=args.timeout)
+                              image_encoding=args.image_encoding, timeout=args.timeout, uplink=args.uplink)
     from silica_core.cli.model_args import load_pipeline
     from silica_core.local_backend import LocalBackend
 

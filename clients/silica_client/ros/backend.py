@@ -30,16 +30,20 @@ class ServiceBackend:
 
     A recording wants every frame, so the stream's latest-frame-wins rule is never given a frame to drop;
     a frame ``lost`` / ``dropped`` / ``superseded`` / ``expired`` is sent again up to ``retries`` times.
-    Depth travels as float32 metres (bit exact) and comes back as float32 metres.
+    Depth travels as float32 metres, bit exact (``uplink="auto"``, the SDK's default, may send it as JPEG XL of
+    millimetres or zstd: only where the service decodes the same float32 metres), and comes back as float32
+    metres. ``uplink``: the SDK stream's (:mod:`silica_client.uplink`); ``"fixed"`` sends every frame whole.
     """
 
     def __init__(self, url: str, *, api_key: Optional[str] = None, outputs: Iterable[str] = OUTPUTS,
-                 fusion: Optional[str] = None, image_encoding: str = "png", timeout: float = 60.0, retries: int = 2):
+                 fusion: Optional[str] = None, image_encoding: str = "png", timeout: float = 60.0, retries: int = 2,
+                 uplink: str = "auto"):
         self.url, self.api_key, self.timeout, self.retries = url, api_key, float(timeout), int(retries)
         wanted = service_outputs(outputs)
         self._config = dict(outputs=wanted, formats={k: "f32.zst" for k in wanted if k.endswith("_depth")},
                             fusion=fusion, depth_units="m", depth_encoding="npy", image_encoding=image_encoding,
-                            deadline_ms=int(self.timeout * 1000), connect_timeout=min(10.0, self.timeout))
+                            deadline_ms=int(self.timeout * 1000), connect_timeout=min(10.0, self.timeout),
+                            uplink=uplink)
         self._seq = itertools.count()
         self._stream = self._client = None
 
@@ -61,7 +65,8 @@ class ServiceBackend:
             self._client.close()
 
     def describe(self) -> str:
-        return f"service {self.url} (session {self._stream.session_id if self._stream else None})"
+        uplink = self._stream.stream.uplink_setting if self._stream and self._stream.stream else None
+        return f"service {self.url} (session {self._stream.session_id if self._stream else None}, uplink {uplink})"
 
     def process(self, frame: Frame) -> FrameOutputs:
         kinds = []
