@@ -41,9 +41,12 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Optional
+
+import link_uplink  # (bench/, beside this script)
 
 from silica_harness import link_robot
 from silica_harness.netlink import Link, Profile, cleanup_stale, unavailable_reason
@@ -69,7 +72,8 @@ DEFAULT_RUNS: list[dict] = [
      "stream_kwargs": {"edge_fusion": True}, "requires": ["edge_fusion"]},
 ]
 
-RUN_KEYS = {"name", "profile", "rate", "duration", "warmup", "stream_kwargs", "size", "server_env", "requires"}
+RUN_KEYS = {"name", "profile", "rate", "duration", "warmup", "stream_kwargs", "size", "server_env", "requires",
+            "timeline", "rate_steps", "role"}
 
 
 def sdk_takes(names: list[str]) -> Optional[str]:
@@ -96,7 +100,8 @@ def build_runs(a) -> tuple[list[dict], list[dict]]:
         spec = json.loads(text) if text.strip() else {}
         specs.append({"name": name.strip(), **spec})
     if not explicit:
-        specs = [{"name": a.profile, "profile": a.profile}] if a.profile else [dict(r) for r in DEFAULT_RUNS]
+        named = link_uplink.RUNS if a.set == "uplink" else DEFAULT_RUNS
+        specs = [{"name": a.profile, "profile": a.profile}] if a.profile else [dict(r) for r in named]
     runs, skipped = [], []
     for i, spec in enumerate(specs):
         unknown = set(spec) - RUN_KEYS
@@ -128,7 +133,8 @@ def sdk_identity() -> dict:
     from silica_client.stream import AsyncStream
 
     params = inspect.signature(AsyncStream.__init__).parameters
-    names = ("max_in_flight", "depth_encoding", "image_encoding", "jpeg_quality", "image_size", "edge_fusion")
+    names = ("uplink", "max_in_flight", "depth_encoding", "image_encoding", "jpeg_quality", "image_size",
+             "edge_fusion")
     git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True)
     dirty = subprocess.run(["git", "status", "--porcelain", "clients/silica_client", "protocol/silica_protocol/wire"], cwd=REPO,
                            capture_output=True, text=True)
@@ -176,15 +182,40 @@ class Served:
         print(f"[{self.prof.name}] {self.prof.describe()}: service ready after {time.monotonic() - self.t0:.1f} s "
               f"(TCP {self.info['tcp_cc']})", flush=True)
 
+    def _robot(self, run: dict, extra: list[str]) -> tuple[subprocess.CompletedProcess, list[dict]]:
+        """The link robot, to its end; ``rate_steps`` ([[seconds into the window, Mbit/s], ...]) change both
+        directions' caps (``tc qdisc change``) at those times after the robot says its window started."""
+        link, steps = self.link, []
+        plan = [(float(t), None if v is None else float(v)) for t, v in run.get("rate_steps") or []]
+        p = link.popen("robot", robot_cmd(self.url, extra), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                       text=True)
+        err: list[str] = []
+        reader = threading.Thread(target=lambda: err.append(p.stderr.read()), daemon=True)
+        reader.start()
+        out = []
+        for line in p.stdout:
+            out.append(line)
+            if line.startswith(link_robot.START_PREFIX) and plan:
+                t0 = float(line[len(link_robot.START_PREFIX):])
+                for at, mbit in plan:
+                    time.sleep(max(0.0, t0 + at - time.time()))
+                    link.set_rate("both", mbit)
+                    steps.append({"t": time.time(), "at_s": at, "mbit_s": mbit})
+        p.wait(timeout=run["warmup"] + run["duration"] + 180)
+        reader.join(10)
+        return subprocess.CompletedProcess(p.args, p.returncode, "".join(out), "".join(err)), steps
+
     def run(self, run: dict) -> dict:
         link, prof = self.link, self.prof
         extra = ["--rate", str(run["rate"]), "--duration", str(run["duration"]), "--warmup", str(run["warmup"]),
                  "--stream-kwargs", json.dumps(run["stream_kwargs"]), "--iface", link.dev["robot"]]
         if run.get("size"):
             extra += ["--size", str(run["size"])]
+        if run.get("timeline") or run.get("rate_steps"):
+            extra.append("--timeline")
         relay0, srv_cpu0, load0 = link.relay_stats(), proc_cpu_s(self.srv.pid), os.getloadavg()
         relay_cpu0 = proc_cpu_s(link.relay_pid) if link.relay_pid else None
-        r = link.run("robot", robot_cmd(self.url, extra), cwd=REPO, timeout=run["warmup"] + run["duration"] + 180)
+        r, steps = self._robot(run, extra)
         relay1, srv_cpu1 = link.relay_stats(), proc_cpu_s(self.srv.pid)
         relay_cpu1 = proc_cpu_s(link.relay_pid) if link.relay_pid else None
         lines = [ln for ln in r.stdout.splitlines() if ln.startswith(link_robot.RESULT_PREFIX)]
@@ -196,6 +227,10 @@ class Served:
                "duration": run["duration"], "size": run.get("size"), "server_env": run.get("server_env") or {},
                "command": shlex.join(link.argv("robot", robot_cmd(self.url, extra))),
                "load_average_before": load0, **doc}
+        if run.get("role"):
+            res["role"] = run["role"]
+        if steps:
+            res["rate_steps"] = steps
         if relay0 is not None:
             res["relay"] = {d: {k: relay1[d][k] - relay0[d][k] for k in relay1[d] if k not in ("max_frame", "queued")}
                             | {"max_frame": relay1[d]["max_frame"]} for d in ("up", "down")}
@@ -308,7 +343,8 @@ def table(doc: dict) -> str:
     head = ("| run | link | offered /s | results/s | age p50 | age p99 | outbox wait | client encode | "
             "network + buffers | server total (queue / compute) | client decode (+ fusion) | up KB / result | "
             "down KB / result | frame message KB | client CPU ms / frame | dropped (client) | "
-            "superseded (server) | CPU cores: client / service / relay | load avg |")
+            "superseded (server) | results by rung: full / lean depth / model image / edge | "
+            "CPU cores: client / service / relay | load avg |")
     sdk = doc.get("sdk") or {}
     rounds = max((r.get("rounds", 1) for r in doc["runs"]), default=1)
     defaults = ", ".join(f"{k}={v!r}" for k, v in (sdk.get("async_stream_defaults") or {}).items())
@@ -347,13 +383,15 @@ def table(doc: dict) -> str:
         loads = [x for r in rs for x in (r["load_average_before"][0], r["load_average"][0])]
         net = lambda k: med(lambda r: (r.get("net") or {}).get(k))  # noqa: E731
         count = lambda k: med(lambda r: r["counts"].get(k, 0))  # noqa: E731
+        rungs = " / ".join(f"{count('modes.' + m):g}" for m in ("full", "lean_depth", "model_image", "edge_fusion")) \
+            if any("modes.full" in r["counts"] for r in rs) else "-"
         lines.append(
             f"| {name} | {r0['link']['describe']} | {r0['rate']:g} | {rps_txt} | "
             f"{_ms(med(lambda r: r['age_ms'].get('p50')))} | {_ms(med(lambda r: r['age_ms'].get('p99')))} | "
             f"{_ms(m('outbox_wait'))} | {_ms(m('client_encode'))} | {_ms(m('network'))} | {server} | {client_dec} | "
             f"{_kb(net('up_bytes_per_result'))} | {_kb(net('down_bytes_per_result'))} | "
             f"{_kb(med(lambda r: r['frame_message_bytes'].get('p50')))} | {'-' if cpu is None else f'{cpu:.0f}'} | "
-            f"{count('dropped'):g} | {count('superseded'):g} | {cores} | {min(loads):.1f}-{max(loads):.1f} |")
+            f"{count('dropped'):g} | {count('superseded'):g} | {rungs} | {cores} | {min(loads):.1f}-{max(loads):.1f} |")
     lines += ["", "| aim | run | measured | bound | met |", "|---|---|---|---|---|"]
     for x in doc["aims"]:
         met = {True: "yes", False: "**no**", None: "not measured"}[x["met"]]
@@ -368,6 +406,9 @@ def main() -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--profile", default=None, help="one run on this link (a name or up=..,down=..,delay=..,loss=..); "
                                                     "default: the default run set")
+    ap.add_argument("--set", choices=["default", "uplink"], default="default",
+                    help="the named run set: issue 14's (default) or the adaptive uplink's (bench/link_uplink.py: "
+                         "--repeat 2 and its own --out / --table / plot unless given; about 8 minutes)")
     ap.add_argument("--rate", type=float, default=10.0, help="frames offered per second (default 10)")
     ap.add_argument("--duration", type=float, default=30.0, help="measured window per run, s (default 30)")
     ap.add_argument("--warmup", type=float, default=3.0, help="seconds streamed before each window (default 3)")
@@ -375,12 +416,23 @@ def main() -> int:
     ap.add_argument("--size", default=None, help="downscale the frames to WxH (default: 1280x720 as captured)")
     ap.add_argument("--run", action="append", help="NAME=JSON run spec (repeatable)")
     ap.add_argument("--runs", action="append", help="a JSON file: a list of run specs, or {\"runs\": [...]}")
-    ap.add_argument("--repeat", type=int, default=1, help="rounds: every run once per round, interleaved")
+    ap.add_argument("--repeat", type=int, default=None, help="rounds: every run once per round, interleaved "
+                                                              "(default 1, --set uplink 2)")
     ap.add_argument("--seed", type=int, default=1, help="the relay's loss RNG seed")
     ap.add_argument("--ready-timeout", type=float, default=300.0)
-    ap.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "link.json")
+    ap.add_argument("--out", type=Path, default=None, help="default bench/results/link.json (link_uplink.json)")
     ap.add_argument("--table", default=None, help="write the Markdown table here ('-' = stdout)")
+    ap.add_argument("--plot", type=Path, default=None, help="the step run's picture (--set uplink: "
+                                                            "bench/results/link_uplink_step.png)")
     a = ap.parse_args()
+    results_dir = REPO / "bench" / "results"
+    if a.set == "uplink":
+        a.repeat = 2 if a.repeat is None else a.repeat
+        a.out = a.out or results_dir / "link_uplink.json"
+        a.table = a.table or str(results_dir / "link_uplink.md")
+        a.plot = a.plot or results_dir / "link_uplink_step.png"
+    a.repeat = a.repeat or 1
+    a.out = a.out or results_dir / "link.json"
 
     reason = unavailable_reason()
     if reason:
@@ -415,10 +467,16 @@ def main() -> int:
                                                "load_average_start": load0, "load_average_end": os.getloadavg()},
            "frames": "ClearGrasp D435 glass_gt 080 + 130 (alternating), RGB uint8 + depth uint16 mm arrays to send()",
            "sdk": sdk_identity(), "runs": results, "skipped": skipped}
-    doc["aims"] = aims(results)
+    doc["aims"] = link_uplink.aims(results) if a.set == "uplink" else aims(results)
+    steps = [r for r in results if r.get("role") == "step"]
+    if steps:
+        doc["follow"] = [{"name": r["name"], "round": r["round"], **link_uplink.follow(r)} for r in steps]
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(doc, indent=1) + "\n")
     print(f"wrote {a.out} (server logs in {log_dir})", flush=True)
+    if a.plot and steps:
+        link_uplink.plot(steps[-1], a.plot)
+        print(f"wrote {a.plot}")
     if a.table:
         text = table(doc)
         if a.table == "-":
