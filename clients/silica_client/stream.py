@@ -465,9 +465,7 @@ class AsyncStream:
         whether it is edge fusion's probe of the link (:mod:`silica_client.uplink`)."""
         if not self.auto:
             return self._fixed_mode(), self._main, False
-        d = p.depth
-        self._last_depth = None if d is None else "array" if isinstance(d, np.ndarray) or (
-            not isinstance(d, (str, bytes, bytearray, memoryview)) and not hasattr(d, "__fspath__")) else "bytes"
+        self._last_depth = None if p.depth is None else "bytes" if _is_file(p.depth) else "array"
         before = len(self.policy.switches)
         possible = self._possible()
         target = self.policy.decide(possible)
