@@ -142,10 +142,8 @@ class _Conn:
         self.task: Optional[asyncio.Task] = None
         self.meter: Optional[_up.TcpMeter] = None
         self.busy: Optional[_up.BusyPeriods] = None
+        self.thr: Optional[_up.Throughput] = None  # what this session's socket measured of the uplink
         self.kick = asyncio.Event()  # bytes written: the meter watches their acknowledgement
-
-
-_UNSET: Any = object()
 
 
 class AsyncStream:
@@ -168,10 +166,10 @@ class AsyncStream:
             ``jpeg_quality`` its quality (the uplink never changes either).
         image_size: ``"model"``: send the image downsized to the model's processing size (the service
             says it in the ready message); outputs stay at the depth's size. None (default): as given.
-        max_in_flight: at most this many frames sent but unanswered (default 2; with ``uplink="auto"``, of
-            those sent since the last change of rung); a newer frame waits in the one-slot outbox (and replaces
-            an older one there), so frames do not age in socket buffers. None: no bound (each frame is written
-            as soon as the socket takes it).
+        max_in_flight: at most this many frames sent but unanswered (default 2; with ``uplink="auto"``, not
+            counting frames of an earlier rung still in their socket); a newer frame waits in the one-slot outbox
+            (and replaces an older one there), so frames do not age in socket buffers. None: no bound (each frame
+            is written as soon as the socket takes it).
         edge_fusion: the service returns the model's maps at its processing size only, and alignment,
             fusion and the point cloud run here, on the depth you pass to :meth:`send` (which then never
             crosses the link; the image goes downsized); see :mod:`silica_client.edge`.
@@ -482,10 +480,9 @@ class AsyncStream:
         i = order.index(target)
         for m in order[i:] + tuple(reversed(order[:i])):  # the target, else the nearest leaner, else richer
             if m in usable:
-                if m == "edge_fusion" and self.policy.want_probe():
-                    probe = "model_image" if "model_image" in usable else "full"
-                    return probe, self._main, True
-                return m, (edge if m == "edge_fusion" else self._main), False
+                if m == "edge_fusion":
+                    return m, edge, self.policy.want_probe()
+                return m, self._main, False
         return "full", self._main, False
 
     def _open_edge(self) -> None:
@@ -548,7 +545,7 @@ class AsyncStream:
     def _encode_auto(self, p: _Pending) -> bytes:
         mode, res = p.mode, self.server_model.get("processing_resolution")
         image = p.image
-        small = mode in ("model_image", "edge_fusion")
+        small = mode in ("model_image", "edge_fusion") and not (p.probe and p.depth is None)
         if res and (small or p.measure):  # the image's own size (edge fusion enlarges the maps to it)
             if _is_file(image):
                 data = Path(image).read_bytes() if isinstance(image, (str, os.PathLike)) else bytes(image)
@@ -563,7 +560,7 @@ class AsyncStream:
         blobs = {"image": img(res if small else None)}
         parts = {("image_small" if small else "image"): len(blobs["image"])}
         d = p.depth
-        if d is not None and mode != "edge_fusion":
+        if d is not None and (mode != "edge_fusion" or p.probe):  # (edge fusion's probe: its depth as padding)
             if _is_file(d):
                 blobs["depth"] = _in.encode_depth(d)[0]  # a file's bytes, untouched, in every rung
                 parts["depth"] = parts["depth_lean"] = len(blobs["depth"])
@@ -665,7 +662,9 @@ class AsyncStream:
                         conn.meter = _up.TcpMeter.of(ws)
                         if conn.meter is not None:
                             self.estimator.kernel = True
-                            conn.busy = _up.BusyPeriods(self.estimator.up)
+                            if conn.thr is None:
+                                conn.thr = self.estimator.up if main else self.estimator.link()
+                            conn.busy = _up.BusyPeriods(conn.thr)
                             helpers.append(asyncio.create_task(self._watch(conn)))
                     conn.connected.set()
                     self._wake.set()
@@ -712,11 +711,14 @@ class AsyncStream:
             await self._wake.wait()
 
     def _window_full(self) -> bool:
-        """``max_in_flight`` frames sent and unanswered, counting those sent since the uplink last changed
-        rung only: frames still on their way in a rung the link no longer carries must not hold the new one's."""
+        """``max_in_flight`` frames sent and unanswered, not counting those of an earlier rung still in their
+        socket (the service has not got them whole): frames still on their way in a rung the link no longer
+        carries must not hold the new one's; once at the service they count again."""
         if self.max_in_flight is None:
             return False
-        return sum(1 for p in self._inflight.values() if p.epoch == self._epoch) >= self.max_in_flight
+        n = sum(1 for p in self._inflight.values()
+                if p.epoch == self._epoch or p.acked is not None or p.conn.meter is None)
+        return n >= self.max_in_flight
 
     def _next(self) -> Optional[tuple[str, _Conn, bool]]:
         """The rung and session of the frame first in the outbox (and whether it probes the link), when that

@@ -15,11 +15,14 @@ The rungs, richest first; each sends fewer bytes up than the one before:
 What it measures (:class:`Estimator`):
 
 - the uplink's throughput: while a socket has bytes queued (a busy period), the kernel's count of the bytes the
-  service acknowledged (``TCP_INFO``, Linux; :class:`TcpMeter`), in segments of at most 0.25 s; the first segment
-  of a period less one minimum round trip (the first acknowledgement comes one round trip after the first byte).
-  The estimate is the rate over the newest 0.25 s of busy time of the last 3 s, or the newest substantial
-  segment alone when it differs from that by more than 2x (a step change is followed at once). Without
-  ``TCP_INFO`` it is the answers' bytes both ways over their link time (below), a conservative stand-in;
+  service acknowledged, selectively too (``TCP_INFO``, Linux; :class:`TcpMeter`), in segments of at most 0.25 s;
+  the first segment of a period less one minimum round trip (the first acknowledgement comes one round trip
+  after the first byte). A socket's estimate is the rate over the newest 0.5 s of busy time of the last 3 s, or
+  the newest segment alone when it differs from that by more than 1.5x (a step is followed at once: a slower one
+  once it lasted 80 ms, a stall included; a faster one with enough bytes, not a burst of acknowledgements after
+  a loss). With two sessions (edge fusion's) the faster of their recent estimates (each is what its own TCP
+  sender has found so far). Without ``TCP_INFO`` it is the answers' bytes both ways over their link time
+  (below), a conservative stand-in;
 - per answer, its link time (answer received - frame written - the service's ``timings_ms.total``) and, with
   the frame's acknowledgement time, its download time (answer received - frame acknowledged - service time);
 - the service's time per frame: its work on the answers (``timings_ms`` total less queue: what a frame costs
@@ -34,13 +37,14 @@ fusion on the robot: what it adds to a result's age beyond the service time. The
 whose cost stays under a share of the service time: it leaves a rung at once when its cost passes
 ``LEAVE_AT`` x the service time (for the richest rung under ``TARGET``), and climbs to a richer one when that
 one's cost is under ``CLIMB_AT`` (after ``DWELL_S`` on the current one, and only on a fresh throughput sample),
-or one rung when the throughput rose ``RISE_CLIMB`` x above its usual on this rung (a TCP sender finds a higher
-rate only while it has the bytes to send: the larger frames let it); a rung climbed to is left within
-``GRACE_S`` only at twice ``LEAVE_AT``.
-In edge fusion a frame's bytes are too few to measure the link: every ``PROBE_EVERY_S`` one frame goes in the
-next richer rung instead (``model_image``, or ``full`` for a frame without depth), on the main session, whose
-acknowledgement measures the link and keeps that session's TCP at the link's rate for when the stream climbs
-back (a sender's TCP, BBR's in particular, finds a higher rate only while it has bytes to send).
+or one rung when the throughput rose ``RISE_CLIMB`` x above its usual on this rung, or above the one a richer
+rung was left at (a TCP sender finds a higher rate only while it has the bytes to send: the larger frames let
+it); a rung climbed to is left within ``GRACE_S`` only at twice ``LEAVE_AT``.
+In edge fusion a frame's bytes are too few to measure the link: every ``PROBE_EVERY_S`` one frame also carries
+its lean depth (or its image at full size when it has no depth), which the service decodes, checks and leaves
+aside (the answer is the same maps), and whose acknowledgement measures the link; on edge fusion's own
+session, whose TCP sender, kept busy by the frames, then finds a higher rate probe by probe (BBR about doubles
+its rate per probe).
 """
 
 from __future__ import annotations
@@ -69,9 +73,9 @@ GRACE_S = 1.0      # after a climb, the new rung is left this soon only at twice
 PROBE_EVERY_S = 1.0  # edge fusion: one frame this often carries enough bytes to measure the link, ...
 PROBE_SOON_S = 0.3   # ... this soon after a probe that found the link RISE times faster than before it
 RISE = 1.2
-RISE_CLIMB = 1.5   # a throughput this many times the rung's usual one: climb a rung to find out how far it
+RISE_CLIMB = 1.8   # a throughput this many times the rung's usual one: climb a rung to find out how far it
 #                    goes (its cost may be up to 2 x LEAVE_AT: a sender's TCP needs the bytes to find the rate)
-RISE_DWELL_S = 0.8  # ... once this long on the rung, its usual throughput measured from SETTLE_S after the switch
+RISE_DWELL_S = 0.5  # ... once this long on the rung, its usual throughput measured from SETTLE_S after the switch
 SETTLE_S = 0.3
 SERVICE_PRIOR_S = 1.0  # the service time assumed before the first answer (a slow one: only a slow link is left)
 FUSION_S_PER_PIXEL = 6e-8  # edge fusion's time on the robot before it was measured (~55 ms at 1280x720)
@@ -84,9 +88,11 @@ FLOOR = 1_000.0    # bytes/s: the least rate said (a stalled link)
 JUMP = 1.5         # the newest substantial segment alone, when it differs from the window's rate this much
 JUMP_MIN_S = 0.08  # ... and lasted this long, or was a whole busy period (a shorter part of one may be a
 #                    burst of acknowledgements after a loss, not the rate)
+LINK_FRESH_S = 1.5  # two sockets' measurements: the faster of those this recent
 ALPHA = 0.3        # the weight of a new sample in the sizes' moving averages
 RECENT = 7         # the times (service, fusion, download rate) are the median of this many newest samples
-DOWN_FRESH_S = 1.5  # the downlink's rate: the fastest answer of this long (older: at least the uplink's)
+DOWN_FRESH_S = 5.0  # the downlink's rate: the fastest of the last DOWN_SAMPLES answers of this long (older:
+DOWN_SAMPLES = 5    # at least the uplink's)
 
 
 class TcpMeter:
@@ -270,7 +276,8 @@ class Estimator:
 
     def __init__(self, clock: Callable[[], float] = time.monotonic):
         self.clock = clock
-        self.up = Throughput()
+        self.up = Throughput()         # the main session's socket (link(): another session's)
+        self.links: list[Throughput] = [self.up]
         self.down: deque[tuple[float, float]] = deque(maxlen=32)  # (when, bytes/s) of answers of 48 KB or more
         self.answer_link = Throughput()  # without TCP_INFO: bytes both ways over the link time
         self.kernel = False            # a TcpMeter fed the uplink
@@ -318,22 +325,37 @@ class Estimator:
 
     # --- what it says
 
+    def link(self) -> Throughput:
+        """The throughput of another socket to the same service (edge fusion's session)."""
+        thr = Throughput()
+        self.links.append(thr)
+        return thr
+
     def rate_up(self, now: Optional[float] = None) -> Optional[float]:
+        """The uplink's rate: each socket's measurement is what its own TCP sender has found of the link (one
+        that was idle a while, or has just taken over the frames, may not have found it yet): the fastest of
+        those measured in the last ``LINK_FRESH_S``, else the one measured last."""
         now = self.clock() if now is None else now
-        return self.up.rate(now) if self.kernel else self.answer_link.rate(now)
+        if not self.kernel:
+            return self.answer_link.rate(now)
+        known = [(t.newest(), t) for t in self.links if t.newest() is not None]
+        if not known:
+            return None
+        fresh = [t.rate(now) for n, t in known if n >= now - LINK_FRESH_S]
+        return max(fresh) if fresh else max(known, key=lambda x: x[0])[1].rate(now)
 
     def fresh(self, since: float) -> bool:
         """A throughput sample newer than ``since``."""
-        t = (self.up if self.kernel else self.answer_link).newest()
-        return t is not None and t > since
+        times = [t.newest() for t in (self.links if self.kernel else [self.answer_link])]
+        return any(t is not None and t > since for t in times)
 
     def rate_down(self, now: float) -> Optional[float]:
-        """The downlink's rate: the fastest answer of the last ``DOWN_FRESH_S`` (an answer's download time
-        also holds whatever kept it at the service outside its timings, so a sample errs only slow); none
-        lately, the last known or the uplink's, whichever is faster (Wi-Fi and cellular links are rarely
-        slower down than up)."""
+        """The downlink's rate: the fastest of the last ``DOWN_SAMPLES`` answers of the last ``DOWN_FRESH_S``
+        (an answer's download time also holds whatever kept it at the service outside its timings, so a sample
+        errs only slow); none lately, the last known or the uplink's, whichever is faster (Wi-Fi and cellular
+        links are rarely slower down than up)."""
         up = self.rate_up(now)
-        fresh = [r for t, r in self.down if t >= now - DOWN_FRESH_S]
+        fresh = [r for t, r in list(self.down)[-DOWN_SAMPLES:] if t >= now - DOWN_FRESH_S]
         if fresh:
             return max(fresh)
         known = [r for r in (self.down[-1][1] if self.down else None, up) if r is not None]
@@ -391,6 +413,7 @@ class Policy:
         self.since = clock()  # on this rung since
         self.climbed = False  # ... which it climbed to
         self._rates: deque[tuple[float, Optional[float]]] = deque(maxlen=200)  # (when, throughput) on this rung
+        self.left: dict[str, list] = {}  # rung -> [when it was last left, the throughput the stream settled at]
         self.switches: deque[dict] = deque(maxlen=1000)
         self.last_probe = -math.inf
         self.rate_at_probe: Optional[float] = None  # the uplink's rate when the last probe went
@@ -429,9 +452,19 @@ class Policy:
         return self.mode
 
     def _usual(self) -> Optional[float]:
-        """The median throughput seen on this rung, once settled (from ``SETTLE_S`` after the switch on)."""
+        """What the throughput is measured against for a rise: the median seen on this rung once settled
+        (from ``SETTLE_S`` after the switch on), or the one the stream settled at after it last left a richer
+        rung (in the last minute) when that is lower: the link is now faster than when that rung stopped fitting."""
         v = sorted(r for t, r in self._rates if r and t >= self.since + SETTLE_S)
-        return v[len(v) // 2] if len(v) >= 3 else None
+        here = v[len(v) // 2] if len(v) >= 3 else None
+        now = self.clock()
+        for entry in self.left.values():  # a leave from a richer rung to this one: the rate it settled at
+            if entry[1] is None and entry[0] == self.since and here:
+                entry[1] = here
+        left = [r for m, (t, r) in self.left.items() if MODES.index(m) < MODES.index(self.mode) and r
+                and now - t < 60.0]
+        lows = [x for x in (here, min(left) if left else None) if x]
+        return min(lows) if lows else None
 
     def prepare_edge(self, possible: Iterable[str]) -> bool:
         """Whether edge fusion's session should be open already: the link costs a share of the service
@@ -440,9 +473,9 @@ class Policy:
         return "edge_fusion" in set(possible) and c is not None and c / self.est.service_s(self.mode) > PREPARE_AT
 
     def want_probe(self) -> bool:
-        """In edge fusion, whether the next frame should go in the next richer rung to measure the link:
-        every ``PROBE_EVERY_S``, or ``PROBE_SOON_S`` after one that found the link faster (a sender's TCP finds
-        a higher rate a step at a time: BBR about doubles its rate per probe of this size)."""
+        """In edge fusion, whether the next frame should carry the bytes that measure the link: every
+        ``PROBE_EVERY_S``, or ``PROBE_SOON_S`` after one that found the link faster (a sender's TCP finds a
+        higher rate a step at a time: BBR about doubles its rate per probe of this size)."""
         if self.mode != "edge_fusion":
             return False
         since = self.clock() - self.last_probe
@@ -457,6 +490,8 @@ class Policy:
 
     def _switch(self, mode: str, now: float, why: str) -> None:
         snap = self.est.snapshot(now)
+        if MODES.index(mode) > MODES.index(self.mode):  # leaving for a leaner rung (the rate settled at: later)
+            self.left[self.mode] = [now, None]
         self.switches.append({"t": time.time(), "from": self.mode, "to": mode, "why": why, **snap})
         self.mode, self.since, self.climbed = mode, now, why in ("climb", "rise")
         self._rates.clear()

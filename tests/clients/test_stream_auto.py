@@ -152,8 +152,7 @@ async def test_edge_fusion_has_its_own_session_fuses_here_and_probes_the_link(se
             s.send(RGB, depth_mm(), frame_id=f"e{i}")
             events.append(await next_event(s))
     assert first.mode == "model_image" and first.ok
-    # the first edge fusion frame probes the link: it goes in the next richer rung, on the main session
-    assert [(e.kind, e.mode) for e in events] == [("result", "model_image")] + [("result", "edge_fusion")] * 2
+    assert [(e.kind, e.mode) for e in events] == [("result", "edge_fusion")] * 3
     assert service.connections == 2 and len(service.info_headers) == 1
     edge_config = service.configs[1]
     assert edge_config["resolution"] == "model" and edge_config["outputs"] == ["glass_prob", "depth_map"]
@@ -163,10 +162,11 @@ async def test_edge_fusion_has_its_own_session_fuses_here_and_probes_the_link(se
     # outputs not named: those the service would have given (mask, disparity, fused_depth, points)
     assert set(ev.result.outputs) == {"mask", "disparity", "fused_depth", "points"}
     np.testing.assert_allclose(ev.result.fused_depth.ravel()[1:], depth_mm().ravel()[1:] / 1000.0, atol=1e-6)
+    # the first edge fusion frame probes the link: it carries its lean depth too (the answer: the same maps)
     sent = {h["frame_id"]: b for h, b in service.frames}
     assert "depth" in sent["e0"] and "depth" not in sent["e1"] and "depth" not in sent["e2"]
     assert all(codecs.decode_image(sent[f]["image"]).shape == (12, 16, 3) for f in ("e0", "e1", "e2"))
-    assert s.stats["probes"] == 1 and s.stats["modes"]["edge_fusion"] == 2 and s.stats["modes"]["model_image"] == 2
+    assert s.stats["probes"] == 1 and s.stats["modes"]["edge_fusion"] == 3 and s.stats["modes"]["model_image"] == 1
 
 
 async def test_a_frame_without_depth_in_edge_fusion_comes_back_at_its_images_size(service):
@@ -261,8 +261,9 @@ def switch_to(s: AsyncStream, mode: str) -> None:
 
 
 async def test_frames_still_on_their_way_in_an_old_rung_do_not_hold_the_new_ones(service):
-    """Two full frames held (on a link that just got slow they would take seconds to arrive): a switch of
-    rung lets the next frame go at once; without one, it waits for room in the window."""
+    """Two full frames held: at the service they hold the window across a switch of rung (it has them to
+    compute); still in their socket (on a link that just got slow they would take seconds to arrive: here
+    marked so), they do not, and the next frame goes at once."""
     import asyncio
 
     ready_with_size(service)
@@ -272,11 +273,17 @@ async def test_frames_still_on_their_way_in_an_old_rung_do_not_hold_the_new_ones
         for i, fid in enumerate(("a", "b")):
             s.send(RGB, depth_mm(), frame_id=fid)
             await until(lambda: len(service.frames) == i + 1)
+        if s._main.meter is None:
+            pytest.skip("no TCP_INFO here: every frame counts")
+        await until(lambda: all(p.acked is not None for p in s._inflight.values()), "both acknowledged")
         s.send(RGB, depth_mm(), frame_id="c")
         waited = asyncio.ensure_future(until(lambda: len(service.frames) == 3))
-        done, _ = await asyncio.wait({waited}, timeout=0.3)
-        assert not done and s.in_flight == 2  # the window is full
         switch_to(s, "model_image")
+        s._wake.set()
+        done, _ = await asyncio.wait({waited}, timeout=0.3)
+        assert not done and s.in_flight == 2  # the service has both: the window is full, switch or not
+        for p in s._inflight.values():
+            p.acked = None  # as if they were still in the socket
         s._wake.set()
         await waited
         ev = await next_event(s)

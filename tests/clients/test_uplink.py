@@ -88,6 +88,22 @@ def test_old_segments_age_out_but_the_last_is_kept():
     assert thr.rate(100.0) == pytest.approx(50 * MB)  # stale, but the last known
 
 
+def test_two_sockets_the_faster_recent_estimate_stands():
+    """Right after the frames move to a socket whose TCP had not carried them (idle, or slower so far), its
+    measurement is what that sender has found yet: the other socket's recent one stands for LINK_FRESH_S."""
+    clock = Clock()
+    est = up.Estimator(clock)
+    est.kernel = True
+    edge = est.link()
+    edge.add(up.Segment(clock(), 20 * MB * 0.2, 0.2, whole=True))
+    clock.t += 0.5
+    est.up.add(up.Segment(clock(), 5 * MB * 0.2, 0.2, whole=True))
+    assert est.rate_up() == pytest.approx(20 * MB)
+    clock.t += up.LINK_FRESH_S
+    assert est.rate_up() == pytest.approx(5 * MB)  # (the edge socket's is older now: the newest one's)
+    assert est.fresh(clock() - 2) and not est.fresh(clock())
+
+
 def test_the_median_is_not_moved_by_one_slow_sample():
     r = up.Recent()
     for x in (0.3, 0.31, 2.5, 0.29):  # a first fusion that compiled its kernels
@@ -333,8 +349,8 @@ def test_the_kernel_meter_counts_what_a_real_socket_delivered():
 
 
 def test_a_rising_throughput_climbs_one_rung_to_find_out_how_far_it_goes():
-    """At 5 Mbit/s on edge fusion, the probes then find 8 Mbit/s (a sender's TCP finds a higher rate a step
-    at a time): not enough for model_image by its cost, but 1.6 x the usual: one rung up, on trial."""
+    """At 5 Mbit/s on edge fusion, the probes then find 9.5 Mbit/s (a sender's TCP finds a higher rate a step
+    at a time): not enough for model_image by its cost, but 1.9 x the usual: one rung up, on trial."""
     clock, est, pol = policy_on(5)
     assert pol.decide(up.MODES) == "edge_fusion"
     for _ in range(10):  # settled at 5 Mbit/s
@@ -344,10 +360,28 @@ def test_a_rising_throughput_climbs_one_rung_to_find_out_how_far_it_goes():
     set_rate(est, clock, 5 * 1.3)  # noise-sized rises do nothing
     assert pol.decide(up.MODES) == "edge_fusion"
     clock.t += 0.1
-    set_rate(est, clock, 8)
-    assert est.cost("model_image") / est.service_s("model_image") > up.CLIMB_AT
+    set_rate(est, clock, 9.5)
+    assert up.CLIMB_AT < est.cost("model_image") / est.service_s("model_image") <= 2 * up.LEAVE_AT
     assert pol.decide(up.MODES) == "model_image"
     assert pol.switches[-1]["why"] == "rise"
+
+
+def test_a_rung_reached_after_the_link_got_faster_rises_against_the_rate_a_richer_rung_was_left_at():
+    """Full frames left at 5 Mbit/s; later, at 11 Mbit/s (the sender's TCP, with model_image's small
+    bursts, finds no more), model_image's own usual is 11, but full frames stopped fitting at 5: one rung up."""
+    clock, est, pol = policy_on(5)
+    assert pol.decide(up.MODES) == "edge_fusion"
+    for _ in range(8):  # settled at 5 Mbit/s after leaving full frames
+        clock.t += 0.1
+        set_rate(est, clock, 5)
+        pol.decide(up.MODES)
+    assert pol.left["full"][1] == pytest.approx(5 * MB)
+    pol._switch("model_image", clock(), "climb")
+    for _ in range(12):
+        clock.t += 0.1
+        set_rate(est, clock, 11)
+        mode = pol.decide(up.MODES)
+    assert mode == "lean_depth" and pol.switches[-1]["why"] == "rise"
 
 
 def test_no_rise_is_seen_in_the_transient_of_a_switch():
