@@ -118,6 +118,15 @@ def _header(ts, ns: int, frame_id: str, ros1: bool):
     return t["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
 
 
+def _tf(ts, ns: int, parent: str, child: str, ros1: bool):
+    t = ts.types
+    tr = t["geometry_msgs/msg/Transform"](translation=t["geometry_msgs/msg/Vector3"](x=0.1, y=0.0, z=0.0),
+                                          rotation=t["geometry_msgs/msg/Quaternion"](x=-0.5, y=0.5, z=-0.5, w=0.5))
+    stamped = t["geometry_msgs/msg/TransformStamped"](header=_header(ts, ns, parent, ros1), child_frame_id=child,
+                                                      transform=tr)
+    return t["tf2_msgs/msg/TFMessage"](transforms=[stamped])
+
+
 def _image(ts, hdr, arr: np.ndarray, encoding: str, *, pad: int = 0, bigendian: bool = False):
     h, w = arr.shape[:2]
     a = np.ascontiguousarray(arr.astype(arr.dtype.newbyteorder(">" if bigendian else "<")))
@@ -176,12 +185,13 @@ def camera_info(ts, hdr, k: tuple, hw: tuple, *, ros1: bool = False, d=(0.0, 0.0
 def write_recording(path: Path, shots: list, *, storage: str = "mcap", color: str = "rgb8", depth: str = "16UC1",
                     ros1: bool = False, t0: int = 1_700_000_000 * 10**9, period: int = 100_000_000,
                     depth_lag: int = 3_000_000, unpaired: bool = False, chatter: bool = False,
-                    info_messages: bool = True, info_kwargs: dict | None = None, corrupt: bool = False) -> Recording:
+                    info_messages: bool = True, info_kwargs: dict | None = None, corrupt: bool = False,
+                    tf: bool = False) -> Recording:
     """Write ``shots`` as a recording: colour, registered depth (``depth_lag`` ns later) and camera info.
 
     ``unpaired`` adds a colour frame with no depth near it and a depth frame with no colour near it;
     ``chatter`` adds a ``/chatter`` std_msgs/String topic (for ``--copy all``); ``corrupt`` a truncated
-    colour message.
+    colour message; ``tf`` a ``/tf_static`` (camera_link -> optical frame) and a ``/tf`` message per frame.
     """
     ts = _typestore(ros1)
     serialize = ts.serialize_ros1 if ros1 else ts.serialize_cdr
@@ -203,6 +213,10 @@ def write_recording(path: Path, shots: list, *, storage: str = "mcap", color: st
         ic = writer.add_connection(INFO, "sensor_msgs/msg/CameraInfo", typestore=ts)
         if chatter:
             sc = writer.add_connection("/chatter", "std_msgs/msg/String", typestore=ts)
+        if tf:
+            tfs = writer.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=ts)
+            tfc = writer.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=ts)
+            writer.write(tfs, t0, serialize(_tf(ts, t0, "camera_link", OPTICAL, ros1), "tf2_msgs/msg/TFMessage"))
         for i, stamp in plan:
             s = shots[i]
             hdr = _header(ts, stamp, OPTICAL, ros1)
@@ -212,6 +226,8 @@ def write_recording(path: Path, shots: list, *, storage: str = "mcap", color: st
             if info_messages:
                 info = camera_info(ts, hdr, s.k, s.depth_mm.shape, ros1=ros1, **(info_kwargs or {}))
                 writer.write(ic, stamp + 1_000_000, serialize(info, "sensor_msgs/msg/CameraInfo"))
+            if tf:
+                writer.write(tfc, stamp, serialize(_tf(ts, stamp, "odom", "camera_link", ros1), "tf2_msgs/msg/TFMessage"))
             if chatter:
                 writer.write(sc, stamp + 2_000_000, serialize(ts.types["std_msgs/msg/String"](data=f"frame {i}"),
                                                               "std_msgs/msg/String"))
@@ -262,3 +278,56 @@ def image_array(msg) -> np.ndarray:
 
 def stamp_ns(msg) -> int:
     return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+
+
+# ------------------------------------------------------------------------- distortion, restated here
+
+#: plumb_bob coefficients of the size a RealSense D435 colour camera publishes (k1 k2 p1 p2 k3)
+D435_PLUMB_BOB = (-0.0556, 0.0652, -0.0006, 0.0009, -0.0211)
+#: rational_polynomial (k1 k2 p1 p2 k3 k4 k5 k6) of a wider lens
+RATIONAL = (0.12, -0.08, 0.0015, -0.001, 0.01, 0.05, -0.03, 0.006)
+
+
+def distorted_source(hw: tuple, k: tuple, d: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """For each pixel of the undistorted image (camera matrix ``k`` kept), the raw image's pixel it shows:
+    the plumb_bob / rational_polynomial forward model, written out here from its definition."""
+    fx, fy, cx, cy = k
+    d = list(d) + [0.0] * (8 - len(d))
+    k1, k2, p1, p2, k3, k4, k5, k6 = d
+    v, u = np.mgrid[0:hw[0], 0:hw[1]].astype(np.float64)
+    x, y = (u - cx) / fx, (v - cy) / fy
+    r2 = x * x + y * y
+    radial = (1 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return fx * xd + cx, fy * yd + cy
+
+
+def undistorted_depth(depth_m: np.ndarray, k: tuple, d: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """The sensor depth seen through the undistortion with nearest-neighbour, and the pixels where the
+    nearest source pixel is too close to call (within 0.001 px of half-way) to hold the result to it."""
+    sx, sy = distorted_source(depth_m.shape, k, d)
+    rx, ry = np.rint(sx), np.rint(sy)
+    inside = (rx >= 0) & (ry >= 0) & (rx < depth_m.shape[1]) & (ry < depth_m.shape[0])
+    out = np.full(depth_m.shape, np.nan, np.float32)
+    out[inside] = depth_m[ry[inside].astype(int), rx[inside].astype(int)]
+    close = (np.abs(np.abs(sx - np.floor(sx)) - 0.5) < 1e-3) | (np.abs(np.abs(sy - np.floor(sy)) - 0.5) < 1e-3)
+    return out, close
+
+
+def tinted(rgb: np.ndarray, glass: np.ndarray) -> np.ndarray:
+    """The overlay's rule, restated: glass at 0.6 * colour + 0.4 * red (truncated), a green ring from a 9x9
+    dilation (``cv2.dilate``), the rest untouched."""
+    import cv2
+
+    out = rgb.copy()
+    out[glass] = (0.6 * rgb[glass].astype(np.float64) + 0.4 * np.array([255.0, 0.0, 0.0])).astype(np.uint8)
+    ring = (cv2.dilate(glass.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0) & ~glass
+    out[ring] = (0, 255, 0)
+    return out
+
+
+def unpack_rgb(values: np.ndarray) -> np.ndarray:
+    """PCL's packed rgb float32 -> [N, 3] uint8."""
+    bits = np.asarray(values, "<f4").view("<u4")
+    return np.stack([(bits >> 16) & 255, (bits >> 8) & 255, bits & 255], axis=1).astype(np.uint8)
