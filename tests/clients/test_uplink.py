@@ -377,11 +377,13 @@ def test_a_rung_reached_after_the_link_got_faster_rises_against_the_rate_a_riche
         pol.decide(up.MODES)
     assert pol.left["full"][1] == pytest.approx(5 * MB)
     pol._switch("model_image", clock(), "climb")
+    modes = []
     for _ in range(12):
         clock.t += 0.1
         set_rate(est, clock, 11)
-        mode = pol.decide(up.MODES)
-    assert mode == "lean_depth" and pol.switches[-1]["why"] == "rise"
+        modes.append(pol.decide(up.MODES))
+    assert "lean_depth" in modes and [s["why"] for s in pol.switches][2] == "rise"
+    assert modes.index("lean_depth") * 0.1 >= up.RISE_DWELL_S - 0.1  # (not before it was on the rung a while)
 
 
 def test_no_rise_is_seen_in_the_transient_of_a_switch():
