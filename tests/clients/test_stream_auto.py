@@ -231,6 +231,60 @@ async def test_the_real_policy_leaves_full_frames_on_a_slow_link_and_counts_the_
     assert s.stats["switches"] == 1
 
 
+async def test_the_real_policy_switches_both_ways_and_every_answer_says_its_rung(service, monkeypatch):
+    """Told of a 2 Mbit/s uplink the stream goes lean (no edge fusion from this service: the image at the
+    model's size); told of a fast one again (after the dwell) it climbs back to full frames. Each answer says
+    the rung its frame went in, stats() counts them, and the depth's bytes decode to the same millimetres in
+    every rung; the image stays the user's JPEG (quality 70: the full frames' bytes are that encoding's, the
+    downsized one a JPEG too)."""
+    import asyncio
+
+    from silica_client import inputs as _in
+
+    monkeypatch.setattr(up, "DWELL_S", 0.05)
+    ready_with_size(service)
+    async with AsyncStream(service.url, depth_units="mm", jpeg_quality=70) as s:
+        est = s.estimator
+        modes = []
+
+        async def frame(fid):
+            s.send(RGB, depth_mm(), frame_id=fid)
+            ev = await next_event(s)
+            assert ev.kind == "result" and ev.frame_id == fid
+            modes.append(ev.mode)
+
+        await frame("a")
+        est.kernel = True
+        est.up.add(up.Segment(est.clock(), 2e6 / 8 * 0.5, 0.5, whole=True))
+        est.on_parts({"image": 177_000, "image_small": 19_000, "depth": 141_000, "depth_lean": 123_000})
+        for _ in range(3):
+            est.service["results"].add(0.3, est.clock())
+        await frame("b")
+        # it aimed at edge fusion, which this service does not give (no /v1/info): the leanest rung it has
+        await until(lambda: s._edge_retry_at > 0, "edge fusion given up for now")
+        await frame("c")
+        await asyncio.sleep(0.1)
+        est.up.add(up.Segment(est.clock(), 2000e6 / 8 * 0.1, 0.1, whole=True))  # a fast link, freshly measured
+        await frame("d")
+        stats = s.stats
+    assert modes == ["full", "model_image", "model_image", "full"]
+    sw = [(w["from"], w["to"], w["why"]) for w in s.uplink_switches]
+    assert sw[0][0] == "full" and sw[0][2] == "leave" and sw[-1] == ("model_image", "full", "climb")
+    assert s.uplink_switches[0]["up_mbit_s"] == pytest.approx(2.0)
+    assert stats["modes"] == {"full": 2, "lean_depth": 0, "model_image": 2, "edge_fusion": 0}
+    assert stats["switches"] == len(sw)
+    sent = {h["frame_id"]: b for h, b in service.frames}
+    for fid in "abcd":
+        depth = sent[fid]["depth"]
+        units = (codecs.decode_units_jxl if depth.startswith(codecs.JXL_MAGICS) else
+                 codecs.decode_npy if depth.startswith(codecs.ZSTD_MAGIC) else codecs.decode_units_png16)(depth)
+        np.testing.assert_array_equal(np.asarray(units, np.float64), depth_mm())  # lossless in every rung
+    small = np.asarray(codecs.decode_image(sent["b"]["image"]))
+    assert small.shape == (12, 16, 3) and sent["b"]["image"][:2] == b"\xff\xd8"
+    want_full, _, _ = _in.encode_image(RGB, image_encoding="jpeg", jpeg_quality=70)
+    assert sent["a"]["image"] == sent["d"]["image"] == want_full  # the user's JPEG quality, as given
+
+
 def test_the_sync_stream_reports_the_modes_and_the_uplink(service):
     ready_with_size(service)
     with Stream(service.url, depth_units="mm") as s:

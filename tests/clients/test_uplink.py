@@ -408,3 +408,17 @@ def test_probes_come_sooner_while_the_link_gets_faster():
     assert not pol.want_probe()  # as fast as before
     set_rate(est, clock, 5 * up.RISE * 1.1)
     assert pol.want_probe()
+
+
+def test_heavy_float_depth_goes_lean_first_and_the_image_stays_full_size():
+    """Float32 metres as the ROS node sends them (``depth_encoding="npy"``: 3.7 MB a 1280x720 frame) on a
+    50 Mbit/s link: the same metres losslessly in JPEG XL (``lean_depth``) carry it, the image stays as given;
+    at 5 Mbit/s edge fusion; at loopback speed full frames."""
+    sizes = {"image": 177_000, "image_small": 19_000, "depth": 1280 * 720 * 4 + 128, "depth_lean": 123_000}
+    for rate, want in ((50, "lean_depth"), (5, "edge_fusion"), (2000, "full")):
+        clock, est, pol = policy_on(rate)
+        est.parts = up.Parts()
+        est.on_parts(sizes)
+        assert pol.decide(up.MODES) == want, rate
+        if want != "full":
+            assert pol.switches[-1]["from"] == "full" and pol.switches[-1]["to"] == want

@@ -8,6 +8,7 @@ from __future__ import annotations
 import array
 import ast
 import configparser
+import inspect
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -159,6 +160,26 @@ def test_parameters_are_checked_and_the_two_names_of_one_setting_must_agree():
     assert settings.topic(base, "points") == "/silica/points"
     opts = settings.bridge_options(base, "env-key")
     assert opts["api_key"] == "env-key" and opts["stream_options"] == settings.STREAM_OPTIONS
+    with pytest.raises(ValueError, match="parameter uplink must be one of auto, fixed, not 'fast'"):
+        settings.resolve({**base, "uplink": "fast"}, {})
+
+
+def test_the_node_streams_with_the_sdks_adaptive_uplink_unless_told():
+    """The node's default is the SDK's own (``uplink="auto"``); ``uplink:=fixed`` sends every frame whole. The
+    options reach the SDK stream the bridge opens (its ``uplink_setting``), not only the bridge's config."""
+    from silica_ros import settings
+
+    from silica_client.ros.live import LiveBridge
+    from silica_client.stream import AsyncStream
+
+    assert inspect.signature(AsyncStream.__init__).parameters["uplink"].default in (None, "auto")
+    for value, want in (("auto", "auto"), ("fixed", "fixed")):
+        s, _ = settings.resolve({**settings.PARAMETERS, **({} if value == "auto" else {"uplink": value})}, {})
+        opts = settings.bridge_options(s)
+        assert opts["stream_options"]["uplink"] == want
+        bridge = LiveBridge("http://127.0.0.1:9", print, **opts)  # (nothing published here)
+        stream = AsyncStream("http://127.0.0.1:9", **bridge._config)  # what SilicaClient.stream() opens
+        assert stream.uplink_setting == want and stream._image_encoding == "jpeg"  # (the uplink never changes it)
 
 
 def test_the_node_imports_only_names_that_the_protocol_and_the_sdk_have():

@@ -32,6 +32,7 @@ silica:
       depth: 10                           # a sample lost on the way is repaired only while the writer keeps it
       durability: "volatile"
     image_encoding: "jpeg"                # how colour frames travel to the service: jpeg or png
+    uplink: "auto"                        # auto: each frame in the leanest form the link needs; fixed: whole
     deadline_ms: 500                      # a frame not computed by then is dropped by the service (0: its default)
     fusion: "replace"                     # replace (the paper's) or fill
     diagnostics_period: 1.0               # seconds between /diagnostics messages (and reconnect tries)

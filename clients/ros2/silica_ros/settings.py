@@ -11,10 +11,11 @@ from __future__ import annotations
 from silica_protocol.ros.frames import OUTPUT_TYPES, OUTPUTS, POINT_COLORS
 
 #: the SDK stream's own options, in one place (``silica_client`` ``SilicaClient.stream(...)``); the node's
-#: parameters add the rest (outputs, image_encoding, deadline_ms, fusion)
-STREAM_OPTIONS: dict = {}
+#: parameters add the rest (outputs, image_encoding, deadline_ms, fusion, and ``uplink`` over this one's)
+STREAM_OPTIONS: dict = {"uplink": "auto"}
 
 RELIABILITY = ("reliable", "best_effort")
+UPLINKS = ("auto", "fixed")  # the SDK stream's adaptive uplink (silica_client.uplink), or every frame whole
 DURABILITY = ("volatile", "transient_local")
 COLOR_TRANSPORTS = ("raw", "compressed")
 DEPTH_TRANSPORTS = ("raw", "compressedDepth")
@@ -45,6 +46,7 @@ PARAMETERS = {
     "output_qos.depth": 10,
     "output_qos.durability": "volatile",
     "image_encoding": "jpeg",
+    "uplink": STREAM_OPTIONS["uplink"],
     "deadline_ms": 500,
     "fusion": "replace",
     "diagnostics_period": 1.0,
@@ -111,6 +113,7 @@ def resolve(values: dict, paper: dict) -> tuple[dict, list[str]]:
     _choice(s, "depth_transport", DEPTH_TRANSPORTS)
     _choice(s, "depth_encoding", DEPTH_ENCODINGS)
     _choice(s, "point_color", POINT_COLORS)
+    _choice(s, "uplink", UPLINKS)
     for side in ("input_qos", "output_qos"):
         _choice(s, f"{side}.reliability", RELIABILITY)
         _choice(s, f"{side}.durability", DURABILITY)
@@ -143,7 +146,7 @@ def bridge_options(s: dict, api_key_env: str | None = None) -> dict:
                 depth_encoding=None if s["depth_encoding"] == "input" else s["depth_encoding"],
                 rectified=s["rectified"], point_stride=s["point_stride"], point_color=s["point_color"],
                 image_encoding=s["image_encoding"], deadline_ms=s["deadline_ms"] or None, fusion=s["fusion"],
-                max_age_s=s["max_result_age"], stream_options=dict(STREAM_OPTIONS))
+                max_age_s=s["max_result_age"], stream_options={**STREAM_OPTIONS, "uplink": s["uplink"]})
 
 
 def model_mismatches(s: dict, model: dict) -> list[str]:
