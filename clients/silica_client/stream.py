@@ -72,7 +72,7 @@ TRANSIENT_CODES = frozenset({"not_ready", "shutting_down", "too_many_streams"})
 #: auto uplink: edge fusion's session not tried again for this long after it failed
 EDGE_RETRY_S = 30.0
 #: auto uplink: every part of every rung is encoded (and its size kept) with one frame this often
-MEASURE_EVERY_S = 3.0
+MEASURE_EVERY_S = 6.0
 #: auto uplink: how often the kernel's acknowledgement count is read while bytes are unacknowledged
 TICK_S = 0.005
 

@@ -77,6 +77,7 @@ RISE_CLIMB = 1.8   # a throughput this many times the rung's usual one: climb a 
 #                    goes (its cost may be up to 2 x LEAVE_AT: a sender's TCP needs the bytes to find the rate)
 RISE_DWELL_S = 0.5  # ... once this long on the rung, its usual throughput measured from SETTLE_S after the switch
 SETTLE_S = 0.3
+ALIKE = 1.25       # a climb or a rise goes on to a richer rung that costs at most this many times as much
 SERVICE_PRIOR_S = 1.0  # the service time assumed before the first answer (a slow one: only a slow link is left)
 FUSION_S_PER_PIXEL = 6e-8  # edge fusion's time on the robot before it was measured (~55 ms at 1280x720)
 
@@ -444,12 +445,21 @@ class Policy:
             fit = [m for m in richer if share(m) <= CLIMB_AT]
             rate, usual = self.est.rate_up(now), self._usual()
             if fit:
-                self._switch(fit[0], now, "climb")
+                self._switch(self._alike(fit[0], richer, costs, share, LEAVE_AT), now, "climb")
             elif richer and rate and usual and rate >= RISE_CLIMB * usual and share(richer[-1]) <= 2 * LEAVE_AT \
                     and now - self.since >= RISE_DWELL_S:
-                self._switch(richer[-1], now, "rise")
+                self._switch(self._alike(richer[-1], richer, costs, share, 2 * LEAVE_AT), now, "rise")
         self._rates.append((now, self.est.rate_up(now)))
         return self.mode
+
+    @staticmethod
+    def _alike(target: str, richer: list[str], costs: dict, share, bound: float) -> str:
+        """The richest rung above ``target`` that costs about as much (``ALIKE`` x its cost at most, e.g. full
+        frames beside lean depth when the depth's lean form saves little) and stays under ``bound``: one
+        step, not two dwells."""
+        alike = [m for m in richer if MODES.index(m) < MODES.index(target) and costs[m] <= ALIKE * costs[target]
+                 and share(m) <= bound]
+        return alike[0] if alike else target
 
     def _usual(self) -> Optional[float]:
         """What the throughput is measured against for a rise: the median seen on this rung once settled

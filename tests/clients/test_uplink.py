@@ -382,8 +382,37 @@ def test_a_rung_reached_after_the_link_got_faster_rises_against_the_rate_a_riche
         clock.t += 0.1
         set_rate(est, clock, 11)
         modes.append(pol.decide(up.MODES))
-    assert "lean_depth" in modes and [s["why"] for s in pol.switches][2] == "rise"
-    assert modes.index("lean_depth") * 0.1 >= up.RISE_DWELL_S - 0.1  # (not before it was on the rung a while)
+    # one rung up, and past lean depth to full frames: with PNG depth they cost about as much (ALIKE)
+    assert est.cost("full") <= up.ALIKE * est.cost("lean_depth")
+    assert "full" in modes and "lean_depth" not in modes and [s["why"] for s in pol.switches][2] == "rise"
+    assert modes.index("full") * 0.1 >= up.RISE_DWELL_S - 0.1  # (not before it was on the rung a while)
+
+
+def test_a_climb_or_rise_goes_past_a_rung_that_costs_about_as_much_and_no_further():
+    """From model_image, with PNG depth lean depth saves only its few KB: one step to full frames; from edge
+    fusion model_image costs far less than the image at full size: a rise stops there."""
+    clock, est, pol = policy_on(5)
+    pol._switch("model_image", clock(), "leave")
+    clock.t += up.DWELL_S + 0.1
+    set_rate(est, clock, 32.7)  # lean depth under CLIMB_AT, full frames a little over it
+    share = {m: est.cost(m) / est.service_s(m) for m in ("full", "lean_depth")}
+    assert share["lean_depth"] <= up.CLIMB_AT < share["full"] <= up.LEAVE_AT
+    assert pol.decide(up.MODES) == "full" and pol.switches[-1]["why"] == "climb"
+    est.parts = up.Parts()  # float metres: their lean form is far leaner, a rung of its own
+    est.on_parts({"image": 177_000, "image_small": 19_000, "depth": 3_686_528, "depth_lean": 123_000})
+    pol._switch("model_image", clock(), "leave")
+    clock.t += up.DWELL_S + 0.1
+    set_rate(est, clock, 60)
+    assert pol.decide(up.MODES) == "lean_depth"
+    clock, est, pol = policy_on(5)
+    assert pol.decide(up.MODES) == "edge_fusion"
+    for _ in range(10):
+        clock.t += 0.1
+        set_rate(est, clock, 5)
+        pol.decide(up.MODES)
+    clock.t += 0.1
+    set_rate(est, clock, 20)
+    assert pol.decide(up.MODES) == "model_image" and pol.switches[-1]["why"] in ("rise", "climb")
 
 
 def test_no_rise_is_seen_in_the_transient_of_a_switch():

@@ -52,7 +52,8 @@ def wait_for(cond, pred, timeout=30.0):
 def test_a_frame_comes_back_as_every_output_under_its_header(served, ts, shared_data):
     shot = rh.tum(shared_data)
     pub = Published()
-    with LiveBridge(served.url, pub, image_encoding="png") as bridge:
+    # (max_age_s: the first frame on a loaded 2-core machine can take over the default 1 s: not this test's point)
+    with LiveBridge(served.url, pub, image_encoding="png", max_age_s=30.0) as bridge:
         ns = time.time_ns()
         color, depth, info, sensor = triple(ts, shot, ns)
         seq = bridge.submit(color, depth, info)
@@ -73,6 +74,8 @@ def test_a_frame_comes_back_as_every_output_under_its_header(served, ts, shared_
     assert got["points"]["width"] == int((fused > 0).sum())
     assert level == "OK" and values["published"] == 1 and values["result"] == 1 and values["drops"] == 0
     assert values["connected"] and values["session_id"] and 0 <= values["last_age_s"] < 30
+    # the SDK's adaptive uplink (the node's default): at loopback the frame went whole, and the rung is reported
+    assert values["uplink"] == "full" and values["results_full"] == 1 and values["results_edge_fusion"] == 0
 
 
 def test_latest_frame_wins_and_every_frame_is_accounted_for(served, ts, shared_data):

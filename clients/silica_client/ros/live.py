@@ -16,6 +16,7 @@ from silica_protocol.errors import SilicaError
 from silica_protocol.ros import frames as fr
 
 from ..sdk import SilicaClient
+from ..uplink import MODES as UPLINK_MODES
 
 #: events that mean a frame was not computed
 DROP_KINDS = ("dropped", "superseded", "expired", "lost")
@@ -151,6 +152,10 @@ class LiveBridge:
         values["mean_age_s"] = round(sum(ages) / len(ages), 4) if ages else None
         values["connected"] = connected
         values["session_id"] = self._stream.session_id if self._stream is not None else None
+        modes = (self._stream.stats.get("modes") or {}) if self._stream is not None else {}
+        values["uplink"] = self._stream.uplink.get("mode") if self._stream is not None and \
+            self._stream.stream is not None else None  # the rung the stream aims at (silica_client.uplink)
+        values.update({f"results_{m}": modes.get(m, 0) for m in UPLINK_MODES})
         values["last_error"] = last_error
         if not connected:
             return "ERROR", f"not connected to {self.url}" + (f" ({last_error})" if last_error else ""), values
