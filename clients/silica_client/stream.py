@@ -73,6 +73,9 @@ TRANSIENT_CODES = frozenset({"not_ready", "shutting_down", "too_many_streams"})
 EDGE_RETRY_S = 30.0
 #: auto uplink: every part of every rung is encoded (and its size kept) with one frame this often
 MEASURE_EVERY_S = 6.0
+#: auto uplink, edge fusion's probe of the link: a ping of about a lean depth's bytes (at most this many, and at
+#: most this long at the measured uplink rate), its id
+PROBE_BYTES, PROBE_MAX_S, PROBE_ID = 160_000, 0.3, "uplink-probe"
 #: auto uplink: how often the kernel's acknowledgement count is read while bytes are unacknowledged
 TICK_S = 0.005
 
@@ -545,7 +548,7 @@ class AsyncStream:
     def _encode_auto(self, p: _Pending) -> bytes:
         mode, res = p.mode, self.server_model.get("processing_resolution")
         image = p.image
-        small = mode in ("model_image", "edge_fusion") and not (p.probe and p.depth is None)
+        small = mode in ("model_image", "edge_fusion")
         if res and (small or p.measure):  # the image's own size (edge fusion enlarges the maps to it)
             if _is_file(image):
                 data = Path(image).read_bytes() if isinstance(image, (str, os.PathLike)) else bytes(image)
@@ -560,7 +563,7 @@ class AsyncStream:
         blobs = {"image": img(res if small else None)}
         parts = {("image_small" if small else "image"): len(blobs["image"])}
         d = p.depth
-        if d is not None and (mode != "edge_fusion" or p.probe):  # (edge fusion's probe: its depth as padding)
+        if d is not None and mode != "edge_fusion":
             if _is_file(d):
                 blobs["depth"] = _in.encode_depth(d)[0]  # a file's bytes, untouched, in every rung
                 parts["depth"] = parts["depth_lean"] = len(blobs["depth"])
@@ -589,6 +592,15 @@ class AsyncStream:
             parts.setdefault("depth_lean", 0)
         p.parts = parts
         return wire.pack({"seq": p.seq, "frame_id": p.frame_id, "stamp": p.stamp}, blobs, magic=wire.FRAME_MAGIC)
+
+    def _probe_message(self) -> str:
+        """Edge fusion's probe of the link: a ping padded to about a lean depth's bytes (the service answers a
+        ping with a small pong and ignores its other fields), at most ``PROBE_MAX_S`` of the measured uplink,
+        so that the socket's acknowledgements measure the link without delaying the frame it follows."""
+        lean = self.estimator.parts.depth_lean.value or PROBE_BYTES
+        rate = self.estimator.rate_up()
+        n = int(max(_up.MIN_BYTES * 2, min(lean, PROBE_BYTES, rate * PROBE_MAX_S if rate else PROBE_BYTES)))
+        return orjson.dumps({"type": "ping", "id": PROBE_ID, "pad": "0" * n}).decode()
 
     def _metres(self, d) -> np.ndarray:
         """A depth array given to :meth:`send` -> float metres (NaN / 0 invalid)."""
@@ -769,12 +781,13 @@ class AsyncStream:
                 except OSError:
                     pass
             p.written = time.monotonic()
-            if p.probe:
-                self.policy.probed()
-                self.stats["probes"] += 1
             conn.kick.set()  # the meter watches while the send waits for the socket (on a slow link, long)
             try:
                 await conn.ws.send(msg)
+                if p.probe:  # behind the frame: it goes on to the service at once, the padding after it
+                    await conn.ws.send(self._probe_message())
+                    self.policy.probed()
+                    self.stats["probes"] += 1
             except websockets.exceptions.ConnectionClosed:
                 if conn is self._main:
                     raise
@@ -842,6 +855,8 @@ class AsyncStream:
                 continue
             doc = orjson.loads(msg)
             kind = doc.get("type")
+            if kind == "pong" and doc.get("id") == PROBE_ID:
+                continue  # the answer to edge fusion's probe
             if kind == "pong":
                 fut = getattr(self, "_pong", None)
                 if fut is not None and not fut.done():

@@ -40,11 +40,11 @@ one's cost is under ``CLIMB_AT`` (after ``DWELL_S`` on the current one, and only
 or one rung when the throughput rose ``RISE_CLIMB`` x above its usual on this rung, or above the one a richer
 rung was left at (a TCP sender finds a higher rate only while it has the bytes to send: the larger frames let
 it); a rung climbed to is left within ``GRACE_S`` only at twice ``LEAVE_AT``.
-In edge fusion a frame's bytes are too few to measure the link: every ``PROBE_EVERY_S`` one frame also carries
-its lean depth (or its image at full size when it has no depth), which the service decodes, checks and leaves
-aside (the answer is the same maps), and whose acknowledgement measures the link; on edge fusion's own
-session, whose TCP sender, kept busy by the frames, then finds a higher rate probe by probe (BBR about doubles
-its rate per probe).
+In edge fusion a frame's bytes are too few to measure the link: every ``PROBE_EVERY_S`` one frame is followed
+by a ping padded to about a lean depth's bytes (the service answers a small pong; the frame itself is not
+delayed: it goes on to the service while the padding follows), whose acknowledgement measures the link; on
+edge fusion's own session, whose TCP sender, kept busy by the frames, then finds a higher rate probe by probe
+(BBR about doubles its rate per probe).
 """
 
 from __future__ import annotations

@@ -86,6 +86,10 @@ def test_ping_pong_and_bad_messages_keep_the_session(client, small_jpeg):
         ws.send_text('{"type": "ping", "id": 3}')
         pong = receive(ws)
         assert pong["type"] == "pong" and pong["id"] == 3 and abs(pong["t"] - time.time()) < 60
+        # the SDK's auto uplink probes the link with a padded ping (silica_client.stream.PROBE_ID): a small pong
+        ws.send_text('{"type": "ping", "id": "uplink-probe", "pad": "%s"}' % ("0" * 160_000))
+        pong = receive(ws)
+        assert pong["type"] == "pong" and pong["id"] == "uplink-probe" and "pad" not in pong
         ws.send_text("not json")
         err = receive(ws)  # not a frame at all: bad_frame with null frame tags (docs/api.md)
         assert err["error"]["code"] == "bad_frame" and err["frame"]["seq"] is None

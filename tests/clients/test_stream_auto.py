@@ -162,9 +162,11 @@ async def test_edge_fusion_has_its_own_session_fuses_here_and_probes_the_link(se
     # outputs not named: those the service would have given (mask, disparity, fused_depth, points)
     assert set(ev.result.outputs) == {"mask", "disparity", "fused_depth", "points"}
     np.testing.assert_allclose(ev.result.fused_depth.ravel()[1:], depth_mm().ravel()[1:] / 1000.0, atol=1e-6)
-    # the first edge fusion frame probes the link: it carries its lean depth too (the answer: the same maps)
+    # the first edge fusion frame probes the link: a padded ping right behind it (the service's pong is not the
+    # user's), the frames themselves the image alone
     sent = {h["frame_id"]: b for h, b in service.frames}
-    assert "depth" in sent["e0"] and "depth" not in sent["e1"] and "depth" not in sent["e2"]
+    assert all("depth" not in sent[f] for f in ("e0", "e1", "e2"))
+    assert service.pings == 1 and 2 * up.MIN_BYTES <= service.ping_sizes[0] <= 200_000
     assert all(codecs.decode_image(sent[f]["image"]).shape == (12, 16, 3) for f in ("e0", "e1", "e2"))
     assert s.stats["probes"] == 1 and s.stats["modes"]["edge_fusion"] == 3 and s.stats["modes"]["model_image"] == 1
 

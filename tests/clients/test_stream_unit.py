@@ -55,6 +55,7 @@ class FakeService:
         self.frames: list[tuple[dict, dict]] = []
         self.held: list = []
         self.pings = 0
+        self.ping_sizes: list[int] = []
         self.connections = 0
         self.auto_edge = False  # answer a session that asks resolution=model with maps (an auto stream's edge one)
         self._ready = threading.Event()
@@ -133,6 +134,7 @@ class FakeService:
             if isinstance(msg, str):
                 if orjson.loads(msg).get("type") == "ping":
                     self.pings += 1
+                    self.ping_sizes.append(len(msg))
                     if self.pong:
                         await ws.send(orjson.dumps({"type": "pong", "t": 123.0}).decode())
                         await ws.send(orjson.dumps({"type": "pong", "t": 124.0}).decode())  # one too many
