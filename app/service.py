@@ -69,6 +69,19 @@ def frame_size(image_hw: tuple[int, int], depth_hw: tuple[int, int]) -> tuple[in
 
 
 
+def batches_in_flight(settings: Settings, pipeline) -> int:
+    """``SILICA_BATCHES_IN_FLIGHT``, or for 0: 1 when the model runs on the CPU (its forward takes every core, a
+    second one would only compete), 2 on any other device (``pipeline.device``), whose steps run while the host
+    stages the next batch.
+
+    >>> batches_in_flight(Settings(), type("P", (), {"device": "cuda:0"})())
+    2
+    """
+    if settings.batches_in_flight:
+        return settings.batches_in_flight
+    return 1 if str(getattr(pipeline, "device", "cpu")).startswith("cpu") else 2
+
+
 @dataclass
 class Decoded:
     prepared: Any  # silica_core.model.pipeline.PreparedImage
@@ -102,6 +115,9 @@ class Service:
             max_queue=settings.max_queue,
             isolate_failures=settings.isolate_failures,
             observer=metrics,
+            max_in_flight=batches_in_flight(settings, pipeline),
+            adaptive_delay=settings.adaptive_batch_delay,
+            max_queue_s=settings.max_queue_ms / 1000.0,
         )
         metrics.bind_queue(lambda: self.scheduler.depth, lambda: self.scheduler.running)
         #: admission by image pixels in flight, for HTTP and the stream alike (:meth:`admit`, :meth:`done`)
@@ -269,8 +285,9 @@ class Service:
         try:
             if self.scheduler.full:  # refuse before spending CPU on decoding
                 self.metrics.on_reject("queue_full")
-                raise ServiceError("queue_full", f"the queue is full ({self.settings.max_queue} frames waiting); "
-                                                 "retry later")
+                why = (f"{self.settings.max_queue} frames waiting" if self.scheduler.depth >= self.settings.max_queue
+                       else f"its frames would keep the model busy for over {self.settings.max_queue_ms:.0f} ms")
+                raise ServiceError("queue_full", f"the queue is full ({why}); retry later")
             decoded = await self.decode(image, depth, options)
             job = self.submit(decoded, lane=lane, deadline=arrival + options.timeout_s)
             raw = await job.future

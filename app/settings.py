@@ -53,6 +53,19 @@ class Settings(BaseSettings):
     max_batch_size: int = Field(4, ge=1, le=256, description="most frames per model call")
     max_batch_delay_ms: float = Field(5.0, ge=0, le=10_000, description="longest a frame waits for batch mates")
     max_queue: int = Field(64, ge=1, description="frames waiting for the model before new ones get 503")
+    max_queue_ms: float = Field(
+        0.0, ge=0, le=600_000, description="also refuse a frame (503 `queue_full`) while the frames waiting would take "
+                                           "the model this long (in full batches, from the batch times measured so "
+                                           "far): a bound on the wait whatever the frame size or device; 0 = only "
+                                           "`SILICA_MAX_QUEUE`")
+    batches_in_flight: int = Field(
+        0, ge=0, le=8, description="batches handed to the model at once: with 2 the next batch is formed and staged "
+                                   "while one runs, so a GPU never waits on the host between steps; 0 = auto: 1 on "
+                                   "the CPU (a second forward only competes for its cores), 2 on any other device")
+    adaptive_batch_delay: bool = Field(
+        True, description="a batch's first frame waits `SILICA_MAX_BATCH_DELAY_MS` for mates only while at least half "
+                          "of its shape's recent frames came within that delay of the one before: a lone frame goes "
+                          "at once, a burst still batches")
     isolate_failures: bool = Field(True, description="when a batch fails, rerun its frames one by one so only the culprit fails")
     default_timeout_ms: int = Field(30_000, ge=1, description="deadline of a POST /v1/predict without timeout_ms")
     max_timeout_ms: int = Field(300_000, ge=1, description="largest timeout_ms / deadline_ms accepted")
