@@ -36,7 +36,8 @@ Served as the app under test by ``bench/simgpu.py``::
 Scheduler settings come from the environment (``SILICA_MAX_BATCH_SIZE`` ...). The process reads commands on
 stdin, one a line, and answers each with one JSON line on stdout: ``stats T0 T1`` (the device's steps in that
 ``time.monotonic()`` window: this clock is the same in every process of the machine), ``steps T0 T1`` (the
-steps themselves), ``quit``.
+steps themselves), ``cpu 0 0`` (CPU seconds of the process's threads so far, by role: :func:`thread_cpu`),
+``quit``.
 """
 
 from __future__ import annotations
@@ -281,29 +282,31 @@ class SimDevice:
             return [s for s in self.steps if s.end > t0 and s.start < t1]
 
     def stats(self, t0: float, t1: float) -> dict:
-        """What the device did in ``[t0, t1)``: busy fraction, frames, batch histogram, the steps' own times
-        against the curve (``lateness``: how late the host thread woke after its step's end), idle gaps."""
+        """What the device did in ``[t0, t1)``: busy fraction, frames/s (a step the window cuts counts for its
+        share), the batch histogram and frames of the steps it overlaps, the host's side of the steps (its
+        staging, the copy back, how late its thread woke after a step's end), idle gaps."""
         steps = self.window(t0, t1)
         span = max(t1 - t0, 1e-9)
-        busy = sum(min(s.end, t1) - max(s.start, t0) for s in steps)
-        inside = [s for s in steps if t0 <= s.start and s.end <= t1]
-        frames = sum(s.batch for s in inside)
+        share = [(min(s.end, t1) - max(s.start, t0)) / (s.end - s.start) if s.end > s.start else 1.0 for s in steps]
+        busy = sum(x * (s.end - s.start) for s, x in zip(steps, share))
+        # a step the window cuts counts for its share of the window (its frames, its time)
+        done = sum(x * s.batch for s, x in zip(steps, share))
+        frames = sum(s.batch for s in steps)
         hist: dict[str, int] = {}
-        for s in inside:
+        for s in steps:
             hist[str(s.batch)] = hist.get(str(s.batch), 0) + 1
         gaps = [b.start - a.end for a, b in zip(steps, steps[1:]) if b.start > a.end]
         ms = lambda xs, q: round(float(np.percentile(xs, q)) * 1e3, 3) if len(xs) else None  # noqa: E731
-        late = [s.woke - s.end for s in inside if s.woke]
-        queued = [s.start - s.submitted for s in inside]
-        stage = [s.submitted - s.entered for s in inside]
-        copy = [s.returned - s.woke for s in inside if s.returned]
-        waited = [s.entered - s.oldest_ready for s in inside if s.oldest_ready]
-        device_s = sum(s.end - s.start for s in inside)
-        return {"window_s": round(span, 3), "steps": len(inside), "frames": frames,
-                "device_busy": round(busy / span, 4), "frames_per_s": round(frames / span, 2),
-                "capacity_at_batches_used": round(frames / device_s, 2) if device_s else None,
+        late = [s.woke - s.end for s in steps if s.woke]
+        queued = [s.start - s.submitted for s in steps]
+        stage = [s.submitted - s.entered for s in steps]
+        copy = [s.returned - s.woke for s in steps if s.returned]
+        waited = [s.entered - s.oldest_ready for s in steps if s.oldest_ready]
+        return {"window_s": round(span, 3), "steps": len(steps), "frames": frames,
+                "device_busy": round(busy / span, 4), "frames_per_s": round(done / span, 2),
+                "capacity_at_batches_used": round(done / busy, 2) if busy else None,
                 "batch_histogram": dict(sorted(hist.items(), key=lambda kv: int(kv[0]))),
-                "mean_batch": round(frames / len(inside), 3) if inside else None,
+                "mean_batch": round(frames / len(steps), 3) if steps else None,
                 "idle_gaps": {"count": len(gaps), "total_ms": round(sum(gaps) * 1e3, 1), "p50_ms": ms(gaps, 50),
                               "p99_ms": ms(gaps, 99)},
                 "host_stage_ms": {"p50": ms(stage, 50), "p99": ms(stage, 99)},
@@ -392,6 +395,25 @@ class SimPipeline:
 # the server bench/simgpu.py starts
 
 
+#: a thread's role in the service, by its name: the event loop (HTTP, multipart, the WebSocket, the scheduler),
+#: the CPU pool (decode + prepare, finish + encode), the model threads (a step's host staging and copy back)
+ROLES = (("MainThread", "event_loop"), ("silica-cpu", "cpu_pool"), ("silica-model", "model_threads"))
+
+
+def thread_cpu() -> dict:
+    """CPU seconds (user + system) of this process's threads so far, summed by role (:data:`ROLES`; the rest:
+    ``other``), read from the kernel's per-thread counters (psutil), so no stage is timed by the wall clock."""
+    import psutil
+
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    out = {role: 0.0 for _, role in ROLES} | {"other": 0.0}
+    for t in psutil.Process().threads():
+        name = names.get(t.id, "")
+        role = next((r for prefix, r in ROLES if name.startswith(prefix)), "other")
+        out[role] += t.user_time + t.system_time
+    return {k: round(v, 4) for k, v in out.items()}
+
+
 def _control(device: SimDevice) -> None:
     """stdin commands -> one JSON line each on stdout (see the module docstring)."""
     for line in sys.stdin:
@@ -400,7 +422,9 @@ def _control(device: SimDevice) -> None:
             break
         try:
             t0, t1 = float(args[0]), float(args[1])
-            if cmd == "stats":
+            if cmd == "cpu":
+                out = thread_cpu()
+            elif cmd == "stats":
                 out = device.stats(t0, t1)
             elif cmd == "steps":
                 out = [[s.batch, round(s.start, 6), round(s.end, 6)] for s in device.window(t0, t1)]
