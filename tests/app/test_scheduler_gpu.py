@@ -347,3 +347,40 @@ async def test_two_batches_in_flight_keep_the_simulated_device_busy_where_one_le
         busy[in_flight] = st["device_busy"]
     assert busy[1] < 0.8 and busy[2] > busy[1]
     assert busy[2] > 0.9
+
+
+@pytest.mark.parametrize("adaptive", [False, True])
+async def test_a_lone_frame_under_the_simulated_device_waits_no_longer_than_the_delay(adaptive):
+    """A lone frame (nothing else queued or in the model) is handed to the device after at most the batch delay,
+    with two batches in flight too: the wait is read off the device's own record of the hand-over
+    (``entered``) against the submit time, not timed around the call. The slack (half the delay) is for a loaded
+    machine's late timer; the aim of bench/simgpu.py (delay + 1 ms) is measured there, not here."""
+    sim = _simdevice()
+
+    class Curve(sim.Curve):
+        name = "test"
+
+        def seconds(self, batch, size):  # noqa: ARG002
+            return 0.005 * batch
+
+    dev = sim.SimDevice(Curve())
+    delay = 0.1
+
+    def run_batch(items):
+        dev.run(len(items), "k", entered=time.monotonic())
+        return items
+
+    s = await make(run_batch, max_batch_size=4, max_batch_delay_s=delay, max_in_flight=2, adaptive_delay=adaptive)
+    waits = []
+    for i in range(5):
+        t = time.monotonic()
+        assert await settle(s.submit(i, key="k")) == i
+        waits.append(dev.steps[-1].entered - t)
+        await asyncio.sleep(delay * 1.5)  # no mate within the delay
+    await s.stop()
+    assert [st.batch for st in dev.steps] == [1] * 5
+    assert max(waits) <= delay * 1.5, waits
+    if adaptive:  # a new shape waits for mates once; then its frames are known to come alone
+        assert waits[-1] < delay / 2, waits
+    else:
+        assert min(waits) >= delay * 0.9, waits
