@@ -17,16 +17,17 @@ each scheduler policy, in one run, side by side:
   from the curve, and this tree's scheduler defaults (docs/gpu.md);
 
 it measures: a lone frame at a time (the wait before its step), HTTP closed loop (saturation), HTTP open loop
-(Poisson) at fractions of the curve's capacity up to past it, the stream (closed loop: one frame in flight per
-stream; open loop: Poisson frames on many streams), at both frame sizes; and one against two devices (two
-replicas, one device each: the design's "one process per GPU") at saturation on the floor curve.
+(Poisson) at fractions of the curve's capacity up to past it, and evenly spaced at 70 % (a camera's frames),
+the stream (closed loop: one frame in flight per stream; open loop: Poisson frames on many streams), at both
+frame sizes; and one against two devices (two replicas, one device each: the design's "one process per GPU")
+at saturation on the floor curve.
 
 Each run records ``curve``, ``offered_fps``, ``device_busy`` and ``capacity_fraction`` (achieved frames/s over
 the curve's capacity at the policy's max_batch_size) as fractions, the batch histogram, p50 / p99 latency and
 how the requests near each spent it (queued, in the device's call, CPU stages, the rest), the server's CPU
 cores per device, and the load average at its start and end.
 
-    python bench/simgpu.py                 # the whole measurement: about 9 minutes on 2 shared cores
+    python bench/simgpu.py                 # the whole measurement: about 15 minutes on 2 shared cores
     python bench/simgpu.py --tiny --out /tmp/sim.json   # seconds per step: what the tests run
 
 Writes bench/results/simgpu.json, simgpu.png and simgpu_service.png (latency and busy fraction against offered
@@ -183,8 +184,10 @@ async def http_closed(ports: list[int], body: bytes, concurrency: int, seconds: 
     return recs
 
 
-async def http_open(ports: list[int], body: bytes, rate: float, seconds: float, seed: int = 0) -> list[tuple]:
-    """Poisson arrivals at ``rate`` per second, round-robin over ``ports``; connections grow as needed."""
+async def http_open(ports: list[int], body: bytes, rate: float, seconds: float, seed: int = 0,
+                    periodic: bool = False) -> list[tuple]:
+    """Poisson arrivals at ``rate`` per second (``periodic``: evenly spaced, a camera's), round-robin over ``ports``;
+    connections grow as needed."""
     rng = random.Random(seed)
     idle: dict[int, list] = {p: [] for p in ports}
     reqs = {p: http_request(p, body) for p in ports}
@@ -203,7 +206,7 @@ async def http_open(ports: list[int], body: bytes, rate: float, seconds: float, 
         await asyncio.sleep(max(0.0, nxt - time.monotonic()))
         tasks.append(asyncio.create_task(one(ports[i % len(ports)])))
         i += 1
-        nxt += rng.expovariate(rate)
+        nxt += 1.0 / rate if periodic else rng.expovariate(rate)
     await asyncio.gather(*tasks)
     for conns in idle.values():
         for c in conns:
@@ -524,7 +527,7 @@ async def _scheduler_load(make, mode: str, *, rate: float = 0.0, concurrency: in
                 await asyncio.sleep(max(0.0, nxt - time.monotonic()))
                 tasks.append(asyncio.create_task(one(i)))
                 i += 1
-                nxt += rng.expovariate(rate)
+                nxt += 1.0 / rate if mode == "periodic" else rng.expovariate(rate)
             await asyncio.gather(*tasks)
     finally:
         await sched.stop()
@@ -595,6 +598,9 @@ def measure_scheduler_alone(policy: str, curve, settings: dict, module, args) ->
         for f in (args.fractions if first else args.fractions_other):
             out.append(scheduler_run({**base, "offered_fraction": f}, curve, size, make, "open", S, rate=f * cap,
                                      settle=min(0.5, S / 4)))
+        if first:  # a camera's arrivals: evenly spaced, at 70 % of capacity
+            out.append(scheduler_run({**base, "offered_fraction": 0.7}, curve, size, make, "periodic", S,
+                                     rate=0.7 * cap, settle=min(0.5, S / 4)))
     return out
 
 
@@ -680,6 +686,7 @@ def measure_curve(curve_spec: str, pol: dict, args, data) -> list[dict]:
             first = frame == args.frames[0]
             plan = [("http", "lone", None), ("http", "closed", None)]
             plan += [("http", "open", f) for f in (args.service_fractions if first else args.fractions_other)]
+            plan += [("http", "periodic", 0.7)] if first else []
             if frame in args.stream_frames:
                 plan += [("stream", "closed", None)]
                 plan += [("stream", "open", f) for f in (args.stream_fractions if first else [])]
@@ -703,7 +710,8 @@ def measure_curve(curve_spec: str, pol: dict, args, data) -> list[dict]:
                         label["concurrency"] = conc
                         load, secs, st = (lambda p=ports, b=body, c=conc: http_closed(p, b, c, S)), S, settle
                     elif transport == "http":
-                        load, secs, st = (lambda p=ports, b=body, r=f * cap: http_open(p, b, r, S)), S, settle
+                        load, secs, st = (lambda p=ports, b=body, r=f * cap, m=mode: http_open(
+                            p, b, r, S, periodic=m == "periodic")), S, settle
                     elif mode == "closed":
                         label["streams"] = conc
                         load, secs, st = (lambda p=ports, c=conc: ws_closed(p, *data[frame], c, S)), S, settle
@@ -749,6 +757,37 @@ def measure_scaling(curve_spec: str, settings: dict, args, data) -> dict:
             "server_cpu_ms_per_frame": [r["server_cpu_ms_per_frame"] for r in runs]}
 
 
+def ideal_latency(seconds, max_batch: int, rate: float, n: int = 100_000, seed: int = 0) -> dict:
+    """Latency of the best case a scheduler can reach on a curve: Poisson arrivals at ``rate``, no host cost at
+    all, the device never idle while a frame waits (a batch of up to ``max_batch`` of the waiting frames starts the
+    moment the device is free). Computed (``n`` frames), not measured: what queueing alone costs at that load."""
+    rng = np.random.default_rng(seed)
+    arrivals = np.cumsum(rng.exponential(1.0 / rate, n))
+    lat, i, free = np.empty(n), 0, 0.0
+    while i < n:
+        start = max(free, arrivals[i])
+        j = min(n, i + max_batch, int(np.searchsorted(arrivals, start, side="right")))
+        j = max(j, i + 1)
+        free = start + seconds(j - i)
+        lat[i:j] = free - arrivals[i:j]
+        i = j
+    return {"p50_ms": round(float(np.percentile(lat, 50)) * 1e3, 2), "p99_ms": round(float(np.percentile(lat, 99)) * 1e3, 2)}
+
+
+def add_ideal(aims_: dict, runs: list[dict]) -> None:
+    """Each ``p99_at_70_percent`` aim gets the :func:`ideal_latency` of its run's curve, batch size and rate."""
+    for r in runs:
+        if r["mode"] != "open" or r["offered_fraction"] != 0.7 or r.get("transport", "http") != "http":
+            continue
+        a = aims_.get(f"{r['policy']} / {r['curve']}", {}).get("p99_at_70_percent")
+        if a is None or r["frame"] != runs[0]["frame"]:
+            continue
+        curve, size = simdevice.make_curve(r["curve"]), simdevice.parse_size(r["step_size"])
+        ideal = ideal_latency(lambda b: curve.seconds(b, size), r["max_batch_size"], r["offered_fps"])
+        a["ideal_p99_ms"] = ideal["p99_ms"]
+        a["ideal_ratio"] = round(ideal["p99_ms"] / a["batch_time_ms"], 2) if a["batch_time_ms"] else None
+
+
 def aims(runs: list[dict], frame: str) -> dict:
     """The issue's aims per policy and curve (``frame``; over HTTP for the service's runs)."""
     out = {}
@@ -760,6 +799,11 @@ def aims(runs: list[dict], frame: str) -> dict:
         if r["mode"] == "closed":
             a["saturation"] = {"device_busy": r["device_busy"], "capacity_fraction": r["capacity_fraction"],
                                "met": r["device_busy"] >= 0.95 and r["capacity_fraction"] >= 0.95}
+        if r["mode"] == "periodic" and r["offered_fraction"] == 0.7:
+            a["p99_at_70_percent_periodic"] = {"p99_ms": r["latency_ms"]["p99"],
+                                               "batch_time_ms": r["batch_time_ms_at_mean_batch"],
+                                               "ratio": r["p99_over_batch_time"],
+                                               "met": bool(r["p99_over_batch_time"] and r["p99_over_batch_time"] <= 2.0)}
         if r["mode"] == "open" and r["offered_fraction"] == 0.7:
             a["p99_at_70_percent"] = {"p99_ms": r["latency_ms"]["p99"],
                                       "batch_time_ms": r["batch_time_ms_at_mean_batch"],
@@ -817,6 +861,14 @@ def aims_table(aims_: dict) -> list[str]:
                 f"{a['p99_at_70_percent']['p99_ms']} / {a['p99_at_70_percent']['batch_time_ms']} ms = "
                 f"{a['p99_at_70_percent']['ratio']} {'met' if a['p99_at_70_percent']['met'] else 'missed'}")
             if "p99_at_70_percent" in a else "-",
+            "70 %, evenly spaced arrivals: p99 / batch time (<= 2)": lambda a: (
+                f"{a['p99_at_70_percent_periodic']['p99_ms']} / {a['p99_at_70_percent_periodic']['batch_time_ms']} ms = "
+                f"{a['p99_at_70_percent_periodic']['ratio']} "
+                f"{'met' if a['p99_at_70_percent_periodic']['met'] else 'missed'}")
+            if "p99_at_70_percent_periodic" in a else "-",
+            "70 %: p99 / batch time of a zero-cost greedy batcher (computed)": lambda a: (
+                f"{a['p99_at_70_percent']['ideal_p99_ms']} ms = {a['p99_at_70_percent']['ideal_ratio']}")
+            if "ideal_p99_ms" in a.get("p99_at_70_percent", {}) else "-",
             "lone frame: wait before its step, p50 / max (<= delay + 1 ms)": lambda a: (
                 f"{a['lone_frame_wait']['p50_ms']} / {a['lone_frame_wait']['max_ms']} ms (bound "
                 f"{a['lone_frame_wait']['bound_ms']:g}) {'met' if a['lone_frame_wait']['met'] else 'missed'}")
@@ -830,7 +882,7 @@ def alone_table(report: dict) -> list[str]:
     out = ["| policy | curve | frame (step) | load | offered f/s | achieved f/s | device busy | of capacity | "
            "mean batch | p50 ms | p99 ms | p99 / batch time | refused |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in report["alone"]:
-        load = r["mode"] if r["offered_fraction"] is None else f"open {r['offered_fraction']:.0%}"
+        load = r["mode"] if r["offered_fraction"] is None else f"{r['mode']} {r['offered_fraction']:.0%}"
         out.append(f"| {r['policy']} (b{r['max_batch_size']}, {r['max_batch_delay_ms']:g} ms) | {r['curve']} | "
                    f"{r['frame']} ({r['step_size']}) | {load} | {r['offered_fps'] or '-'} | {r['achieved_fps']} | "
                    f"{r['device_busy']:.1%} | {r['capacity_fraction']:.1%} | {r['mean_batch']} | "
@@ -858,7 +910,7 @@ def table(report: dict) -> str:
            "| server cores | cores for capacity |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in report["runs"]:
-        load = r["mode"] if r["offered_fraction"] is None else f"open {r['offered_fraction']:.0%}"
+        load = r["mode"] if r["offered_fraction"] is None else f"{r['mode']} {r['offered_fraction']:.0%}"
         s = r["split_ms"]["p99"]
         sp = " / ".join(f"{s[k]:.0f}" for k in ("queued", "device", "cpu", "other")) if s else "-"
         out.append(f"| {r['policy']} (b{r['max_batch_size']}, {r['max_batch_delay_ms']:g} ms) | {r['curve']} | "
@@ -953,6 +1005,41 @@ def plot(report: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def scaling_lines(report: dict) -> list[str]:
+    out = []
+    if report.get("alone_scaling"):
+        sc = report["alone_scaling"]
+        out.append(f"- the scheduler alone, one process ({sc['curve']} curve, batch {sc['max_batch_size']}, closed loop, "
+                   f"1, 2, 1, 2 devices): {[r['frames_per_s'] for r in sc['runs']]} frames/s, **{sc['scaling']}x**;")
+    if report.get("scaling"):
+        sc = report["scaling"]
+        out.append(f"- the service, two replicas (HTTP closed loop, 1, 2, 1, 2): {sc['fps_one']} against {sc['fps_two']} "
+                   f"frames/s, **{sc['scaling']}x**, server cores {[r['server_cpu_cores'] for r in sc['runs']]}.")
+    return out
+
+
+#: the blocks of the docs this report's tables fill (between ``<!-- name -->`` and ``<!-- /name -->``)
+DOC_BLOCKS = {"docs/benchmarks.md": {"simgpu-table": lambda r: table(r)},
+              "docs/gpu.md": {"simgpu-aims-alone": lambda r: "\n".join(aims_table(r["aims"]["scheduler alone"])),
+                              "simgpu-aims-service": lambda r: "\n".join(aims_table(r["aims"]["service"])),
+                              "simgpu-cpu-budget": lambda r: "\n".join(cpu_budget_table(r.get("cpu_budget", []))),
+                              "simgpu-scaling": lambda r: "\n".join(scaling_lines(r))}}
+
+
+def write_docs(report: dict) -> None:
+    """Fill the docs' marked blocks with this report's tables (``--docs``; tests/bench/test_simgpu.py checks them)."""
+    import re
+
+    for page, blocks in DOC_BLOCKS.items():
+        path = REPO / page
+        text = path.read_text()
+        for name, make in blocks.items():
+            pat = re.compile(rf"(<!-- {name} -->\n).*?(<!-- /{name} -->)", re.S)
+            assert pat.search(text), f"{page} has no block {name}"
+            text = pat.sub(lambda m: m.group(1) + make(report) + "\n" + m.group(2), text)
+        path.write_text(text)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=5.0, help="each run's length")
@@ -975,7 +1062,11 @@ def main(argv=None) -> int:
     ap.add_argument("--policies", default="today,derived")
     ap.add_argument("--tiny", action="store_true", help="a few seconds per step, one curve: what the tests run")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "simgpu.json"))
+    ap.add_argument("--docs", action="store_true", help="only write --out's tables into docs/ (no measurement)")
     args = ap.parse_args(argv)
+    if args.docs:
+        write_docs(json.loads(Path(args.out).read_text()))
+        return 0
     args.service_scaling = True
     if args.tiny:
         args.seconds, args.seconds_alone, args.lone, args.lone_gap = 1.2, 0.8, 4, 0.05
@@ -1032,6 +1123,8 @@ def main(argv=None) -> int:
                                capture_output=True)
     report["aims"] = {"scheduler alone": aims(report.get("alone", []), args.frames[0]),
                       "service": aims(report["runs"], args.frames[0])}
+    add_ideal(report["aims"]["scheduler alone"], report.get("alone", []))
+    add_ideal(report["aims"]["service"], report["runs"])
     report["cpu_budget"] = cpu_budget(report["runs"])
     report["machine"]["load_average_at_end"] = [round(v, 2) for v in os.getloadavg()]
     report["wall_s"] = round(time.monotonic() - t_start, 1)
