@@ -139,13 +139,19 @@ class StepTimes:
 
     def __init__(self) -> None:
         self._t: dict[Hashable, dict[int, float]] = {}
+        self._n: dict[tuple[Hashable, int], int] = {}
 
     def record(self, key: Hashable, size: int, seconds: float) -> None:
+        """A batch's time. The first of each key and size is taken as it is and the second replaces it: on a
+        GPU the first call of a shape sets its kernels up and is several times slower than the rest."""
         by = self._t.setdefault(key, {})
         if len(self._t) > ARRIVALS_KEYS:
-            self._t.pop(next(iter(self._t)))
+            gone = next(iter(self._t))
+            self._t.pop(gone)
+            self._n = {k: v for k, v in self._n.items() if k[0] != gone}
+        n = self._n[key, size] = self._n.get((key, size), 0) + 1
         old = by.get(size)
-        by[size] = seconds if old is None else old + self.WEIGHT * (seconds - old)
+        by[size] = seconds if old is None or n == 2 else old + self.WEIGHT * (seconds - old)
 
     def estimate(self, key: Hashable, size: int) -> Optional[float]:
         by = self._t.get(key)
@@ -332,6 +338,9 @@ class BatchScheduler:
                 pass
         self._worker = None
         self._batches.clear()
+        self._running.clear()  # a batch task cancelled before its first step never ran its own cleanup
+        self._flight.clear()
+        self._check_idle()
         if self._own_executor:
             self._executor.shutdown(wait=False, cancel_futures=True)
 
@@ -564,7 +573,7 @@ class BatchScheduler:
         try:
             if isinstance(pending, BaseException):
                 raise pending
-            await self._execute(batch, pending)
+            await self._execute(batch, pending, rec)
             ok = all(j.state == "done" and j.batch_size == len(batch) for j in batch)
         except asyncio.CancelledError:
             raise
@@ -593,13 +602,31 @@ class BatchScheduler:
             job.state = "running"
             job.started = now
             job.batch_size = len(batch)
-        for job in batch:
-            self.observer.on_start(job.queue_s)
+        if self.max_in_flight == 1:  # (with more in flight: once its wait for the device is known)
+            for job in batch:
+                self.observer.on_start(job.queue_s)
         return loop.run_in_executor(self._executor, _timed_call, self.run_batch, [j.item for j in batch])
 
-    async def _execute(self, batch: list[Job], pending: asyncio.Future) -> None:
+    def _waited_for_device(self, batch: list[Job], rec: _InFlight) -> float:
+        """With batches in flight, one handed over while another held the device waited behind it (the
+        device runs one at a time, this one from the previous one's end): that wait is queue time, not compute.
+        Moves the batch's start there and reports each frame's queue time; returns the wait."""
+        if self.max_in_flight == 1:
+            return 0.0
+        wait = max(0.0, self._last_end - rec.handed)
+        for job in batch:
+            if job.started is not None:
+                job.started += wait
+            self.observer.on_start(job.queue_s)
+        return wait
+
+    async def _execute(self, batch: list[Job], pending: asyncio.Future, rec: _InFlight) -> None:
         try:
-            results, compute_s = await pending
+            try:
+                results, compute_s = await pending
+            finally:
+                wait = self._waited_for_device(batch, rec)
+            compute_s = max(0.0, compute_s - wait)
             if len(results) != len(batch):
                 raise RuntimeError(f"run_batch returned {len(results)} results for {len(batch)} items")
         except Exception as exc:

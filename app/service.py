@@ -40,7 +40,7 @@ from silica_protocol.wire.options import FrameFields, PredictFields
 from .admission import Admission, image_pixels
 from .errors import ServiceError
 from .metrics import Metrics
-from .scheduler import BatchScheduler, DeadlineExceeded, Job
+from .scheduler import BatchScheduler, DeadlineExceeded, Job, StepTimes
 from .settings import Settings
 
 log = logging.getLogger("app.service")
@@ -327,7 +327,12 @@ class Service:
         loop = asyncio.get_running_loop()
         jpeg = await self._in_pool(encode_jpeg, rgb)
         n = min(self.settings.max_batch_size, self.settings.max_queue)
-        for size in dict.fromkeys((1, n)):
-            await asyncio.gather(*(self.predict(jpeg, depth, opts, kind="binary", head={}, arrival=loop.time(),
-                                                lane="warmup") for _ in range(size)))
+        bound, self.scheduler.max_queue_s = self.scheduler.max_queue_s, 0.0  # (the set-up calls' times would trip it)
+        try:
+            for size in dict.fromkeys((1, n)):
+                await asyncio.gather(*(self.predict(jpeg, depth, opts, kind="binary", head={}, arrival=loop.time(),
+                                                    lane="warmup") for _ in range(size)))
+        finally:
+            self.scheduler.max_queue_s = bound
+            self.scheduler.step_times = StepTimes()  # served frames' times from now on, not the set-up calls'
         return time.perf_counter() - t0

@@ -343,6 +343,10 @@ class AsyncStream:
                 await conn.ws.close()
         for conn in (self._main, self._edge_conn):
             if conn is not None and conn.task is not None:
+                if conn.ws is None:  # still opening (or between reconnects): nothing to drain
+                    conn.task.cancel()
+                    await asyncio.wait([conn.task], timeout=5.0)
+                    continue
                 try:
                     await asyncio.wait_for(conn.task, 5.0)
                 except (asyncio.TimeoutError, Exception):
@@ -503,6 +507,9 @@ class AsyncStream:
             if not self._closing:
                 log.warning("auto uplink: no edge fusion session (%s); tried again in %g s", exc, EDGE_RETRY_S)
             self._edge_retry_at = time.monotonic() + EDGE_RETRY_S
+        else:  # refused or gone without reconnecting (reconnect=False): not reopened with every frame either
+            if not self._closing:
+                self._edge_retry_at = time.monotonic() + EDGE_RETRY_S
 
     # ------------------------------------------------------------------ encoding
 
@@ -547,18 +554,18 @@ class AsyncStream:
 
     def _encode_auto(self, p: _Pending) -> bytes:
         mode, res = p.mode, self.server_model.get("processing_resolution")
-        image = p.image
+        image = pixels = p.image  # a file's bytes go as they are in full frames; its pixels for the small image
         small = mode in ("model_image", "edge_fusion")
         if res and (small or p.measure):  # the image's own size (edge fusion enlarges the maps to it)
             if _is_file(image):
                 data = Path(image).read_bytes() if isinstance(image, (str, os.PathLike)) else bytes(image)
-                image = codecs.decode_image(data)
-            p.size = (image.size[1], image.size[0]) if isinstance(image, Image.Image) else \
-                tuple(np.asarray(image).shape[:2])
+                pixels = codecs.decode_image(data)
+            p.size = (pixels.size[1], pixels.size[0]) if isinstance(pixels, Image.Image) else \
+                tuple(np.asarray(pixels).shape[:2])
 
         def img(long_edge):
-            return _in.encode_image(image, image_encoding=self._image_encoding, jpeg_quality=self._jpeg_quality,
-                                    max_long_edge=long_edge)[0]
+            return _in.encode_image(image if long_edge is None else pixels, image_encoding=self._image_encoding,
+                                    jpeg_quality=self._jpeg_quality, max_long_edge=long_edge)[0]
 
         blobs = {"image": img(res if small else None)}
         parts = {("image_small" if small else "image"): len(blobs["image"])}

@@ -367,7 +367,7 @@ class Estimator:
         other = "maps" if kind == "results" else "results"
         for k in (kind, other):
             if self.service[k].value is not None:
-                return self.service[k].value
+                return max(self.service[k].value, 1e-3)  # (an answer may say 0 ms of work: shares divide by it)
         return SERVICE_PRIOR_S
 
     def down_bytes_of(self, mode: str) -> float:

@@ -278,3 +278,36 @@ def test_settings_from_environment(monkeypatch):
         Settings(max_batch_size=0)
     with pytest.raises(ValidationError):
         Settings(default_timeout_ms=10, max_timeout_ms=5)
+
+
+class FirstCallSlow(ProxyPipeline):
+    """The real pipeline, said to be on a GPU, whose first call of each batch size takes 0.5 s more (a GPU's
+    first step of a shape sets its kernels up)."""
+
+    device = "cuda:0"
+
+    def __init__(self, pipe):
+        super().__init__(pipe)
+        self.seen: set[int] = set()
+
+    def forward(self, batch, **kw):
+        if len(batch) not in self.seen:
+            self.seen.add(len(batch))
+            time.sleep(0.5)
+        return super().forward(batch, **kw)
+
+
+def test_the_warmup_is_not_refused_by_the_queue_bound_on_model_time(small_pipeline):
+    """SILICA_MAX_QUEUE_MS=300 (the GPU value in docs/gpu.md): the warm-up's set-up calls made one queued frame
+    look like 500 ms of model time, its own full batch was refused queue_full and the service never became
+    ready. The bound is off while it warms, and the set-up calls' times are forgotten after."""
+    from fastapi.testclient import TestClient
+
+    pipe = FirstCallSlow(small_pipeline)
+    settings = make_settings(warmup=True, max_queue_ms=300, max_batch_delay_ms=6, max_batch_size=4, cpu_threads=2)
+    with TestClient(create_app(settings, pipeline=pipe)) as c:
+        end = time.monotonic() + 60
+        while (r := c.get("/readyz")).status_code != 200 and "failed" not in r.text and time.monotonic() < end:
+            time.sleep(0.1)
+        assert r.status_code == 200, r.text
+        assert c.app.state.runtime.service.scheduler.max_queue_s == pytest.approx(0.3)

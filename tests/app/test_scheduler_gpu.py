@@ -186,9 +186,60 @@ def test_step_times_average_and_estimate_unseen_sizes():
     assert t.estimate("k", 3) == pytest.approx(0.13)  # between two sizes
     assert t.estimate("k", 8) == pytest.approx(0.28)  # beyond: the last segment's slope
     assert t.estimate("k", 1) == pytest.approx(0.07)
-    t.record("k", 2, 0.20)
-    assert t.estimate("k", 2) == pytest.approx(0.10 + StepTimes.WEIGHT * 0.10)
+    t.record("k", 2, 0.20)  # the second of a size replaces the first (on a GPU: the kernels' set-up call)
+    assert t.estimate("k", 2) == pytest.approx(0.20)
+    t.record("k", 2, 0.10)  # then an average
+    assert t.estimate("k", 2) == pytest.approx(0.20 - StepTimes.WEIGHT * 0.10)
     assert t.estimate("other", 2) is None
+
+
+def test_a_shapes_slow_first_call_does_not_stay_in_its_estimate():
+    t = StepTimes()
+    t.record("k", 4, 2.0)  # the first call of the shape: kernels set up, several times the usual time
+    for _ in range(3):
+        t.record("k", 4, 0.2)
+    assert t.estimate("k", 4) == pytest.approx(0.2)
+
+
+class SerialDevice(FakeModel):
+    """A device that runs one call at a time (a second call waits for the first, as a GPU stream does)."""
+
+    def __init__(self, step_s: float):
+        super().__init__()
+        self.step_s, self._device = step_s, threading.Lock()
+
+    def __call__(self, items):
+        with self._device:
+            time.sleep(self.step_s)
+            return super().__call__(items)
+
+
+async def test_with_batches_in_flight_the_wait_for_the_device_is_queue_time_not_compute():
+    """A batch handed over while another holds the device waits behind it: that is queue time. Timed from the
+    hand-over, its compute read twice the device's step at saturation and its queue time too little."""
+    step = 0.1
+    s = await make(SerialDevice(step), max_batch_size=2, max_queue=64, max_in_flight=2)
+    jobs = [s.submit(i, key="k") for i in range(8)]
+    await asyncio.gather(*(j.future for j in jobs))
+    firsts = jobs[::2]  # one job of each batch of 2, in order
+    assert [j.compute_s for j in firsts] == pytest.approx([step] * 4, abs=0.04)
+    assert [j.queue_s for j in firsts] == pytest.approx([0.0, step, 2 * step, 3 * step], abs=0.04)
+    await s.stop()
+
+
+async def test_stop_in_the_turn_batches_are_handed_over_leaves_the_scheduler_idle():
+    """stop() scheduled in the same turn of the loop as the hand-over of two batches cancels their tasks before
+    their first step, so their own cleanup never ran: `running` stayed up and wait_idle() never returned."""
+    model = FakeModel(hold=True)
+    s = await make(model, max_batch_size=1, max_queue=64, max_in_flight=2)
+    await asyncio.sleep(0)
+    jobs = [s.submit(i, key="k") for i in range(2)]
+    stopper = asyncio.create_task(s.stop())
+    await asyncio.sleep(0.05)
+    model.gate.set()
+    await stopper
+    assert all(isinstance(j.future.exception(), ShuttingDown) for j in jobs)
+    assert s.running == 0 and await s.wait_idle(0.5)
 
 
 async def test_the_queue_can_be_bounded_by_model_time():

@@ -6,6 +6,7 @@ policy is told the rung where a test needs one."""
 
 from __future__ import annotations
 
+import asyncio
 import logging
 
 import numpy as np
@@ -347,3 +348,78 @@ async def test_frames_still_on_their_way_in_an_old_rung_do_not_hold_the_new_ones
         await asyncio.to_thread(service.release)
         got = sorted([(await next_event(s)).frame_id for _ in range(2)])
     assert got == ["a", "b"]
+
+
+# --- edges found in review: no stall, no re-encoded file, no reconnect storm, a prompt close ------------
+
+async def test_an_answer_with_no_service_time_does_not_stall_the_stream(monkeypatch):
+    """An answer whose timings say the service spent nothing of its own (total == queue) made the service time
+    0; the policy's shares divided by it and the sender task died, so later frames went unanswered."""
+    import test_stream_unit as tsu
+
+    from silica_protocol import wire
+
+    plain = tsu.result_body
+
+    def no_work(header, blobs, flat=False):
+        h, b = wire.unpack(plain(header, blobs, flat))
+        h["timings_ms"] = {"compute": 0.0, "queue": 3.0, "total": 3.0}
+        return wire.pack(h, b)
+
+    monkeypatch.setattr(tsu, "result_body", no_work)
+    with FakeService() as srv:
+        async with AsyncStream(srv.url, depth_units="mm") as s:
+            s.estimator.rate_up = lambda now=None: 50e6 / 8  # noqa: ARG005 (its signature); as if the kernel had measured 50 Mbit/s
+            for fid in ("a", "b", "c"):
+                s.send(RGB, depth_mm(), frame_id=fid)
+                ev = await next_event(s)
+                assert ev.kind == "result" and ev.frame_id == fid, ev
+
+
+async def test_an_image_file_goes_as_its_own_bytes_in_full_frames():
+    """With the model's size known, the frames that measure every rung's size decoded an image file and sent it
+    re-encoded as JPEG in the full rung too: a file's bytes go untouched there, as with uplink='fixed'."""
+    png = codecs.encode_png_rgb(RGB)
+    with FakeService() as srv:
+        srv.hellos = [READY]  # the model's size known: the measuring frames decode the file
+        async with AsyncStream(srv.url, depth_units="mm") as s:
+            for i in range(2):
+                s.send(png, depth_mm(), frame_id=f"f{i}")
+                ev = await next_event(s)
+                assert ev.kind == "result" and ev.mode == "full", ev
+        assert [b["image"] for _, b in srv.frames] == [png, png]
+
+
+async def test_a_refused_edge_session_is_not_reopened_with_every_frame_without_reconnect():
+    """reconnect=False: a refused edge fusion session ended without an exception and was opened again for the
+    next frame, and the next: now it waits EDGE_RETRY_S like a failed one."""
+    refused = {"type": "error", "error": {"code": "too_many_streams", "message": "full", "retryable": True}}
+    with FakeService() as srv:
+        srv.auto_edge, srv.info = True, MAPS_INFO
+        srv.hellos = [READY] + [refused] * 100
+        async with AsyncStream(srv.url, depth_units="mm", reconnect=False) as s:
+            on_rung(s, "edge_fusion")
+            for _ in range(10):
+                s.send(RGB, depth_mm())
+                await next_event(s)
+                await asyncio.sleep(0.02)
+        assert srv.connections <= 3, f"{srv.connections} sessions opened for 10 frames"
+
+
+async def test_close_does_not_wait_for_an_edge_session_still_opening():
+    """close() while edge fusion's session waited for its `ready` sat out the 5 s drain of a socket that was
+    not there yet."""
+    import time
+
+    with FakeService() as srv:
+        srv.auto_edge, srv.info = True, MAPS_INFO
+        srv.hellos = [READY, {"type": "silent"}]
+        s = AsyncStream(srv.url, depth_units="mm")
+        await s.start()
+        on_rung(s, "edge_fusion")
+        s.send(RGB, depth_mm())
+        await next_event(s)
+        await until(lambda: srv.connections == 2)
+        t0 = time.monotonic()
+        await s.close()
+        assert time.monotonic() - t0 < 1.0
