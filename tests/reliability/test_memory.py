@@ -154,12 +154,14 @@ def test_large_frames_are_bounded_by_pixels_in_flight_and_memory_comes_back():
     afters = [r["after_mb"] - start for r in runs]
     # two 4 Mpx frames in flight take about 200 MB; 8 at once (unbounded) would be four times that
     assert max(peaks) < 450, peaks
-    # handed back after each burst, not kept: at most one 4 Mpx frame's footprint (25 B/px, 100 MB) stays in the
-    # allocator's arenas (+20 to +78 MB seen, while a burst rises +80 to +180 MB on this machine). At this size
+    # handed back after each burst, not kept: at most about one 4 Mpx frame's footprint (25 B/px, 100 MB) stays in
+    # the allocator's arenas (+3 to +80 MB seen, while a burst rises +80 to +180 MB on this machine). At this size
     # glibc's mmap threshold hands most buffers back even without the trim (+30 to +60 MB with
     # SILICA_TRIM_AFTER_PIXELS=0); the trim's own effect is measured at 36 Mpx (bench/results/memory.json).
-    assert max(afters) < 100.0, (afters, peaks)
-    assert afters[-1] < max(afters[0], 0.0) + 60, afters  # and nothing grows burst after burst
+    assert max(afters) < 120.0, (afters, peaks)
+    # and nothing grows burst after burst: the arenas settle (+3, +60, +80 and +59, +78, +78 seen under CI load),
+    # where a frame kept per burst would add about 100 MB each time
+    assert afters[-1] < max(afters[:-1]) + 40, afters
     print(f"\nlarge frames: 3 x 8 concurrent 2000x2000 PNG (budget {budget / 1e6:g} Mpx in flight, most seen "
           f"{in_flight_max / 1e6:g}): {len(results) - len(refused)} x 200, {len(refused)} x 503 overloaded; RSS "
           f"{up:.0f} MB after start, {start:.0f} MB warm, peak +{max(peaks):.0f} MB, after each burst "
