@@ -17,7 +17,7 @@ from typing import Any, Optional
 import numpy as np
 
 from silica_protocol import wire
-from silica_protocol.errors import CodecError, UnsupportedFormatError, depth_size_mismatch
+from silica_protocol.errors import CodecError, UnsupportedFormatError
 from silica_protocol.maths.frame import check_sensor_depth, process_frame
 from silica_protocol.maths.geometry import SensorDepth
 from silica_protocol.maths.units import UnitDepth
@@ -36,6 +36,7 @@ from silica_protocol.wire.codecs import (
     encode_jpeg,
 )
 from silica_protocol.wire.options import FrameFields, PredictFields
+from silica_protocol.wire.sizes import MAX_DOWNSIZE, frame_size
 
 from .admission import Admission, image_pixels
 from .errors import ServiceError
@@ -47,26 +48,6 @@ log = logging.getLogger("app.service")
 
 # ----------------------------------------------------------------------------------------------
 # the frame path
-
-#: how much smaller than its depth an image may be sent, per side (e.g. 2048 px depth, 256 px image)
-MAX_DOWNSIZE = 8
-
-
-def frame_size(image_hw: tuple[int, int], depth_hw: tuple[int, int]) -> tuple[int, int]:
-    """The size a frame's outputs are at: the depth's. An image of another size is refused
-    (``shape_mismatch``) unless it is the same picture downsized (each side within a pixel of the depth's
-    times one factor, at most :data:`MAX_DOWNSIZE`), as a robot sends it to save its uplink.
-
-    >>> frame_size((144, 256), (720, 1280))
-    (720, 1280)
-    """
-    (h, w), (H, W) = image_hw, depth_hw
-    if (h, w) == (H, W):
-        return H, W
-    f = w / W
-    if h <= H and w <= W and f * MAX_DOWNSIZE >= 1 and abs(h - H * f) <= 1 and abs(w - W * (h / H)) <= 1:
-        return H, W
-    raise depth_size_mismatch(depth_hw, image_hw)
 
 
 def _in_time(until: Optional[float]) -> None:

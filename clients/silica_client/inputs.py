@@ -20,6 +20,7 @@ import numpy as np
 from PIL import Image
 
 from silica_protocol.wire import codecs
+from silica_protocol.wire.sizes import downsized_hw
 
 ImageInput = Union[str, os.PathLike, bytes, bytearray, memoryview, np.ndarray, Image.Image]
 DepthInput = Union[str, os.PathLike, bytes, bytearray, memoryview, np.ndarray]
@@ -58,10 +59,9 @@ def _array_to_rgb(arr: np.ndarray) -> np.ndarray:
 
 def downsize(arr: np.ndarray, long_edge: int) -> np.ndarray:
     """``[H, W, 3]`` uint8 with its long edge brought down to ``long_edge`` (aspect kept; never enlarged)."""
-    H, W = arr.shape[:2]
-    if long_edge <= 0 or max(H, W) <= long_edge:
+    h, w = downsized_hw(arr.shape[:2], long_edge)
+    if (h, w) == arr.shape[:2]:
         return arr
-    h, w = max(1, H * long_edge // max(H, W)), max(1, W * long_edge // max(H, W))
     return np.asarray(Image.fromarray(arr).resize((w, h), Image.BILINEAR))
 
 

@@ -52,6 +52,7 @@ from silica_protocol.maths.units import units_to_metres
 from silica_protocol.wire import codecs
 from silica_protocol.wire.options import StreamConfig, describe
 from silica_protocol.wire.outputs import ModelOutputs
+from silica_protocol.wire.sizes import long_edge_to_send
 
 from . import inputs as _in
 from . import uplink as _up
@@ -168,7 +169,8 @@ class AsyncStream:
         image_encoding: how arrays are sent: ``"jpeg"`` (default, what robots stream) or ``"png"``;
             ``jpeg_quality`` its quality (the uplink never changes either).
         image_size: ``"model"``: send the image downsized to the model's processing size (the service
-            says it in the ready message); outputs stay at the depth's size. None (default): as given.
+            says it in the ready message), beside a depth no smaller than the service accepts (an eighth of
+            it per side); outputs stay at the depth's size. None (default): as given.
         max_in_flight: at most this many frames sent but unanswered (default 2; with ``uplink="auto"``, not
             counting frames of an earlier rung still in their socket); a newer frame waits in the one-slot outbox
             (and replaces an older one there), so frames do not age in socket buffers. None: no bound (each frame
@@ -517,10 +519,14 @@ class AsyncStream:
         if self.auto:
             return self._encode_auto(p)
         long_edge = self.server_model.get("processing_resolution") if self._image_size == "model" else None
-        img, _, _ = _in.encode_image(p.image, image_encoding=self._image_encoding, jpeg_quality=self._jpeg_quality,
+        d = None if self.edge_fusion else p.depth  # edge fusion: the depth stays on the robot
+        image = p.image
+        if long_edge and d is not None:  # beside its depth: no more than the service's MAX_DOWNSIZE smaller
+            image = _pixels(image)
+            long_edge = long_edge_to_send(_hw(image), long_edge)
+        img, _, _ = _in.encode_image(image, image_encoding=self._image_encoding, jpeg_quality=self._jpeg_quality,
                                      max_long_edge=long_edge or None)
         blobs = {"image": img}
-        d = None if self.edge_fusion else p.depth  # edge fusion: the depth stays on the robot
         if _is_file(d):
             blobs["depth"], _, _ = _in.encode_depth(d)  # a file's bytes, untouched
         elif d is not None:
@@ -557,19 +563,18 @@ class AsyncStream:
         image = pixels = p.image  # a file's bytes go as they are in full frames; its pixels for the small image
         small = mode in ("model_image", "edge_fusion")
         if res and (small or p.measure):  # the image's own size (edge fusion enlarges the maps to it)
-            if _is_file(image):
-                data = Path(image).read_bytes() if isinstance(image, (str, os.PathLike)) else bytes(image)
-                pixels = codecs.decode_image(data)
-            p.size = (pixels.size[1], pixels.size[0]) if isinstance(pixels, Image.Image) else \
-                tuple(np.asarray(pixels).shape[:2])
+            pixels = _pixels(image)
+            p.size = _hw(pixels)
+        d = p.depth
+        # the small image, beside a depth: no more than the service's MAX_DOWNSIZE smaller than it
+        res_small = long_edge_to_send(p.size, res) if res and p.size and d is not None else res
 
         def img(long_edge):
             return _in.encode_image(image if long_edge is None else pixels, image_encoding=self._image_encoding,
                                     jpeg_quality=self._jpeg_quality, max_long_edge=long_edge)[0]
 
-        blobs = {"image": img(res if small else None)}
+        blobs = {"image": img(res_small if small else None)}
         parts = {("image_small" if small else "image"): len(blobs["image"])}
-        d = p.depth
         if d is not None and mode != "edge_fusion":
             if _is_file(d):
                 blobs["depth"] = _in.encode_depth(d)[0]  # a file's bytes, untouched, in every rung
@@ -584,7 +589,7 @@ class AsyncStream:
             if "image" not in parts:
                 parts["image"] = len(img(None))
             if "image_small" not in parts and res:
-                parts["image_small"] = len(img(res))
+                parts["image_small"] = len(img(res_small))
             if d is not None and not _is_file(d):
                 if "depth" not in parts:
                     parts["depth"] = len(self._depth_blob(d, self._depth_encoding))
@@ -883,6 +888,18 @@ class AsyncStream:
 def _is_file(x) -> bool:
     """A path or bytes (sent as they are), not an array."""
     return isinstance(x, (str, bytes, bytearray, memoryview)) or hasattr(x, "__fspath__")
+
+
+def _pixels(image):
+    """An image given to :meth:`AsyncStream.send` as pixels: a file's decoded, a PIL image or array as it is."""
+    if _is_file(image):
+        return codecs.decode_image(Path(image).read_bytes() if isinstance(image, (str, os.PathLike)) else bytes(image))
+    return image
+
+
+def _hw(pixels) -> tuple[int, int]:
+    """A PIL image's or an array's ``(H, W)``."""
+    return (pixels.size[1], pixels.size[0]) if isinstance(pixels, Image.Image) else tuple(np.asarray(pixels).shape[:2])
 
 
 class Stream:

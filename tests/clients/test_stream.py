@@ -45,6 +45,23 @@ def test_sync_stream_results_echo_and_decode(served, frame):
     assert all(0 < ev.age < 10 for ev in evs) and r.timings.compute > 0
 
 
+@pytest.mark.parametrize("setting", ["auto", "fixed"])
+def test_the_image_at_the_models_size_beside_a_depth_ten_times_larger_is_answered(served, frame, setting):
+    """The 64 px test model and 640 px frames: a 10x downsize, beyond the 8x the service accepts beside a
+    depth. The model_image rung (forced here, as the auto policy picks it on a loaded loopback) and the fixed
+    ``image_size="model"`` send the image at 80 px instead, and the frame is answered at the depth's size."""
+    rgb, depth = frame
+    kw = {"image_size": "model"} if setting == "fixed" else {}
+    with SilicaClient(served.url).stream(outputs=["mask", "fused_depth"], depth_units="m", deadline_ms=5000,
+                                         **kw) as s:
+        if setting == "auto":
+            s.stream.policy.decide = lambda _possible: "model_image"
+        s.send(rgb, depth)
+        ev = s.get(timeout=10)
+    assert ev is not None and ev.kind == "result" and ev.mode == "model_image", ev
+    assert ev.result.mask.shape == ev.result.fused_depth.shape == (480, 640)
+
+
 async def test_latest_wins_every_frame_gets_exactly_one_event(served, frame):
     rgb, _ = frame
     async with AsyncSilicaClient(served.url).stream(outputs=["mask"], deadline_ms=10000) as s:

@@ -17,6 +17,7 @@ from silica_client import uplink as up
 from silica_client.stream import EDGE_RETRY_S, AsyncStream, Stream
 from silica_protocol.maths.units import units_to_metres
 from silica_protocol.wire import codecs
+from silica_protocol.wire.sizes import frame_size
 
 READY = {"type": "ready", "session_id": "s1", "config": {}, "model": {"processing_resolution": 16}}
 MAPS_INFO = {"outputs": {"glass_prob": {}, "depth_map": {}, "mask": {}, "disparity": {}, "fused_depth": {}}}
@@ -127,6 +128,27 @@ async def test_model_image_sends_the_image_at_the_models_size_and_the_depth_lean
     assert codecs.decode_image(blobs["image"]).shape == (12, 16, 3)
     want = codecs.JXL_MAGICS if codecs.imagecodecs is not None else (codecs.ZSTD_MAGIC,)
     assert blobs["depth"].startswith(want)
+
+
+@pytest.mark.parametrize("fixed", [False, True])
+async def test_the_small_image_is_never_smaller_than_the_service_accepts_beside_its_depth(service, fixed):
+    """A model whose size is 16x below the frame's (2 px for 32 px): beside its depth the image goes at an
+    eighth of it (the service's MAX_DOWNSIZE, beyond which it refuses the frame), in the auto rung and the
+    fixed setting alike; without a depth (fixed: the image at the model's size) as small as the model's."""
+    service.hellos = [dict(READY, session_id=f"s{i + 1}", model={"processing_resolution": 2}) for i in range(4)]
+    async with AsyncStream(service.url, depth_units="mm", image_encoding="png",
+                           **({"image_size": "model"} if fixed else {})) as s:
+        if not fixed:
+            on_rung(s, "model_image")
+        s.send(RGB, depth_mm())
+        await next_event(s)
+        if fixed:
+            s.send(RGB)
+            await next_event(s)
+    small = codecs.decode_image(service.frames[0][1]["image"]).shape[:2]
+    assert small == (3, 4) and frame_size(small, depth_mm().shape) == (24, 32)
+    if fixed:
+        assert codecs.decode_image(service.frames[1][1]["image"]).shape[:2] == (1, 2)
 
 
 async def test_without_the_models_size_the_image_rungs_are_not_used(service):
