@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import re
 import socket
-import threading
 import time
 from typing import Optional
 
@@ -35,6 +34,7 @@ from .corpus import (
 )
 from .overload import rss_mb
 from .rawhttp import exchange, open_fds
+from .readyz_probe import ReadyzProbe
 
 #: the environment of a ``silica serve`` the corpus runs against as it is written
 SERVER_ENV = {
@@ -117,27 +117,12 @@ def run(url: str, port: int, pid: int, *, rounds: int = 3, churn: int = 20, sett
     time.sleep(0.5)
     idle = {"pixels_in_flight": metric(url, "silica_pixels_in_flight"), "fds": open_fds(pid), "rss_mb": rss_mb(pid)}
     peak = dict(idle)
-    probes: list[float] = []
-    bad_probes: list[int] = []
-    stop = threading.Event()
 
-    def probe():
-        with httpx.Client(base_url=url, timeout=10) as c:
-            while not stop.is_set():
-                t0 = time.perf_counter()
-                try:
-                    status = c.get("/readyz").status_code
-                except httpx.HTTPError:
-                    status = -1
-                probes.append(time.perf_counter() - t0)
-                if status != 200:
-                    bad_probes.append(status)
-                peak["fds"] = max(peak["fds"], open_fds(pid))
-                peak["rss_mb"] = max(peak["rss_mb"], rss_mb(pid))
-                stop.wait(0.1)
+    def sample():
+        peak["fds"] = max(peak["fds"], open_fds(pid))
+        peak["rss_mb"] = max(peak["rss_mb"], rss_mb(pid))
 
-    prober = threading.Thread(target=probe, daemon=True)
-    prober.start()
+    probe = ReadyzProbe(url, on_probe=sample).start()
     wrong: dict = {}
     counts = {"http": 0, "ws": 0, "raw": 0, "churned_sessions": 0}
     t0 = time.monotonic()
@@ -166,8 +151,7 @@ def run(url: str, port: int, pid: int, *, rounds: int = 3, churn: int = 20, sett
                 counts["churned_sessions"] += churn
     finally:
         wall = time.monotonic() - t0
-        stop.set()
-        prober.join(15)
+        probe.stop()
     end = time.monotonic() + settle_s
     while True:
         after = {"pixels_in_flight": metric(url, "silica_pixels_in_flight"), "fds": open_fds(pid),
@@ -177,7 +161,6 @@ def run(url: str, port: int, pid: int, *, rounds: int = 3, churn: int = 20, sett
         if settled or time.monotonic() > end:
             break
         time.sleep(0.2)
-    lat = sorted(probes)
     return {
         "rounds": rounds, "cases": counts, "wall_s": round(wall, 1), "wrong": wrong,
         "idle": {**idle, "rss_mb": round(idle["rss_mb"], 1)},
@@ -186,8 +169,5 @@ def run(url: str, port: int, pid: int, *, rounds: int = 3, churn: int = 20, sett
         "after": {**after, "rss_mb": round(after["rss_mb"], 1)}, "settled": settled,
         "bounds": {"pixels_in_flight": "equal", "fds": f"+{fd_slack}", "rss_mb": f"+{rss_slack_mb:g}",
                    "settle_s": settle_s},
-        "readyz_ms": {"probes": len(lat), "not_200": len(bad_probes),
-                      "p50": round(lat[len(lat) // 2] * 1e3, 1) if lat else None,
-                      "p99": round(lat[int(len(lat) * 0.99)] * 1e3, 1) if lat else None,
-                      "max": round(lat[-1] * 1e3, 1) if lat else None},
+        "readyz_ms": probe.summary(),
     }

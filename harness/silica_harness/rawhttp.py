@@ -240,37 +240,14 @@ def slow_client_run(url: str, port: int, pid: int, n: int, *, pace_s: float = 0.
     """:func:`slow_clients` against the server at ``url`` / ``port`` (process ``pid``), while a probe asks
     ``/readyz`` every 100 ms: the results, the server's file descriptors before, at their peak and after
     (polled until back within 2 of before, at most ``settle_s``), and the probe's latencies."""
-    import threading
-
-    import httpx
+    from .readyz_probe import ReadyzProbe
 
     fds_before = open_fds(pid)
-    readyz: list[float] = []
-    readyz_bad: list[int] = []
     fds_seen = [fds_before]
-    stop = threading.Event()
-
-    def probe():
-        with httpx.Client(base_url=url, timeout=10) as http:
-            while not stop.is_set():
-                t0 = time.perf_counter()
-                try:
-                    status = http.get("/readyz").status_code
-                except httpx.HTTPError:
-                    status = -1
-                readyz.append(time.perf_counter() - t0)
-                if status != 200:
-                    readyz_bad.append(status)
-                fds_seen.append(open_fds(pid))
-                stop.wait(0.1)
-
-    prober = threading.Thread(target=probe, daemon=True)
-    prober.start()
     t0 = time.monotonic()
-    results = asyncio.run(slow_clients(port, n, pace_s=pace_s, limit_s=limit_s))
-    wall = time.monotonic() - t0
-    stop.set()
-    prober.join(15)
+    with ReadyzProbe(url, on_probe=lambda: fds_seen.append(open_fds(pid))) as probe:
+        results = asyncio.run(slow_clients(port, n, pace_s=pace_s, limit_s=limit_s))
+        wall = time.monotonic() - t0
     end = time.monotonic() + settle_s
     while open_fds(pid) > fds_before + 2 and time.monotonic() < end:
         time.sleep(0.05)
@@ -280,14 +257,11 @@ def slow_client_run(url: str, port: int, pid: int, n: int, *, pace_s: float = 0.
         key = f"{r.kind}: " + (f"{r.status} {r.code}" if r.status is not None else
                                "closed" if r.closed else "still open at the client's limit")
         outcome[key] = outcome.get(key, 0) + 1
-    lat = sorted(readyz)
     return {
         "clients": n, "pace_s": pace_s, "wall_s": round(wall, 2), "outcomes": outcome,
         "held_s": {"min": held[0], "p50": held[len(held) // 2], "max": held[-1]} if held else None,
         "still_open": sum(not r.closed for r in results),
         "fds": {"before": fds_before, "peak": max(fds_seen), "after": open_fds(pid)},
-        "readyz_ms": {"probes": len(lat), "not_200": len(readyz_bad),
-                      "p50": round(lat[len(lat) // 2] * 1e3, 1) if lat else None,
-                      "max": round(lat[-1] * 1e3, 1) if lat else None},
+        "readyz_ms": probe.summary(),
         "results": results,
     }
