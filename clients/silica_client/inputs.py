@@ -65,13 +65,19 @@ def downsize(arr: np.ndarray, long_edge: int) -> np.ndarray:
     return np.asarray(Image.fromarray(arr).resize((w, h), Image.BILINEAR))
 
 
+def load_pixels(image: ImageInput) -> Union[np.ndarray, Image.Image]:
+    """A path's or bytes' image decoded; an array or a PIL image as it is."""
+    if isinstance(image, (str, os.PathLike, bytes, bytearray, memoryview)):
+        return codecs.decode_image(Path(image).read_bytes() if isinstance(image, (str, os.PathLike)) else bytes(image))
+    return image
+
+
 def encode_image(image: ImageInput, *, image_encoding: str = "png", jpeg_quality: int = 90,
                  max_long_edge: Optional[int] = None) -> tuple[bytes, str, str]:
     """-> ``(bytes, media type, file extension)``. Bytes and files are passed through untouched, unless
     ``max_long_edge`` asks for an image downsized to that long edge (then they are decoded first)."""
-    if max_long_edge and isinstance(image, (str, os.PathLike, bytes, bytearray, memoryview)):
-        data = Path(image).read_bytes() if isinstance(image, (str, os.PathLike)) else bytes(image)
-        image = codecs.decode_image(data)
+    if max_long_edge:
+        image = load_pixels(image)
     if isinstance(image, (str, os.PathLike)):
         data = Path(image).read_bytes()
         return (data, *_image_kind(data))

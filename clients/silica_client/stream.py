@@ -32,13 +32,11 @@ import asyncio
 import itertools
 import logging
 import math
-import os
 import queue
 import random
 import threading
 import time
 from collections import deque
-from pathlib import Path
 from typing import Any, Callable, Optional
 
 import numpy as np
@@ -522,7 +520,7 @@ class AsyncStream:
         d = None if self.edge_fusion else p.depth  # edge fusion: the depth stays on the robot
         image = p.image
         if long_edge and d is not None:  # beside its depth: no more than the service's MAX_DOWNSIZE smaller
-            image = _pixels(image)
+            image = _in.load_pixels(image)
             long_edge = long_edge_to_send(_hw(image), long_edge)
         img, _, _ = _in.encode_image(image, image_encoding=self._image_encoding, jpeg_quality=self._jpeg_quality,
                                      max_long_edge=long_edge or None)
@@ -563,7 +561,7 @@ class AsyncStream:
         image = pixels = p.image  # a file's bytes go as they are in full frames; its pixels for the small image
         small = mode in ("model_image", "edge_fusion")
         if res and (small or p.measure):  # the image's own size (edge fusion enlarges the maps to it)
-            pixels = _pixels(image)
+            pixels = _in.load_pixels(image)
             p.size = _hw(pixels)
         d = p.depth
         # the small image, beside a depth: no more than the service's MAX_DOWNSIZE smaller than it
@@ -888,13 +886,6 @@ class AsyncStream:
 def _is_file(x) -> bool:
     """A path or bytes (sent as they are), not an array."""
     return isinstance(x, (str, bytes, bytearray, memoryview)) or hasattr(x, "__fspath__")
-
-
-def _pixels(image):
-    """An image given to :meth:`AsyncStream.send` as pixels: a file's decoded, a PIL image or array as it is."""
-    if _is_file(image):
-        return codecs.decode_image(Path(image).read_bytes() if isinstance(image, (str, os.PathLike)) else bytes(image))
-    return image
 
 
 def _hw(pixels) -> tuple[int, int]:

@@ -350,15 +350,15 @@ class Estimator:
         times = [t.newest() for t in (self.links if self.kernel else [self.answer_link])]
         return any(t is not None and t > since for t in times)
 
-    def rate_down(self, now: float) -> Optional[float]:
+    def rate_down(self, now: float, up: Optional[float] = None) -> Optional[float]:
         """The downlink's rate: the fastest of the last ``DOWN_SAMPLES`` answers of the last ``DOWN_FRESH_S``
         (an answer's download time also holds whatever kept it at the service outside its timings, so a sample
         errs only slow); none lately, the last known or the uplink's, whichever is faster (Wi-Fi and cellular
-        links are rarely slower down than up)."""
-        up = self.rate_up(now)
+        links are rarely slower down than up); ``up``: the uplink's rate at ``now``, when the caller has it."""
         fresh = [r for t, r in list(self.down)[-DOWN_SAMPLES:] if t >= now - DOWN_FRESH_S]
         if fresh:
             return max(fresh)
+        up = self.rate_up(now) if up is None else up
         known = [r for r in (self.down[-1][1] if self.down else None, up) if r is not None]
         return max(known) if known else None
 
@@ -390,7 +390,7 @@ class Estimator:
         up, r_up = self.parts.up(mode), self.rate_up(now)
         if up is None or not r_up:
             return None
-        r_down = self.rate_down(now) or r_up
+        r_down = self.rate_down(now, r_up) or r_up
         extra = self.fusion_s() if mode == "edge_fusion" else 0.0
         return up / r_up + self.down_bytes_of(mode) / r_down + extra
 
