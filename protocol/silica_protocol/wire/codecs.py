@@ -454,7 +454,7 @@ def _jxl_codestream(data: bytes, need: int = 64) -> bytes:
     """The start of the JPEG XL codestream (``need`` bytes): the data itself, the ``jxlc`` box's payload, or the
     ``jxlp`` parts' payloads joined (a codestream may be split anywhere, even right after its signature)."""
     if data.startswith(JXL_MAGICS[0]):
-        return data
+        return data[:need]
     pos, parts = 0, b""
     while pos + 8 <= len(data) and len(parts) < need:
         size, kind = int.from_bytes(data[pos:pos + 4], "big"), data[pos + 4:pos + 8]

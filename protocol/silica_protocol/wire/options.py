@@ -24,7 +24,6 @@ import numbers
 import typing
 from typing import Any, ClassVar, Literal, Optional
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from silica_protocol.errors import InputError
@@ -207,7 +206,7 @@ class FrameFields(_Fields):
             return i.fx, i.fy, i.cx, i.cy
         if not isinstance(value, (list, tuple)) or len(value) != 4:
             raise InputError("intrinsics must be four numbers [fx, fy, cx, cy]", code="bad_intrinsics")
-        if not all(isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_)) for v in value):  # (numpy too)
+        if not all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in value):  # (np.bool_ is not Real)
             raise InputError(f"intrinsics are not numbers: {value!r}", code="bad_intrinsics")
         i = Intrinsics(*(float(v) for v in value))
         return i.fx, i.fy, i.cx, i.cy
