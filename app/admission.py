@@ -157,11 +157,11 @@ class Admission:
         self._large = 0  # frames of at least trim_after_pixels in flight
         self.trims = 0
 
-    async def admit(self, image: bytes, deadline: Optional[float], at_least: int = 0) -> tuple[int, int]:
-        """Wait for room for ``image``'s pixels (read from its header), or ``at_least`` when the frame's outputs
-        are made larger (at its depth's size); returns the ticket for :meth:`done`. Raises :class:`Overloaded` or
+    async def admit(self, pixels: int, deadline: Optional[float]) -> tuple[int, int]:
+        """Wait for room for a frame's ``pixels`` (its outputs'; :meth:`app.service.Service.admit` counts them
+        from the headers); returns the ticket for :meth:`done`. Raises :class:`Overloaded` or
         :class:`~app.scheduler.DeadlineExceeded`."""
-        pixels = max(image_pixels(image), int(at_least))
+        pixels = int(pixels)
         held = await self.pixels.acquire(min(pixels, self.max_pixels), deadline)
         large = bool(self.trim_after_pixels) and pixels >= self.trim_after_pixels
         self._large += large

@@ -120,9 +120,10 @@ class Service:
         the ticket for :meth:`done`; raises :class:`~app.admission.Overloaded` or
         :class:`~app.scheduler.DeadlineExceeded`."""
         at = depth_size(depth) if depth else None
+        px = image_pixels(image)  # (its header, read once)
         # (a depth more than MAX_DOWNSIZE times the image per side is refused at decoding: never counted beyond)
-        at_least = min(at[0] * at[1], image_pixels(image) * MAX_DOWNSIZE ** 2) if at else 0
-        return await self.admission.admit(image, deadline, at_least=at_least)
+        pixels = max(px, min(at[0] * at[1], px * MAX_DOWNSIZE ** 2)) if at else px
+        return await self.admission.admit(pixels, deadline)
 
     def done(self, ticket: tuple[int, int]) -> None:
         """The frame is answered (or failed): its pixels back (and the heap trimmed after large frames)."""
