@@ -128,13 +128,10 @@ def _big_depth_frames(url, n, image_side=500, depth_side=4000):
 
 
 def bombs_depth_png(side):
-    import struct
     import zlib
 
     row = b"\x00" + (1500).to_bytes(2, "big") * side
-    ihdr = struct.pack(">IIBBBBB", side, side, 16, 0, 0, 0, 0)
-    return (b"\x89PNG\r\n\x1a\n" + corpus._png_chunk(b"IHDR", ihdr)
-            + corpus._png_chunk(b"IDAT", zlib.compress(row * side, 6)) + corpus._png_chunk(b"IEND", b""))
+    return corpus.png_raw(side, side, zlib.compress(row * side, 6), bit_depth=16)
 
 
 def _scan_bombs_and_a_tiny_predict(url):
@@ -227,12 +224,8 @@ def decode_budget() -> dict:
             times.append(time.perf_counter() - t0)
         return round(min(times), 3)
 
-    def save(fmt, **kw):
-        b = io.BytesIO()
-        Image.fromarray(photo).save(b, fmt, **kw)
-        return b.getvalue()
-
-    jpg, prog = save("JPEG", quality=90), save("JPEG", quality=90, progressive=True)
+    img = Image.fromarray(photo)
+    jpg, prog = corpus._save(img, "JPEG", quality=90), corpus._save(img, "JPEG", quality=90, progressive=True)
     out["jpeg_40mpx_baseline"] = {"bytes": len(jpg), "s": best(lambda: codecs.decode_image(jpg))}
     out["jpeg_40mpx_progressive_10_scans"] = {"bytes": len(prog), "s": best(lambda: codecs.decode_image(prog))}
     # the most scans accepted, each a pass over the whole image (Pillow decodes them all, as a decoder that
@@ -240,9 +233,9 @@ def decode_budget() -> dict:
     many = bombs.progressive_scan_bomb(side, codecs.MAX_JPEG_SCANS)
     out[f"jpeg_40mpx_flat_{codecs.MAX_JPEG_SCANS}_scans_all_decoded"] = {
         "bytes": len(many), "s": best(lambda: Image.open(io.BytesIO(many)).load())}
-    pngb = save("PNG", compress_level=1)
+    pngb = corpus._save(img, "PNG", compress_level=1)
     out["png_40mpx_rgb"] = {"bytes": len(pngb), "s": best(lambda: codecs.decode_image(pngb))}
-    webp = save("WEBP", quality=80)
+    webp = corpus._save(img, "WEBP", quality=80)
     out["webp_40mpx"] = {"bytes": len(webp), "s": best(lambda: codecs.decode_image(webp))}
     units = (np.asarray(Image.fromarray(photo[..., 0]).convert("L"), np.uint16) * 40 + 500)
     d_png = codecs.encode_units_png16(units)
